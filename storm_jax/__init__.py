@@ -1,0 +1,50 @@
+"""storm_jax: fast joint-space sampling-based MPC for robot manipulators, in JAX.
+
+Importing this package sets no JAX or XLA option and imports no plotting or logging library.
+"""
+
+from storm_jax.assets import load_panda, load_planar_arm, load_point_robot, robot_file, robots_dir
+from storm_jax.config import MPCConfig
+from storm_jax.controller import (
+    Controller,
+    Goal,
+    JointCommand,
+    MPCParams,
+    RobotState,
+    StepInfo,
+    check_goal,
+    check_state,
+    make_goal,
+    make_mpc,
+    make_state,
+)
+from storm_jax.costs import (
+    BUILTIN_COSTS,
+    CostTerm,
+    EndEffectorVelocityCost,
+    GoalPoseCost,
+    JointBoundsCost,
+    ManipulabilityCost,
+    PostureCost,
+    Rollout,
+    SmoothnessCost,
+    StopCost,
+    costs_from_dict,
+    reacher_costs,
+)
+from storm_jax.geometry import matrix_to_quaternion, quaternion_to_matrix, rotation_angle
+from storm_jax.integrate import JointTrajectory, dt_schedule, integrate
+from storm_jax.policy import GaussianPolicy, mppi_weights, shift_policy, update_policy
+from storm_jax.robot.chain import KinematicChain, load_chain
+from storm_jax.robot.kinematics import (
+    LinkPoses,
+    forward_kinematics,
+    jacobian,
+    link_acceleration,
+    link_pose,
+    link_velocity,
+    pose_and_jacobian,
+)
+from storm_jax.sampling import SamplerConfig, bspline_basis, halton, make_noise_bank, sample_noise
+
+__version__ = "0.1.0"

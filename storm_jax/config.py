@@ -1,0 +1,99 @@
+"""The controller's static configuration: frozen (hashable) dataclasses, STORM's Franka defaults."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from storm_jax.costs.base import CostTerm, check_cost_terms
+from storm_jax.costs.terms import reacher_costs
+from storm_jax.sampling import SamplerConfig
+
+COVARIANCE_TYPES = ("scalar", "per_joint")
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig:
+    """Everything static about one controller. Changing a field means a new compile.
+
+    Defaults follow STORM's Franka reacher: 500 particles, horizon 30 with dt 0.02 s rising to 0.2
+    s, 1 iteration, beta 1, gamma 0.98, mean step 0.98, 5 null particles, Halton + B-spline
+    samples drawn once, max joint acceleration 5 rad/s^2, pose / stop / bounds / manipulability
+    costs.
+    """
+
+    num_particles: int = 500
+    horizon: int = 30
+    iterations: int = 1
+    dt: float = 0.02  # first rollout step [s]
+    max_dt: float = 0.2  # last rollout step [s]
+    fixed_dt_steps: int | None = None  # steps at `dt` before the ramp; None: horizon // 2
+    control_dt: float = 0.02  # period of the control loop: the command is integrated over it [s]
+
+    beta: float = 1.0  # MPPI temperature
+    gamma: float = 0.98  # discount per step
+    step_size_mean: float = 0.98
+    step_size_covariance: float = 0.7
+    initial_covariance: float = 0.25  # variance of the accelerations [(rad/s^2)^2]
+    covariance_type: str = "per_joint"
+    adapt_covariance: bool = True
+    covariance_floor: float = 0.005  # kappa
+
+    num_null_particles: int = 5  # zero-acceleration particles
+    include_mean_particle: bool = True  # the current mean as one particle
+    max_acceleration: float | None = 5.0  # clamp on sampled accelerations (and the chain's limits)
+    shift_steps: int = 1
+    shift_fill: str = "repeat"  # or "zero"
+    command_from: str = "mean"  # or "best": the first action of the lowest-cost particle
+    num_top_paths: int = 5  # end-effector paths of the best particles in `info`
+
+    sampler: SamplerConfig = SamplerConfig()
+    costs: tuple[CostTerm, ...] = dataclasses.field(default_factory=reacher_costs)
+    terminal_costs: tuple[CostTerm, ...] = ()  # evaluated on the last state only, added at h = H-1
+    state_limit_tolerance: float = 0.02  # how far [rad or m] a measured state may lie past its limits
+
+    def __post_init__(self):
+        def positive_int(name, minimum=1):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+                raise ValueError(f"MPCConfig.{name} must be an integer >= {minimum}, got {value!r}")
+
+        for name in ("num_particles", "horizon", "iterations"):
+            positive_int(name)
+        for name in ("num_null_particles", "shift_steps", "num_top_paths"):
+            positive_int(name, 0)
+        reserved = self.num_null_particles + int(self.include_mean_particle)
+        if reserved >= self.num_particles:
+            raise ValueError(f"num_particles ({self.num_particles}) must exceed the null and mean particles ({reserved})")
+        if self.num_top_paths > self.num_particles:
+            raise ValueError("num_top_paths cannot exceed num_particles")
+        if self.shift_steps >= self.horizon:
+            raise ValueError(f"shift_steps ({self.shift_steps}) must be smaller than the horizon ({self.horizon})")
+        for name in ("dt", "max_dt", "control_dt", "beta", "initial_covariance", "covariance_floor"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"MPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.max_dt < self.dt:
+            raise ValueError(f"max_dt ({self.max_dt}) must be >= dt ({self.dt})")
+        for name in ("gamma", "step_size_mean", "step_size_covariance"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"MPCConfig.{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if self.covariance_type not in COVARIANCE_TYPES:
+            raise ValueError(f"covariance_type must be one of {COVARIANCE_TYPES}, got {self.covariance_type!r}")
+        if self.shift_fill not in ("repeat", "zero"):
+            raise ValueError(f"shift_fill must be 'repeat' or 'zero', got {self.shift_fill!r}")
+        if self.command_from not in ("mean", "best"):
+            raise ValueError(f"command_from must be 'mean' or 'best', got {self.command_from!r}")
+        if self.max_acceleration is not None and not self.max_acceleration > 0:
+            raise ValueError(f"max_acceleration must be > 0 or None, got {self.max_acceleration!r}")
+        if not isinstance(self.sampler, SamplerConfig):
+            raise TypeError(f"MPCConfig.sampler must be a SamplerConfig, got {type(self.sampler).__name__}")
+        object.__setattr__(self, "costs", check_cost_terms(self.costs))
+        object.__setattr__(self, "terminal_costs", check_cost_terms(self.terminal_costs))
+        if not any(term.active for term in self.costs + self.terminal_costs):
+            raise ValueError("MPCConfig needs at least one cost term with a weight > 0")
+
+    @property
+    def num_sampled_particles(self) -> int:
+        return self.num_particles - self.num_null_particles - int(self.include_mean_particle)
+
+    def replace(self, **changes) -> "MPCConfig":
+        return dataclasses.replace(self, **changes)

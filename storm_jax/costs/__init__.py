@@ -1,0 +1,15 @@
+"""Cost terms: pure functions of a rollout, weighted by their (static) config."""
+
+from storm_jax.costs.base import CostTerm, Rollout, check_cost_terms, evaluate_terms
+from storm_jax.costs.terms import (
+    BUILTIN_COSTS,
+    EndEffectorVelocityCost,
+    GoalPoseCost,
+    JointBoundsCost,
+    ManipulabilityCost,
+    PostureCost,
+    SmoothnessCost,
+    StopCost,
+    costs_from_dict,
+    reacher_costs,
+)

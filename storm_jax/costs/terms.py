@@ -1,0 +1,189 @@
+"""The built-in cost terms (STORM's reacher set and a few more). Each returns [horizon]."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import jax.numpy as jnp
+
+from storm_jax.costs.base import CostTerm, Rollout
+from storm_jax.geometry import quaternion_to_matrix, relative_rotation, rotation_angle, storm_orientation_error
+
+
+def _hinge_outside(values, lower, upper, margin_fraction):
+    """Sum over joints of how far `values` [H, dof] lie outside [lower + m, upper - m].
+
+    m is a fraction of each joint's range; infinite limits (continuous joints) never bind.
+    """
+    finite = jnp.isfinite(lower) & jnp.isfinite(upper)
+    margin = jnp.where(finite, margin_fraction * (upper - lower), 0.0)
+    low = jnp.where(jnp.isfinite(lower), lower + margin, -jnp.inf)
+    high = jnp.where(jnp.isfinite(upper), upper - margin, jnp.inf)
+    excess = jnp.maximum(values - high, 0.0) + jnp.maximum(low - values, 0.0)
+    return excess.sum(-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class GoalPoseCost(CostTerm):
+    """End-effector position and orientation error in the goal frame (goal: position, quaternion).
+
+    position: || diag(axis_weights) R_g^T (p - p_g) ||; orientation: STORM's row-norm error of
+    (I - R_g^T R) or, with orientation_error="geodesic", the rotation angle in radians.
+    """
+
+    name: ClassVar[str] = "goal_pose"
+    weight: float = 1.0
+    position_weight: float = 100.0
+    orientation_weight: float = 15.0
+    position_axis_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    orientation_error: str = "storm"
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.orientation_error not in ("storm", "geodesic"):
+            raise ValueError(f"orientation_error must be 'storm' or 'geodesic', got {self.orientation_error!r}")
+
+    @property
+    def active(self) -> bool:
+        return self.weight > 0 and (self.position_weight > 0 or self.orientation_weight > 0)
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        goal_rotation = quaternion_to_matrix(goal.quaternion)
+        cost = 0.0
+        if self.position_weight > 0:
+            offset = (rollout.ee_positions - goal.position) @ goal_rotation  # rows: R_g^T (p - p_g)
+            offset = offset * jnp.asarray(self.position_axis_weights, jnp.float32)
+            cost = cost + self.position_weight * jnp.sqrt((offset**2).sum(-1) + 1e-12)
+        if self.orientation_weight > 0:
+            relative = relative_rotation(goal_rotation, rollout.ee_rotations)
+            error = storm_orientation_error(relative) if self.orientation_error == "storm" else rotation_angle(relative)
+            cost = cost + self.orientation_weight * error
+        return self.weight * cost
+
+
+@dataclasses.dataclass(frozen=True)
+class StopCost(CostTerm):
+    """Stopping for contingencies (eq. 9): penalise joint speeds above max_acceleration * (time left).
+
+    The limit at step h is a_max * sum_{k>=h} dt_k: from there the robot could still brake to rest
+    by the end of the horizon. Cost: || max(|qd| - limit, 0) ||_2 over the joints.
+    """
+
+    name: ClassVar[str] = "stop"
+    weight: float = 100.0
+    max_acceleration: float = 1.0
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        time_left = jnp.cumsum(rollout.dt[::-1])[::-1]
+        limit = self.max_acceleration * time_left[:, None]
+        excess = jnp.maximum(jnp.abs(rollout.joint_velocities) - limit, 0.0)
+        return self.weight * jnp.sqrt((excess**2).sum(-1) + 1e-12) * (excess.max(-1) > 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class JointBoundsCost(CostTerm):
+    """Hinge on joint positions (and velocities) outside their limits shrunk by a margin.
+
+    margin_fraction is of each joint's range (STORM uses 0.1 of the half-range per side: 0.05).
+    """
+
+    name: ClassVar[str] = "joint_bounds"
+    weight: float = 1000.0
+    margin_fraction: float = 0.05
+    velocity_margin_fraction: float = 0.05
+    include_velocities: bool = True
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        cost = _hinge_outside(rollout.joint_positions, chain.lower_limits, chain.upper_limits, self.margin_fraction)
+        if self.include_velocities:
+            cost = cost + _hinge_outside(rollout.joint_velocities, -chain.velocity_limits, chain.velocity_limits,
+                                         self.velocity_margin_fraction)
+        return self.weight * cost
+
+
+@dataclasses.dataclass(frozen=True)
+class ManipulabilityCost(CostTerm):
+    """Avoid singular configurations (eq. 10): 1 - sqrt(det(J J^T)) where that score is < threshold."""
+
+    name: ClassVar[str] = "manipulability"
+    weight: float = 30.0
+    threshold: float = 0.1
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        jac = rollout.ee_jacobians
+        # A robot with fewer than 6 joints has rank(J J^T) < 6; J^T J [dof, dof] is then the
+        # meaningful Gram matrix (its determinant is the same volume for square J).
+        gram = jac @ jnp.swapaxes(jac, -1, -2) if jac.shape[-1] >= 6 else jnp.swapaxes(jac, -1, -2) @ jac
+        score = jnp.sqrt(jnp.maximum(jnp.linalg.det(gram), 0.0))
+        return self.weight * jnp.where(score < self.threshold, 1.0 - score, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PostureCost(CostTerm):
+    """Retract / null-space posture: weighted distance of the joints to `goal.posture`."""
+
+    name: ClassVar[str] = "posture"
+    weight: float = 0.0
+    joint_weights: tuple[float, ...] | None = None  # one per joint; None: all 1
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        difference = rollout.joint_positions - goal.posture
+        if self.joint_weights is not None:
+            if len(self.joint_weights) != chain.dof:
+                raise ValueError(f"PostureCost.joint_weights needs {chain.dof} values, got {len(self.joint_weights)}")
+            difference = difference * jnp.asarray(self.joint_weights, jnp.float32)
+        return self.weight * jnp.sqrt((difference**2).sum(-1) + 1e-12)
+
+
+@dataclasses.dataclass(frozen=True)
+class SmoothnessCost(CostTerm):
+    """Finite-difference jerk (change of acceleration per second) along the horizon, squared."""
+
+    name: ClassVar[str] = "smoothness"
+    weight: float = 0.0
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        previous = jnp.concatenate([rollout.start_accelerations[None], rollout.joint_accelerations[:-1]], axis=0)
+        jerk = (rollout.joint_accelerations - previous) / rollout.dt[:, None]
+        return self.weight * (jerk**2).sum(-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class EndEffectorVelocityCost(CostTerm):
+    """Linear speed of the end-effector, ||J_v qd|| (eq. 8)."""
+
+    name: ClassVar[str] = "ee_velocity"
+    weight: float = 0.0
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        velocity = (rollout.ee_jacobians[:, :3, :] * rollout.joint_velocities[:, None, :]).sum(-1)
+        return self.weight * jnp.sqrt((velocity**2).sum(-1) + 1e-12)
+
+
+BUILTIN_COSTS = {cls.name: cls for cls in (GoalPoseCost, StopCost, JointBoundsCost, ManipulabilityCost,
+                                           PostureCost, SmoothnessCost, EndEffectorVelocityCost)}
+
+
+def reacher_costs() -> tuple[CostTerm, ...]:
+    """STORM's Franka reacher weights: pose 100 / 15, stop 100, bounds 1000, manipulability 30."""
+    return (GoalPoseCost(), StopCost(), JointBoundsCost(), ManipulabilityCost())
+
+
+def costs_from_dict(spec: dict, extra: dict | None = None) -> tuple[CostTerm, ...]:
+    """Builds cost terms from {"name": {field: value}} (for sweeps and config files).
+
+    Unknown names or fields are errors; `extra` maps more names to CostTerm classes.
+    """
+    known = dict(BUILTIN_COSTS, **(extra or {}))
+    terms = []
+    for name, fields in spec.items():
+        if name not in known:
+            raise ValueError(f"unknown cost {name!r}; known costs: {', '.join(sorted(known))}")
+        cls = known[name]
+        allowed = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(fields or {}) - allowed
+        if unknown:
+            raise ValueError(f"cost {name!r} has no field(s) {sorted(unknown)}; fields: {sorted(allowed)}")
+        terms.append(cls(**(fields or {})))
+    return tuple(terms)

@@ -1,0 +1,1 @@
+"""Robot models: kinematic chains from URDF files, kinematics, collision spheres."""

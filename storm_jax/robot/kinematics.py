@@ -1,0 +1,170 @@
+"""Forward kinematics, geometric Jacobians and end-effector velocity/acceleration (eq. 8).
+
+Every function is written for one joint vector `q [dof]`; batch with `jax.vmap`. Input checks
+(shape, dtype, finite values) run in Python before anything is traced.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from storm_jax.robot.chain import FIXED, PRISMATIC, REVOLUTE, KinematicChain
+
+
+class LinkPoses(NamedTuple):
+    """World (base-frame) poses of every link of a chain, in the chain's link order."""
+
+    positions: jnp.ndarray  # [links, 3]
+    rotations: jnp.ndarray  # [links, 3, 3]
+
+
+def matmul3(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """[..., 3, 3] @ [..., 3, 3] as broadcast-multiply-and-sum.
+
+    On the CPU, XLA runs many tiny batched `dot`s ~10x slower than this elementwise form (and on
+    the GPU ~15% slower): see shared/notes/dependencies.md and experiments/bench_kinematics.py.
+    """
+    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
+
+
+def matvec3(a: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
+    """[..., 3, 3] @ [..., 3]."""
+    return (a * v[..., None, :]).sum(-1)
+
+
+def check_joint_vector(chain: KinematicChain, q, name: str = "joint_positions") -> jnp.ndarray:
+    """Returns `q` as float32 [dof] after checking shape, dtype and (when concrete) finiteness."""
+    shape = getattr(q, "shape", None)
+    if shape is None:
+        q = np.asarray(q)
+        shape = q.shape
+    dtype = getattr(q, "dtype", None)
+    if dtype is not None and not jnp.issubdtype(dtype, jnp.floating):
+        raise TypeError(f"{name} must be floating point, got dtype {dtype}")
+    if tuple(shape) != (chain.dof,):
+        raise ValueError(
+            f"{name} must have shape ({chain.dof},) for {chain.name} "
+            f"(joints {', '.join(chain.joint_names)}), got {tuple(shape)}; use jax.vmap for batches"
+        )
+    if not isinstance(q, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(q))):
+        raise ValueError(f"{name} contains NaN or inf: {np.asarray(q)}")
+    return jnp.asarray(q, dtype=jnp.float32)
+
+
+def _joint_values(chain: KinematicChain, q: jnp.ndarray) -> list:
+    return [
+        None if kind == FIXED else chain.joint_multiplier[i] * q[chain.dof_indices[i]] + chain.joint_offset[i]
+        for i, kind in enumerate(chain.joint_kinds)
+    ]
+
+
+def _frames(chain: KinematicChain, q: jnp.ndarray) -> tuple[list, list]:
+    """Per-link world rotations and positions, as Python lists (unrolled over the static tree)."""
+    values = _joint_values(chain, q)
+    rotations = [jnp.eye(3, dtype=jnp.float32)]
+    positions = [jnp.zeros(3, dtype=jnp.float32)]
+    for i in range(1, chain.num_links):
+        kind, parent = chain.joint_kinds[i], chain.parents[i]
+        local_rotation = chain.origin_rotation[i]
+        local_translation = chain.origin_translation[i]
+        if kind == REVOLUTE:
+            angle = values[i]
+            local_rotation = (local_rotation + jnp.sin(angle) * chain.origin_rotation_k[i]
+                              + (1.0 - jnp.cos(angle)) * chain.origin_rotation_k2[i])
+        elif kind == PRISMATIC:
+            local_translation = local_translation + chain.axis_in_parent[i] * values[i]
+        rotations.append(matmul3(rotations[parent], local_rotation))
+        positions.append(positions[parent] + matvec3(rotations[parent], local_translation))
+    return rotations, positions
+
+
+def forward_kinematics(chain: KinematicChain, joint_positions) -> LinkPoses:
+    """Poses of all links for one joint vector: positions [links, 3], rotations [links, 3, 3]."""
+    q = check_joint_vector(chain, joint_positions)
+    rotations, positions = _frames(chain, q)
+    return LinkPoses(jnp.stack(positions), jnp.stack(rotations))
+
+
+def link_pose(chain: KinematicChain, joint_positions, link: str | int | None = None):
+    """(position [3], rotation [3, 3]) of one link (default: the end-effector)."""
+    index = chain.end_effector if link is None else chain.link_index(link)
+    q = check_joint_vector(chain, joint_positions)
+    rotations, positions = _frames(chain, q)
+    return positions[index], rotations[index]
+
+
+def _jacobian_from_frames(chain: KinematicChain, rotations, positions, index: int) -> jnp.ndarray:
+    columns = [jnp.zeros(6, dtype=jnp.float32) for _ in range(chain.dof)]
+    target = positions[index]
+    for i in chain.ancestors(index):
+        kind = chain.joint_kinds[i]
+        if kind == FIXED:
+            continue
+        parent = chain.parents[i]
+        axis = matvec3(rotations[parent], chain.axis_in_parent[i]) * chain.joint_multiplier[i]
+        if kind == REVOLUTE:
+            joint_point = positions[parent] + matvec3(rotations[parent], chain.origin_translation[i])
+            column = jnp.concatenate([jnp.cross(axis, target - joint_point), axis])
+        else:
+            column = jnp.concatenate([axis, jnp.zeros(3, dtype=jnp.float32)])
+        columns[chain.dof_indices[i]] = columns[chain.dof_indices[i]] + column
+    return jnp.stack(columns, axis=-1)
+
+
+def jacobian(chain: KinematicChain, joint_positions, link: str | int | None = None) -> jnp.ndarray:
+    """Geometric Jacobian [6, dof] of a link's origin (default: the end-effector), base frame.
+
+    Rows 0-2 map joint velocities to the linear velocity of the link origin, rows 3-5 to the
+    angular velocity (the convention of MuJoCo's mj_jacBody).
+    """
+    index = chain.end_effector if link is None else chain.link_index(link)
+    q = check_joint_vector(chain, joint_positions)
+    rotations, positions = _frames(chain, q)
+    return _jacobian_from_frames(chain, rotations, positions, index)
+
+
+def pose_and_jacobian(chain: KinematicChain, joint_positions, link: str | int | None = None):
+    """(position [3], rotation [3, 3], Jacobian [6, dof]) of one link from one FK pass."""
+    index = chain.end_effector if link is None else chain.link_index(link)
+    q = check_joint_vector(chain, joint_positions)
+    rotations, positions = _frames(chain, q)
+    return positions[index], rotations[index], _jacobian_from_frames(chain, rotations, positions, index)
+
+
+def link_velocity(chain: KinematicChain, joint_positions, joint_velocities, link=None) -> jnp.ndarray:
+    """Spatial velocity [6] = J(q) qd: linear velocity of the link origin, then angular velocity."""
+    qd = check_joint_vector(chain, joint_velocities, "joint_velocities")
+    return jacobian(chain, joint_positions, link) @ qd
+
+
+def link_acceleration(chain: KinematicChain, joint_positions, joint_velocities, joint_accelerations,
+                      link=None) -> jnp.ndarray:
+    """Acceleration [6] = J'(q, qd) qd + J(q) qdd (eq. 8): the time derivative of `link_velocity`.
+
+    J' is the directional derivative of q -> J(q) along qd, taken with one `jax.jvp` that also
+    returns J itself.
+    """
+    index = chain.end_effector if link is None else chain.link_index(link)
+    q = check_joint_vector(chain, joint_positions)
+    qd = check_joint_vector(chain, joint_velocities, "joint_velocities")
+    qdd = check_joint_vector(chain, joint_accelerations, "joint_accelerations")
+
+    def jacobian_at(configuration):
+        rotations, positions = _frames(chain, configuration)
+        return _jacobian_from_frames(chain, rotations, positions, index)
+
+    jac, jac_rate = jax.jvp(jacobian_at, (q,), (qd,))
+    return jac_rate @ qd + jac @ qdd
+
+
+def transform_points(positions: jnp.ndarray, rotations: jnp.ndarray, link_indices, local_points) -> jnp.ndarray:
+    """World positions [points, 3] of points fixed in links: p_link + R_link @ local.
+
+    link_indices: [points] static ints; local_points: [points, 3] in each link's frame.
+    """
+    link_indices = np.asarray(link_indices)
+    return positions[link_indices] + matvec3(rotations[link_indices], local_points)
