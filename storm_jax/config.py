@@ -86,10 +86,14 @@ class MPCConfig:
             raise ValueError(f"max_acceleration must be > 0 or None, got {self.max_acceleration!r}")
         if not isinstance(self.sampler, SamplerConfig):
             raise TypeError(f"MPCConfig.sampler must be a SamplerConfig, got {type(self.sampler).__name__}")
-        object.__setattr__(self, "costs", check_cost_terms(self.costs))
-        object.__setattr__(self, "terminal_costs", check_cost_terms(self.terminal_costs))
+        for name in ("costs", "terminal_costs"):
+            try:
+                terms = check_cost_terms(getattr(self, name))
+            except (TypeError, ValueError) as error:
+                raise type(error)(f"MPCConfig.{name}: {error}") from None
+            object.__setattr__(self, name, terms)
         if not any(term.active for term in self.costs + self.terminal_costs):
-            raise ValueError("MPCConfig needs at least one cost term with a weight > 0")
+            raise ValueError("MPCConfig.costs (with terminal_costs) needs at least one term with a weight > 0")
 
     @property
     def num_sampled_particles(self) -> int:

@@ -49,6 +49,10 @@ def update_policy(policy: GaussianPolicy, controls: jnp.ndarray, total_costs: jn
 
 def shift_policy(policy: GaussianPolicy, steps: int = 1, fill: str = "repeat") -> GaussianPolicy:
     """Warm start: drop the first `steps` actions and fill the tail by repeating the last or zeros."""
+    if fill not in ("repeat", "zero"):
+        raise ValueError(f"fill must be 'repeat' or 'zero', got {fill!r}")
+    if not 0 <= steps < policy.mean.shape[0]:
+        raise ValueError(f"steps must be in [0, horizon={policy.mean.shape[0]}), got {steps}")
     if steps == 0:
         return policy
     mean = policy.mean

@@ -290,8 +290,12 @@ class SamplerConfig:
         comb_coefficients: ``(c1, c2, c3)`` for the comb filter, weights of
             the current, previous and two-back (filtered) values.
         fixed_bank: draw the noise once at init and reuse it (STORM's
-            default; see ``make_noise_bank``) rather than fresh samples each
-            call (``sample_noise``). Read by the controller.
+            choice; see ``make_noise_bank``) rather than fresh samples each
+            call (``sample_noise``: for Halton strategies a randomly shifted
+            Halton set). Read by the controller. Off by default: on the
+            kinematic Panda reacher a fixed bank of 494 sequences stalled
+            short of the goals (1 of 6 within 1 cm / 0.05 rad after 3 s)
+            where fresh shifted Halton samples reached 5 of 6.
         halton_skip: index of the first Halton point used (skips the origin
             and the most regular initial points).
         halton_permute_seed: seed of the Halton digit scramble, or None for
@@ -305,7 +309,7 @@ class SamplerConfig:
     num_knots: int = 5
     bspline_degree: int = 3
     comb_coefficients: tuple[float, float, float] = (0.5, 0.3, 0.2)
-    fixed_bank: bool = True
+    fixed_bank: bool = False
     halton_skip: int = 100
     halton_permute_seed: int | None = 0
     mixture: tuple[tuple[str, float], ...] = ()

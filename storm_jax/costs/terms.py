@@ -108,7 +108,7 @@ class ManipulabilityCost(CostTerm):
 
     name: ClassVar[str] = "manipulability"
     weight: float = 30.0
-    threshold: float = 0.1
+    threshold: float = 0.05
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
         jac = rollout.ee_jacobians

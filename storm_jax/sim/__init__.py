@@ -1,0 +1,44 @@
+"""The physics plant the controller is judged on: an MJX / MuJoCo scene of the robot, batched
+closed loops with the controller, and evaluation metrics.
+
+    plant = make_plant(chain, controller.config.control_dt)
+    loop = make_closed_loop(controller, plant, LoopConfig(num_steps=100))
+    log = loop.run(start_positions, goals, keys)
+    summary = summarize(episode_metrics(log, chain))
+
+Importing this package does not import `mujoco.mjx` (it prints warnings); the first plant does.
+On the CPU, set XLA_FLAGS=--xla_cpu_use_fusion_emitters=false before JAX starts (MJX compiles
+~20x faster): see shared/notes/dependencies.md.
+"""
+
+from storm_jax.sim.closed_loop import ClosedLoop, EpisodeLog, LoopConfig, make_closed_loop, stack_goals
+from storm_jax.sim.metrics import (
+    episode_metrics,
+    finite_difference_jerk,
+    limit_violation,
+    pose_errors,
+    summarize,
+    time_to_reach,
+    velocity_violation,
+)
+from storm_jax.sim.plant import (
+    ContactSummary,
+    Plant,
+    TrackingConfig,
+    advance_mujoco,
+    joint_reference,
+    make_plant,
+    plant_advance,
+    plant_reset,
+    reset_mujoco,
+    simulate_commands,
+)
+from storm_jax.sim.scene import PANDA_DAMPING, PANDA_STIFFNESS, Box, SceneConfig, build_model, build_spec, scene_xml
+
+__all__ = [
+    "Box", "ClosedLoop", "ContactSummary", "EpisodeLog", "LoopConfig", "PANDA_DAMPING", "PANDA_STIFFNESS", "Plant",
+    "SceneConfig", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
+    "finite_difference_jerk", "joint_reference", "limit_violation", "make_closed_loop", "make_plant",
+    "plant_advance", "plant_reset", "pose_errors", "reset_mujoco", "scene_xml", "simulate_commands",
+    "stack_goals", "summarize", "time_to_reach", "velocity_violation",
+]

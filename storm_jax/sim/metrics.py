@@ -1,0 +1,170 @@
+"""Evaluation metrics of closed-loop episodes, computed from the plant (numpy, after the run).
+
+    metrics = episode_metrics(log, chain)   # {name: [worlds] or [worlds, steps] numpy array}
+    summary = summarize(metrics)            # {name: float}: success rate, error percentiles, ...
+
+Errors are measured on the plant's joint positions through the chain's forward kinematics of the
+end-effector link; orientation errors are geodesic angles (`storm_jax.geometry.rotation_angle`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from storm_jax.geometry import quaternion_to_matrix, rotation_angle
+from storm_jax.robot.chain import KinematicChain
+
+POSITION_TOLERANCE = 0.01  # [m]
+ORIENTATION_TOLERANCE = 0.05  # [rad]
+HOLD_TIME = 0.2  # [s]
+
+
+def _hold_samples(hold_time: float, dt: float) -> int:
+    """How many sample intervals span `hold_time` (0.2 s at 0.02 s: 10, i.e. 11 samples)."""
+    if not (dt > 0 and hold_time >= 0):
+        raise ValueError(f"need dt > 0 and hold_time >= 0, got dt={dt}, hold_time={hold_time}")
+    return int(math.ceil(hold_time / dt - 1e-9))
+
+
+def time_to_reach(position_error, orientation_error, dt: float, position_tolerance: float = POSITION_TOLERANCE,
+                  orientation_tolerance: float = ORIENTATION_TOLERANCE, hold_time: float = HOLD_TIME,
+                  first_time: float | None = None) -> np.ndarray:
+    """First time both errors are within tolerance and stay there for `hold_time`; inf if never.
+
+    position_error, orientation_error: [..., steps], sampled every `dt` from `first_time` (default
+    dt: row k of an EpisodeLog is t = (k + 1) dt). A reach at sample k counts only if samples k to
+    k + ceil(hold_time / dt) all lie within tolerance, so one that starts less than `hold_time`
+    before the end of the episode does not count. NaN errors count as outside. Returns [...].
+    """
+    position_error = np.asarray(position_error, np.float64)
+    orientation_error = np.asarray(orientation_error, np.float64)
+    if position_error.shape != orientation_error.shape or position_error.ndim < 1:
+        raise ValueError(f"position and orientation errors need the same shape [..., steps], got "
+                         f"{position_error.shape} and {orientation_error.shape}")
+    first_time = dt if first_time is None else first_time
+    window = _hold_samples(hold_time, dt) + 1
+    within = (position_error <= position_tolerance) & (orientation_error <= orientation_tolerance)
+    steps = within.shape[-1]
+    if steps < window:
+        return np.full(within.shape[:-1], np.inf)
+    held = np.lib.stride_tricks.sliding_window_view(within, window, axis=-1).all(-1)  # [..., steps - window + 1]
+    first = np.argmax(held, axis=-1)
+    return np.where(held.any(-1), first_time + first * dt, np.inf)
+
+
+def limit_violation(values, lower, upper) -> np.ndarray:
+    """Largest excursion of values [..., steps, dof] outside [lower, upper] [dof]; 0 if none. [...]"""
+    values = np.asarray(values, np.float64)
+    lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
+    excess = np.maximum(np.maximum(values - upper, lower - values), 0.0)
+    return excess.max(axis=(-2, -1))
+
+
+def velocity_violation(velocities, limits) -> np.ndarray:
+    """Largest |qd| - limit over [..., steps, dof] (limits [dof]); 0 if none. [...]"""
+    limits = np.asarray(limits, np.float64)
+    return limit_violation(velocities, -limits, limits)
+
+
+def finite_difference_jerk(positions, dt: float) -> np.ndarray:
+    """Third finite difference of positions [..., steps, dof] over dt^3: [..., steps - 3, dof]."""
+    return np.diff(np.asarray(positions, np.float64), n=3, axis=-2) / dt**3
+
+
+def _rms(x, axes) -> np.ndarray:
+    return np.sqrt(np.mean(np.square(x), axis=axes)) if np.size(x) else np.full(np.shape(x)[:1], np.nan)
+
+
+def pose_errors(log):
+    """(position error [W, T] in m, orientation error [W, T] in rad) of the logged end-effector."""
+    ee_positions = np.asarray(log.ee_positions, np.float64)
+    goal_positions = np.asarray(log.goal_positions, np.float64)
+    position = np.linalg.norm(ee_positions - goal_positions[:, None, :], axis=-1)
+    goal_rotation = np.asarray(quaternion_to_matrix(np.asarray(log.goal_quaternions, np.float32)))  # [W, 3, 3]
+    relative = np.einsum("wji,wtjk->wtik", goal_rotation, np.asarray(log.ee_rotations))  # R_g^T R
+    orientation = np.asarray(rotation_angle(relative.astype(np.float32)), np.float64)
+    return position, orientation
+
+
+def episode_metrics(log, chain: KinematicChain, position_tolerance: float = POSITION_TOLERANCE,
+                    orientation_tolerance: float = ORIENTATION_TOLERANCE, hold_time: float = HOLD_TIME,
+                    torque_limits=None) -> dict:
+    """Per-episode metrics of an EpisodeLog ([worlds] arrays unless noted), all numpy.
+
+    position_error / orientation_error [W, T]; final_position_error, final_orientation_error;
+    time_to_reach [s] (inf if never, see `time_to_reach`), success (reached); joint_limit_violation
+    [rad] and velocity_limit_violation [rad/s] (0 if none); max_self_penetration,
+    max_scene_penetration [m]; contact_steps, self_contact_steps, scene_contact_steps (control
+    steps with any penetrating contact); jerk_rms, jerk_max [rad/s^3] (finite differences of the
+    plant positions at control_dt); tracking_error_max, tracking_error_rms [rad] (command vs plant
+    at the time the command was meant for); max_torque_ratio (|tau| / limit, when torque_limits
+    [dof] is given, e.g. plant.torque_limits).
+    """
+    if not isinstance(chain, KinematicChain):
+        raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
+    q = np.asarray(log.joint_positions, np.float64)
+    if q.ndim != 3 or q.shape[-1] != chain.dof:
+        raise ValueError(f"log.joint_positions must be [worlds, steps, {chain.dof}], got {q.shape}")
+    dt = float(log.control_dt)
+    position, orientation = pose_errors(log)
+    reach = time_to_reach(position, orientation, dt, position_tolerance, orientation_tolerance, hold_time)
+    jerk = finite_difference_jerk(q, dt)
+    tracking = np.asarray(log.commanded_positions, np.float64) - q
+    self_depth = np.asarray(log.self_penetration, np.float64)
+    scene_depth = np.asarray(log.scene_penetration, np.float64)
+    metrics = dict(
+        position_error=position,
+        orientation_error=orientation,
+        final_position_error=position[:, -1],
+        final_orientation_error=orientation[:, -1],
+        time_to_reach=reach,
+        success=np.isfinite(reach),
+        joint_limit_violation=limit_violation(q, chain.lower_limits, chain.upper_limits),
+        velocity_limit_violation=velocity_violation(log.joint_velocities, chain.velocity_limits),
+        max_self_penetration=self_depth.max(-1),
+        max_scene_penetration=scene_depth.max(-1),
+        contact_steps=(np.asarray(log.num_contacts) > 0).sum(-1),
+        self_contact_steps=(self_depth > 0).sum(-1),
+        scene_contact_steps=(scene_depth > 0).sum(-1),
+        jerk_rms=_rms(jerk, (-2, -1)),
+        jerk_max=np.abs(jerk).max(axis=(-2, -1)) if jerk.size else np.full(q.shape[0], np.nan),
+        tracking_error_max=np.abs(tracking).max(axis=(-2, -1)),
+        tracking_error_rms=_rms(tracking, (-2, -1)),
+    )
+    if torque_limits is not None:
+        limits = np.asarray(torque_limits, np.float64)
+        if limits.shape != (chain.dof,):
+            raise ValueError(f"torque_limits must be [{chain.dof}], got {limits.shape}")
+        metrics["max_torque_ratio"] = (np.abs(np.asarray(log.torques, np.float64)) / limits).max(axis=(-2, -1))
+    return metrics
+
+
+def summarize(metrics: dict) -> dict:
+    """Scalars over a batch of episodes from `episode_metrics`.
+
+    success_rate; median / p95 final position error; median final orientation error; median time
+    to reach over the episodes that reached (NaN if none did); maxima of the limit violations,
+    penetrations and tracking error; median RMS jerk.
+    """
+    success = np.asarray(metrics["success"], bool)
+    reached = np.asarray(metrics["time_to_reach"])[success]
+    final_position = np.asarray(metrics["final_position_error"])
+    summary = dict(
+        num_episodes=int(success.size),
+        success_rate=float(success.mean()) if success.size else math.nan,
+        median_final_position_error=float(np.median(final_position)),
+        p95_final_position_error=float(np.percentile(final_position, 95)),
+        median_final_orientation_error=float(np.median(metrics["final_orientation_error"])),
+        median_time_to_reach=float(np.median(reached)) if reached.size else math.nan,
+        max_joint_limit_violation=float(np.max(metrics["joint_limit_violation"])),
+        max_velocity_limit_violation=float(np.max(metrics["velocity_limit_violation"])),
+        max_self_penetration=float(np.max(metrics["max_self_penetration"])),
+        max_scene_penetration=float(np.max(metrics["max_scene_penetration"])),
+        max_tracking_error=float(np.max(metrics["tracking_error_max"])),
+        median_jerk_rms=float(np.median(metrics["jerk_rms"])),
+    )
+    if "max_torque_ratio" in metrics:
+        summary["max_torque_ratio"] = float(np.max(metrics["max_torque_ratio"]))
+    return summary

@@ -1,0 +1,272 @@
+"""The physics plant: a MuJoCo model of the robot tracking the controller's joint commands.
+
+    plant = make_plant(chain, control_dt=0.02)
+    data = plant_reset(plant, q0)                                   # mjx.Data, jit/vmap-able
+    data, contacts = plant_advance(plant, data, previous, command)  # one control period (MJX)
+    mj_data = reset_mujoco(plant, q0)                               # the same in plain MuJoCo (C)
+    contacts = advance_mujoco(plant, mj_data, previous, command)
+
+Between two control calls the plant runs `substeps = control_dt / timestep` simulator steps. The
+joint reference over the period comes from the previous command and the new one (see
+`TrackingConfig`); each substep the actuators get ctrl = stiffness * q_ref + damping * qd_ref +
+tau_ff (the actuator bias subtracts stiffness * q + damping * qd, see `SceneConfig`), with
+tau_ff = M(q) qdd_ref + c(q, qd) (gravity, Coriolis) when `feedforward` is on, else gravity and
+Coriolis only: the real Panda's joint impedance mode compensates gravity itself.
+
+M and c are read from the data of the previous substep (MuJoCo fills them during `mj_step`
+before integrating), so they lag the state by one simulator step (2 ms): the same in MJX and in
+C MuJoCo, and like a real torque loop working from the last measurement.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from storm_jax.controller import JointCommand
+from storm_jax.robot.chain import KinematicChain
+from storm_jax.sim.scene import SceneConfig, build_model
+
+INTERPOLATIONS = ("linear", "hold")
+
+
+def _import_mjx():
+    # Imported on first use: `from mujoco import mjx` prints two harmless "Failed to import warp"
+    # lines, which importing storm_jax.sim should not do.
+    from mujoco import mjx
+
+    return mjx
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackingConfig:
+    """How the plant turns a JointCommand into a joint reference over one control period.
+
+    interpolation: "linear": q_ref and qd_ref move linearly from the previous command to the new
+        one over the period, reaching the new one at its end (a continuous reference, like a
+        robot-side trajectory interpolator); "hold": the new command from the start of the period.
+    feedforward: add M(q) qdd_cmd to the torque (computed-torque feedforward); gravity and
+        Coriolis torques are always added.
+    """
+
+    interpolation: str = "linear"
+    feedforward: bool = True
+
+    def __post_init__(self):
+        if self.interpolation not in INTERPOLATIONS:
+            raise ValueError(f"TrackingConfig.interpolation must be one of {INTERPOLATIONS}, got {self.interpolation!r}")
+
+
+class ContactSummary(NamedTuple):
+    """Contacts over one control period, maxima over its substeps (each [] per world).
+
+    Depths are penetration depths [m] (0 without contact); `self_` is robot vs robot, `scene_` is
+    robot vs floor/table; num_contacts counts contacts with negative distance.
+    """
+
+    self_penetration: Any
+    scene_penetration: Any
+    num_contacts: Any
+
+
+class Plant(NamedTuple):
+    """A built plant: the MuJoCo model, its MJX copy, and the static facts the loops need."""
+
+    model: mujoco.MjModel
+    mjx_model: Any  # mjx.Model
+    scene: SceneConfig
+    tracking: TrackingConfig
+    joint_names: tuple[str, ...]
+    control_dt: float
+    substeps: int
+    stiffness: np.ndarray  # [dof] float32
+    damping: np.ndarray  # [dof]
+    torque_limits: np.ndarray  # [dof]
+    robot_geoms: np.ndarray  # [ngeom] bool: geoms on robot bodies (not on the world body)
+
+    @property
+    def dof(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def timestep(self) -> float:
+        return float(self.model.opt.timestep)
+
+
+def make_plant(chain: KinematicChain, control_dt: float, scene: SceneConfig = SceneConfig(),
+               tracking: TrackingConfig = TrackingConfig(), urdf_path=None) -> Plant:
+    """Builds the scene for `chain`'s joints and checks it matches the chain (same joints, order).
+
+    control_dt: the controller's period (MPCConfig.control_dt); a whole multiple of the timestep.
+    """
+    if not isinstance(chain, KinematicChain):
+        raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
+    if not isinstance(tracking, TrackingConfig):
+        raise TypeError(f"tracking must be a TrackingConfig, got {type(tracking).__name__}")
+    ratio = float(control_dt) / scene.timestep
+    substeps = int(round(ratio))
+    if substeps < 1 or abs(ratio - substeps) > 1e-6:
+        raise ValueError(f"control_dt ({control_dt}) must be a whole multiple of the simulator timestep "
+                         f"({scene.timestep})")
+    model = build_model(chain.joint_names, scene, urdf_path)
+    names = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt))
+    # The loops use qpos/qvel directly as the controller's q/qd: the order must be the chain's.
+    if names != tuple(chain.joint_names) or model.nq != chain.dof or model.nv != chain.dof:
+        raise ValueError(f"the scene's joints {names} do not match the chain's {chain.joint_names}")
+    lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
+    if not np.allclose(model.jnt_range[:, 0], lower, atol=1e-5) or not np.allclose(model.jnt_range[:, 1], upper, atol=1e-5):
+        raise ValueError("the scene's joint ranges differ from the chain's limits (different URDFs?)")
+    mjx_model = _import_mjx().put_model(model)
+    return Plant(
+        model=model, mjx_model=mjx_model, scene=scene, tracking=tracking, joint_names=names,
+        control_dt=float(control_dt), substeps=substeps,
+        stiffness=(-model.actuator_biasprm[:, 1]).astype(np.float32),
+        damping=(-model.actuator_biasprm[:, 2]).astype(np.float32),
+        torque_limits=model.actuator_forcerange[:, 1].astype(np.float32),
+        robot_geoms=model.geom_bodyid != 0,
+    )
+
+
+def check_joint_array(plant: Plant, values, name: str, batched: bool = False) -> np.ndarray:
+    """Checks joint values: [dof], or [worlds, dof] when batched; finite. Returns float32 numpy."""
+    array = np.asarray(values, dtype=np.float64)
+    ok = array.ndim == 2 and array.shape[1] == plant.dof and array.shape[0] > 0 if batched else array.shape == (plant.dof,)
+    if not ok:
+        expected = "[worlds, dof]" if batched else "[dof]"
+        raise ValueError(f"{name} must have shape {expected} with dof = {plant.dof} "
+                         f"(joints {', '.join(plant.joint_names)}), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return array.astype(np.float32)
+
+
+def joint_reference(plant: Plant, previous: JointCommand, command: JointCommand, substep):
+    """(q_ref, qd_ref, qdd_ref), each [dof], for substep `substep` (0-based) of a control period.
+
+    The reference is the one for the end of the substep, (substep + 1) / substeps of the way: the
+    torque set at a substep acts until its end. Works on jnp and np arrays alike.
+    """
+    if plant.tracking.interpolation == "hold":
+        return command.joint_positions, command.joint_velocities, command.joint_accelerations
+    fraction = (substep + 1) / plant.substeps
+    q = previous.joint_positions + fraction * (command.joint_positions - previous.joint_positions)
+    qd = previous.joint_velocities + fraction * (command.joint_velocities - previous.joint_velocities)
+    return q, qd, command.joint_accelerations
+
+
+def plant_reset(plant: Plant, joint_positions, joint_velocities=None):
+    """MJX data at rest at q [dof] (velocities default to 0), after one forward pass.
+
+    The forward pass fills M and the bias forces that the first substep's feedforward reads; it
+    also gives the data the same pytree types as `plant_advance` returns (no retrace in scan).
+    """
+    mjx = _import_mjx()
+    q = jnp.asarray(joint_positions, jnp.float32)
+    qd = jnp.zeros_like(q) if joint_velocities is None else jnp.asarray(joint_velocities, jnp.float32)
+    data = mjx.make_data(plant.mjx_model).replace(qpos=q, qvel=qd)
+    return mjx.forward(plant.mjx_model, data)
+
+
+def _contact_summary_mjx(plant: Plant, data) -> ContactSummary:
+    contact = data._impl.contact  # MJX keeps contacts in the backend-specific part of Data
+    if contact.dist.shape[0] == 0:
+        zero = jnp.zeros((), jnp.float32)
+        return ContactSummary(zero, zero, jnp.zeros((), jnp.int32))
+    robot = jnp.asarray(plant.robot_geoms)
+    is_self = robot[contact.geom1] & robot[contact.geom2]
+    depth = jnp.maximum(-contact.dist, 0.0)
+    return ContactSummary(
+        self_penetration=jnp.max(jnp.where(is_self, depth, 0.0)),
+        scene_penetration=jnp.max(jnp.where(is_self, 0.0, depth)),
+        num_contacts=jnp.sum(contact.dist < 0).astype(jnp.int32),
+    )
+
+
+def plant_advance(plant: Plant, data, previous: JointCommand, command: JointCommand):
+    """Runs one control period (`substeps` MJX steps) tracking `command`; one world, vmap for more.
+
+    previous: the command of the previous period (the start state at the first one).
+    Returns (data, ContactSummary of the period).
+    """
+    mjx = _import_mjx()
+    model = plant.mjx_model
+    stiffness, damping = jnp.asarray(plant.stiffness), jnp.asarray(plant.damping)
+
+    def substep(data, index):
+        q_ref, qd_ref, qdd_ref = joint_reference(plant, previous, command, index)
+        feedforward = data.qfrc_bias
+        if plant.tracking.feedforward:
+            feedforward = feedforward + mjx.mul_m(model, data, qdd_ref)
+        data = mjx.step(model, data.replace(ctrl=stiffness * q_ref + damping * qd_ref + feedforward))
+        # contact distances of this step are those of the state it started from (mj_step order)
+        return data, _contact_summary_mjx(plant, data)
+
+    data, per_step = jax.lax.scan(substep, data, jnp.arange(plant.substeps))
+    return data, ContactSummary(per_step.self_penetration.max(), per_step.scene_penetration.max(),
+                                per_step.num_contacts.max())
+
+
+def reset_mujoco(plant: Plant, joint_positions, joint_velocities=None) -> mujoco.MjData:
+    """Plain MuJoCo data at q [dof] (velocities default to 0), after mj_forward."""
+    data = mujoco.MjData(plant.model)
+    data.qpos[:] = check_joint_array(plant, joint_positions, "joint_positions")
+    if joint_velocities is not None:
+        data.qvel[:] = check_joint_array(plant, joint_velocities, "joint_velocities")
+    mujoco.mj_forward(plant.model, data)
+    return data
+
+
+def _contact_summary_mujoco(plant: Plant, data: mujoco.MjData) -> ContactSummary:
+    n = data.ncon
+    if n == 0:
+        return ContactSummary(0.0, 0.0, 0)
+    dist = np.asarray(data.contact.dist[:n])
+    is_self = plant.robot_geoms[data.contact.geom1[:n]] & plant.robot_geoms[data.contact.geom2[:n]]
+    depth = np.maximum(-dist, 0.0)
+    return ContactSummary(float(np.max(np.where(is_self, depth, 0.0))), float(np.max(np.where(is_self, 0.0, depth))),
+                          int(np.sum(dist < 0)))
+
+
+def advance_mujoco(plant: Plant, data: mujoco.MjData, previous: JointCommand, command: JointCommand) -> ContactSummary:
+    """`plant_advance` in plain MuJoCo (float64, in place on `data`); commands as numpy [dof]."""
+    model = plant.model
+    previous = JointCommand(*(np.asarray(x, np.float64) for x in previous))
+    command = JointCommand(*(np.asarray(x, np.float64) for x in command))
+    stiffness, damping = plant.stiffness.astype(np.float64), plant.damping.astype(np.float64)
+    inertial = np.zeros(model.nv)
+    summaries = []
+    for index in range(plant.substeps):
+        q_ref, qd_ref, qdd_ref = joint_reference(plant, previous, command, index)
+        feedforward = data.qfrc_bias.copy()
+        if plant.tracking.feedforward:
+            mujoco.mj_mulM(model, data, inertial, qdd_ref)
+            feedforward += inertial
+        data.ctrl[:] = stiffness * q_ref + damping * qd_ref + feedforward
+        mujoco.mj_step(model, data)
+        summaries.append(_contact_summary_mujoco(plant, data))
+    return ContactSummary(max(s.self_penetration for s in summaries), max(s.scene_penetration for s in summaries),
+                          max(s.num_contacts for s in summaries))
+
+
+def simulate_commands(plant: Plant, start_positions, commands: JointCommand, start_velocities=None):
+    """Open loop (no controller): the plant tracking a given command sequence, MJX, one world.
+
+    commands: JointCommand of [steps, dof] arrays, one per control period. Returns
+    (joint_positions [steps, dof], joint_velocities [steps, dof], ContactSummary of [steps]) at the
+    end of each period. Jit-able (wrap in jax.jit with `plant` closed over).
+    """
+    data = plant_reset(plant, start_positions, start_velocities)
+    start = JointCommand(data.qpos, data.qvel, jnp.zeros_like(data.qpos))
+
+    def period(carry, command):
+        data, previous = carry
+        data, contacts = plant_advance(plant, data, previous, command)
+        return (data, command), (data.qpos, data.qvel, contacts)
+
+    _, (q, qd, contacts) = jax.lax.scan(period, (data, start), commands)
+    return q, qd, contacts

@@ -1,0 +1,136 @@
+"""Tests for storm_jax.config.MPCConfig: documented defaults, validation messages, hashing.
+
+The default values are checked against the numbers STORM publishes for its Franka reacher (as
+restated in MPCConfig's docstring), written out here by hand: a documentation-consistency check.
+"""
+
+import dataclasses
+from typing import ClassVar
+
+import pytest
+
+from storm_jax import (
+    CostTerm,
+    GoalPoseCost,
+    JointBoundsCost,
+    ManipulabilityCost,
+    MPCConfig,
+    SamplerConfig,
+    StopCost,
+    reacher_costs,
+)
+
+
+def test_defaults_are_storms_franka_values():
+    config = MPCConfig()
+    assert config.num_particles == 500
+    assert config.horizon == 30
+    assert config.iterations == 1
+    assert config.beta == 1.0
+    assert config.gamma == 0.98
+    assert config.step_size_mean == 0.98
+    assert config.num_null_particles == 5
+    assert config.max_acceleration == 5.0
+    assert (config.dt, config.max_dt) == (0.02, 0.2)  # "horizon 30 with dt 0.02 s rising to 0.2 s"
+    assert [type(t) for t in config.costs] == [GoalPoseCost, StopCost, JointBoundsCost, ManipulabilityCost]
+    # and the docstring states those numbers
+    doc = " ".join(MPCConfig.__doc__.split())
+    for text in ("500 particles", "horizon 30", "1 iteration", "beta 1", "gamma 0.98", "mean step 0.98",
+                 "5 null particles", "5 rad/s^2"):
+        assert text in doc, text
+
+
+def test_num_sampled_particles():
+    assert MPCConfig().num_sampled_particles == 500 - 5 - 1
+    assert MPCConfig(num_particles=10, num_null_particles=0, include_mean_particle=False).num_sampled_particles == 10
+
+
+@dataclasses.dataclass(frozen=True)
+class _Zero(CostTerm):
+    name: ClassVar[str] = "zero"
+    weight: float = 0.0
+
+
+@pytest.mark.parametrize("changes,error,field", [
+    (dict(num_particles=0), ValueError, "num_particles"),
+    (dict(num_particles=-5), ValueError, "num_particles"),
+    (dict(num_particles=100.0), ValueError, "num_particles"),
+    (dict(iterations=0), ValueError, "iterations"),
+    (dict(horizon=0), ValueError, "horizon"),
+    (dict(gamma=1.5), ValueError, "gamma"),
+    (dict(gamma=-0.1), ValueError, "gamma"),
+    (dict(step_size_mean=1.2), ValueError, "step_size_mean"),
+    (dict(step_size_covariance=-0.1), ValueError, "step_size_covariance"),
+    (dict(beta=0.0), ValueError, "beta"),
+    (dict(dt=0.0), ValueError, "dt"),
+    (dict(dt=0.3), ValueError, "max_dt"),
+    (dict(covariance_floor=0.0), ValueError, "covariance_floor"),
+    (dict(initial_covariance=-1.0), ValueError, "initial_covariance"),
+    (dict(covariance_type="full"), ValueError, "covariance_type"),
+    (dict(shift_fill="mean"), ValueError, "shift_fill"),
+    (dict(command_from="sample"), ValueError, "command_from"),
+    (dict(max_acceleration=0.0), ValueError, "max_acceleration"),
+    (dict(num_particles=6), ValueError, "num_particles"),  # 5 null + 1 mean particles leave none
+    (dict(num_particles=3, num_null_particles=3, include_mean_particle=False), ValueError, "num_particles"),
+    (dict(num_null_particles=-1), ValueError, "num_null_particles"),
+    (dict(shift_steps=30), ValueError, "shift_steps"),
+    (dict(horizon=4, shift_steps=5), ValueError, "shift_steps"),
+    (dict(num_particles=20, num_top_paths=21), ValueError, "num_top_paths"),
+    (dict(costs=(GoalPoseCost(), GoalPoseCost(position_weight=1.0))), ValueError, "costs"),
+    (dict(costs=(GoalPoseCost(), "stop")), TypeError, "costs"),
+    (dict(costs=(GoalPoseCost(weight=0.0), StopCost(weight=0.0), _Zero())), ValueError, "costs"),
+    (dict(costs=()), ValueError, "costs"),
+    (dict(terminal_costs=(object(),)), TypeError, "terminal_costs"),
+    (dict(sampler={"strategy": "halton"}), TypeError, "sampler"),
+])
+def test_invalid_fields_raise_naming_the_field(changes, error, field):
+    with pytest.raises(error, match=rf"\b{field}\b"):
+        MPCConfig(**changes)
+    with pytest.raises(error, match=rf"\b{field}\b"):  # replace() validates too
+        MPCConfig().replace(**changes)
+
+
+def test_duplicate_cost_names_are_listed():
+    with pytest.raises(ValueError, match="goal_pose"):
+        MPCConfig(costs=(GoalPoseCost(), StopCost(), GoalPoseCost(position_weight=1.0)))
+
+
+def test_terminal_costs_alone_are_enough():
+    config = MPCConfig(costs=(), terminal_costs=(GoalPoseCost(),))
+    assert config.costs == () and len(config.terminal_costs) == 1
+
+
+def test_costs_list_becomes_tuple():
+    config = MPCConfig(costs=[GoalPoseCost(), StopCost()])
+    assert isinstance(config.costs, tuple)
+    assert config == MPCConfig(costs=(GoalPoseCost(), StopCost()))
+
+
+def test_configs_are_hashable_and_equal_configs_hash_equal():
+    a, b = MPCConfig(), MPCConfig()
+    assert a is not b and a == b and hash(a) == hash(b)
+    assert a.costs is not b.costs  # fresh default tuples, still equal
+    c = MPCConfig(num_particles=64, costs=[GoalPoseCost(position_weight=50.0)], sampler=SamplerConfig())
+    d = MPCConfig(num_particles=64, costs=(GoalPoseCost(position_weight=50.0),))
+    assert c == d and hash(c) == hash(d)
+    assert MPCConfig(num_particles=64) != MPCConfig(num_particles=65)
+    assert MPCConfig(costs=(GoalPoseCost(position_weight=50.0),)) != MPCConfig(costs=(GoalPoseCost(),))
+    # usable as a static key (what jit needs)
+    cache = {a: 1}
+    assert cache[b] == 1
+    # the replace() shortcut returns a new validated config and leaves the original alone
+    e = a.replace(horizon=10)
+    assert e.horizon == 10 and a.horizon == 30 and e.costs == a.costs
+
+
+def test_config_is_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        MPCConfig().horizon = 5
+
+
+def test_reacher_costs_match_storm_weights():
+    """STORM's reacher weights as stated in reacher_costs' docstring: pose 100 / 15, stop 100,
+    bounds 1000, manipulability 30."""
+    pose, stop, bounds, manip = reacher_costs()
+    assert (pose.position_weight, pose.orientation_weight) == (100.0, 15.0)
+    assert stop.weight == 100.0 and bounds.weight == 1000.0 and manip.weight == 30.0

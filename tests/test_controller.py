@@ -1,0 +1,168 @@
+"""The jitted controller: recompilation, batching, bad input, and closed-loop reaching.
+
+The closed loop here uses the kinematic model as its own plant (the command becomes the next
+state); the MJX plant is tested in test_sim.py.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import storm_jax as sj
+
+START = np.array(json.loads(sj.robot_file("franka_panda", "robot.json").read_text())["configurations"]["start"],
+                 np.float32)
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return sj.load_panda()
+
+
+def reachable_goals(chain, count, seed, spread=0.8, min_manipulability=0.06):
+    """Goal poses from FK of in-limit configurations near the start, away from singularities."""
+    rng = np.random.default_rng(seed)
+    lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
+    goals = []
+    while len(goals) < count:
+        q = np.clip(START + rng.uniform(-spread, spread, chain.dof), lower + 0.2, upper - 0.2).astype(np.float32)
+        jac = np.asarray(sj.jacobian(chain, q))
+        if np.sqrt(np.linalg.det(jac @ jac.T)) < min_manipulability:
+            continue
+        position, rotation = sj.link_pose(chain, q)
+        goals.append(sj.make_goal(chain, np.asarray(position), np.asarray(sj.matrix_to_quaternion(rotation))))
+    return goals
+
+
+def stack(trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def run_kinematic_loop(controller, goals, steps, start=START):
+    """All goals at once (vmap over problems); returns position/orientation errors [steps, goals]
+    and the joint positions and velocities visited [steps, goals, dof]."""
+    chain = controller.chain
+    state = sj.make_state(start)
+    params = stack([controller.init(state, goal, jax.random.key(i)) for i, goal in enumerate(goals)])
+    states = jax.tree.map(lambda x: jnp.stack([x] * len(goals)), state)
+    step = jax.jit(jax.vmap(controller.mpc_step))
+    pose = jax.jit(jax.vmap(lambda q: sj.link_pose(chain, q)))
+    goal_batch = stack(goals)
+    goal_rotations = sj.quaternion_to_matrix(goal_batch.quaternion)
+    position_errors, orientation_errors, positions, velocities = [], [], [], []
+    for _ in range(steps):
+        command, params, _ = step(states, params)
+        states = sj.RobotState(*command)
+        ee_position, ee_rotation = pose(states.joint_positions)
+        position_errors.append(np.linalg.norm(np.asarray(ee_position - goal_batch.position), axis=-1))
+        relative = jnp.swapaxes(goal_rotations, -1, -2) @ ee_rotation
+        orientation_errors.append(np.asarray(sj.rotation_angle(relative)))
+        positions.append(np.asarray(states.joint_positions))
+        velocities.append(np.asarray(states.joint_velocities))
+    return np.array(position_errors), np.array(orientation_errors), np.array(positions), np.array(velocities)
+
+
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_reaches_goals_within_three_seconds_inside_limits(panda, iterations):
+    controller = sj.make_mpc(panda, sj.MPCConfig(iterations=iterations))
+    goals = reachable_goals(panda, 4, seed=1)
+    steps = int(round(3.0 / controller.config.control_dt))
+    position_error, orientation_error, positions, velocities = run_kinematic_loop(controller, goals, steps)
+    reached = (position_error < 0.01) & (orientation_error < 0.05)
+    assert reached.any(axis=0).all(), (
+        f"not all goals reached within 3 s: final position errors {position_error[-1]}, "
+        f"orientation errors {orientation_error[-1]}")
+    assert reached[-1].all(), f"goals left again: final {position_error[-1]}, {orientation_error[-1]}"
+    lower, upper = np.asarray(panda.lower_limits), np.asarray(panda.upper_limits)
+    assert np.all(positions >= lower) and np.all(positions <= upper)
+    assert np.all(np.abs(velocities) <= np.asarray(panda.velocity_limits))
+
+
+def test_no_recompilation_over_100_calls_with_changing_goal(panda):
+    config = sj.MPCConfig(num_particles=32, horizon=8)
+    controller = sj.make_mpc(panda, config)
+    state = sj.make_state(START)
+    goals = reachable_goals(panda, 100, seed=3, min_manipulability=0.0)
+    params = controller.init(state, goals[0], jax.random.key(0))
+    for goal in goals:
+        params = params.replace(goal=goal)
+        command, params, _ = controller.step(state, params)
+        state = sj.RobotState(*command)
+    assert controller.mpc_step._cache_size() == 1
+
+
+def test_vmap_over_problems_equals_one_at_a_time(panda):
+    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=48, horizon=10, iterations=2))
+    goals = reachable_goals(panda, 3, seed=5, min_manipulability=0.0)
+    rng = np.random.default_rng(0)
+    starts = [np.clip(START + rng.uniform(-0.3, 0.3, 7), np.asarray(panda.lower_limits),
+                      np.asarray(panda.upper_limits)).astype(np.float32) for _ in goals]
+    states = [sj.make_state(q, rng.uniform(-0.2, 0.2, 7)) for q in starts]
+    params = [controller.init(s, g, jax.random.key(i)) for i, (s, g) in enumerate(zip(states, goals))]
+    batched_command, batched_params, batched_info = jax.vmap(controller.mpc_step)(stack(states), stack(params))
+    for i, (state, param) in enumerate(zip(states, params)):
+        command, new_params, info = controller.mpc_step(state, param)
+        np.testing.assert_allclose(batched_command.joint_positions[i], command.joint_positions, atol=1e-5)
+        np.testing.assert_allclose(batched_command.joint_accelerations[i], command.joint_accelerations, atol=1e-4)
+        np.testing.assert_allclose(batched_params.policy.mean[i], new_params.policy.mean, atol=1e-4)
+        np.testing.assert_allclose(batched_info.total_cost[i], info.total_cost, rtol=1e-4)
+
+
+def test_command_integrates_first_mean_action(panda):
+    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=32, horizon=8))
+    state = sj.make_state(START, np.full(7, 0.1))
+    params = controller.init(state, reachable_goals(panda, 1, seed=2)[0], jax.random.key(1))
+    command, params, info = controller.mpc_step(state, params)
+    first = np.clip(np.asarray(params.policy.mean[0]), -5.0, 5.0)
+    dt = controller.config.control_dt
+    velocity = np.asarray(state.joint_velocities) + dt * first
+    np.testing.assert_allclose(command.joint_accelerations, first, atol=1e-6)
+    np.testing.assert_allclose(command.joint_velocities, velocity, atol=1e-6)
+    np.testing.assert_allclose(command.joint_positions, START + dt * velocity, atol=1e-6)
+    # info: the mean trajectory starts where the command goes (control_dt == dt[0])
+    np.testing.assert_allclose(info.mean_trajectory.joint_positions[0], command.joint_positions, atol=1e-5)
+    assert info.top_ee_paths.shape == (5, 8, 3)
+    assert np.isfinite(float(info.best_cost)) and np.isfinite(float(info.total_cost))
+
+
+def test_planar_point_robot_uses_the_same_controller():
+    chain = sj.load_point_robot()
+    config = sj.MPCConfig(num_particles=100, horizon=20, max_acceleration=2.0,
+                          costs=(sj.GoalPoseCost(orientation_weight=0.0), sj.StopCost(), sj.JointBoundsCost()))
+    controller = sj.make_mpc(chain, config)
+    goal = sj.make_goal(chain, [0.5, -0.4, 0.0])
+    state = sj.make_state([-0.5, 0.5])
+    params = controller.init(state, goal, jax.random.key(0))
+    for _ in range(200):
+        command, params, _ = controller.mpc_step(state, params)
+        state = sj.RobotState(*command)
+    assert np.linalg.norm(np.asarray(state.joint_positions) - [0.5, -0.4]) < 0.01
+
+
+def test_bad_inputs_raise_before_tracing(panda):
+    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=16, horizon=5))
+    state = sj.make_state(START)
+    goal = reachable_goals(panda, 1, seed=0, min_manipulability=0.0)[0]
+    params = controller.init(state, goal, jax.random.key(0))
+    with pytest.raises(ValueError, match="shape"):
+        controller.step(sj.make_state(START[:6]), params)
+    with pytest.raises(ValueError, match="NaN"):
+        controller.step(state, params.replace(goal=goal.replace(position=jnp.array([np.nan, 0.0, 0.5]))))
+    with pytest.raises(ValueError, match="NaN"):
+        sj.make_goal(panda, [0.3, np.nan, 0.5])
+    with pytest.raises(ValueError, match="unit quaternion"):
+        sj.make_goal(panda, [0.3, 0.0, 0.5], [1.0, 1.0, 0.0, 0.0])
+    outside = START.copy()
+    outside[3] = 0.5  # joint 4's upper limit is -0.0698
+    with pytest.raises(ValueError, match="panda_joint4.*outside|outside.*panda_joint4"):
+        controller.step(sj.make_state(outside), params)
+    with pytest.raises(ValueError, match="unknown cost 'goal_position'"):
+        sj.costs_from_dict({"goal_position": {"weight": 1.0}})
+    with pytest.raises(TypeError, match="floating"):
+        controller.step(sj.RobotState(np.zeros(7, np.int32), np.zeros(7), np.zeros(7)), params)
+    with pytest.raises(TypeError, match="RobotState"):
+        controller.step(np.zeros(7), params)
+    assert controller.mpc_step._cache_size() == 0  # nothing above reached the compiler
