@@ -11,15 +11,9 @@ from __future__ import annotations
 
 import os
 
+from common import set_xla_flags
 
-def set_xla_flags(flag: str = "--xla_cpu_use_fusion_emitters=false") -> None:
-    """Appends `flag` to XLA_FLAGS; must run before jax is imported (shared/notes/dependencies.md)."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if flag not in flags.split():
-        os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
-
-
-set_xla_flags()
+set_xla_flags()  # before jax is imported (shared/notes/dependencies.md)
 
 import argparse  # noqa: E402
 import contextlib  # noqa: E402

@@ -8,6 +8,7 @@ maps one rollout, the goal pytree and the robot's chain to a weighted cost per h
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from typing import Any, ClassVar, NamedTuple
 
 import jax.numpy as jnp
@@ -43,8 +44,13 @@ class CostTerm:
     def __post_init__(self):
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
-            if field.name.endswith("weight") and not (isinstance(value, (int, float)) and value >= 0 and value < float("inf")):
-                raise ValueError(f"{type(self).__name__}.{field.name} must be a finite number >= 0, got {value!r}")
+            if isinstance(value, list):
+                # Lists would make the config unhashable (it is a static jit argument).
+                object.__setattr__(self, field.name, tuple(value))
+            if field.name.endswith("weight"):
+                if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 <= value < float("inf"):
+                    raise ValueError(f"{type(self).__name__}.{field.name} must be a finite number >= 0, got {value!r}")
+                object.__setattr__(self, field.name, float(value))
 
     @property
     def active(self) -> bool:

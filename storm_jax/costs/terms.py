@@ -114,9 +114,38 @@ class ManipulabilityCost(CostTerm):
         jac = rollout.ee_jacobians
         # A robot with fewer than 6 joints has rank(J J^T) < 6; J^T J [dof, dof] is then the
         # meaningful Gram matrix (its determinant is the same volume for square J).
-        gram = jac @ jnp.swapaxes(jac, -1, -2) if jac.shape[-1] >= 6 else jnp.swapaxes(jac, -1, -2) @ jac
-        score = jnp.sqrt(jnp.maximum(jnp.linalg.det(gram), 0.0))
+        rows = jac if jac.shape[-1] >= 6 else jnp.swapaxes(jac, -1, -2)
+        gram = (rows[..., :, None, :] * rows[..., None, :, :]).sum(-1)
+        score = jnp.sqrt(gram_determinant(gram))
         return self.weight * jnp.where(score < self.threshold, 1.0 - score, 0.0)
+
+
+def gram_determinant(gram: jnp.ndarray) -> jnp.ndarray:
+    """det of symmetric positive semi-definite matrices [..., n, n] by an unrolled LDL^T.
+
+    jnp.linalg.det (an LU factorisation per matrix through LAPACK) and batched `@` made this cost
+    73% of a 500 x 30 step on the CPU (13.9 of 19 ms); elementwise arithmetic over the static n is
+    ~15x cheaper. A pivot below float32 round-off of the largest diagonal entry counts as 0 (a
+    singular matrix gives 0, never NaN).
+    """
+    n = gram.shape[-1]
+    scale = jnp.max(jnp.stack([gram[..., i, i] for i in range(n)], -1), -1)
+    negligible = 1e-6 * scale
+    lower = [[None] * n for _ in range(n)]
+    pivots = []
+    for j in range(n):
+        pivot = gram[..., j, j] - sum((lower[j][k] ** 2 * pivots[k] for k in range(j)), 0.0)
+        usable = pivot > negligible
+        pivot = jnp.where(usable, pivot, 0.0)
+        pivots.append(pivot)
+        safe = jnp.where(usable, pivot, 1.0)
+        for i in range(j + 1, n):
+            numerator = gram[..., i, j] - sum((lower[i][k] * lower[j][k] * pivots[k] for k in range(j)), 0.0)
+            lower[i][j] = jnp.where(usable, numerator / safe, 0.0)
+    determinant = pivots[0]
+    for pivot in pivots[1:]:
+        determinant = determinant * pivot
+    return determinant
 
 
 @dataclasses.dataclass(frozen=True)

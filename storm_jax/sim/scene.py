@@ -86,9 +86,15 @@ class SceneConfig:
     floor: bool = True  # a plane at z = 0 (the robot base stands on it)
     table: Box | None = None
     self_collision: bool = True
-    # MJX allocates every candidate contact statically (the Panda's 83 spheres give ~2,200 pairs);
-    # keep only the `max_contacts` closest pairs / deepest contacts. Plain MuJoCo ignores this.
+    # MJX tests every candidate geom pair and hands every contact to the solver, statically sized
+    # (the Panda's 82 spheres give ~2,200 pairs). Per pair type (sphere-sphere, sphere-box; not
+    # plane pairs), it tests only the `max_contact_pairs` pairs whose bounding spheres are
+    # closest, and the solver gets the `max_contacts` deepest contacts. Bounding spheres are exact
+    # for spheres but loose for a box (a table's is ~0.5 m), so with a table every robot-table
+    # pair must be kept: None picks max_contacts without a table and the number of robot geoms
+    # with one (measured: ~30% fewer MJX steps/s at 32 worlds). Plain MuJoCo ignores both.
     max_contacts: int = 16
+    max_contact_pairs: int | None = None
     solver_iterations: int = 4
     line_search_iterations: int = 8
     integrator: str = "implicitfast"
@@ -110,8 +116,10 @@ class SceneConfig:
         for name in ("armature", "joint_damping"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"SceneConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        for name in ("max_contacts", "solver_iterations", "line_search_iterations"):
+        for name in ("max_contacts", "max_contact_pairs", "solver_iterations", "line_search_iterations"):
             value = getattr(self, name)
+            if name == "max_contact_pairs" and value is None:
+                continue
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"SceneConfig.{name} must be an integer >= 1, got {value!r}")
         if self.integrator not in _INTEGRATORS:
@@ -185,16 +193,16 @@ def build_spec(joint_names: Sequence[str], config: SceneConfig = SceneConfig(),
     dof = len(joint_names)
     if dof == 0 or len(set(joint_names)) != dof:
         raise ValueError(f"joint_names must be a non-empty list of distinct joints, got {joint_names}")
-    for name, values in (("stiffness", config.stiffness), ("damping", config.damping),
-                         ("torque_limits", config.torque_limits)):
-        if values is not None and len(values) != dof:
-            raise ValueError(f"SceneConfig.{name} has {len(values)} values; the scene drives {dof} joints")
 
     spec = mujoco.MjSpec.from_file(str(path))
     available = [joint.name for joint in spec.joints]
     missing = [name for name in joint_names if name not in available]
     if missing:
         raise ValueError(f"joints {missing} not in {path}; joints: {', '.join(available)}")
+    for name, values in (("stiffness", config.stiffness), ("damping", config.damping),
+                         ("torque_limits", config.torque_limits)):
+        if values is not None and len(values) != dof:
+            raise ValueError(f"SceneConfig.{name} has {len(values)} values; the scene drives {dof} joints")
     frozen = dict(config.frozen_joint_positions)
     unknown = sorted(set(frozen) - set(available))
     if unknown:
@@ -261,7 +269,10 @@ def build_spec(joint_names: Sequence[str], config: SceneConfig = SceneConfig(),
     spec.option.integrator = _INTEGRATORS[config.integrator]
     spec.option.iterations = config.solver_iterations
     spec.option.ls_iterations = config.line_search_iterations
-    spec.add_numeric(name="max_geom_pairs", data=[config.max_contacts])
+    pairs = config.max_contact_pairs
+    if pairs is None:
+        pairs = len(spec.geoms) - int(config.floor) - 1 if config.table is not None else config.max_contacts
+    spec.add_numeric(name="max_geom_pairs", data=[pairs])
     spec.add_numeric(name="max_contact_points", data=[config.max_contacts])
     return spec
 

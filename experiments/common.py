@@ -1,0 +1,194 @@
+"""Shared helpers of the experiment scripts: XLA flags, run metadata, timing summaries, JSON output.
+
+Scripts run as `python experiments/<name>.py` (so this folder is on sys.path) and start with
+
+    from common import set_xla_flags
+    set_xla_flags()          # before the first `import jax`
+    import jax
+
+Importing this module has no side effects: it imports neither jax nor numpy at module level and
+touches no environment variable; every function does its own imports.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import sys
+
+CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def set_xla_flags(*flags: str) -> str:
+    """Appends each flag (default: `CPU_FLAG`) to XLA_FLAGS unless already there; returns XLA_FLAGS.
+
+    XLA reads XLA_FLAGS when JAX initialises its first backend, so call this before importing jax
+    (at the latest before the first computation). CPU_FLAG makes MJX and the controller compile
+    ~20x faster on the CPU (shared/notes/dependencies.md) and is ignored by the GPU backend.
+    """
+    flags = flags or (CPU_FLAG,)
+    current = os.environ.get("XLA_FLAGS", "")
+    for flag in flags:
+        name = flag.split("=", 1)[0]
+        if not any(item.split("=", 1)[0] == name for item in current.split()):
+            current = (current + " " + flag).strip()
+    os.environ["XLA_FLAGS"] = current
+    if "jax" in sys.modules:
+        _warn_if_backend_started()
+    return current
+
+
+def _warn_if_backend_started() -> None:
+    try:
+        from jax._src import xla_bridge
+
+        started = bool(getattr(xla_bridge, "_backends", None))
+    except Exception:  # private API: never fail because of it
+        started = False
+    if started:
+        print("warning: set_xla_flags() called after JAX initialised its backend: XLA_FLAGS has no effect now",
+              file=sys.stderr)
+
+
+def now_iso() -> str:
+    """Local date and time, ISO 8601 with the UTC offset, to the second."""
+    return datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+def cpu_counts() -> tuple[int | None, int | None]:
+    """(CPUs of the host, CPUs this process may run on)."""
+    try:
+        available = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        available = os.cpu_count()
+    return os.cpu_count(), available
+
+
+def package_versions() -> dict:
+    """Versions of jax, jaxlib and installed jax plugins (e.g. jax-cuda13-plugin)."""
+    import importlib.metadata
+
+    import jax
+
+    versions = {"jax_version": jax.__version__, "jaxlib_version": None}
+    try:
+        import jaxlib
+
+        versions["jaxlib_version"] = getattr(jaxlib, "__version__", None) or importlib.metadata.version("jaxlib")
+    except Exception:
+        pass
+    plugins = {}
+    for dist in importlib.metadata.distributions():
+        name = (dist.metadata["Name"] or "").lower()
+        if name.startswith("jax-cuda") or name.startswith("jax-rocm") or name.startswith("jax_cuda"):
+            plugins[name] = dist.version
+    versions["jax_plugins"] = plugins
+    return versions
+
+
+def device_info(device=None) -> dict:
+    """The first (or given) JAX device: kind (e.g. 'NVIDIA H100 80GB HBM3', 'cpu'), platform, count."""
+    import jax
+
+    device = device or jax.devices()[0]
+    return {"device": device.device_kind, "platform": device.platform, "device_count": jax.device_count()}
+
+
+def peak_memory_bytes(device=None) -> int | None:
+    """The device allocator's peak bytes in use so far in this process, or None (e.g. on the CPU).
+
+    The peak is not reset between measurements: in a sweep it is the maximum over every row so far.
+    """
+    import jax
+
+    device = device or jax.devices()[0]
+    try:
+        stats = device.memory_stats()
+    except Exception:
+        return None
+    if not stats:
+        return None
+    value = stats.get("peak_bytes_in_use")
+    return None if value is None else int(value)
+
+
+def run_metadata() -> dict:
+    """Device, versions, date, host CPUs, Python, platform and XLA_FLAGS: the context of a timing."""
+    total, available = cpu_counts()
+    meta = dict(device_info())
+    meta.update(package_versions())
+    meta.update(
+        date=now_iso(),
+        cpu_count=total,
+        cpus_available=available,
+        host_machine=platform.machine(),
+        python_version=platform.python_version(),
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
+    )
+    return meta
+
+
+def summarize_ms(seconds) -> dict:
+    """median / p10 / p90 / min / mean in milliseconds of a sequence of durations in seconds."""
+    import numpy as np
+
+    ms = 1e3 * np.asarray(seconds, dtype=np.float64)
+    if ms.size == 0:
+        return {"median_ms": None, "p10_ms": None, "p90_ms": None, "min_ms": None, "mean_ms": None}
+    return {
+        "median_ms": float(np.median(ms)),
+        "p10_ms": float(np.percentile(ms, 10)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "min_ms": float(ms.min()),
+        "mean_ms": float(ms.mean()),
+    }
+
+
+def write_json(path, data) -> None:
+    """Writes `data` as indented JSON, atomically (a partial file never replaces a complete one)."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    temporary = path + ".tmp"
+    with open(temporary, "w") as handle:
+        json.dump(data, handle, indent=1, default=_json_default)
+        handle.write("\n")
+    os.replace(temporary, path)
+
+
+def _json_default(value):
+    try:
+        import numpy as np
+
+        if isinstance(value, np.generic):
+            return value.item()
+        if isinstance(value, np.ndarray):
+            return value.tolist()
+    except ImportError:
+        pass
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def format_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
+    """A plain-text table: columns are (key, header, format spec); None prints as '-'."""
+    cells = [[header for _, header, _ in columns]]
+    for row in rows:
+        line = []
+        for key, _, spec in columns:
+            value = row.get(key)
+            if value is None:
+                line.append("-")
+            elif spec:
+                line.append(format(value, spec))
+            else:
+                line.append(str(value))
+        cells.append(line)
+    widths = [max(len(line[i]) for line in cells) for i in range(len(columns))]
+    out = []
+    for index, line in enumerate(cells):
+        out.append("  ".join(cell.rjust(width) for cell, width in zip(line, widths)))
+        if index == 0:
+            out.append("  ".join("-" * width for width in widths))
+    return "\n".join(out)

@@ -1,0 +1,56 @@
+"""Collision spheres fixed in the links (robots/<name>/collision_spheres.json), posed by FK."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from storm_jax.robot.chain import KinematicChain
+from storm_jax.robot.kinematics import transform_points
+
+
+class LinkSpheres(NamedTuple):
+    """Spheres of a chain: link index per sphere (static numpy), centres in the link frame, radii."""
+
+    link_indices: np.ndarray  # [spheres] int
+    centres: jnp.ndarray  # [spheres, 3] link frame
+    radii: jnp.ndarray  # [spheres]
+
+
+def load_spheres(chain: KinematicChain, path: str | Path) -> LinkSpheres:
+    """Reads a spheres file ({"spheres": {link: [[x, y, z, r], ...]}}) for the links of `chain`.
+
+    Links of the file that are not in the chain (above its base) are skipped; an unknown link
+    that is in neither is an error.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"collision spheres file not found: {path}")
+    try:
+        document = json.loads(path.read_text())
+        spheres = document["spheres"]
+    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        raise ValueError(f"malformed spheres file {path}: {error}") from error
+    indices, centres, radii = [], [], []
+    for link, rows in spheres.items():
+        if link not in chain.link_names:
+            continue
+        index = chain.link_index(link)
+        for row in rows:
+            if len(row) != 4 or not row[3] > 0:
+                raise ValueError(f"{path}: sphere {row} of {link!r} must be [x, y, z, radius > 0]")
+            indices.append(index)
+            centres.append(row[:3])
+            radii.append(row[3])
+    if not indices:
+        raise ValueError(f"{path}: no spheres for any link of {chain.name}")
+    return LinkSpheres(np.asarray(indices), jnp.asarray(centres, jnp.float32), jnp.asarray(radii, jnp.float32))
+
+
+def sphere_centres(spheres: LinkSpheres, link_positions: jnp.ndarray, link_rotations: jnp.ndarray) -> jnp.ndarray:
+    """World centres [spheres, 3] from link poses ([links, 3], [links, 3, 3]) of one configuration."""
+    return transform_points(link_positions, link_rotations, spheres.link_indices, spheres.centres)

@@ -1,0 +1,59 @@
+"""Rerun recordings of reaching episodes: the robot's collision spheres at every control step,
+the goal frame, the end-effector trace and the top sampled end-effector paths of each step.
+
+Headless: writes an `.rrd` file that `rerun FILE.rrd` opens later.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import numpy as np
+
+from storm_jax.geometry import quaternion_to_matrix
+from storm_jax.robot.chain import KinematicChain
+from storm_jax.robot.kinematics import forward_kinematics
+from storm_jax.robot.spheres import LinkSpheres, sphere_centres
+
+_AXIS_COLOURS = np.array([[230, 60, 60], [60, 200, 60], [60, 90, 230]], np.uint8)
+
+
+def record_episodes(path: str | Path, chain: KinematicChain, spheres: LinkSpheres, episodes: Sequence[dict],
+                    control_dt: float, application: str = "storm_jax") -> Path:
+    """Writes one recording holding every episode under `episode_<i>/`.
+
+    Each episode dict holds `joint_positions` [steps, dof], `goal_position` [3],
+    `goal_quaternion` [4] (w, x, y, z) and optionally `top_ee_paths` [steps, k, horizon, 3].
+    """
+    import rerun as rr  # imported here: the library itself never imports rerun
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    recording = rr.RecordingStream(application)
+    recording.save(str(path))
+    ee = chain.end_effector
+    poses = jax.jit(jax.vmap(lambda q: forward_kinematics(chain, q)))
+    centres_of = jax.jit(jax.vmap(lambda p, r: sphere_centres(spheres, p, r)))
+    radii = np.asarray(spheres.radii)
+    for index, episode in enumerate(episodes):
+        root = f"episode_{index}"
+        joints = np.asarray(episode["joint_positions"], np.float32)
+        link_poses = poses(joints)
+        centres = np.asarray(centres_of(link_poses.positions, link_poses.rotations))
+        ee_path = np.asarray(link_poses.positions[:, ee])
+        goal_position = np.asarray(episode["goal_position"], np.float32)
+        goal_rotation = np.asarray(quaternion_to_matrix(np.asarray(episode["goal_quaternion"], np.float32)))
+        recording.set_time("time", duration=0.0)
+        recording.log(f"{root}/goal", rr.Arrows3D(origins=np.repeat(goal_position[None], 3, 0),
+                                                   vectors=0.1 * goal_rotation.T, colors=_AXIS_COLOURS))
+        top_paths = episode.get("top_ee_paths")
+        for step in range(len(joints)):
+            recording.set_time("time", duration=step * control_dt)
+            recording.log(f"{root}/robot", rr.Points3D(centres[step], radii=radii, colors=[200, 200, 210]))
+            recording.log(f"{root}/ee_trace", rr.LineStrips3D([ee_path[: step + 1]], colors=[20, 20, 20]))
+            if top_paths is not None:
+                recording.log(f"{root}/top_rollouts", rr.LineStrips3D(np.asarray(top_paths[step]), colors=[40, 120, 255]))
+    recording.flush()
+    return path

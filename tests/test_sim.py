@@ -1,0 +1,389 @@
+"""The physics plant (storm_jax.sim): scene, joint tracking, MJX vs C MuJoCo, closed loop, metrics.
+
+Compiled objects are shared through module-scoped fixtures: one MJX closed loop (4 worlds, 150
+control steps), one open-loop MJX plant rollout (75 control periods) and the controller's
+unbatched step for the C MuJoCo loop. Tolerances were measured first (numbers in each test).
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import storm_jax
+from storm_jax import sim
+from storm_jax.controller import JointCommand
+from storm_jax.geometry import matrix_to_quaternion
+
+WORLDS = 4
+STEPS = 150  # 3 s at control_dt 0.02
+OPEN_LOOP_STEPS = 75  # 1.5 s
+READY = np.array([0.0, -0.7853, 0.0, -2.356, 0.0, 1.5707, 0.7853])
+
+
+@pytest.fixture(scope="module")
+def chain():
+    return storm_jax.load_panda()
+
+
+@pytest.fixture(scope="module")
+def start(chain):
+    import json
+
+    meta = json.loads(storm_jax.robot_file("franka_panda", "robot.json").read_text())
+    return np.asarray(meta["configurations"]["start"], np.float64)
+
+
+@pytest.fixture(scope="module")
+def controller(chain):
+    return storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=60, horizon=15))
+
+
+@pytest.fixture(scope="module")
+def plant(chain, controller):
+    return sim.make_plant(chain, controller.config.control_dt)
+
+
+@pytest.fixture(scope="module")
+def loop(controller, plant):
+    return sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=STEPS))
+
+
+@pytest.fixture(scope="module")
+def open_loop(plant):
+    """jit(simulate_commands): (start [dof], JointCommand of [steps, dof]) -> (q, qd, contacts)."""
+    return jax.jit(lambda q0, commands: sim.simulate_commands(plant, q0, commands))
+
+
+def pose_goal(chain, q):
+    position, rotation = storm_jax.link_pose(chain, np.asarray(q, np.float32))
+    return storm_jax.make_goal(chain, np.asarray(position), np.asarray(matrix_to_quaternion(rotation)))
+
+
+# Goals: FK of in-limit configurations 0.2-0.25 rad per joint away from the start.
+GOAL_OFFSETS = 0.6 * np.array([
+    [0.3, 0.2, 0.0, 0.3, 0.0, -0.2, 0.3],
+    [-0.4, -0.2, 0.2, -0.3, 0.2, 0.2, 0.0],
+    [0.2, 0.3, -0.2, 0.2, -0.2, 0.1, -0.3],
+    [-0.3, 0.1, 0.3, 0.4, 0.3, -0.2, 0.2],
+])
+KEYS = jax.random.split(jax.random.key(0), WORLDS)
+
+
+@pytest.fixture(scope="module")
+def reach_goals(chain, start):
+    return [pose_goal(chain, start + offset) for offset in GOAL_OFFSETS]
+
+
+@pytest.fixture(scope="module")
+def reach_log(loop, start, reach_goals):
+    return loop.run(np.tile(start, (WORLDS, 1)), reach_goals, KEYS)
+
+
+def sinusoid(start, steps, dt=0.02):
+    """A smooth joint trajectory from rest: q = q0 + a (1 - cos(w t)) / 2, [steps, dof] each."""
+    t = (np.arange(steps) + 1)[:, None] * dt
+    amplitude = np.array([0.3, 0.2, 0.3, 0.3, 0.5, 0.4, 0.6])
+    omega = 2 * np.pi * np.array([0.5, 0.4, 0.6, 0.5, 0.7, 0.6, 0.8])
+    q = start + 0.5 * amplitude * (1 - np.cos(omega * t))
+    qd = 0.5 * amplitude * omega * np.sin(omega * t)
+    qdd = 0.5 * amplitude * omega**2 * np.cos(omega * t)
+    return JointCommand(*(x.astype(np.float32) for x in (q, qd, qdd)))
+
+
+def ramp(start, goal, steps, ramp_steps=50):
+    """Positions moving from start to goal with a smoothstep over ramp_steps, then held; no velocity."""
+    s = np.minimum(1.0, (np.arange(steps) + 1) / ramp_steps)[:, None]
+    q = start + (3 * s**2 - 2 * s**3) * (goal - start)
+    zeros = np.zeros_like(q)
+    return JointCommand(*(x.astype(np.float32) for x in (q, zeros, zeros)))
+
+
+def run_mujoco_commands(plant, start, commands):
+    data = sim.reset_mujoco(plant, start)
+    previous = JointCommand(np.asarray(start, np.float32), np.zeros(plant.dof), np.zeros(plant.dof))
+    positions, contacts = [], []
+    for k in range(commands.joint_positions.shape[0]):
+        command = JointCommand(*(x[k] for x in commands))
+        contacts.append(sim.advance_mujoco(plant, data, previous, command))
+        positions.append(data.qpos.copy())
+        previous = command
+    return np.array(positions), sim.ContactSummary(*(np.array(x) for x in zip(*contacts)))
+
+
+# --- scene ------------------------------------------------------------------------------------
+
+
+def test_scene_has_the_chains_joints_primitives_and_urdf_torque_limits(chain, plant):
+    model = plant.model
+    assert model.nq == model.nv == model.nu == chain.dof == 7
+    assert model.nmesh == 0
+    assert set(np.unique(model.geom_type).tolist()) <= {int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_PLANE)}
+    np.testing.assert_allclose(plant.torque_limits, [87, 87, 87, 87, 12, 12, 12])
+    np.testing.assert_allclose(plant.stiffness, sim.PANDA_STIFFNESS)
+    np.testing.assert_allclose(plant.damping, sim.PANDA_DAMPING)
+    np.testing.assert_allclose(model.jnt_range, np.stack([chain.lower_limits, chain.upper_limits], -1), atol=1e-6)
+    assert plant.substeps == 10 and model.opt.timestep == pytest.approx(0.002)
+    # MJX carries a fixed number of contacts instead of all ~2,200 sphere pairs
+    from mujoco import mjx
+
+    assert mjx.make_data(plant.mjx_model)._impl.ncon == plant.scene.max_contacts
+
+
+def test_scene_kinematics_match_the_chain(chain, plant):
+    # Same URDF, fingers welded at 0 like the chain freezes them: MuJoCo's TCP body = chain FK.
+    model, data = plant.model, mujoco.MjData(plant.model)
+    tcp = model.body("panda_tcp").id
+    rng = np.random.default_rng(0)
+    lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
+    for q in rng.uniform(lower, upper, size=(5, chain.dof)):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        position, rotation = storm_jax.link_pose(chain, q.astype(np.float32))
+        np.testing.assert_allclose(data.xpos[tcp], position, atol=2e-5)
+        np.testing.assert_allclose(data.xmat[tcp].reshape(3, 3), rotation, atol=2e-5)
+
+
+def test_scene_filters_contacts(plant):
+    model = plant.model
+    excluded = {(model.body(int(s >> 16)).name, model.body(int(s & 0xFFFF)).name) for s in model.exclude_signature}
+    assert ("panda_link5", "panda_link7") in excluded and ("panda_link0", "panda_link2") in excluded
+    # the start and ready poses are collision-free; joint 6 at 0 folds the hand onto link 5
+    data = mujoco.MjData(model)
+    for q, expect_contact in ((READY, False), ([0.8, 0.3, 0, -1.57, 0, 1.86, 0], False), ([0, 0, 0, -0.07, 0, 0, 0], True)):
+        data.qpos[:] = q
+        mujoco.mj_forward(model, data)
+        assert (data.ncon > 0) == expect_contact
+
+
+def test_scene_options_and_errors(chain):
+    table = sim.Box(center=(0.5, 0.0, 0.1), half_size=(0.2, 0.3, 0.1))
+    model = sim.build_model(chain.joint_names, sim.SceneConfig(table=table, floor=False, self_collision=False))
+    assert model.geom("table").type == mujoco.mjtGeom.mjGEOM_BOX and model.ngeom == 82 + 1  # 82 URDF spheres, no floor
+    assert "<actuator>" in sim.scene_xml(chain.joint_names)
+    with pytest.raises(ValueError, match="whole multiple"):
+        sim.make_plant(chain, 0.025, sim.SceneConfig(timestep=0.002 * 4))
+    with pytest.raises(ValueError, match="stiffness has 3 values"):
+        sim.build_model(chain.joint_names, sim.SceneConfig(stiffness=(1.0, 2.0, 3.0)))
+    with pytest.raises(ValueError, match="not in"):
+        sim.build_model(("panda_joint1", "nope"))
+    with pytest.raises(ValueError, match="half_size"):
+        sim.Box(center=(0, 0, 0), half_size=(0.1, -1, 0.1))
+
+
+# --- plant tracking (no controller) -----------------------------------------------------------
+
+
+def test_plant_tracks_a_joint_sinusoid(plant, open_loop, start):
+    # Amplitudes 0.2-0.6 rad at 0.4-0.8 Hz (up to 1.5 rad/s, 7.6 rad/s^2). Measured with linear
+    # interpolation + M qdd feedforward: max error 2.4e-3 rad (joint 7), RMS 1.0e-3 rad.
+    commands = sinusoid(start, OPEN_LOOP_STEPS)
+    q, qd, contacts = open_loop(jnp.asarray(start, jnp.float32), commands)
+    error = np.abs(np.asarray(q) - commands.joint_positions)
+    assert error.max() < 5e-3, error.max(0)
+    assert np.sqrt(np.mean(error**2)) < 2e-3
+    assert np.abs(np.asarray(qd) - commands.joint_velocities).max() < 0.02  # measured 4.7e-3 rad/s
+    assert np.asarray(contacts.num_contacts).max() == 0
+
+
+def test_mjx_plant_matches_mujoco_open_loop(plant, open_loop, start):
+    # Same commands, no contacts: float32 MJX vs float64 C stay within 1e-6 rad over 1.5 s.
+    commands = sinusoid(start, OPEN_LOOP_STEPS)
+    q_mjx = np.asarray(open_loop(jnp.asarray(start, jnp.float32), commands)[0])
+    q_c, _ = run_mujoco_commands(plant, start, commands)
+    assert np.abs(q_mjx - q_c).max() < 1e-4
+
+
+@pytest.mark.parametrize("case", ["floor", "self"])
+def test_plant_reports_contacts_in_mjx_and_mujoco(plant, open_loop, case):
+    # floor: from the ready pose, joint 2 forward by 1.6 rad pushes the hand into the floor;
+    # self: joint 6 towards 0 folds the hand onto link 5. Both stop the arm short of the command.
+    if case == "floor":
+        start, goal = READY, READY + np.array([0, 1.6, 0, 0, 0, 0, 0])
+    else:
+        start, goal = np.array([0, 0, 0, -0.0698, 0, 0.4, 0]), np.array([0, 0, 0, -0.0698, 0, 0.0, 0])
+    commands = ramp(start, goal, OPEN_LOOP_STEPS)
+    q_mjx, _, contacts_mjx = open_loop(jnp.asarray(start, jnp.float32), commands)
+    q_mjx = np.asarray(q_mjx)
+    q_c, contacts_c = run_mujoco_commands(plant, start, commands)
+    depth = "scene_penetration" if case == "floor" else "self_penetration"
+    other = "self_penetration" if case == "floor" else "scene_penetration"
+    for q, contacts in ((q_mjx, contacts_mjx), (q_c, contacts_c)):
+        d = np.asarray(getattr(contacts, depth))
+        assert d.max() > 1e-4 and d.max() < 0.01  # measured ~1 mm (soft contacts)
+        assert np.asarray(getattr(contacts, other)).max() == 0
+        assert np.abs(q[-1] - goal).max() > 0.1  # the contact held the arm back
+    np.testing.assert_allclose(q_mjx, q_c, atol=5e-3)
+
+
+def test_table_contact_in_mjx_matches_mujoco(chain):
+    # A table in front of the ready pose; joint 2 forward by 1 rad presses the hand onto it. Its
+    # own compile (~20 s). Measured: penetration MJX 4.2 mm, C 3.6 mm; max |dq| 0.012 rad after
+    # the impact (contact dynamics amplify float32 vs float64; with the old 16-pair budget the
+    # pairs touching the box were culled and |dq| reached 0.14 rad).
+    scene = sim.SceneConfig(table=sim.Box(center=(0.55, 0.0, 0.15), half_size=(0.2, 0.4, 0.15)))
+    plant = sim.make_plant(chain, 0.02, scene)
+    goal = READY + np.array([0, 1.0, 0, 0, 0, 0, 0])
+    commands = ramp(READY, goal, OPEN_LOOP_STEPS)
+    q_mjx, _, contacts_mjx = jax.jit(lambda c: sim.simulate_commands(plant, READY, c))(commands)
+    q_c, contacts_c = run_mujoco_commands(plant, READY, commands)
+    for contacts in (contacts_mjx, contacts_c):
+        assert 1e-4 < np.asarray(contacts.scene_penetration).max() < 0.01
+    assert np.abs(q_c[-1] - goal).max() > 0.2  # the table held the arm back
+    assert np.abs(np.asarray(q_mjx) - q_c).max() < 0.05
+
+
+# --- closed loop ------------------------------------------------------------------------------
+
+
+def test_closed_loop_log_shapes(reach_log, controller):
+    log = reach_log
+    assert log.joint_positions.shape == (WORLDS, STEPS, 7)
+    assert log.ee_rotations.shape == (WORLDS, STEPS, 3, 3)
+    assert log.self_penetration.shape == (WORLDS, STEPS)
+    assert log.top_ee_paths is None
+    assert log.time[0] == pytest.approx(controller.config.control_dt) and log.time.shape == (STEPS,)
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(log))
+
+
+def test_closed_loop_reaches_nearby_goals(reach_log, chain, plant):
+    metrics = sim.episode_metrics(reach_log, chain, torque_limits=plant.torque_limits)
+    summary = sim.summarize(metrics)
+    print("reach summary:", summary)
+    # Measured (60 particles, horizon 15, 3 s): final position errors 1.5-9.6 mm, orientation
+    # 0.033-0.063 rad, all 4 reached (1 cm / 0.05 rad held 0.2 s) at 0.96-2.48 s.
+    assert metrics["final_position_error"].max() < 0.02, metrics["final_position_error"]
+    assert metrics["final_orientation_error"].max() < 0.1, metrics["final_orientation_error"]
+    assert summary["max_joint_limit_violation"] == 0.0
+    assert summary["max_self_penetration"] == 0.0 and summary["max_scene_penetration"] == 0.0
+    assert summary["max_tracking_error"] < 0.005  # measured 1.6e-4 rad
+    assert summary["max_torque_ratio"] < 1.0
+
+
+def test_mjx_and_mujoco_closed_loops_agree(loop, reach_log, start, reach_goals):
+    # Same start, goal and key; the controller is the same jitted step (unbatched here). Measured
+    # max |dq| 2e-6 rad after 1 s and 1e-5 rad after 2 s (float32 MJX vs float64 C plant).
+    log_c = loop.run_mujoco(start, reach_goals[0], KEYS[0])
+    assert log_c.joint_positions.shape == (1, STEPS, 7)
+    one_second = 50
+    difference = np.abs(log_c.joint_positions[0, :one_second] - reach_log.joint_positions[0, :one_second])
+    assert difference.max() < 1e-3, difference.max()
+    np.testing.assert_allclose(log_c.ee_positions[0, :one_second], reach_log.ee_positions[0, :one_second], atol=1e-3)
+
+
+def test_goal_outside_the_workspace_fails_safely(loop, chain, start):
+    far = [storm_jax.make_goal(chain, p) for p in ([3.0, 0.0, 0.5], [0.0, -3.0, 0.5], [-2.0, 2.0, 0.5], [0.0, 0.0, 3.5])]
+    log = loop.run(np.tile(start, (WORLDS, 1)), far, 1)
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(log))
+    metrics = sim.episode_metrics(log, chain)
+    print("far-goal summary:", sim.summarize(metrics))
+    assert not metrics["success"].any()
+    assert np.all(metrics["final_position_error"] > 1.5)
+    assert metrics["joint_limit_violation"].max() < 0.01
+
+
+def test_finite_difference_feedback_and_top_paths(controller, plant, start, reach_goals):
+    # A second, small compile (2 worlds, 5 steps): the optional paths of the loop, MJX vs C.
+    config = sim.LoopConfig(num_steps=5, acceleration_estimate="finite_difference", log_top_paths=True)
+    small = sim.make_closed_loop(controller, plant, config)
+    keys = jax.random.split(jax.random.key(3), 2)
+    log = small.run(np.tile(start, (2, 1)), sim.stack_goals(reach_goals[:2]), keys)
+    top, horizon = controller.config.num_top_paths, controller.config.horizon
+    assert log.top_ee_paths.shape == (2, 5, top, horizon, 3)
+    log_c = small.run_mujoco(start, reach_goals[0], keys[0])
+    assert log_c.top_ee_paths.shape == (1, 5, top, horizon, 3)
+    np.testing.assert_allclose(log_c.joint_positions[0], log.joint_positions[0], atol=1e-4)
+    np.testing.assert_allclose(log_c.top_ee_paths[0], log.top_ee_paths[0], atol=1e-3)
+
+
+def test_closed_loop_rejects_bad_input(loop, start, reach_goals):
+    with pytest.raises(ValueError, match=r"\[worlds, dof\]"):
+        loop.run(np.tile(start[:6], (WORLDS, 1)), reach_goals, KEYS)
+    with pytest.raises(ValueError, match="3 goals for 4"):
+        loop.run(np.tile(start, (WORLDS, 1)), reach_goals[:3], KEYS)
+    with pytest.raises(ValueError, match="2 keys for 4"):
+        loop.run(np.tile(start, (WORLDS, 1)), reach_goals, KEYS[:2])
+    with pytest.raises(ValueError, match="joint limits"):
+        loop.run(np.tile(start + np.array([0, 0, 0, 2.0, 0, 0, 0]), (WORLDS, 1)), reach_goals, KEYS)
+    with pytest.raises(ValueError, match="control_dt"):
+        sim.make_closed_loop(loop.controller, sim.make_plant(loop.controller.chain, 0.04))
+
+
+# --- metrics on synthetic arrays --------------------------------------------------------------
+
+
+def test_time_to_reach_needs_the_hold():
+    dt = 0.02  # hold 0.2 s = 10 intervals = 11 samples
+    inside, outside = 0.005, 0.05
+    pos = np.full((4, 40), outside)
+    ang = np.zeros((4, 40))
+    pos[0, 10:] = inside  # reached at sample 10 -> t = 11 dt, held to the end
+    pos[1, 10:] = inside
+    pos[1, 15] = outside  # broken at 15 -> first full hold starts at 16
+    pos[2, 30:] = inside  # only 10 samples before the end (< 11): never held
+    pos[3, 29:] = inside  # exactly 11 samples: counts
+    expected = np.array([11 * dt, 17 * dt, np.inf, 30 * dt])
+    np.testing.assert_allclose(sim.time_to_reach(pos, ang, dt), expected)
+    ang[0, 12] = 0.06  # orientation outside also breaks the hold
+    np.testing.assert_allclose(sim.time_to_reach(pos[:1], ang[:1], dt), [14 * dt])
+    nan = pos[:1].copy()
+    nan[0, 20] = np.nan  # NaN counts as outside
+    np.testing.assert_allclose(sim.time_to_reach(nan, np.zeros_like(nan), dt), [22 * dt])
+    assert sim.time_to_reach(pos[:, :5], ang[:, :5], dt).tolist() == [np.inf] * 4
+
+
+def test_violations_jerk_and_tracking_by_hand():
+    q = np.zeros((2, 3, 2))
+    q[0, 1] = [1.2, -0.5]  # joint 0 above its upper 1.0 by 0.2
+    q[1, 2] = [0.0, -1.35]  # joint 1 below its lower -1.0 by 0.35
+    np.testing.assert_allclose(sim.limit_violation(q, [-1.0, -1.0], [1.0, 1.0]), [0.2, 0.35])
+    np.testing.assert_allclose(sim.velocity_violation(q, [2.0, 1.3]), [0.0, 0.05])
+    dt = 0.1
+    t = np.arange(6)[:, None] * dt
+    cubic = np.concatenate([t**3, 2 * t**2], -1)[None]  # jerk 6 and 0
+    np.testing.assert_allclose(sim.finite_difference_jerk(cubic, dt), np.broadcast_to([6.0, 0.0], (1, 3, 2)), atol=1e-9)
+
+
+def synthetic_log(chain, steps=20):
+    """Two worlds: world 0 sits on its goal; world 1 is 0.1 m off and has contacts and a jump."""
+    dof = chain.dof
+    q = np.tile(np.asarray(READY, np.float64), (2, steps, 1))
+    q[1, 10:, 0] += 0.05  # a 0.05 rad step: commanded stays, so tracking error 0.05
+    position, rotation = (np.asarray(x) for x in storm_jax.link_pose(chain, np.asarray(READY, np.float32)))
+    ee_positions = np.tile(position, (2, steps, 1))
+    ee_positions[1] += [0.1, 0.0, 0.0]
+    ee_rotations = np.tile(rotation, (2, steps, 1, 1))
+    quaternion = np.asarray(matrix_to_quaternion(rotation))
+    penetration = np.zeros((2, steps))
+    penetration[1, 3:6] = [0.001, 0.004, 0.002]
+    return sim.EpisodeLog(
+        joint_positions=q, joint_velocities=np.zeros((2, steps, dof)),
+        commanded_positions=np.tile(np.asarray(READY), (2, steps, 1)),
+        commanded_velocities=np.zeros((2, steps, dof)), commanded_accelerations=np.zeros((2, steps, dof)),
+        ee_positions=ee_positions, ee_rotations=ee_rotations, torques=np.zeros((2, steps, dof)),
+        self_penetration=penetration, scene_penetration=np.zeros((2, steps)),
+        num_contacts=(penetration > 0).astype(int), cost=np.zeros((2, steps)),
+        start_positions=np.tile(READY, (2, 1)), goal_positions=np.tile(position, (2, 1)),
+        goal_quaternions=np.tile(quaternion, (2, 1)), control_dt=0.02)
+
+
+def test_episode_metrics_and_summary_on_a_synthetic_log(chain):
+    metrics = sim.episode_metrics(synthetic_log(chain), chain)
+    np.testing.assert_allclose(metrics["final_position_error"], [0.0, 0.1], atol=1e-6)
+    np.testing.assert_allclose(metrics["final_orientation_error"], [0.0, 0.0], atol=1e-3)
+    np.testing.assert_allclose(metrics["time_to_reach"], [0.02, np.inf])
+    assert metrics["success"].tolist() == [True, False]
+    np.testing.assert_allclose(metrics["max_self_penetration"], [0.0, 0.004])
+    assert metrics["contact_steps"].tolist() == [0, 3] and metrics["self_contact_steps"].tolist() == [0, 3]
+    np.testing.assert_allclose(metrics["tracking_error_max"], [0.0, 0.05], atol=1e-12)
+    np.testing.assert_allclose(metrics["tracking_error_rms"], [0.0, 0.05 * np.sqrt(10 / (20 * 7))], rtol=1e-9)
+    # the step gives third differences 0.05, -0.1, 0.05 (over dt^3) at three rows of joint 0
+    jerk = 0.05 / 0.02**3
+    np.testing.assert_allclose(metrics["jerk_max"], [0.0, 2 * jerk], rtol=1e-9)
+    np.testing.assert_allclose(metrics["jerk_rms"], [0.0, jerk * np.sqrt(6 / (17 * 7))], rtol=1e-9)
+    assert metrics["joint_limit_violation"].tolist() == [0.0, 0.0]
+    summary = sim.summarize(metrics)
+    assert summary["success_rate"] == 0.5 and summary["median_time_to_reach"] == pytest.approx(0.02)
+    assert summary["median_final_position_error"] == pytest.approx(0.05, abs=1e-6)
+    assert summary["max_self_penetration"] == pytest.approx(0.004)
