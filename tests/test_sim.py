@@ -119,7 +119,8 @@ def test_scene_has_the_chains_joints_primitives_and_urdf_torque_limits(chain, pl
     model = plant.model
     assert model.nq == model.nv == model.nu == chain.dof == 7
     assert model.nmesh == 0
-    assert set(np.unique(model.geom_type).tolist()) <= {int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_PLANE)}
+    primitives = {int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_PLANE)}
+    assert set(np.unique(model.geom_type).tolist()) <= primitives
     np.testing.assert_allclose(plant.torque_limits, [87, 87, 87, 87, 12, 12, 12])
     np.testing.assert_allclose(plant.stiffness, sim.PANDA_STIFFNESS)
     np.testing.assert_allclose(plant.damping, sim.PANDA_DAMPING)
@@ -151,7 +152,8 @@ def test_scene_filters_contacts(plant):
     assert ("panda_link5", "panda_link7") in excluded and ("panda_link0", "panda_link2") in excluded
     # the start and ready poses are collision-free; joint 6 at 0 folds the hand onto link 5
     data = mujoco.MjData(model)
-    for q, expect_contact in ((READY, False), ([0.8, 0.3, 0, -1.57, 0, 1.86, 0], False), ([0, 0, 0, -0.07, 0, 0, 0], True)):
+    folded = [0, 0, 0, -0.07, 0, 0, 0]
+    for q, expect_contact in ((READY, False), ([0.8, 0.3, 0, -1.57, 0, 1.86, 0], False), (folded, True)):
         data.qpos[:] = q
         mujoco.mj_forward(model, data)
         assert (data.ncon > 0) == expect_contact
@@ -161,7 +163,8 @@ def test_scene_options_and_errors(chain):
     table = sim.Box(center=(0.5, 0.0, 0.1), half_size=(0.2, 0.3, 0.1))
     model = sim.build_model(chain.joint_names, sim.SceneConfig(table=table, floor=False, self_collision=False))
     assert model.geom("table").type == mujoco.mjtGeom.mjGEOM_BOX and model.ngeom == 82 + 1  # 82 URDF spheres, no floor
-    assert "<actuator>" in sim.scene_xml(chain.joint_names)
+    xml = sim.scene_xml(chain.joint_names)  # MJCF text that compiles back to the same scene
+    assert "<actuator>" in xml and mujoco.MjModel.from_xml_string(xml).nu == 7
     with pytest.raises(ValueError, match="whole multiple"):
         sim.make_plant(chain, 0.025, sim.SceneConfig(timestep=0.002 * 4))
     with pytest.raises(ValueError, match="stiffness has 3 values"):
@@ -273,7 +276,8 @@ def test_mjx_and_mujoco_closed_loops_agree(loop, reach_log, start, reach_goals):
 
 
 def test_goal_outside_the_workspace_fails_safely(loop, chain, start):
-    far = [storm_jax.make_goal(chain, p) for p in ([3.0, 0.0, 0.5], [0.0, -3.0, 0.5], [-2.0, 2.0, 0.5], [0.0, 0.0, 3.5])]
+    positions = ([3.0, 0.0, 0.5], [0.0, -3.0, 0.5], [-2.0, 2.0, 0.5], [0.0, 0.0, 3.5])  # 2 m or more beyond reach
+    far = [storm_jax.make_goal(chain, p) for p in positions]
     log = loop.run(np.tile(start, (WORLDS, 1)), far, 1)
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(log))
     metrics = sim.episode_metrics(log, chain)

@@ -146,10 +146,6 @@ def _key_list(keys, worlds: int) -> list:
     return keys
 
 
-def _ee_pose(chain, q):
-    return link_pose(chain, q)
-
-
 def make_closed_loop(controller: Controller, plant: Plant, config: LoopConfig = LoopConfig()) -> ClosedLoop:
     """Builds the MJX and C MuJoCo closed loops for a controller and a plant of the same robot."""
     if not isinstance(controller, Controller):
@@ -181,7 +177,7 @@ def make_closed_loop(controller: Controller, plant: Plant, config: LoopConfig = 
             state = measured(data.qpos, data.qvel, previous, last_velocity)
             command, params, info = jax.vmap(controller.mpc_step)(state, params)
             data, contacts = jax.vmap(lambda d, p, c: plant_advance(plant, d, p, c))(data, previous, command)
-            ee_positions, ee_rotations = jax.vmap(lambda q: _ee_pose(chain, q))(data.qpos)
+            ee_positions, ee_rotations = jax.vmap(lambda q: link_pose(chain, q))(data.qpos)
             record = dict(
                 joint_positions=data.qpos, joint_velocities=data.qvel,
                 commanded_positions=command.joint_positions, commanded_velocities=command.joint_velocities,
@@ -219,7 +215,7 @@ def make_closed_loop(controller: Controller, plant: Plant, config: LoopConfig = 
         starts = jnp.asarray(check_joint_array(plant, start_positions, "start_positions", batched=True))
         return jitted(starts, params).to_numpy()
 
-    fk = jax.jit(jax.vmap(lambda q: _ee_pose(chain, q)))
+    fk = jax.jit(jax.vmap(lambda q: link_pose(chain, q)))
 
     def run_mujoco(start_position, goal, key) -> EpisodeLog:
         """The same loop for one world with the plant in plain MuJoCo (float64, C); the controller is

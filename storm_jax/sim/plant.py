@@ -59,7 +59,8 @@ class TrackingConfig:
 
     def __post_init__(self):
         if self.interpolation not in INTERPOLATIONS:
-            raise ValueError(f"TrackingConfig.interpolation must be one of {INTERPOLATIONS}, got {self.interpolation!r}")
+            raise ValueError(f"TrackingConfig.interpolation must be one of {INTERPOLATIONS}, "
+                             f"got {self.interpolation!r}")
 
 
 class ContactSummary(NamedTuple):
@@ -108,6 +109,9 @@ def make_plant(chain: KinematicChain, control_dt: float, scene: SceneConfig = Sc
         raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
     if not isinstance(tracking, TrackingConfig):
         raise TypeError(f"tracking must be a TrackingConfig, got {type(tracking).__name__}")
+    if jax.config.jax_enable_x64:
+        # MJX inside lax.scan breaks with 64-bit types (int32 vs int64 carries): keep float32.
+        raise RuntimeError("the MJX plant needs JAX_ENABLE_X64 off (jax.config.update('jax_enable_x64', False))")
     ratio = float(control_dt) / scene.timestep
     substeps = int(round(ratio))
     if substeps < 1 or abs(ratio - substeps) > 1e-6:
@@ -119,7 +123,7 @@ def make_plant(chain: KinematicChain, control_dt: float, scene: SceneConfig = Sc
     if names != tuple(chain.joint_names) or model.nq != chain.dof or model.nv != chain.dof:
         raise ValueError(f"the scene's joints {names} do not match the chain's {chain.joint_names}")
     lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
-    if not np.allclose(model.jnt_range[:, 0], lower, atol=1e-5) or not np.allclose(model.jnt_range[:, 1], upper, atol=1e-5):
+    if not np.allclose(model.jnt_range, np.stack([lower, upper], -1), atol=1e-5):
         raise ValueError("the scene's joint ranges differ from the chain's limits (different URDFs?)")
     mjx_model = _import_mjx().put_model(model)
     return Plant(
@@ -135,7 +139,10 @@ def make_plant(chain: KinematicChain, control_dt: float, scene: SceneConfig = Sc
 def check_joint_array(plant: Plant, values, name: str, batched: bool = False) -> np.ndarray:
     """Checks joint values: [dof], or [worlds, dof] when batched; finite. Returns float32 numpy."""
     array = np.asarray(values, dtype=np.float64)
-    ok = array.ndim == 2 and array.shape[1] == plant.dof and array.shape[0] > 0 if batched else array.shape == (plant.dof,)
+    if batched:
+        ok = array.ndim == 2 and array.shape[0] > 0 and array.shape[1] == plant.dof
+    else:
+        ok = array.shape == (plant.dof,)
     if not ok:
         expected = "[worlds, dof]" if batched else "[dof]"
         raise ValueError(f"{name} must have shape {expected} with dof = {plant.dof} "

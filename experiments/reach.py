@@ -1,0 +1,189 @@
+"""Reaching benchmark on the MJX plant: the README's main demo.
+
+Samples N reachable goal poses (FK of random in-limit configurations near the start, seeded,
+away from the start), runs them all through the MPC + MJX closed loop, prints a summary table and
+writes DIR/results.json, DIR/errors.png and, with --rerun, DIR/episodes.rrd.
+
+    python experiments/reach.py                       # 32 goals, STORM's defaults, < 3 min on 2 CPU cores
+    python experiments/reach.py --episodes 4 --particles 64 --horizon 15 --duration 1 --rerun
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from common import set_xla_flags
+
+set_xla_flags()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+import storm_jax as sj  # noqa: E402
+from storm_jax.goals import sample_reaching_goals  # noqa: E402
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=32, help="number of goals, one episode each (default 32)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the goals and of the controllers' PRNG keys")
+    parser.add_argument("--output", type=Path, default=Path("results/reach"), help="folder for the result files")
+    parser.add_argument("--duration", type=float, default=4.0, help="simulated seconds per episode (default 4)")
+    parser.add_argument("--particles", type=int, default=500, help="MPC particles (default 500, STORM's)")
+    parser.add_argument("--horizon", type=int, default=30, help="MPC horizon steps (default 30, STORM's)")
+    parser.add_argument("--iterations", type=int, default=1, help="MPPI iterations per control step (default 1)")
+    parser.add_argument("--spread", type=float, default=1.0,
+                        help="goal configurations are the start plus U[-spread, spread] rad per joint (default 1)")
+    parser.add_argument("--chunk-size", type=int, default=8,
+                        help="worlds per call of the compiled loop (the progress bar advances per chunk)")
+    parser.add_argument("--rerun", action="store_true", help="also write DIR/episodes.rrd (rerun recording)")
+    parser.add_argument("--rerun-episodes", type=int, nargs="+", default=[0, 1],
+                        help="which episodes the recording shows (default 0 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    for name in ("episodes", "particles", "horizon", "iterations", "chunk_size"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    if not args.duration > 0:
+        parser.error("--duration must be > 0")
+    bad = [i for i in args.rerun_episodes if not 0 <= i < args.episodes]
+    if bad:
+        parser.error(f"--rerun-episodes {bad} out of range for {args.episodes} episodes")
+    return args
+
+
+def config_record(value):
+    """JSON-able view of (nested) frozen config dataclasses; cost terms keep their names."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        record = {f.name: config_record(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, sj.CostTerm):
+            record = {"name": value.name, **record}
+        return record
+    if isinstance(value, (tuple, list)):
+        return [config_record(v) for v in value]
+    return value
+
+
+def plot_errors(path: Path, metrics: dict, control_dt: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    position = metrics["position_error"]
+    orientation = metrics["orientation_error"]
+    time_axis = (np.arange(position.shape[1]) + 1) * control_dt
+    figure, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for i in range(position.shape[0]):
+        colour = "tab:green" if metrics["success"][i] else "tab:red"
+        top.plot(time_axis, 100 * position[i], color=colour, alpha=0.5, lw=1)
+        bottom.plot(time_axis, orientation[i], color=colour, alpha=0.5, lw=1)
+    top.axhline(1.0, color="k", ls="--", lw=0.8)
+    bottom.axhline(0.05, color="k", ls="--", lw=0.8)
+    top.set(yscale="log", ylabel="position error [cm]", title="MPC on the MJX plant (green: reached)")
+    bottom.set(yscale="log", ylabel="orientation error [rad]", xlabel="time [s]")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    started = time.perf_counter()
+    chain = sj.load_panda()
+    robot = json.loads(sj.robot_file("franka_panda", "robot.json").read_text())
+    start = np.asarray(robot["configurations"]["start"], np.float32)
+    config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, iterations=args.iterations)
+    controller = sj.make_mpc(chain, config)
+    goals, goal_configurations = sample_reaching_goals(chain, args.episodes, args.seed, start, spread=args.spread)
+
+    from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant, summarize
+    from storm_jax.sim.episodes import run_episodes
+
+    plant = make_plant(chain, config.control_dt)
+    steps = int(round(args.duration / config.control_dt))
+    loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps, log_top_paths=args.rerun))
+    starts = np.repeat(start[None], args.episodes, axis=0)
+    print(f"{args.episodes} episodes of {args.duration:g} s ({steps} control steps at {config.control_dt} s), "
+          f"{args.particles} particles x {args.horizon} steps, {args.iterations} iteration(s), "
+          f"devices: {', '.join(str(d) for d in jax.devices())}", flush=True)
+    log = run_episodes(loop, starts, goals, args.seed, chunk_size=args.chunk_size, progress=not args.no_progress)
+    metrics = episode_metrics(log, chain, torque_limits=plant.torque_limits)
+    summary = summarize(metrics)
+    elapsed = time.perf_counter() - started
+
+    args.output.mkdir(parents=True, exist_ok=True)
+    results = {
+        "success_rate": summary["success_rate"],
+        "median_final_position_error_m": summary["median_final_position_error"],
+        "p95_final_position_error_m": summary["p95_final_position_error"],
+        "median_final_orientation_error_rad": summary["median_final_orientation_error"],
+        "median_time_to_reach_s": summary["median_time_to_reach"],
+        "max_joint_limit_violation_rad": summary["max_joint_limit_violation"],
+        "max_velocity_limit_violation_rad_s": summary["max_velocity_limit_violation"],
+        "max_penetration_m": max(summary["max_self_penetration"], summary["max_scene_penetration"]),
+        "max_tracking_error_rad": summary["max_tracking_error"],
+        "median_jerk_rms_rad_s3": summary["median_jerk_rms"],
+        "wall_time_s": elapsed,
+        "config": {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+                   "mpc": config_record(config), "loop": config_record(loop.config),
+                   "scene": config_record(plant.scene), "tracking": config_record(plant.tracking),
+                   "start_configuration": start.tolist(), "jax_version": jax.__version__,
+                   "devices": [str(d) for d in jax.devices()]},
+        "episodes": [
+            {
+                "goal_position": np.asarray(goal.position).tolist(),
+                "goal_quaternion": np.asarray(goal.quaternion).tolist(),
+                "goal_configuration": goal_configurations[i].tolist(),
+                "success": bool(metrics["success"][i]),
+                "time_to_reach_s": float(metrics["time_to_reach"][i]) if metrics["success"][i] else None,
+                "final_position_error_m": float(metrics["final_position_error"][i]),
+                "final_orientation_error_rad": float(metrics["final_orientation_error"][i]),
+                "joint_limit_violation_rad": float(metrics["joint_limit_violation"][i]),
+                "velocity_limit_violation_rad_s": float(metrics["velocity_limit_violation"][i]),
+                "max_penetration_m": float(max(metrics["max_self_penetration"][i], metrics["max_scene_penetration"][i])),
+                "contact_steps": int(metrics["contact_steps"][i]),
+                "jerk_rms_rad_s3": float(metrics["jerk_rms"][i]),
+                "tracking_error_max_rad": float(metrics["tracking_error_max"][i]),
+            }
+            for i, goal in enumerate(goals)
+        ],
+    }
+    (args.output / "results.json").write_text(json.dumps(results, indent=1))
+    plot_errors(args.output / "errors.png", metrics, config.control_dt)
+    if args.rerun:
+        from storm_jax.robot.spheres import load_spheres
+        from storm_jax.viz.rerun_log import record_episodes
+
+        spheres = load_spheres(chain, sj.robot_file("franka_panda", "collision_spheres.json"))
+        chosen = [dict(joint_positions=log.joint_positions[i], goal_position=log.goal_positions[i],
+                       goal_quaternion=log.goal_quaternions[i], top_ee_paths=log.top_ee_paths[i])
+                  for i in args.rerun_episodes]
+        record_episodes(args.output / "episodes.rrd", chain, spheres, chosen, config.control_dt)
+
+    rows = [
+        ("success rate", f"{100 * results['success_rate']:.0f} % of {args.episodes}"),
+        ("final position error, median / p95", f"{100 * results['median_final_position_error_m']:.2f} / "
+                                               f"{100 * results['p95_final_position_error_m']:.2f} cm"),
+        ("final orientation error, median", f"{results['median_final_orientation_error_rad']:.3f} rad"),
+        ("time to reach, median (reached)", f"{results['median_time_to_reach_s']:.2f} s"),
+        ("joint limit violation, max", f"{results['max_joint_limit_violation_rad']:.4f} rad"),
+        ("velocity limit violation, max", f"{results['max_velocity_limit_violation_rad_s']:.4f} rad/s"),
+        ("penetration, max", f"{1000 * results['max_penetration_m']:.1f} mm"),
+        ("tracking error, max", f"{results['max_tracking_error_rad']:.4f} rad"),
+        ("wall time (compile included)", f"{elapsed:.0f} s"),
+    ]
+    width = max(len(name) for name, _ in rows)
+    print("\n".join(f"{name:<{width}}  {value}" for name, value in rows))
+    print(f"wrote {args.output / 'results.json'}, {args.output / 'errors.png'}"
+          + (f", {args.output / 'episodes.rrd'}" if args.rerun else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

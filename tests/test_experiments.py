@@ -1,0 +1,77 @@
+"""The experiment scripts run end to end at tiny sizes and write what they promise."""
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULT_KEYS = ("success_rate", "median_final_position_error_m", "p95_final_position_error_m",
+               "median_final_orientation_error_rad", "median_time_to_reach_s", "max_joint_limit_violation_rad",
+               "max_penetration_m", "episodes", "config")
+
+
+def run_script(*args, env_extra=None, timeout=600):
+    env = dict(os.environ, **(env_extra or {}))
+    result = subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True,
+                            timeout=timeout)
+    assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result
+
+
+def test_reach_writes_results_plot_and_a_readable_recording(tmp_path):
+    out = tmp_path / "reach"
+    run_script("experiments/reach.py", "--episodes", "3", "--particles", "32", "--horizon", "10", "--duration",
+               "0.4", "--chunk-size", "2", "--rerun", "--rerun-episodes", "0", "2", "--no-progress",
+               "--output", str(out))
+    results = json.loads((out / "results.json").read_text())
+    for key in RESULT_KEYS:
+        assert key in results, key
+    assert len(results["episodes"]) == 3
+    assert results["config"]["mpc"]["num_particles"] == 32
+    assert results["config"]["mpc"]["costs"][0]["name"] == "goal_pose"
+    assert 0.0 <= results["success_rate"] <= 1.0
+    assert all(episode["final_position_error_m"] >= 0 for episode in results["episodes"])
+    assert (out / "errors.png").stat().st_size > 1000
+    rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+    assert rerun is not None, "the rerun CLI (rerun-sdk) is not installed"
+    check = subprocess.run([rerun, "rrd", "verify", str(out / "episodes.rrd")], capture_output=True, text=True,
+                           env=dict(os.environ, RERUN_ANALYTICS="0"))
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_reach_is_reproducible_from_the_seed(tmp_path):
+    common = ["--episodes", "2", "--particles", "16", "--horizon", "6", "--duration", "0.2", "--no-progress",
+              "--seed", "7"]
+    run_script("experiments/reach.py", *common, "--output", str(tmp_path / "a"))
+    run_script("experiments/reach.py", *common, "--chunk-size", "1", "--output", str(tmp_path / "b"))
+    first = json.loads((tmp_path / "a" / "results.json").read_text())["episodes"]
+    second = json.loads((tmp_path / "b" / "results.json").read_text())["episodes"]
+    for a, b in zip(first, second):
+        assert a["goal_position"] == b["goal_position"]
+        assert a["final_position_error_m"] == pytest.approx(b["final_position_error_m"], abs=1e-5)
+
+
+def test_sweep_on_two_host_devices_writes_csv_and_plot(tmp_path):
+    out = tmp_path / "sweep"
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+    result = run_script("experiments/sweep.py", "--grid", "particles=16,24", "sampler=halton_bspline,random_bspline",
+                        "--episodes", "2", "--duration", "0.2", "--output", str(out), env_extra={"XLA_FLAGS": flags})
+    assert "on 2 device(s)" in result.stdout
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert len(rows) == 4
+    assert {row["sampler"] for row in rows} == {"halton_bspline", "random_bspline"}
+    assert all(0.0 <= float(row["success_rate"]) <= 1.0 for row in rows)
+    assert (out / "sweep.png").stat().st_size > 1000
+
+
+def test_sweep_rejects_unknown_settings(tmp_path):
+    result = subprocess.run([sys.executable, "experiments/sweep.py", "--grid", "temperature=1,2", "--output",
+                             str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0
+    assert "temperature" in result.stderr + result.stdout
