@@ -39,6 +39,9 @@ def parse_args(argv=None):
     parser.add_argument("--iterations", type=int, default=1, help="MPPI iterations per control step (default 1)")
     parser.add_argument("--spread", type=float, default=1.0,
                         help="goal configurations are the start plus U[-spread, spread] rad per joint (default 1)")
+    parser.add_argument("--min-manipulability", type=float, default=None,
+                        help="keep goals whose configuration has sqrt(det(J J^T)) at least this (default: the "
+                             "manipulability cost's threshold, 0.05: below it that cost pulls away from the goal)")
     parser.add_argument("--chunk-size", type=int, default=8,
                         help="worlds per call of the compiled loop (the progress bar advances per chunk)")
     parser.add_argument("--rerun", action="store_true", help="also write DIR/episodes.rrd (rerun recording)")
@@ -100,7 +103,11 @@ def main(argv=None) -> int:
     start = np.asarray(robot["configurations"]["start"], np.float32)
     config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, iterations=args.iterations)
     controller = sj.make_mpc(chain, config)
-    goals, goal_configurations = sample_reaching_goals(chain, args.episodes, args.seed, start, spread=args.spread)
+    if args.min_manipulability is None:
+        thresholds = [term.threshold for term in config.costs if isinstance(term, sj.ManipulabilityCost) and term.active]
+        args.min_manipulability = thresholds[0] if thresholds else 0.0
+    goals, goal_configurations = sample_reaching_goals(chain, args.episodes, args.seed, start, spread=args.spread,
+                                                       min_manipulability=args.min_manipulability)
 
     from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant, summarize
     from storm_jax.sim.episodes import run_episodes

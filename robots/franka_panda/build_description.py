@@ -34,7 +34,7 @@ ACCELERATION = [15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0]
 JERK = [7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0]
 TORQUE = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
 
-# Identified inertial parameters (Gaze et al., 2019): mass [kg], centre of mass [m],
+# Identified inertial parameters (Gaz et al., IEEE RA-L 2019): mass [kg], centre of mass [m],
 # inertia about the centre of mass (ixx, ixy, ixz, iyy, iyz, izz) [kg m^2].
 INERTIALS = {
     "panda_link0": (2.814271, (-0.025566, -2.88e-05, 0.057332),

@@ -13,3 +13,4 @@ from storm_jax.costs.terms import (
     costs_from_dict,
     reacher_costs,
 )
+from storm_jax.costs.obstacles import PlanarObstacleCost, planar_signed_distance

@@ -72,7 +72,9 @@ class StopCost(CostTerm):
 
     name: ClassVar[str] = "stop"
     weight: float = 100.0
-    max_acceleration: float = 1.0
+    # 3 rad/s^2 rather than 1: on the kinematic Panda reacher (10 goals, 4 s) 9/10 goals were
+    # reached to 1 cm / 0.05 rad, against 8/10 with 1 and with 5 (measured 2026-12-13).
+    max_acceleration: float = 3.0
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
         time_left = jnp.cumsum(rollout.dt[::-1])[::-1]

@@ -1,0 +1,88 @@
+"""The Panda reaching benchmark on the MJX plant (as experiments/reach.py), for comparing configs.
+
+    problem = panda_reaching_problem(num_episodes=16, seed=0)
+    rows, metrics = compare_panda_configs({"default": MPCConfig(), "scalar": MPCConfig(covariance_type="scalar")},
+                                          problem, duration=4.0)
+
+Every distinct MPCConfig compiles its own MJX closed loop (~20-25 s on a 2-core CPU, with
+XLA_FLAGS=--xla_cpu_use_fusion_emitters=false set before JAX starts).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from storm_jax.assets import load_panda, robot_file
+from storm_jax.config import MPCConfig
+from storm_jax.controller import make_mpc
+
+__all__ = ["PandaReachingProblem", "compare_panda_configs", "panda_reaching_problem", "without_cost"]
+
+
+class PandaReachingProblem(NamedTuple):
+    """The same goals for every config: chain, start configuration [7], starts [E, 7], E goals."""
+
+    chain: Any
+    start: np.ndarray
+    starts: np.ndarray
+    goals: list
+    seed: int
+
+
+def panda_reaching_problem(num_episodes: int = 16, seed: int = 0, spread: float = 1.0) -> PandaReachingProblem:
+    """`num_episodes` reachable goals from the Panda's start configuration (storm_jax.goals)."""
+    from storm_jax.goals import sample_reaching_goals
+
+    chain = load_panda()
+    robot = json.loads(robot_file("franka_panda", "robot.json").read_text())
+    start = np.asarray(robot["configurations"]["start"], np.float32)
+    goals, _ = sample_reaching_goals(chain, num_episodes, seed, start, spread=spread)
+    return PandaReachingProblem(chain, start, np.repeat(start[None], num_episodes, 0), goals, seed)
+
+
+def without_cost(config: MPCConfig, name: str) -> MPCConfig:
+    """The config with the cost term called `name` removed (e.g. "stop", "manipulability")."""
+    names = [term.name for term in config.costs]
+    if name not in names:
+        raise ValueError(f"no cost term {name!r} in the config; terms: {', '.join(names)}")
+    return config.replace(costs=tuple(term for term in config.costs if term.name != name))
+
+
+def compare_panda_configs(variants: dict, problem: PandaReachingProblem, duration: float = 4.0,
+                          chunk_size: int | None = None) -> tuple[list[dict], dict]:
+    """Runs every {name: MPCConfig} on the problem's goals in the MJX closed loop (same PRNG seeds).
+
+    Returns (rows, metrics): one row per variant (success rate, median time to reach of the
+    episodes that reached, median RMS jerk, limit violations, final error, wall time including the
+    compile) and {name: storm_jax.sim.episode_metrics(...)} for plots.
+    """
+    from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant, summarize
+    from storm_jax.sim.episodes import run_episodes
+
+    plants, rows, all_metrics = {}, [], {}
+    for name, config in variants.items():
+        started = time.perf_counter()
+        if config.control_dt not in plants:
+            plants[config.control_dt] = make_plant(problem.chain, config.control_dt)
+        plant = plants[config.control_dt]
+        steps = int(round(duration / config.control_dt))
+        loop = make_closed_loop(make_mpc(problem.chain, config), plant, LoopConfig(num_steps=steps))
+        log = run_episodes(loop, problem.starts, problem.goals, problem.seed, chunk_size=chunk_size)
+        metrics = episode_metrics(log, problem.chain)
+        summary = summarize(metrics)
+        all_metrics[name] = metrics
+        rows.append(dict(
+            variant=name,
+            success_rate=summary["success_rate"],
+            median_time_to_reach_s=summary["median_time_to_reach"],
+            median_jerk_rms=summary["median_jerk_rms"],
+            max_joint_limit_violation_rad=summary["max_joint_limit_violation"],
+            max_velocity_limit_violation_rad_s=summary["max_velocity_limit_violation"],
+            median_final_position_error_cm=100 * summary["median_final_position_error"],
+            wall_time_s=time.perf_counter() - started,
+        ))
+    return rows, all_metrics
