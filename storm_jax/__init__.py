@@ -17,6 +17,7 @@ from storm_jax.controller import (
     make_goal,
     make_mpc,
     make_state,
+    stack_problems,
 )
 from storm_jax.costs import (
     BUILTIN_COSTS,
@@ -32,6 +33,7 @@ from storm_jax.costs import (
     costs_from_dict,
     reacher_costs,
 )
+from storm_jax.goals import sample_reaching_goals
 from storm_jax.geometry import matrix_to_quaternion, quaternion_to_matrix, rotation_angle
 from storm_jax.integrate import JointTrajectory, dt_schedule, integrate
 from storm_jax.policy import GaussianPolicy, mppi_weights, shift_policy, update_policy

@@ -84,6 +84,14 @@ def make_state(joint_positions, joint_velocities=None, joint_accelerations=None)
     return RobotState(q, qd, qdd)
 
 
+def stack_problems(trees):
+    """Stacks per-problem pytrees (states, params, goals) into one batch for `jax.vmap(mpc_step)`."""
+    trees = list(trees)
+    if not trees:
+        raise ValueError("stack_problems needs at least one pytree")
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
 def _concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 

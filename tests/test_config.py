@@ -28,14 +28,14 @@ def test_defaults_are_storms_franka_values():
     assert config.iterations == 1
     assert config.beta == 1.0
     assert config.gamma == 0.98
-    assert config.step_size_mean == 0.98
+    assert config.step_size_mean == 0.8  # STORM: 0.98; the docstring says why
     assert config.num_null_particles == 5
     assert config.max_acceleration == 5.0
     assert (config.dt, config.max_dt) == (0.02, 0.2)  # "horizon 30 with dt 0.02 s rising to 0.2 s"
     assert [type(t) for t in config.costs] == [GoalPoseCost, StopCost, JointBoundsCost, ManipulabilityCost]
     # and the docstring states those numbers
     doc = " ".join(MPCConfig.__doc__.split())
-    for text in ("500 particles", "horizon 30", "1 iteration", "beta 1", "gamma 0.98", "mean step 0.98",
+    for text in ("500 particles", "horizon 30", "1 iteration", "beta 1", "gamma 0.98", "mean step 0.8",
                  "5 null particles", "5 rad/s^2"):
         assert text in doc, text
 
@@ -129,8 +129,8 @@ def test_config_is_frozen():
 
 
 def test_reacher_costs_match_storm_weights():
-    """STORM's reacher weights as stated in reacher_costs' docstring: pose 100 / 15, stop 100,
-    bounds 1000, manipulability 30."""
+    """The reacher weights as stated in reacher_costs' docstring: pose 100 / 25 (STORM ships 15; the
+    change is measured in GoalPoseCost's comment), stop 100, bounds 1000, manipulability 30."""
     pose, stop, bounds, manip = reacher_costs()
-    assert (pose.position_weight, pose.orientation_weight) == (100.0, 15.0)
+    assert (pose.position_weight, pose.orientation_weight) == (100.0, 25.0)
     assert stop.weight == 100.0 and bounds.weight == 1000.0 and manip.weight == 30.0

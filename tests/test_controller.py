@@ -24,21 +24,9 @@ def panda():
 
 def reachable_goals(chain, count, seed, spread=0.8, min_manipulability=0.06):
     """Goal poses from FK of in-limit configurations near the start, away from singularities."""
-    rng = np.random.default_rng(seed)
-    lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
-    goals = []
-    while len(goals) < count:
-        q = np.clip(START + rng.uniform(-spread, spread, chain.dof), lower + 0.2, upper - 0.2).astype(np.float32)
-        jac = np.asarray(sj.jacobian(chain, q))
-        if np.sqrt(np.linalg.det(jac @ jac.T)) < min_manipulability:
-            continue
-        position, rotation = sj.link_pose(chain, q)
-        goals.append(sj.make_goal(chain, np.asarray(position), np.asarray(sj.matrix_to_quaternion(rotation))))
+    goals, _ = sj.sample_reaching_goals(chain, count, seed, START, spread=spread, limit_margin=0.2,
+                                        min_distance=0.0, min_manipulability=min_manipulability)
     return goals
-
-
-def stack(trees):
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
 def run_kinematic_loop(controller, goals, steps, start=START):
@@ -46,11 +34,11 @@ def run_kinematic_loop(controller, goals, steps, start=START):
     and the joint positions and velocities visited [steps, goals, dof]."""
     chain = controller.chain
     state = sj.make_state(start)
-    params = stack([controller.init(state, goal, jax.random.key(i)) for i, goal in enumerate(goals)])
-    states = jax.tree.map(lambda x: jnp.stack([x] * len(goals)), state)
+    params = sj.stack_problems([controller.init(state, goal, jax.random.key(i)) for i, goal in enumerate(goals)])
+    states = sj.stack_problems([state] * len(goals))
     step = jax.jit(jax.vmap(controller.mpc_step))
     pose = jax.jit(jax.vmap(lambda q: sj.link_pose(chain, q)))
-    goal_batch = stack(goals)
+    goal_batch = sj.stack_problems(goals)
     goal_rotations = sj.quaternion_to_matrix(goal_batch.quaternion)
     position_errors, orientation_errors, positions, velocities = [], [], [], []
     for _ in range(steps):
@@ -102,7 +90,7 @@ def test_vmap_over_problems_equals_one_at_a_time(panda):
                       np.asarray(panda.upper_limits)).astype(np.float32) for _ in goals]
     states = [sj.make_state(q, rng.uniform(-0.2, 0.2, 7)) for q in starts]
     params = [controller.init(s, g, jax.random.key(i)) for i, (s, g) in enumerate(zip(states, goals))]
-    batched_command, batched_params, batched_info = jax.vmap(controller.mpc_step)(stack(states), stack(params))
+    batched_command, batched_params, batched_info = jax.vmap(controller.mpc_step)(sj.stack_problems(states), sj.stack_problems(params))
     for i, (state, param) in enumerate(zip(states, params)):
         command, new_params, info = controller.mpc_step(state, param)
         np.testing.assert_allclose(batched_command.joint_positions[i], command.joint_positions, atol=1e-5)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from storm_jax.controller import Controller, Goal, JointCommand, MPCParams, RobotState, make_state
+from storm_jax.controller import Controller, Goal, JointCommand, MPCParams, RobotState, make_state, stack_problems
 from storm_jax.robot.kinematics import link_pose
 from storm_jax.sim.plant import (
     Plant,
@@ -114,10 +114,6 @@ class ClosedLoop(NamedTuple):
     config: LoopConfig
 
 
-def _stack(trees):
-    return jax.tree.map(lambda *x: jnp.stack(x), *trees)
-
-
 def _goal_list(goals, worlds: int) -> list:
     """Goals as a list of `worlds` Goal objects, from a list or a batched Goal ([worlds, ...])."""
     if isinstance(goals, Goal):
@@ -203,7 +199,7 @@ def make_closed_loop(controller: Controller, plant: Plant, config: LoopConfig = 
         starts = check_joint_array(plant, start_positions, "start_positions", batched=True)
         worlds = starts.shape[0]
         goals, keys = _goal_list(goals, worlds), _key_list(keys, worlds)
-        return _stack([controller.init(make_state(q), goal, key) for q, goal, key in zip(starts, goals, keys)])
+        return stack_problems([controller.init(make_state(q), goal, key) for q, goal, key in zip(starts, goals, keys)])
 
     def run(start_positions, goals, keys) -> EpisodeLog:
         """MJX closed loop over a batch of worlds.
@@ -261,4 +257,4 @@ def make_closed_loop(controller: Controller, plant: Plant, config: LoopConfig = 
 
 def stack_goals(goals: Sequence[Goal]) -> Goal:
     """A batched Goal ([worlds, ...] fields) from a list of Goals."""
-    return _stack(list(goals))
+    return stack_problems(list(goals))

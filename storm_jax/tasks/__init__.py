@@ -10,20 +10,21 @@ functions import what they need when called).
 
 from storm_jax.tasks.planar import (
     FIG3_TASK,
+    STRATEGY_LABELS,
     PlanarEpisodes,
     PlanarTask,
     compare_planar_strategies,
-    plot_planar_episode,
     planar_reacher_config,
+    plot_planar_episode,
     planar_summary,
     run_planar,
     sample_start_goal_pairs,
 )
-from storm_jax.tasks.reaching import PandaReachingProblem, compare_panda_configs, panda_reaching_problem
+from storm_jax.tasks.reaching import PandaReachingProblem, compare_panda_configs, panda_reaching_problem, without_cost
 from storm_jax.tasks.tables import markdown_table, save_table
 
 __all__ = [
-    "FIG3_TASK", "PandaReachingProblem", "PlanarEpisodes", "PlanarTask", "compare_panda_configs",
+    "FIG3_TASK", "PandaReachingProblem", "PlanarEpisodes", "PlanarTask", "STRATEGY_LABELS", "compare_panda_configs",
     "compare_planar_strategies", "markdown_table", "panda_reaching_problem", "planar_reacher_config",
-    "planar_summary", "plot_planar_episode", "run_planar", "sample_start_goal_pairs", "save_table",
+    "planar_summary", "plot_planar_episode", "run_planar", "sample_start_goal_pairs", "save_table", "without_cost",
 ]

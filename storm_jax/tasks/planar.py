@@ -31,7 +31,7 @@ from storm_jax.costs.terms import GoalPoseCost, JointBoundsCost, StopCost
 from storm_jax.sampling import SamplerConfig
 
 __all__ = [
-    "FIG3_TASK", "PlanarEpisodes", "PlanarTask", "compare_planar_strategies", "plot_planar_episode",
+    "FIG3_TASK", "STRATEGY_LABELS", "PlanarEpisodes", "PlanarTask", "compare_planar_strategies", "plot_planar_episode",
     "planar_reacher_config", "planar_summary", "run_planar", "sample_start_goal_pairs",
 ]
 
@@ -76,12 +76,15 @@ FIG3_TASK = PlanarTask()
 
 def planar_reacher_config(strategy: str = "halton_bspline", task: PlanarTask = FIG3_TASK, *,
                           obstacle_weight: float = 1000.0, obstacle_margin: float = 0.1, collision_weight: float = 1000.0,
+                          stop_acceleration: float = 1.0,
                           sampler: SamplerConfig | None = None, **overrides) -> MPCConfig:
     """The MPCConfig of the planar reacher with one sampling `strategy` (see sampling.STRATEGIES).
 
-    Costs: goal position (weight 100 per metre, no orientation), stop (eq. 9), joint bounds (keeps
-    the point inside [-0.9, 0.9]^2 and below its speed limit), and the obstacles of `task` as a
-    hinge on the signed distance, obstacle_weight * max(0, obstacle_margin - sd). Controller:
+    Costs: goal position (weight 100 per metre, no orientation); stop (eq. 9) assuming the robot
+    brakes at `stop_acceleration` (1 m/s^2, half the 2 m/s^2 it can: pinned here so the Panda's
+    StopCost default does not move this task); joint bounds (keeps the point inside [-0.9, 0.9]^2
+    and below its speed limit); and the obstacles of `task`: obstacle_weight * max(0,
+    obstacle_margin - sd) + collision_weight * [sd < 0] (see PlanarObstacleCost). Controller:
     200 particles, STORM's horizon of 30 steps (1.95 s), accelerations up to 2 m/s^2 with
     variance 0.5. `overrides` are further MPCConfig fields; `sampler` replaces the sampler config
     (its strategy is then `strategy`).
@@ -89,7 +92,7 @@ def planar_reacher_config(strategy: str = "halton_bspline", task: PlanarTask = F
     sampler = dataclasses.replace(sampler or SamplerConfig(), strategy=strategy)
     costs = (
         GoalPoseCost(orientation_weight=0.0),
-        StopCost(),
+        StopCost(max_acceleration=stop_acceleration),
         JointBoundsCost(),
         PlanarObstacleCost(weight=obstacle_weight, circles=task.circles, boxes=task.boxes, margin=obstacle_margin,
                            collision_weight=collision_weight),

@@ -57,8 +57,9 @@ def compare_panda_configs(variants: dict, problem: PandaReachingProblem, duratio
     """Runs every {name: MPCConfig} on the problem's goals in the MJX closed loop (same PRNG seeds).
 
     Returns (rows, metrics): one row per variant (success rate, median time to reach of the
-    episodes that reached, median RMS jerk, limit violations, final error, wall time including the
-    compile) and {name: storm_jax.sim.episode_metrics(...)} for plots.
+    episodes that reached, median RMS jerk [rad/s^3], the largest joint position / velocity limit
+    violations and how many episodes had any, median final position error, wall time including
+    the compile) and {name: storm_jax.sim.episode_metrics(...)} for plots.
     """
     from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant, summarize
     from storm_jax.sim.episodes import run_episodes
@@ -82,6 +83,8 @@ def compare_panda_configs(variants: dict, problem: PandaReachingProblem, duratio
             median_jerk_rms=summary["median_jerk_rms"],
             max_joint_limit_violation_rad=summary["max_joint_limit_violation"],
             max_velocity_limit_violation_rad_s=summary["max_velocity_limit_violation"],
+            episodes_over_limits=int(((metrics["joint_limit_violation"] > 0)
+                                      | (metrics["velocity_limit_violation"] > 0)).sum()),
             median_final_position_error_cm=100 * summary["median_final_position_error"],
             wall_time_s=time.perf_counter() - started,
         ))
