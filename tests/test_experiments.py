@@ -75,3 +75,19 @@ def test_sweep_rejects_unknown_settings(tmp_path):
                              str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert result.returncode != 0
     assert "temperature" in result.stderr + result.stdout
+
+
+def test_readme_loop_example_runs():
+    """The README's "use it from your own loop" block runs as written and gets near its goal."""
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"## Use it from your own loop\n\n```python\n(.*?)```", text, re.S)
+    assert block is not None, "README lost its loop example"
+    namespace = {}
+    exec(compile(block.group(1), "README.md", "exec"), namespace)
+    sj, chain, state = namespace["sj"], namespace["chain"], namespace["state"]
+    position, _ = sj.link_pose(chain, state.joint_positions)
+    distance = float(((position - namespace["goal"].position) ** 2).sum() ** 0.5)
+    assert distance < 0.02, distance
+    assert namespace["controller"].mpc_step._cache_size() == 1
