@@ -25,7 +25,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.goals import sample_reaching_goals  # noqa: E402
+from storm_jax.goals import default_min_manipulability, sample_reaching_goals  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -104,8 +104,7 @@ def main(argv=None) -> int:
     config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, iterations=args.iterations)
     controller = sj.make_mpc(chain, config)
     if args.min_manipulability is None:
-        thresholds = [term.threshold for term in config.costs if isinstance(term, sj.ManipulabilityCost) and term.active]
-        args.min_manipulability = thresholds[0] if thresholds else 0.0
+        args.min_manipulability = default_min_manipulability(config.costs)
     goals, goal_configurations = sample_reaching_goals(chain, args.episodes, args.seed, start, spread=args.spread,
                                                        min_manipulability=args.min_manipulability)
 

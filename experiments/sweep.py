@@ -31,7 +31,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.goals import sample_reaching_goals  # noqa: E402
+from storm_jax.goals import default_min_manipulability, sample_reaching_goals  # noqa: E402
 
 # setting name -> (parser of one value, how it changes an MPCConfig)
 SETTINGS = {
@@ -114,6 +114,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--duration", type=float, default=4.0, help="simulated seconds per episode")
     parser.add_argument("--spread", type=float, default=1.0, help="goal spread around the start [rad]")
+    parser.add_argument("--min-manipulability", type=float, default=None,
+                        help="keep goals above this manipulability (default: the default cost stack's threshold)")
     parser.add_argument("--chunk-size", type=int, default=None, help="worlds per loop call (default: all)")
     parser.add_argument("--output", type=Path, default=Path("results/sweep"))
     args = parser.parse_args(argv)
@@ -124,8 +126,11 @@ def main(argv=None) -> int:
     chain = sj.load_panda()
     robot = json.loads(sj.robot_file("franka_panda", "robot.json").read_text())
     start = np.asarray(robot["configurations"]["start"], np.float32)
-    goals, _ = sample_reaching_goals(chain, args.episodes, args.seed, start, spread=args.spread)
     base = sj.MPCConfig()
+    if args.min_manipulability is None:
+        args.min_manipulability = default_min_manipulability(base.costs)
+    goals, _ = sample_reaching_goals(chain, args.episodes, args.seed, start, spread=args.spread,
+                                     min_manipulability=args.min_manipulability)
     configs = [build_config(base, s) for s in settings]  # all validated before anything runs
 
     from tqdm import tqdm

@@ -17,11 +17,11 @@ class MPCConfig:
 
     Defaults follow STORM's Franka reacher: 500 particles, horizon 30 with dt 0.02 s rising to 0.2
     s, 1 iteration, beta 1, gamma 0.98, 5 null particles, Halton + B-spline samples, max joint
-    acceleration 5 rad/s^2, pose / stop / bounds / manipulability costs. Three defaults differ
-    from STORM's, each measured on the kinematic Panda reacher (2026-12-13): mean step 0.8
-    (STORM 0.98: with 0.98, 7/8 goals stayed within 1 cm / 0.05 rad at the end of 3 s, with
-    0.8 8/8), fresh randomly shifted Halton samples each call (STORM draws one bank: see
-    SamplerConfig.fixed_bank) and orientation weight 25 (STORM 15: see GoalPoseCost).
+    acceleration 5 rad/s^2, mean step 0.98, pose / stop / bounds / manipulability costs. Two
+    defaults differ from STORM's, each measured (2026-12-13): fresh randomly shifted Halton
+    samples each call (STORM draws one bank: see SamplerConfig.fixed_bank) and orientation weight
+    25 (STORM 15: see GoalPoseCost). A mean step of 0.8 held the kinematic reacher's goals better
+    but reached fewer goals on the MJX plant (19% vs 44% of 16 goals, experiments/sweep.py).
     """
 
     num_particles: int = 500
@@ -34,7 +34,7 @@ class MPCConfig:
 
     beta: float = 1.0  # MPPI temperature
     gamma: float = 0.98  # discount per step
-    step_size_mean: float = 0.8
+    step_size_mean: float = 0.98
     step_size_covariance: float = 0.7
     initial_covariance: float = 0.25  # variance of the accelerations [(rad/s^2)^2]
     covariance_type: str = "per_joint"

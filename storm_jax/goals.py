@@ -52,6 +52,18 @@ def sample_reaching_goals(chain: KinematicChain, count: int, seed: int, start, *
     raise RuntimeError(f"found only {len(goals)} of {count} goals in {max_tries} tries: relax the constraints")
 
 
+def default_min_manipulability(costs) -> float:
+    """The threshold of the active manipulability cost in `costs` (0 if none).
+
+    Below it that cost pulls the arm away from the goal configuration, so benchmarks sample goals
+    above it.
+    """
+    from storm_jax.costs.terms import ManipulabilityCost
+
+    thresholds = [term.threshold for term in costs if isinstance(term, ManipulabilityCost) and term.active]
+    return thresholds[0] if thresholds else 0.0
+
+
 def goal_list(goals: Goal | list) -> list:
     return goals if isinstance(goals, list) else [jax.tree.map(lambda x, i=i: x[i], goals)
                                                   for i in range(np.shape(goals.position)[0])]

@@ -28,14 +28,14 @@ def test_defaults_are_storms_franka_values():
     assert config.iterations == 1
     assert config.beta == 1.0
     assert config.gamma == 0.98
-    assert config.step_size_mean == 0.8  # STORM: 0.98; the docstring says why
+    assert config.step_size_mean == 0.98
     assert config.num_null_particles == 5
     assert config.max_acceleration == 5.0
     assert (config.dt, config.max_dt) == (0.02, 0.2)  # "horizon 30 with dt 0.02 s rising to 0.2 s"
     assert [type(t) for t in config.costs] == [GoalPoseCost, StopCost, JointBoundsCost, ManipulabilityCost]
     # and the docstring states those numbers
     doc = " ".join(MPCConfig.__doc__.split())
-    for text in ("500 particles", "horizon 30", "1 iteration", "beta 1", "gamma 0.98", "mean step 0.8",
+    for text in ("500 particles", "horizon 30", "1 iteration", "beta 1", "gamma 0.98", "mean step 0.98",
                  "5 null particles", "5 rad/s^2"):
         assert text in doc, text
 

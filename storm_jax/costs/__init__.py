@@ -14,3 +14,11 @@ from storm_jax.costs.terms import (
     reacher_costs,
 )
 from storm_jax.costs.obstacles import PlanarObstacleCost, planar_signed_distance
+from storm_jax.costs.collision import (
+    SelfCollisionCost,
+    VoxelCollisionCost,
+    WorldCollisionCost,
+    configuration_self_distance,
+    robot_collision_model,
+    self_distance,
+)

@@ -54,3 +54,26 @@ def load_spheres(chain: KinematicChain, path: str | Path) -> LinkSpheres:
 def sphere_centres(spheres: LinkSpheres, link_positions: jnp.ndarray, link_rotations: jnp.ndarray) -> jnp.ndarray:
     """World centres [spheres, 3] from link poses ([links, 3], [links, 3, 3]) of one configuration."""
     return transform_points(link_positions, link_rotations, spheres.link_indices, spheres.centres)
+
+
+def posed_spheres(spheres: LinkSpheres, link_positions: jnp.ndarray, link_rotations: jnp.ndarray) -> jnp.ndarray:
+    """World centres [..., spheres, 3] from batched link poses ([..., links, 3], [..., links, 3, 3]).
+
+    One gather + one batched mat-vec for all spheres (no per-link loop): centre = p_link + R_link c.
+    """
+    index = np.asarray(spheres.link_indices)
+    rotations = link_rotations[..., index, :, :]  # [..., spheres, 3, 3]
+    return link_positions[..., index, :] + jnp.einsum("...ij,...j->...i", rotations, spheres.centres)
+
+
+def load_skip_pairs(path: str | Path) -> tuple[tuple[str, str], ...]:
+    """The "skip_pairs" (link name pairs never checked for self-collision) of a spheres file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"collision spheres file not found: {path}")
+    try:
+        pairs = json.loads(path.read_text()).get("skip_pairs", [])
+        pairs = tuple((str(a), str(b)) for a, b in pairs)
+    except (json.JSONDecodeError, TypeError, ValueError) as error:
+        raise ValueError(f"malformed skip_pairs in {path}: {error}") from error
+    return pairs

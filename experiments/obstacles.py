@@ -1,0 +1,178 @@
+"""Obstacle scenes on the MJX plant (paper §3.2.4 set-ups): reaching past obstacles, with and
+without the collision costs.
+
+Scenes (robot base frame, the floor z = 0 is the table the robot stands on):
+  blocks: two blocks standing on the table between the start pose and the goals;
+  wall:   one thin wall across the workspace between the start pose and the goals.
+The start is robot.json's "start" (end effector at y ~ +0.47); the goals lie beyond the
+obstacles (y < -0.3), gripper pointing down, with a few cm of random offset per goal.
+
+Per scene and cost set: success (episode_metrics' held-reach criterion), minimum clearance (exact
+signed distance of the link spheres to the obstacles and the table over the episode, base link
+excluded; < 0: penetration), control steps with MJX scene contact (floor included) and with self
+contact, and time to reach.
+
+    python experiments/obstacles.py                          # 2 scenes x 2 cost sets x 4 goals
+    python experiments/obstacles.py --episodes 2 --duration 2 --particles 200 --horizon 20   # quick
+
+The MJX scene gets the same boxes: storm_jax.sim.SceneConfig holds one `table` Box only, so this
+script adds the obstacle boxes to the scene's MjSpec itself (see `obstacle_plant`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from common import set_xla_flags
+
+set_xla_flags()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import storm_jax as sj  # noqa: E402
+from storm_jax.costs.collision import SelfCollisionCost, WorldCollisionCost, moving_spheres  # noqa: E402
+from storm_jax.robot.kinematics import _frames  # noqa: E402
+from storm_jax.robot.spheres import posed_spheres  # noqa: E402
+from storm_jax.world import make_world, world_signed_distance  # noqa: E402
+
+# (centre [3], half size [3]) per box, metres.
+SCENES = {
+    "blocks": (((0.45, 0.05, 0.2), (0.07, 0.07, 0.2)), ((0.62, -0.12, 0.15), (0.06, 0.06, 0.15))),
+    "wall": (((0.45, 0.0, 0.25), (0.3, 0.01, 0.25)),),
+}
+GOAL_CENTRE = np.array([0.45, -0.4, 0.25])
+GOAL_SPREAD = np.array([0.08, 0.06, 0.06])
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
+    parser.add_argument("--episodes", type=int, default=4, help="goals per scene")
+    parser.add_argument("--duration", type=float, default=4.0, help="simulated seconds per episode")
+    parser.add_argument("--particles", type=int, default=500)
+    parser.add_argument("--horizon", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--output", type=Path, default=Path("results/obstacles"))
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.particles < 1 or args.horizon < 1 or not args.duration > 0:
+        parser.error("--episodes, --particles, --horizon and --duration must be positive")
+    return args
+
+
+def obstacle_plant(chain, control_dt: float, boxes):
+    """The default plant (floor, self-collision) plus static obstacle boxes in its MJX model.
+
+    Same contact bits as the scene's table (robot vs scene only); every robot-sphere / box pair is
+    kept in MJX's candidate list (a box's bounding sphere is loose, see SceneConfig.max_contact_pairs).
+    """
+    import mujoco
+    from mujoco import mjx
+
+    from storm_jax.sim import SceneConfig, build_spec, make_plant
+
+    scene = SceneConfig()
+    plant = make_plant(chain, control_dt, scene)
+    spec = build_spec(chain.joint_names, scene)
+    robot_geoms = len(spec.geoms) - int(scene.floor)
+    for i, (centre, half) in enumerate(boxes):
+        geom = spec.worldbody.add_geom()
+        geom.name, geom.type = f"obstacle_{i}", mujoco.mjtGeom.mjGEOM_BOX
+        geom.pos, geom.size = list(centre), list(half)
+        geom.contype, geom.conaffinity = 2, 1  # scene bit / robot bit (storm_jax.sim.scene)
+    for numeric in spec.numerics:
+        if numeric.name == "max_geom_pairs":
+            numeric.data = [max(robot_geoms * len(boxes), scene.max_contacts)]
+    model = spec.compile()
+    return plant._replace(model=model, mjx_model=mjx.put_model(model), robot_geoms=model.geom_bodyid != 0)
+
+
+def scene_goals(chain, count: int, seed: int):
+    """Goals beyond the obstacles: GOAL_CENTRE + U[-spread, spread], the start's orientation."""
+    start = np.asarray(json.loads(sj.robot_file("franka_panda", "robot.json").read_text())["configurations"]["start"],
+                       np.float32)
+    rotations, _ = _frames(chain, jnp.asarray(start))
+    quaternion = np.asarray(sj.matrix_to_quaternion(rotations[chain.end_effector]), np.float64)
+    rng = np.random.default_rng(seed)
+    goals = [sj.make_goal(chain, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion / np.linalg.norm(quaternion))
+             for _ in range(count)]
+    return start, goals
+
+
+def clearance(chain, joint_positions, world):
+    """Minimum over steps and moving spheres of sd(centre) - r [worlds]: the closest approach."""
+    spheres = moving_spheres(chain, None, ("panda_link0",))
+
+    def one(q):
+        rotations, positions = _frames(chain, q)
+        centres = posed_spheres(spheres, jnp.stack(positions), jnp.stack(rotations))
+        return (world_signed_distance(world, centres) - spheres.radii).min()
+
+    q = jnp.asarray(joint_positions, jnp.float32)
+    values = jax.jit(jax.vmap(jax.vmap(one)))(q)
+    return np.asarray(values).min(-1)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop
+    from storm_jax.sim.episodes import run_episodes
+
+    chain = sj.load_panda()
+    start, goals = scene_goals(chain, args.episodes, args.seed)
+    starts = np.repeat(start[None], args.episodes, axis=0)
+    results = {"args": {k: str(v) for k, v in vars(args).items()}, "scenes": {}}
+    for scene_name in args.scenes:
+        boxes = SCENES[scene_name]
+        world = make_world(boxes=[dict(center=c, half_size=h) for c, h in boxes], table_height=0.0)
+        box_rows = tuple(tuple(c) + tuple(h) for c, h in boxes)
+        cost_sets = {
+            "reacher": sj.reacher_costs(),
+            "reacher+collision": sj.reacher_costs() + (SelfCollisionCost(),
+                                                       WorldCollisionCost(boxes=box_rows, table_height=0.0)),
+        }
+        results["scenes"][scene_name] = {}
+        for cost_name, costs in cost_sets.items():
+            began = time.perf_counter()
+            config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, costs=costs)
+            controller = sj.make_mpc(chain, config)
+            plant = obstacle_plant(chain, config.control_dt, boxes)
+            steps = int(round(args.duration / config.control_dt))
+            loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps))
+            log = run_episodes(loop, starts, goals, args.seed, chunk_size=args.episodes)
+            metrics = episode_metrics(log, chain)
+            closest = clearance(chain, log.joint_positions, world)
+            record = {
+                "success_rate": float(metrics["success"].mean()),
+                "median_time_to_reach_s": (float(np.median(metrics["time_to_reach"][metrics["success"]]))
+                                           if metrics["success"].any() else None),
+                "min_clearance_m": float(closest.min()),
+                "median_min_clearance_m": float(np.median(closest)),
+                "scene_contact_steps_mean": float(metrics["scene_contact_steps"].mean()),
+                "self_contact_steps_mean": float(metrics["self_contact_steps"].mean()),
+                "max_scene_penetration_m": float(metrics["max_scene_penetration"].max()),
+                "median_final_position_error_m": float(np.median(metrics["final_position_error"])),
+                "wall_time_s": round(time.perf_counter() - began, 1),
+                "episodes": [{"success": bool(s), "min_clearance_m": float(c), "scene_contact_steps": int(k),
+                              "final_position_error_m": float(e)}
+                             for s, c, k, e in zip(metrics["success"], closest, metrics["scene_contact_steps"],
+                                                   metrics["final_position_error"])],
+            }
+            results["scenes"][scene_name][cost_name] = record
+            print(f"{scene_name:>7} {cost_name:>18}: success {100 * record['success_rate']:.0f} %, min clearance "
+                  f"{100 * record['min_clearance_m']:+.1f} cm, scene-contact steps {record['scene_contact_steps_mean']:.1f}, "
+                  f"self-contact steps {record['self_contact_steps_mean']:.1f}, final error "
+                  f"{100 * record['median_final_position_error_m']:.1f} cm ({record['wall_time_s']} s)", flush=True)
+    args.output.mkdir(parents=True, exist_ok=True)
+    (args.output / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    print(f"wrote {args.output / 'results.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,315 @@
+"""Collision costs on the robot's link spheres: exact self-collision and world primitives.
+
+    model = robot_collision_model(chain)              # spheres + static self-collision pairs (cached)
+    centres = posed_spheres(model.spheres, rollout.link_positions, rollout.link_rotations)  # [H, S, 3]
+    d = self_distance(model, centres)                 # [H] largest penetration (STORM's sign)
+    SelfCollisionCost(weight=5000, margin=0.02)       # weight * max(0, d + margin)
+    WorldCollisionCost(weight=5000, margin=0.02, boxes=(...), table_height=0.0)
+
+Sign convention (STORM's): a *self-distance* is positive when two spheres penetrate (by how much)
+and negative otherwise (minus the smallest gap). World signed distances (storm_jax.world) use the
+usual SDF sign (negative inside); the costs turn them into penetration depth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import numbers
+from pathlib import Path
+from typing import ClassVar, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from storm_jax.costs.base import CostTerm, Rollout
+from storm_jax.robot.chain import KinematicChain
+from storm_jax.robot.spheres import LinkSpheres, load_skip_pairs, load_spheres, posed_spheres
+
+__all__ = [
+    "RobotCollisionModel", "SelfCollisionCost", "StaticData", "VoxelCollisionCost", "WorldCollisionCost",
+    "moving_spheres", "configuration_self_distance",
+    "default_spheres_file", "link_hinge_sum",
+    "robot_collision_model", "self_collision_pairs", "self_distance", "sphere_penetrations",
+]
+
+
+class RobotCollisionModel(NamedTuple):
+    """The robot's spheres and the static list of sphere pairs checked for self-collision."""
+
+    spheres: LinkSpheres
+    pair_first: np.ndarray  # [pairs] sphere index
+    pair_second: np.ndarray  # [pairs] sphere index
+    pair_radii: np.ndarray  # [pairs] r_i + r_j (numpy: safe to cache, a constant under jit)
+
+
+def default_spheres_file(chain: KinematicChain) -> Path:
+    """The Panda's collision_spheres.json (the only robot shipped with spheres)."""
+    from storm_jax.assets import robot_file
+
+    if "panda_link0" not in chain.link_names:
+        raise ValueError(f"no default collision spheres for chain {chain.name!r}: pass spheres_file")
+    return robot_file("franka_panda", "collision_spheres.json")
+
+
+def self_collision_pairs(chain: KinematicChain, link_indices, skip_pairs=()) -> tuple[np.ndarray, np.ndarray]:
+    """Sphere index pairs (i < j) [pairs] that may self-collide.
+
+    Excluded: spheres of the same link, of a link and its parent in the chain (joint-adjacent links
+    always overlap at the joint), and of the link pairs in `skip_pairs` (names, either order).
+    """
+    links = np.asarray(link_indices)
+    skipped = set()
+    for a, b in skip_pairs:
+        if a in chain.link_names and b in chain.link_names:
+            ia, ib = chain.link_index(a), chain.link_index(b)
+            skipped |= {(ia, ib), (ib, ia)}
+    for child, parent in enumerate(chain.parents):
+        if parent >= 0:
+            skipped |= {(child, parent), (parent, child)}
+    first, second = np.triu_indices(len(links), k=1)
+    keep = links[first] != links[second]
+    keep &= np.array([(int(a), int(b)) not in skipped for a, b in zip(links[first], links[second])], bool)
+    return first[keep], second[keep]
+
+
+class _HashById:
+    """Carries an unhashable value (the chain holds arrays) through lru_cache; all holders compare
+    equal, so the cache key is the rest of the arguments (the chain's static structure)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def __hash__(self):
+        return 0
+
+    def __eq__(self, other):
+        return isinstance(other, _HashById)
+
+
+@functools.lru_cache(maxsize=16)
+def _model_cache(chain_key, spheres_file: str, holder: _HashById) -> RobotCollisionModel:
+    chain = holder.value
+    # Built on the host even when first called inside a jit trace, and kept as numpy: a cached
+    # value must never be a tracer (numpy constants are embedded in whatever trace uses them).
+    with jax.ensure_compile_time_eval():
+        loaded = load_spheres(chain, spheres_file)
+    spheres = LinkSpheres(np.asarray(loaded.link_indices), np.asarray(loaded.centres, np.float32),
+                          np.asarray(loaded.radii, np.float32))
+    first, second = self_collision_pairs(chain, spheres.link_indices, load_skip_pairs(spheres_file))
+    return RobotCollisionModel(spheres, first, second, spheres.radii[first] + spheres.radii[second])
+
+
+def robot_collision_model(chain: KinematicChain, spheres_file: str | Path | None = None) -> RobotCollisionModel:
+    """Spheres of `chain` and its self-collision pairs, built once per (links, file) and cached."""
+    if not isinstance(chain, KinematicChain):
+        raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
+    path = str(Path(spheres_file) if spheres_file is not None else default_spheres_file(chain))
+    key = (chain.name, chain.link_names, chain.parents)
+    return _model_cache(key, path, _HashById(chain))
+
+
+def self_distance(model: RobotCollisionModel, centres: jnp.ndarray) -> jnp.ndarray:
+    """Exact self-distance [...] of posed sphere centres [..., spheres, 3] (STORM's sign).
+
+    max over the model's pairs of r_i + r_j - ||c_i - c_j||: the deepest penetration when positive,
+    minus the smallest gap between non-adjacent spheres when negative.
+    """
+    gap = centres[..., model.pair_first, :] - centres[..., model.pair_second, :]  # [..., pairs, 3]
+    distance = jnp.sqrt((gap**2).sum(-1) + 1e-12)
+    return (model.pair_radii - distance).max(-1)
+
+
+def configuration_self_distance(chain: KinematicChain, joint_positions: jnp.ndarray,
+                                spheres_file: str | Path | None = None) -> jnp.ndarray:
+    """Self-distance [...] of joint configurations [..., dof] (FK + `self_distance`); jit/vmap-able."""
+    from storm_jax.robot.kinematics import _frames
+
+    model = robot_collision_model(chain, spheres_file)
+
+    def one(q):
+        rotations, positions = _frames(chain, q)
+        return self_distance(model, posed_spheres(model.spheres, jnp.stack(positions), jnp.stack(rotations)))
+
+    q = jnp.asarray(joint_positions, jnp.float32)
+    flat = q.reshape(-1, q.shape[-1])
+    return jax.vmap(one)(flat).reshape(q.shape[:-1])
+
+
+def _check_margin(owner: str, margin) -> float:
+    if isinstance(margin, bool) or not isinstance(margin, numbers.Real) or not math.isfinite(margin) or margin < 0:
+        raise ValueError(f"{owner}.margin must be a finite number >= 0, got {margin!r}")
+    return float(margin)
+
+
+@dataclasses.dataclass(frozen=True)
+class SelfCollisionCost(CostTerm):
+    """Exact sphere self-collision (the function jointNERF learns): weight * max(0, d + margin) [H].
+
+    d is `self_distance` of each step's configuration; `margin` [m] starts the cost before contact.
+    spheres_file: None = the Panda's collision_spheres.json (its "skip_pairs" are honoured).
+    """
+
+    name: ClassVar[str] = "self_collision"
+    weight: float = 5000.0
+    margin: float = 0.02
+    spheres_file: str | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "margin", _check_margin(type(self).__name__, self.margin))
+        if self.spheres_file is not None:
+            object.__setattr__(self, "spheres_file", str(self.spheres_file))
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        model = robot_collision_model(chain, self.spheres_file)
+        centres = posed_spheres(model.spheres, rollout.link_positions, rollout.link_rotations)
+        return self.weight * jnp.maximum(self_distance(model, centres) + self.margin, 0.0)
+
+
+def sphere_penetrations(world, centres: jnp.ndarray, radii: jnp.ndarray) -> jnp.ndarray:
+    """Penetration depth [..., spheres] of posed spheres into a world: r - sd(centre) (> 0 inside)."""
+    from storm_jax.world import world_signed_distance
+
+    return radii - world_signed_distance(world, centres)
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldCollisionCost(CostTerm):
+    """Link spheres against a primitive world: weight * sum_links max(0, max_link_spheres(pen) + margin).
+
+    pen = r - sd(centre) is each sphere's penetration (positive inside an obstacle), reduced per link
+    by its worst sphere (as STORM does) and summed over links, so two links in contact cost more
+    than one. The world comes from the goal when it carries one (`goal.world`, a
+    `storm_jax.world.PrimitiveWorld`: data, so a new world every call does not recompile), else from
+    this term's static fields (tuples, baked into the compiled step):
+        spheres: ((x, y, z, r), ...); boxes: ((cx, cy, cz, hx, hy, hz[, qw, qx, qy, qz]), ...);
+        capsules: ((ax, ay, az, bx, by, bz, r), ...); table_height: z of a table top (None: none).
+    """
+
+    name: ClassVar[str] = "world_collision"
+    weight: float = 5000.0
+    margin: float = 0.02
+    spheres: tuple = ()
+    boxes: tuple = ()
+    capsules: tuple = ()
+    table_height: float | None = None
+    # The base link cannot move: its spheres (on the table / floor) would only add a constant.
+    ignore_links: tuple[str, ...] = ("panda_link0",)
+    spheres_file: str | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "margin", _check_margin(type(self).__name__, self.margin))
+        object.__setattr__(self, "ignore_links", tuple(str(n) for n in self.ignore_links))
+        for field, sizes in (("spheres", (4,)), ("boxes", (6, 10)), ("capsules", (7,))):
+            rows = []
+            for row in getattr(self, field):
+                row = tuple(float(v) for v in row)
+                if len(row) not in sizes or not all(math.isfinite(v) for v in row):
+                    raise ValueError(f"WorldCollisionCost.{field} rows must be {' or '.join(map(str, sizes))} "
+                                     f"finite numbers, got {row!r}")
+                rows.append(row)
+            object.__setattr__(self, field, tuple(rows))
+        if self.table_height is not None:
+            object.__setattr__(self, "table_height", float(self.table_height))
+        if self.spheres_file is not None:
+            object.__setattr__(self, "spheres_file", str(self.spheres_file))
+
+    def static_world(self):
+        """This term's static obstacles as a PrimitiveWorld (None when it has none)."""
+        from storm_jax.world import make_world
+
+        if not (self.spheres or self.boxes or self.capsules or self.table_height is not None):
+            return None
+        boxes = [dict(center=b[:3], half_size=b[3:6], quaternion=b[6:] if len(b) == 10 else None) for b in self.boxes]
+        return make_world(spheres=self.spheres, boxes=boxes, capsules=self.capsules, table_height=self.table_height)
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        world = getattr(goal, "world", None)
+        if world is None:
+            world = self.static_world()
+        if world is None:
+            return jnp.zeros(rollout.link_positions.shape[0], jnp.float32)
+        spheres = moving_spheres(chain, self.spheres_file, self.ignore_links)
+        centres = posed_spheres(spheres, rollout.link_positions, rollout.link_rotations)
+        penetration = sphere_penetrations(world, centres, spheres.radii)  # [H, S]
+        return self.weight * link_hinge_sum(penetration, spheres.link_indices, self.margin)
+
+
+def moving_spheres(chain: KinematicChain, spheres_file=None, ignore_links=()) -> LinkSpheres:
+    """The chain's spheres without those of `ignore_links` (names; unknown names are ignored)."""
+    spheres = robot_collision_model(chain, spheres_file).spheres
+    ignored = [chain.link_index(n) for n in ignore_links if n in chain.link_names]
+    keep = ~np.isin(np.asarray(spheres.link_indices), ignored)
+    if not keep.any():
+        raise ValueError("ignore_links removes every collision sphere")
+    return LinkSpheres(np.asarray(spheres.link_indices)[keep], spheres.centres[keep], spheres.radii[keep])
+
+
+class StaticData:
+    """Wraps an array pytree (e.g. a VoxelSDF) as static cost config: hashed and compared by
+    identity, so a different object is a different config (a recompile, never a stale constant)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def __hash__(self):
+        return id(self.value)
+
+    def __eq__(self, other):
+        return isinstance(other, StaticData) and other.value is self.value
+
+    def __repr__(self):
+        return f"StaticData({type(self.value).__name__})"
+
+
+@dataclasses.dataclass(frozen=True)
+class VoxelCollisionCost(CostTerm):
+    """Link spheres against a voxel SDF (e.g. of a point cloud): same form as WorldCollisionCost.
+
+    The SDF comes from `goal.voxel_sdf` when the goal carries one (data: no recompile), else from
+    `sdf` (a `storm_jax.world.VoxelSDF`; wrapped as StaticData, baked into the compiled step).
+    """
+
+    name: ClassVar[str] = "voxel_collision"
+    weight: float = 5000.0
+    margin: float = 0.02
+    sdf: object = None
+    ignore_links: tuple[str, ...] = ("panda_link0",)
+    spheres_file: str | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "margin", _check_margin(type(self).__name__, self.margin))
+        object.__setattr__(self, "ignore_links", tuple(str(n) for n in self.ignore_links))
+        if self.sdf is not None and not isinstance(self.sdf, StaticData):
+            from storm_jax.world import VoxelSDF
+
+            if not isinstance(self.sdf, VoxelSDF):
+                raise TypeError(f"VoxelCollisionCost.sdf must be a VoxelSDF, got {type(self.sdf).__name__}")
+            object.__setattr__(self, "sdf", StaticData(self.sdf))
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        from storm_jax.world import query_sdf
+
+        sdf = getattr(goal, "voxel_sdf", None)
+        if sdf is None and self.sdf is not None:
+            sdf = self.sdf.value
+        if sdf is None:
+            return jnp.zeros(rollout.link_positions.shape[0], jnp.float32)
+        spheres = moving_spheres(chain, self.spheres_file, self.ignore_links)
+        centres = posed_spheres(spheres, rollout.link_positions, rollout.link_rotations)
+        penetration = spheres.radii - query_sdf(sdf, centres)
+        return self.weight * link_hinge_sum(penetration, spheres.link_indices, self.margin)
+
+
+def link_hinge_sum(penetration: jnp.ndarray, link_indices, margin: float) -> jnp.ndarray:
+    """sum over links of max(0, worst sphere penetration of the link + margin). [..., S] -> [...]"""
+    links = np.asarray(link_indices)
+    unique = np.unique(links)
+    # Static, small loop over links (11 for the Panda): a segment-max without scatter ops.
+    worst = jnp.stack([penetration[..., links == link].max(-1) for link in unique], -1)
+    return jnp.maximum(worst + margin, 0.0).sum(-1)

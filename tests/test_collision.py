@@ -1,0 +1,113 @@
+"""Robot sphere model, exact self-distance (vs MuJoCo on the same spheres), collision cost terms."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import storm_jax as sj
+from storm_jax.costs.collision import (
+    SelfCollisionCost,
+    WorldCollisionCost,
+    configuration_self_distance,
+    robot_collision_model,
+    self_distance,
+)
+from storm_jax.robot.kinematics import _frames
+from storm_jax.robot.spheres import load_skip_pairs, posed_spheres
+
+
+@pytest.fixture(scope="module")
+def chain():
+    return sj.load_panda()
+
+
+@pytest.fixture(scope="module")
+def samples(chain):
+    """Uniform in-limit configurations and their exact self-distances (about 1 in 8 collides)."""
+    rng = np.random.default_rng(1)
+    q = rng.uniform(np.asarray(chain.lower_limits), np.asarray(chain.upper_limits), (600, chain.dof)).astype(np.float32)
+    d = np.asarray(jax.jit(lambda x: configuration_self_distance(chain, x))(q))
+    return q, d
+
+
+def test_posed_spheres_match_link_poses(chain):
+    model = robot_collision_model(chain)
+    q = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, chain.dof)), jnp.float32)
+    rotations, positions = jax.vmap(lambda x: tuple(map(jnp.stack, _frames(chain, x))))(q)  # [3, links, ...]
+    centres = np.asarray(posed_spheres(model.spheres, positions, rotations))  # [3, S, 3]
+    links = model.spheres.link_indices
+    expected = (np.asarray(positions)[:, links]
+                + np.einsum("bsij,sj->bsi", np.asarray(rotations)[:, links], np.asarray(model.spheres.centres)))
+    assert centres.shape == (3, len(links), 3)
+    np.testing.assert_allclose(centres, expected, atol=1e-5)
+
+
+def test_pairs_exclude_same_link_adjacent_and_skipped(chain):
+    model = robot_collision_model(chain)
+    links = model.spheres.link_indices
+    a, b = links[model.pair_first], links[model.pair_second]
+    assert np.all(a != b) and np.all(model.pair_first < model.pair_second)
+    pairs = {frozenset((int(x), int(y))) for x, y in zip(a, b)}
+    for first, second in load_skip_pairs(sj.robot_file("franka_panda", "collision_spheres.json")):
+        assert frozenset((chain.link_index(first), chain.link_index(second))) not in pairs
+    for child, parent in enumerate(chain.parents):
+        assert frozenset((child, parent)) not in pairs
+    assert robot_collision_model(chain) is model  # cached: built once
+
+
+def test_self_distance_matches_mujoco(chain, samples):
+    """MuJoCo's own contact filter (parent/child, excludes from skip_pairs) on the URDF's spheres,
+    with a 2 m margin so every candidate pair reports its signed distance: min dist = -ours."""
+    import mujoco
+
+    from storm_jax.sim import SceneConfig, build_model
+
+    q, d = samples
+    assert (d > 0).sum() >= 20 and (d < 0).sum() >= 20
+    order = np.argsort(-d)
+    picked = np.concatenate([order[:6], order[-3:], np.random.default_rng(2).choice(len(d), 6, replace=False)])
+    assert (d[picked] > 0).sum() >= 6 and (d[picked] < 0).sum() >= 3
+    model = build_model(chain.joint_names, SceneConfig(floor=False))
+    model.geom_margin[:] = 2.0
+    data = mujoco.MjData(model)
+    for i in picked:
+        data.qpos[:] = q[i]
+        mujoco.mj_forward(model, data)
+        reference = -data.contact.dist[: data.ncon].min()
+        assert abs(reference - d[i]) < 1e-4, (i, reference, d[i])
+
+
+def test_self_collision_cost_on_a_rollout(chain, samples):
+    q, d = samples
+    colliding = q[np.argmax(d)]
+    controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=8, horizon=4))
+    state = sj.make_state(colliding)
+    rollout = controller.rollout(state, jnp.zeros((4, chain.dof)))
+    term = SelfCollisionCost(margin=0.01)
+    cost = np.asarray(term(rollout, None, chain))
+    assert cost.shape == (4,)
+    np.testing.assert_allclose(cost, 5000.0 * (d.max() + 0.01), rtol=1e-4)
+    free = q[np.argmin(d)]
+    assert np.all(np.asarray(term(controller.rollout(sj.make_state(free), jnp.zeros((4, chain.dof))), None, chain)) == 0)
+
+
+def test_self_distance_batched_shapes(chain):
+    model = robot_collision_model(chain)
+    centres = jnp.zeros((2, 5, len(model.spheres.radii), 3))
+    assert self_distance(model, centres).shape == (2, 5)
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), "x"])
+def test_bad_margins_rejected(bad):
+    with pytest.raises(ValueError, match="margin"):
+        SelfCollisionCost(margin=bad)
+    with pytest.raises(ValueError, match="margin"):
+        WorldCollisionCost(margin=bad)
+
+
+def test_bad_world_rows_rejected():
+    with pytest.raises(ValueError, match="boxes"):
+        WorldCollisionCost(boxes=((0.0, 0.0, 0.0),))
+    with pytest.raises(TypeError):
+        sj.costs.VoxelCollisionCost(sdf=np.zeros(3))

@@ -1,0 +1,64 @@
+"""jointNERF: the committed weights still meet their report on fresh samples; cost and file I/O."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import storm_jax as sj
+from storm_jax.costs.collision import configuration_self_distance
+from storm_jax.learned import LearnedSelfCollisionCost, load_self_collision_net, save_self_collision_net
+
+# Fresh samples differ from the report's test set: allow 1 point of accuracy, 30% (+0.5 mm) of MAE.
+ACCURACY_TOLERANCE = 0.01
+MAE_FACTOR, MAE_SLACK = 1.3, 5e-4
+
+
+@pytest.fixture(scope="module")
+def chain():
+    return sj.load_panda()
+
+
+@pytest.fixture(scope="module")
+def report():
+    return json.loads(sj.robot_file("franka_panda", "self_collision_report.json").read_text())
+
+
+def test_committed_net_meets_its_report(chain, report):
+    net = load_self_collision_net()
+    expected = report["models"][net.encoding]["test_uniform"]
+    rng = np.random.default_rng(12345)
+    q = rng.uniform(np.asarray(chain.lower_limits), np.asarray(chain.upper_limits), (4000, chain.dof)).astype(np.float32)
+    exact = np.asarray(jax.jit(lambda x: configuration_self_distance(chain, x))(q))
+    predicted = np.asarray(jax.jit(net.__call__)(q))
+    accuracy = ((predicted > 0) == (exact > 0)).mean()
+    mae = np.abs(predicted - exact).mean()
+    assert accuracy >= expected["collision_accuracy"] - ACCURACY_TOLERANCE, (accuracy, expected)
+    assert mae <= MAE_FACTOR * expected["mae_m"] + MAE_SLACK, (mae, expected)
+
+
+def test_learned_cost_on_a_rollout(chain):
+    net = load_self_collision_net()
+    controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=8, horizon=4))
+    start = np.asarray([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8], np.float32)
+    rollout = controller.rollout(sj.make_state(start), jnp.zeros((4, chain.dof)))
+    cost = np.asarray(LearnedSelfCollisionCost(margin=0.5)(rollout, None, chain))
+    expected = 5000 * np.maximum(np.asarray(net(rollout.joint_positions)) + 0.5, 0)
+    assert cost.shape == (4,)
+    np.testing.assert_allclose(cost, expected, rtol=1e-5)
+
+
+def test_save_load_roundtrip_and_errors(tmp_path):
+    net = load_self_collision_net()
+    path = tmp_path / "net.npz"
+    save_self_collision_net(path, net)
+    again = load_self_collision_net(path)
+    q = jnp.zeros((2, 7))
+    np.testing.assert_allclose(np.asarray(again(q)), np.asarray(net(q)), atol=1e-6)
+    with pytest.raises(FileNotFoundError):
+        LearnedSelfCollisionCost(weights_file=tmp_path / "missing.npz")
+    np.savez(tmp_path / "bad.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a self-collision net"):
+        load_self_collision_net(tmp_path / "bad.npz")

@@ -1,0 +1,160 @@
+"""Primitive worlds (signed distances, padding, no recompiles), voxel SDFs, and the world costs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+import storm_jax as sj
+from storm_jax.costs.collision import VoxelCollisionCost, WorldCollisionCost
+from storm_jax.world import (
+    FAR,
+    make_world,
+    query_sdf,
+    voxel_sdf_from_points,
+    world_signed_distance,
+)
+
+
+def rotation_z(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def test_hand_computed_distances():
+    world = make_world(spheres=[(1, 0, 0, 0.5)])
+    sd = np.asarray(world_signed_distance(world, jnp.array([[2.0, 0, 0], [1, 0, 0], [1, 0.2, 0]])))
+    np.testing.assert_allclose(sd, [0.5, -0.5, -0.3], atol=1e-5)
+
+    box = make_world(boxes=[dict(center=(0, 0, 1), half_size=(0.1, 0.2, 0.3))])
+    points = jnp.array([[0.5, 0, 1], [0.0, 0, 1], [0.2, 0.4, 1.0], [0.05, 0, 1]])
+    expected = [0.4, -0.1, np.hypot(0.1, 0.2), -0.05]
+    np.testing.assert_allclose(np.asarray(world_signed_distance(box, points)), expected, atol=1e-5)
+
+    capsule = make_world(capsules=[(0, 0, 0, 0, 0, 1, 0.1)])
+    points = jnp.array([[0.5, 0, 0.5], [0, 0, 1.5], [0, 0, -0.3], [0.05, 0, 0.2]])
+    np.testing.assert_allclose(np.asarray(world_signed_distance(capsule, points)), [0.4, 0.4, 0.2, -0.05], atol=1e-5)
+
+    table = make_world(table_height=0.1)
+    np.testing.assert_allclose(np.asarray(world_signed_distance(table, jnp.array([[3.0, 2, 0.5], [0, 0, 0]]))),
+                               [0.4, -0.1], atol=1e-6)
+
+
+def test_rotated_box_matches_brute_force():
+    """Oriented box vs the distance to a dense sampling of its surface (sign from the inside test)."""
+    centre, half, rotation = np.array([0.3, -0.2, 0.5]), np.array([0.15, 0.05, 0.1]), rotation_z(0.6)
+    world = make_world(boxes=[dict(center=centre, half_size=half, rotation=rotation)])
+    grid = np.linspace(-1, 1, 41)
+    u, v = np.meshgrid(grid, grid)
+    faces = []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            local = np.zeros((u.size, 3))
+            others = [a for a in range(3) if a != axis]
+            local[:, axis] = sign
+            local[:, others[0]], local[:, others[1]] = u.ravel(), v.ravel()
+            faces.append(local * half)
+    surface = np.concatenate(faces) @ rotation.T + centre
+    points = np.random.default_rng(0).uniform(-0.3, 0.3, (300, 3)) + centre
+    brute = np.linalg.norm(points[:, None] - surface[None], axis=-1).min(1)
+    inside = np.all(np.abs((points - centre) @ rotation) <= half, axis=1)
+    brute = np.where(inside, -brute, brute)
+    assert inside.any() and (~inside).any()
+    ours = np.asarray(world_signed_distance(world, jnp.asarray(points)))
+    np.testing.assert_allclose(ours, brute, atol=0.006)  # surface sampling step 0.1 * half size
+
+
+def test_union_padding_and_empty_world():
+    world = make_world(spheres=[(0, 0, 0, 0.1)], boxes=[(1, 0, 0, 0.1, 0.1, 0.1)], max_spheres=4, max_boxes=3)
+    assert world.sphere_centres.shape == (4, 3) and world.box_mask.tolist() == [True, False, False]
+    sd = np.asarray(world_signed_distance(world, jnp.array([[0.5, 0, 0]])))
+    np.testing.assert_allclose(sd, [0.4], atol=1e-5)  # padding (zeros) would have given less
+    assert float(world_signed_distance(make_world(), jnp.zeros(3))) == FAR
+
+
+def test_bad_worlds_rejected():
+    with pytest.raises(ValueError, match="exceed"):
+        make_world(spheres=[(0, 0, 0, 1)] * 3, max_spheres=2)
+    with pytest.raises(ValueError, match="finite"):
+        make_world(spheres=[(0, 0, np.nan, 1)])
+    with pytest.raises(ValueError, match="half_size"):
+        make_world(boxes=[dict(center=(0, 0, 0), half_size=(0, 1, 1))])
+    with pytest.raises(ValueError, match="radii"):
+        make_world(capsules=[(0, 0, 0, 1, 1, 1, -0.1)])
+
+
+@struct.dataclass
+class WorldGoal:
+    """A goal pytree that carries a world (what the controller would need to accept)."""
+
+    position: jnp.ndarray
+    quaternion: jnp.ndarray
+    posture: jnp.ndarray
+    world: object
+
+
+@pytest.fixture(scope="module")
+def panda_rollout():
+    chain = sj.load_panda()
+    controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=8, horizon=4))
+    start = np.asarray([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8], np.float32)
+    return chain, controller.rollout(sj.make_state(start), jnp.zeros((4, chain.dof)))
+
+
+def test_world_cost_from_goal_does_not_recompile(panda_rollout):
+    chain, rollout = panda_rollout
+    term = WorldCollisionCost(margin=0.02)
+    traces = []
+
+    @jax.jit
+    def cost(goal):
+        traces.append(1)
+        return term(rollout, goal, chain)
+
+    base = dict(position=jnp.zeros(3), quaternion=jnp.array([1.0, 0, 0, 0]), posture=jnp.zeros(7))
+    ee = np.asarray(rollout.ee_positions[0])
+    near = WorldGoal(**base, world=make_world(spheres=[(*ee, 0.05)]))
+    far = WorldGoal(**base, world=make_world(spheres=[(3.0, 3.0, 3.0, 0.05)], table_height=-0.5))
+    hit, miss = np.asarray(cost(near)), np.asarray(cost(far))
+    assert len(traces) == 1
+    assert hit.shape == (4,) and np.all(hit > 0) and np.all(miss == 0)
+    # The static fallback (tuples in the term) gives the same cost as the same world in the goal.
+    static = WorldCollisionCost(margin=0.02, spheres=((*ee, 0.05),))
+    np.testing.assert_allclose(np.asarray(static(rollout, None, chain)), hit, rtol=1e-5)
+
+
+def test_world_cost_table_ignores_the_base(panda_rollout):
+    chain, rollout = panda_rollout
+    # Base spheres reach below z = 0; they are ignored, the raised arm is clear of a z = 0 table.
+    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, table_height=0.0)(rollout, None, chain)) == 0)
+    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, table_height=0.0, ignore_links=())(rollout, None, chain)) > 0)
+
+
+def test_voxel_sdf_of_a_sphere_cloud():
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(20000, 3))
+    centre, radius, voxel = np.array([0.5, 0.0, 0.4]), 0.2, 0.02
+    cloud = centre + radius * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    origin = centre - 0.5
+    sdf = voxel_sdf_from_points(cloud, origin, (51, 51, 51), voxel)
+    queries = centre + rng.uniform(-0.45, 0.45, (500, 3))
+    exact = np.linalg.norm(queries - centre, axis=1) - radius
+    ours = np.asarray(jax.jit(query_sdf)(sdf, jnp.asarray(queries)))
+    assert (exact < 0).any()
+    assert np.abs(ours - exact).max() < 1.5 * voxel  # voxelisation: about one voxel
+    beyond = np.asarray(query_sdf(sdf, jnp.asarray([centre + [2.0, 0, 0]])))
+    assert beyond[0] > 1.5  # outside the grid: far stays far
+    with pytest.raises(ValueError, match="inside the grid"):
+        voxel_sdf_from_points(cloud + 10, origin, (5, 5, 5), voxel)
+
+
+def test_voxel_cost(panda_rollout):
+    chain, rollout = panda_rollout
+    ee = np.asarray(rollout.ee_positions[0])
+    cloud = ee + np.random.default_rng(0).uniform(-0.05, 0.05, (2000, 3))
+    sdf = voxel_sdf_from_points(cloud, ee - 0.3, (31, 31, 31), 0.02)
+    cost = np.asarray(VoxelCollisionCost(sdf=sdf)(rollout, None, chain))
+    assert cost.shape == (4,) and np.all(cost > 0)
+    assert VoxelCollisionCost(sdf=sdf) == VoxelCollisionCost(sdf=sdf)  # same object: same config
+    assert hash(VoxelCollisionCost(sdf=sdf))  # hashable (a static jit argument)
