@@ -12,7 +12,7 @@ signed distance of the link spheres to the obstacles and the table over the epis
 excluded; < 0: penetration), control steps with MJX scene contact (floor included) and with self
 contact, and time to reach.
 
-    python experiments/obstacles.py                          # 2 scenes x 2 cost sets x 4 goals
+    python experiments/obstacles.py                          # 2 scenes x 2 cost sets x 4 goals, ~6 min on 2 cores
     python experiments/obstacles.py --episodes 2 --duration 2 --particles 200 --horizon 20   # quick
 
 The MJX scene gets the same boxes: storm_jax.sim.SceneConfig holds one `table` Box only, so this
@@ -54,7 +54,7 @@ def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
     parser.add_argument("--episodes", type=int, default=4, help="goals per scene")
-    parser.add_argument("--duration", type=float, default=4.0, help="simulated seconds per episode")
+    parser.add_argument("--duration", type=float, default=6.0, help="simulated seconds per episode")
     parser.add_argument("--particles", type=int, default=500)
     parser.add_argument("--horizon", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)

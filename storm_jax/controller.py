@@ -45,11 +45,18 @@ class JointCommand(NamedTuple):
 
 @struct.dataclass
 class Goal:
-    """A reaching goal: end-effector position [3], orientation (w, x, y, z) [4], posture [dof]."""
+    """A reaching goal: end-effector position [3], orientation (w, x, y, z) [4], posture [dof].
+
+    `world` (a storm_jax.world.PrimitiveWorld) and `voxel_sdf` (a VoxelSDF) are optional data
+    that collision costs read; like the rest of the goal they can change every call without a
+    recompile (as long as their shapes stay the same).
+    """
 
     position: jnp.ndarray
     quaternion: jnp.ndarray
     posture: jnp.ndarray
+    world: Any = None
+    voxel_sdf: Any = None
 
 
 @struct.dataclass
@@ -118,7 +125,7 @@ def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> RobotS
     return RobotState(q, qd, qdd)
 
 
-def make_goal(chain: KinematicChain, position, quaternion=None, posture=None) -> Goal:
+def make_goal(chain: KinematicChain, position, quaternion=None, posture=None, world=None, voxel_sdf=None) -> Goal:
     """A checked Goal: finite position [3], unit quaternion (w, x, y, z) [4], posture [dof]."""
     position = np.asarray(position, dtype=np.float64) if _concrete(position) else position
     quaternion = np.array([1.0, 0.0, 0.0, 0.0]) if quaternion is None else quaternion
@@ -126,7 +133,7 @@ def make_goal(chain: KinematicChain, position, quaternion=None, posture=None) ->
     if posture is None:
         lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
         posture = np.where(np.isfinite(lower) & np.isfinite(upper), 0.5 * (lower + upper), 0.0)
-    goal = Goal(position=position, quaternion=quaternion, posture=posture)
+    goal = Goal(position=position, quaternion=quaternion, posture=posture, world=world, voxel_sdf=voxel_sdf)
     return check_goal(chain, goal)
 
 
@@ -147,7 +154,7 @@ def check_goal(chain: KinematicChain, goal) -> Goal:
         norm = float(np.linalg.norm(np.asarray(goal.quaternion)))
         if abs(norm - 1.0) > 1e-3:
             raise ValueError(f"goal.quaternion must be a unit quaternion (w, x, y, z), its norm is {norm:.6f}")
-    return Goal(*(jnp.asarray(getattr(goal, n), jnp.float32) for n in ("position", "quaternion", "posture")))
+    return goal.replace(**{n: jnp.asarray(getattr(goal, n), jnp.float32) for n in ("position", "quaternion", "posture")})
 
 
 class Controller(NamedTuple):

@@ -111,3 +111,14 @@ def test_bad_world_rows_rejected():
         WorldCollisionCost(boxes=((0.0, 0.0, 0.0),))
     with pytest.raises(TypeError):
         sj.costs.VoxelCollisionCost(sdf=np.zeros(3))
+
+
+def test_posed_spheres_any_link_order():
+    from storm_jax.robot.spheres import LinkSpheres
+
+    rng = np.random.default_rng(3)
+    spheres = LinkSpheres(np.array([2, 0, 2, 1]), rng.random((4, 3)).astype(np.float32), np.ones(4, np.float32))
+    positions, rotations = rng.random((5, 3, 3)).astype(np.float32), rng.random((5, 3, 3, 3)).astype(np.float32)
+    expected = positions[:, spheres.link_indices] + np.einsum("bsij,sj->bsi", rotations[:, spheres.link_indices],
+                                                              spheres.centres)
+    np.testing.assert_allclose(np.asarray(posed_spheres(spheres, positions, rotations)), expected, atol=1e-6)

@@ -167,3 +167,23 @@ def test_bad_inputs_raise_before_tracing(panda):
     with pytest.raises(TypeError, match="RobotState"):
         controller.step(np.zeros(7), params)
     assert controller.mpc_step._cache_size() == 0  # nothing above reached the compiler
+
+
+def test_goal_carrying_a_world_changes_every_call_without_recompiling(panda):
+    from storm_jax.costs import WorldCollisionCost
+    from storm_jax.world import make_world
+
+    config = sj.MPCConfig(num_particles=32, horizon=8, costs=sj.reacher_costs() + (WorldCollisionCost(),))
+    controller = sj.make_mpc(panda, config)
+    state = sj.make_state(START)
+    goal = reachable_goals(panda, 1, seed=4, min_manipulability=0.0)[0]
+    params = controller.init(state, goal.replace(world=make_world(spheres=[(0.5, 0.0, 0.5, 0.1)])),
+                             jax.random.key(0))
+    ee = np.asarray(sj.link_pose(panda, START)[0])
+    costs = []
+    for radius in (0.02, 0.05, 0.1, 0.15, 0.2):  # a ball around the hand, growing
+        world = make_world(spheres=[(*ee, radius)], table_height=0.0)
+        command, params, info = controller.step(state, params.replace(goal=goal.replace(world=world)))
+        costs.append(float(info.term_costs["world_collision"]))
+    assert controller.mpc_step._cache_size() == 1
+    assert costs == sorted(costs) and costs[-1] > costs[0]  # the cost saw each new world

@@ -62,3 +62,16 @@ def test_save_load_roundtrip_and_errors(tmp_path):
     np.savez(tmp_path / "bad.npz", x=np.zeros(3))
     with pytest.raises(ValueError, match="not a self-collision net"):
         load_self_collision_net(tmp_path / "bad.npz")
+
+
+def test_training_script_quick_run():
+    """The training script end to end on a tiny data set (--quick writes no files)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    experiments = Path(__file__).resolve().parents[1] / "experiments"
+    result = subprocess.run([sys.executable, "train_self_collision.py", "--quick"], cwd=experiments,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "sincos:" in result.stdout and "scaled:" in result.stdout

@@ -36,6 +36,9 @@ __all__ = [
 ]
 
 
+_FAR = 1.0e3  # "no pair" offset: large and finite (no inf in gradients)
+
+
 class RobotCollisionModel(NamedTuple):
     """The robot's spheres and the static list of sphere pairs checked for self-collision."""
 
@@ -43,6 +46,11 @@ class RobotCollisionModel(NamedTuple):
     pair_first: np.ndarray  # [pairs] sphere index
     pair_second: np.ndarray  # [pairs] sphere index
     pair_radii: np.ndarray  # [pairs] r_i + r_j (numpy: safe to cache, a constant under jit)
+    # The same pairs as rows: sphere i against the contiguous slice lo:hi of spheres, with
+    # offsets[i, lo:hi] = r_i + r_j for a pair and -FAR for a non-pair inside the slice.
+    # Slices are ~2x faster than a gather of every pair on the CPU.
+    rows: tuple  # ((i, lo, hi), ...)
+    offsets: np.ndarray  # [spheres, spheres]
 
 
 def default_spheres_file(chain: KinematicChain) -> Path:
@@ -99,7 +107,13 @@ def _model_cache(chain_key, spheres_file: str, holder: _HashById) -> RobotCollis
     spheres = LinkSpheres(np.asarray(loaded.link_indices), np.asarray(loaded.centres, np.float32),
                           np.asarray(loaded.radii, np.float32))
     first, second = self_collision_pairs(chain, spheres.link_indices, load_skip_pairs(spheres_file))
-    return RobotCollisionModel(spheres, first, second, spheres.radii[first] + spheres.radii[second])
+    radii = spheres.radii[first] + spheres.radii[second]
+    count = len(spheres.radii)
+    offsets = np.full((count, count), -_FAR, np.float32)
+    offsets[first, second] = radii
+    rows = tuple((int(i), int(second[first == i].min()), int(second[first == i].max()) + 1)
+                 for i in np.unique(first))
+    return RobotCollisionModel(spheres, first, second, radii, rows, offsets)
 
 
 def robot_collision_model(chain: KinematicChain, spheres_file: str | Path | None = None) -> RobotCollisionModel:
@@ -117,9 +131,11 @@ def self_distance(model: RobotCollisionModel, centres: jnp.ndarray) -> jnp.ndarr
     max over the model's pairs of r_i + r_j - ||c_i - c_j||: the deepest penetration when positive,
     minus the smallest gap between non-adjacent spheres when negative.
     """
-    gap = centres[..., model.pair_first, :] - centres[..., model.pair_second, :]  # [..., pairs, 3]
-    distance = jnp.sqrt((gap**2).sum(-1) + 1e-12)
-    return (model.pair_radii - distance).max(-1)
+    best = []
+    for i, lo, hi in model.rows:  # static: one slice per first sphere
+        gap = centres[..., lo:hi, :] - centres[..., i : i + 1, :]  # [..., hi - lo, 3]
+        best.append((model.offsets[i, lo:hi] - jnp.sqrt((gap**2).sum(-1) + 1e-12)).max(-1))
+    return jnp.stack(best, -1).max(-1)
 
 
 def configuration_self_distance(chain: KinematicChain, joint_positions: jnp.ndarray,
@@ -225,7 +241,9 @@ class WorldCollisionCost(CostTerm):
         if not (self.spheres or self.boxes or self.capsules or self.table_height is not None):
             return None
         boxes = [dict(center=b[:3], half_size=b[3:6], quaternion=b[6:] if len(b) == 10 else None) for b in self.boxes]
-        return make_world(spheres=self.spheres, boxes=boxes, capsules=self.capsules, table_height=self.table_height)
+        # Exact counts (no padding): nothing computed for absent shapes in the compiled step.
+        return make_world(spheres=self.spheres, boxes=boxes, capsules=self.capsules, table_height=self.table_height,
+                          max_spheres=len(self.spheres), max_boxes=len(boxes), max_capsules=len(self.capsules))
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
         world = getattr(goal, "world", None)
@@ -309,7 +327,13 @@ class VoxelCollisionCost(CostTerm):
 def link_hinge_sum(penetration: jnp.ndarray, link_indices, margin: float) -> jnp.ndarray:
     """sum over links of max(0, worst sphere penetration of the link + margin). [..., S] -> [...]"""
     links = np.asarray(link_indices)
-    unique = np.unique(links)
-    # Static, small loop over links (11 for the Panda): a segment-max without scatter ops.
-    worst = jnp.stack([penetration[..., links == link].max(-1) for link in unique], -1)
-    return jnp.maximum(worst + margin, 0.0).sum(-1)
+    # Static, small loop over links (11 for the Panda); contiguous slices when spheres are grouped by
+    # link (as load_spheres returns them), else boolean selections.
+    worst = []
+    for link in np.unique(links):
+        where = np.flatnonzero(links == link)
+        if where[-1] - where[0] + 1 == len(where):
+            worst.append(penetration[..., where[0] : where[-1] + 1].max(-1))
+        else:
+            worst.append(penetration[..., where].max(-1))
+    return jnp.maximum(jnp.stack(worst, -1) + margin, 0.0).sum(-1)

@@ -59,11 +59,22 @@ def sphere_centres(spheres: LinkSpheres, link_positions: jnp.ndarray, link_rotat
 def posed_spheres(spheres: LinkSpheres, link_positions: jnp.ndarray, link_rotations: jnp.ndarray) -> jnp.ndarray:
     """World centres [..., spheres, 3] from batched link poses ([..., links, 3], [..., links, 3, 3]).
 
-    One gather + one batched mat-vec for all spheres (no per-link loop): centre = p_link + R_link c.
+    centre = p_link + R_link c, computed per link (a static loop over the links that have spheres)
+    with the link-frame centres as constants: ~5x faster on the CPU than gathering a rotation per
+    sphere. Spheres keep their order in `spheres`.
     """
-    index = np.asarray(spheres.link_indices)
-    rotations = link_rotations[..., index, :, :]  # [..., spheres, 3, 3]
-    return link_positions[..., index, :] + jnp.einsum("...ij,...j->...i", rotations, spheres.centres)
+    links = np.asarray(spheres.link_indices)
+    local = np.asarray(spheres.centres, np.float32)
+    order = np.argsort(links, kind="stable")
+    parts = []
+    for link in np.unique(links):
+        where = np.flatnonzero(links == link)
+        rotation = link_rotations[..., link, :, :]  # [..., 3, 3]
+        parts.append(link_positions[..., link, None, :] + jnp.einsum("...ij,kj->...ki", rotation, local[where]))
+    centres = jnp.concatenate(parts, -2)  # spheres sorted by link
+    if np.any(order != np.arange(len(links))):
+        centres = centres[..., np.argsort(order), :]  # back to the given order
+    return centres
 
 
 def load_skip_pairs(path: str | Path) -> tuple[tuple[str, str], ...]:

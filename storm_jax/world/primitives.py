@@ -69,6 +69,9 @@ def make_world(spheres=(), boxes=(), capsules=(), table_height: float | None = N
     [3, 3], or rows (cx, cy, cz, hx, hy, hz); table_height: a half-space z < table_height, or None.
     Keep max_* equal across the worlds one jitted function sees (they set the array shapes).
     """
+    for name, value in (("max_spheres", max_spheres), ("max_boxes", max_boxes), ("max_capsules", max_capsules)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+            raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
     sphere_rows = _rows("spheres", spheres, 4, max_spheres)
     capsule_rows = _rows("capsules", capsules, 7, max_capsules)
     boxes = list(boxes)
@@ -115,13 +118,23 @@ def make_world(spheres=(), boxes=(), capsules=(), table_height: float | None = N
         table_enabled=jnp.asarray(table_height is not None))
 
 
-def _norm(v):
-    return jnp.sqrt((v**2).sum(-1) + 1e-12)
+# The distance functions work on x, y, z planes [...] with a static loop over the shapes (counts are
+# small and static): on the CPU this is ~30x faster than [..., K, 3] arrays with a trailing axis of 3.
+
+
+def _planes(points):
+    return points[..., 0], points[..., 1], points[..., 2]
+
+
+def _stack(values, like):
+    return jnp.stack(values, -1) if values else jnp.zeros(like.shape + (0,), like.dtype)
 
 
 def sphere_signed_distance(points, centres, radii):
     """[..., S] for points [..., 3], centres [S, 3], radii [S]: ||p - c|| - r."""
-    return _norm(points[..., None, :] - centres) - radii
+    x, y, z = _planes(points)
+    return _stack([jnp.sqrt((x - centres[k, 0]) ** 2 + (y - centres[k, 1]) ** 2 + (z - centres[k, 2]) ** 2 + 1e-12)
+                   - radii[k] for k in range(centres.shape[0])], x)
 
 
 def box_signed_distance(points, centres, half_sizes, rotations):
@@ -129,18 +142,28 @@ def box_signed_distance(points, centres, half_sizes, rotations):
 
     In each box frame, q = |R^T (p - c)| - h: outside ||max(q, 0)||, inside max_axis(q) (<= 0).
     """
-    local = jnp.einsum("bji,...bj->...bi", rotations, points[..., None, :] - centres)  # R^T (p - c)
-    q = jnp.abs(local) - half_sizes
-    outside = jnp.sqrt((jnp.maximum(q, 0.0) ** 2).sum(-1) + 1e-12) * (q.max(-1) > 0)
-    return outside + jnp.minimum(q.max(-1), 0.0)
+    x, y, z = _planes(points)
+    out = []
+    for k in range(centres.shape[0]):
+        dx, dy, dz = x - centres[k, 0], y - centres[k, 1], z - centres[k, 2]
+        r = rotations[k]
+        q = [jnp.abs(dx * r[0, i] + dy * r[1, i] + dz * r[2, i]) - half_sizes[k, i] for i in range(3)]
+        largest = jnp.maximum(jnp.maximum(q[0], q[1]), q[2])
+        outside = jnp.sqrt(sum(jnp.maximum(v, 0.0) ** 2 for v in q) + 1e-12) * (largest > 0)
+        out.append(outside + jnp.minimum(largest, 0.0))
+    return _stack(out, x)
 
 
 def capsule_signed_distance(points, starts, ends, radii):
     """[..., C]: distance from points [..., 3] to the segments start-end [C, 3] minus the radii."""
-    axis = ends - starts
-    offset = points[..., None, :] - starts
-    t = jnp.clip((offset * axis).sum(-1) / jnp.maximum((axis**2).sum(-1), 1e-12), 0.0, 1.0)
-    return _norm(offset - t[..., None] * axis) - radii
+    x, y, z = _planes(points)
+    out = []
+    for k in range(starts.shape[0]):
+        ax, ay, az = (ends[k, i] - starts[k, i] for i in range(3))
+        dx, dy, dz = x - starts[k, 0], y - starts[k, 1], z - starts[k, 2]
+        t = jnp.clip((dx * ax + dy * ay + dz * az) / jnp.maximum(ax * ax + ay * ay + az * az, 1e-12), 0.0, 1.0)
+        out.append(jnp.sqrt((dx - t * ax) ** 2 + (dy - t * ay) ** 2 + (dz - t * az) ** 2 + 1e-12) - radii[k])
+    return _stack(out, x)
 
 
 def world_signed_distance(world: PrimitiveWorld, points: jnp.ndarray) -> jnp.ndarray:
