@@ -193,7 +193,34 @@ def sphere_penetrations(world, centres: jnp.ndarray, radii: jnp.ndarray) -> jnp.
 
 
 @dataclasses.dataclass(frozen=True)
-class WorldCollisionCost(CostTerm):
+class LinkSphereCost(CostTerm):
+    """Shared by the world and voxel costs: the moving link spheres against obstacles.
+
+    Cost per step: weight * sum over links of max(0, worst sphere penetration + margin).
+    """
+
+    weight: float = 5000.0
+    margin: float = 0.02
+    # The base link cannot move: its spheres (on the table / floor) would only add a constant.
+    ignore_links: tuple[str, ...] = ("panda_link0",)
+    spheres_file: str | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "margin", _check_margin(type(self).__name__, self.margin))
+        object.__setattr__(self, "ignore_links", tuple(str(n) for n in self.ignore_links))
+        if self.spheres_file is not None:
+            object.__setattr__(self, "spheres_file", str(self.spheres_file))
+
+    def sphere_cost(self, rollout: Rollout, chain, penetration_of) -> jnp.ndarray:
+        """penetration_of(centres [H, S, 3], radii [S]) -> [H, S] (positive inside an obstacle)."""
+        spheres = moving_spheres(chain, self.spheres_file, self.ignore_links)
+        centres = posed_spheres(spheres, rollout.link_positions, rollout.link_rotations)
+        return self.weight * link_hinge_sum(penetration_of(centres, spheres.radii), spheres.link_indices, self.margin)
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldCollisionCost(LinkSphereCost):
     """Link spheres against a primitive world: weight * sum_links max(0, max_link_spheres(pen) + margin).
 
     pen = r - sd(centre) is each sphere's penetration (positive inside an obstacle), reduced per link
@@ -206,20 +233,13 @@ class WorldCollisionCost(CostTerm):
     """
 
     name: ClassVar[str] = "world_collision"
-    weight: float = 5000.0
-    margin: float = 0.02
     spheres: tuple = ()
     boxes: tuple = ()
     capsules: tuple = ()
     table_height: float | None = None
-    # The base link cannot move: its spheres (on the table / floor) would only add a constant.
-    ignore_links: tuple[str, ...] = ("panda_link0",)
-    spheres_file: str | None = None
 
     def __post_init__(self):
         super().__post_init__()
-        object.__setattr__(self, "margin", _check_margin(type(self).__name__, self.margin))
-        object.__setattr__(self, "ignore_links", tuple(str(n) for n in self.ignore_links))
         for field, sizes in (("spheres", (4,)), ("boxes", (6, 10)), ("capsules", (7,))):
             rows = []
             for row in getattr(self, field):
@@ -231,8 +251,6 @@ class WorldCollisionCost(CostTerm):
             object.__setattr__(self, field, tuple(rows))
         if self.table_height is not None:
             object.__setattr__(self, "table_height", float(self.table_height))
-        if self.spheres_file is not None:
-            object.__setattr__(self, "spheres_file", str(self.spheres_file))
 
     def static_world(self):
         """This term's static obstacles as a PrimitiveWorld (None when it has none)."""
@@ -251,10 +269,7 @@ class WorldCollisionCost(CostTerm):
             world = self.static_world()
         if world is None:
             return jnp.zeros(rollout.link_positions.shape[0], jnp.float32)
-        spheres = moving_spheres(chain, self.spheres_file, self.ignore_links)
-        centres = posed_spheres(spheres, rollout.link_positions, rollout.link_rotations)
-        penetration = sphere_penetrations(world, centres, spheres.radii)  # [H, S]
-        return self.weight * link_hinge_sum(penetration, spheres.link_indices, self.margin)
+        return self.sphere_cost(rollout, chain, lambda centres, radii: sphere_penetrations(world, centres, radii))
 
 
 def moving_spheres(chain: KinematicChain, spheres_file=None, ignore_links=()) -> LinkSpheres:
@@ -285,7 +300,7 @@ class StaticData:
 
 
 @dataclasses.dataclass(frozen=True)
-class VoxelCollisionCost(CostTerm):
+class VoxelCollisionCost(LinkSphereCost):
     """Link spheres against a voxel SDF (e.g. of a point cloud): same form as WorldCollisionCost.
 
     The SDF comes from `goal.voxel_sdf` when the goal carries one (data: no recompile), else from
@@ -293,16 +308,10 @@ class VoxelCollisionCost(CostTerm):
     """
 
     name: ClassVar[str] = "voxel_collision"
-    weight: float = 5000.0
-    margin: float = 0.02
     sdf: object = None
-    ignore_links: tuple[str, ...] = ("panda_link0",)
-    spheres_file: str | None = None
 
     def __post_init__(self):
         super().__post_init__()
-        object.__setattr__(self, "margin", _check_margin(type(self).__name__, self.margin))
-        object.__setattr__(self, "ignore_links", tuple(str(n) for n in self.ignore_links))
         if self.sdf is not None and not isinstance(self.sdf, StaticData):
             from storm_jax.world import VoxelSDF
 
@@ -318,10 +327,7 @@ class VoxelCollisionCost(CostTerm):
             sdf = self.sdf.value
         if sdf is None:
             return jnp.zeros(rollout.link_positions.shape[0], jnp.float32)
-        spheres = moving_spheres(chain, self.spheres_file, self.ignore_links)
-        centres = posed_spheres(spheres, rollout.link_positions, rollout.link_rotations)
-        penetration = spheres.radii - query_sdf(sdf, centres)
-        return self.weight * link_hinge_sum(penetration, spheres.link_indices, self.margin)
+        return self.sphere_cost(rollout, chain, lambda centres, radii: radii - query_sdf(sdf, centres))
 
 
 def link_hinge_sum(penetration: jnp.ndarray, link_indices, margin: float) -> jnp.ndarray:
