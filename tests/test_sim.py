@@ -272,10 +272,8 @@ def test_closed_loop_reaches_nearby_goals(default_reach):
     assert summary["max_torque_ratio"] < 1.0
 
 
-@pytest.mark.xfail(reason="known gap: after reaching, the controller drifts off again on the MJX plant "
-                          "(measured final position errors 0.2-2.6 cm after 3 s); see the MJX issue's note",
-                   strict=False)
 def test_closed_loop_stays_at_its_goals(default_reach):
+    # With mean step 0.8 this failed (final errors up to 2.6 cm); at the default 0.98 it holds.
     metrics = default_reach
     assert metrics["final_position_error"].max() < 0.02, metrics["final_position_error"]
     assert metrics["final_orientation_error"].max() < 0.1, metrics["final_orientation_error"]
