@@ -390,16 +390,8 @@ def run_stages(args, chain, start, meta):
     policy, goal = params.policy, params.goal
     keys = list(jax.random.split(jax.random.key(args.seed), 8))
 
-    def particle_controls(policy, noise):  # mirrors controller.make_mpc's particle assembly
-        controls = [policy.mean + jnp.sqrt(policy.covariance) * noise]
-        if config.include_mean_particle:
-            controls.append(policy.mean[None])
-        if config.num_null_particles:
-            controls.append(jnp.zeros((config.num_null_particles, horizon, dof), jnp.float32))
-        return jnp.clip(jnp.concatenate(controls, axis=0), -limit, limit)
-
     def sample(key, policy):
-        return particle_controls(shift_policy(policy, config.shift_steps, config.shift_fill),
+        return controller.particle_controls(shift_policy(policy, config.shift_steps, config.shift_fill),
                                  sample_noise(config.sampler, key, sampled, horizon, dof))
 
     def kinematics(q):

@@ -165,6 +165,7 @@ class Controller(NamedTuple):
     mpc_step: Any  # the same, jitted, no checks
     rollout: Any  # (state, controls [H, dof]) -> Rollout
     trajectory_costs: Any  # (rollout, goal) -> ({name: [H]}, total [H])
+    particle_controls: Any  # (policy, noise [sampled, H, dof]) -> clipped controls [particles, H, dof]
     config: MPCConfig
     chain: KinematicChain
     dt: np.ndarray  # [horizon]
@@ -311,4 +312,5 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
         return jitted_step(state, params)
 
     return Controller(init=init, step=step, mpc_step=jitted_step, rollout=rollout,
-                      trajectory_costs=trajectory_costs, config=config, chain=chain, dt=dt)
+                      trajectory_costs=trajectory_costs, particle_controls=particle_controls, config=config,
+                      chain=chain, dt=dt)

@@ -20,12 +20,11 @@ import dataclasses
 from typing import Any, NamedTuple, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from storm_jax.assets import load_point_robot
 from storm_jax.config import MPCConfig
-from storm_jax.controller import Controller, RobotState, make_goal, make_mpc, make_state
+from storm_jax.controller import Controller, RobotState, make_goal, make_mpc, make_state, stack_problems
 from storm_jax.costs.obstacles import PlanarObstacleCost, planar_signed_distance
 from storm_jax.costs.terms import GoalPoseCost, JointBoundsCost, StopCost
 from storm_jax.sampling import SamplerConfig
@@ -194,10 +193,6 @@ def _loop(controller: Controller, num_steps: int, keep_paths: bool):
     return _LOOPS[cache_key][0]
 
 
-def _stack(trees):
-    return jax.tree.map(lambda *x: jnp.stack(x), *trees)
-
-
 def run_planar(config: MPCConfig | None = None, starts=None, goals=None, seeds: int | Sequence[int] = 0, *,
                num_steps: int = 400, task: PlanarTask = FIG3_TASK, keep_paths: bool = True,
                chain=None) -> PlanarEpisodes:
@@ -226,7 +221,7 @@ def run_planar(config: MPCConfig | None = None, starts=None, goals=None, seeds: 
     states = [make_state(q) for q in starts]
     params = [controller.init(s, make_goal(chain, [g[0], g[1], 0.0]), jax.random.key(seed))
               for s, g, seed in zip(states, goals, seeds)]
-    records = _loop(controller, int(num_steps), keep_paths)(_stack(states), _stack(params))
+    records = _loop(controller, int(num_steps), keep_paths)(stack_problems(states), stack_problems(params))
     records = [np.asarray(r) for r in records]
     positions = np.concatenate([starts[:, None], records[0]], 1)
     velocities = np.concatenate([np.zeros_like(starts)[:, None], records[1]], 1)
