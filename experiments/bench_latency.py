@@ -109,17 +109,19 @@ def cost_stack(name: str) -> tuple:
                 SmoothnessCost(weight=0.01), EndEffectorVelocityCost(weight=1.0))
     if name == "reacher":
         return reacher_costs()
-    if name in ("collision", "collision_exact"):
-        # STORM's set plus self-collision (the learned net, or the exact sphere check) and the
-        # table-top scene of experiments/obstacles.py as a primitive world.
+    if name in ("collision", "collision_exact", "all"):
+        # Self-collision (the learned net, or the exact sphere check) and the table-top scene of
+        # experiments/obstacles.py as a primitive world, on top of STORM's set ("collision*") or of
+        # the full stack ("all": every cost term with a nonzero weight, collision included).
         from storm_jax.costs import SelfCollisionCost, WorldCollisionCost
         from storm_jax.learned import LearnedSelfCollisionCost
 
         self_collision = SelfCollisionCost() if name == "collision_exact" else LearnedSelfCollisionCost()
         world = WorldCollisionCost(boxes=((0.45, -0.25, 0.15, 0.08, 0.08, 0.15), (0.45, 0.25, 0.15, 0.08, 0.08, 0.15)),
                                    table_height=0.0)
-        return reacher_costs() + (self_collision, world)
-    raise ValueError(f"unknown cost stack {name!r}: pose, full, reacher, collision or collision_exact")
+        base = cost_stack("full") if name == "all" else reacher_costs()
+        return base + (self_collision, world)
+    raise ValueError(f"unknown cost stack {name!r}: pose, full, reacher, collision, collision_exact or all")
 
 
 def start_configuration(chain) -> np.ndarray:
@@ -567,7 +569,7 @@ def parse_args(argv=None):
     parser.add_argument("--particles", type=int, nargs="+")
     parser.add_argument("--horizon", type=int, nargs="+")
     parser.add_argument("--iterations", type=int, nargs="+")
-    parser.add_argument("--cost-stack", dest="cost_stack", nargs="+", choices=("pose", "full", "reacher", "collision", "collision_exact"))
+    parser.add_argument("--cost-stack", dest="cost_stack", nargs="+", choices=("pose", "full", "reacher", "collision", "collision_exact", "all"))
     parser.add_argument("--batch", type=int, nargs="+")
     parser.add_argument("--calls", type=int, help="timed calls per row (default 200; --tiny 5; --stages 100; "
                                                   "--closed-loop: timed runs, default 3)")

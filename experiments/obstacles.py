@@ -15,8 +15,9 @@ contact, and time to reach.
     python experiments/obstacles.py                          # 2 scenes x 2 cost sets x 4 goals, ~6 min on 2 cores
     python experiments/obstacles.py --episodes 2 --duration 2 --particles 200 --horizon 20   # quick
 
-The MJX scene gets the same boxes: storm_jax.sim.SceneConfig holds one `table` Box only, so this
-script adds the obstacle boxes to the scene's MjSpec itself (see `obstacle_plant`).
+One description per scene: a `storm_jax.sim.SceneConfig` with the boxes as `obstacles` builds the
+MJX plant, and its `world()` (boxes + the floor as a half-space) is what the collision costs and
+the clearance measure see.
 """
 
 from __future__ import annotations
@@ -39,13 +40,19 @@ import storm_jax as sj  # noqa: E402
 from storm_jax.costs.collision import SelfCollisionCost, WorldCollisionCost, moving_spheres  # noqa: E402
 from storm_jax.robot.kinematics import _frames  # noqa: E402
 from storm_jax.robot.spheres import posed_spheres  # noqa: E402
-from storm_jax.world import make_world, world_signed_distance  # noqa: E402
+from storm_jax.world import world_signed_distance  # noqa: E402
 
 # (centre [3], half size [3]) per box, metres.
 SCENES = {
     "blocks": (((0.45, 0.05, 0.2), (0.07, 0.07, 0.2)), ((0.62, -0.12, 0.15), (0.06, 0.06, 0.15))),
     "wall": (((0.45, 0.0, 0.25), (0.3, 0.01, 0.25)),),
 }
+
+
+def scene_config(name: str):
+    from storm_jax.sim import Box, SceneConfig
+
+    return SceneConfig(obstacles=tuple(Box(center=c, half_size=h) for c, h in SCENES[name]))
 GOAL_CENTRE = np.array([0.45, -0.4, 0.25])
 GOAL_SPREAD = np.array([0.08, 0.06, 0.06])
 
@@ -63,33 +70,6 @@ def parse_args(argv=None):
     if args.episodes < 1 or args.particles < 1 or args.horizon < 1 or not args.duration > 0:
         parser.error("--episodes, --particles, --horizon and --duration must be positive")
     return args
-
-
-def obstacle_plant(chain, control_dt: float, boxes):
-    """The default plant (floor, self-collision) plus static obstacle boxes in its MJX model.
-
-    Same contact bits as the scene's table (robot vs scene only); every robot-sphere / box pair is
-    kept in MJX's candidate list (a box's bounding sphere is loose, see SceneConfig.max_contact_pairs).
-    """
-    import mujoco
-    from mujoco import mjx
-
-    from storm_jax.sim import SceneConfig, build_spec, make_plant
-
-    scene = SceneConfig()
-    plant = make_plant(chain, control_dt, scene)
-    spec = build_spec(chain.joint_names, scene)
-    robot_geoms = len(spec.geoms) - int(scene.floor)
-    for i, (centre, half) in enumerate(boxes):
-        geom = spec.worldbody.add_geom()
-        geom.name, geom.type = f"obstacle_{i}", mujoco.mjtGeom.mjGEOM_BOX
-        geom.pos, geom.size = list(centre), list(half)
-        geom.contype, geom.conaffinity = 2, 1  # scene bit / robot bit (storm_jax.sim.scene)
-    for numeric in spec.numerics:
-        if numeric.name == "max_geom_pairs":
-            numeric.data = [max(robot_geoms * len(boxes), scene.max_contacts)]
-    model = spec.compile()
-    return plant._replace(model=model, mjx_model=mjx.put_model(model), robot_geoms=model.geom_bodyid != 0)
 
 
 def scene_goals(chain, count: int, seed: int):
@@ -120,7 +100,7 @@ def clearance(chain, joint_positions, world):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop
+    from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant
     from storm_jax.sim.episodes import run_episodes
 
     chain = sj.load_panda()
@@ -128,9 +108,11 @@ def main(argv=None) -> int:
     starts = np.repeat(start[None], args.episodes, axis=0)
     results = {"args": {k: str(v) for k, v in vars(args).items()}, "scenes": {}}
     for scene_name in args.scenes:
-        boxes = SCENES[scene_name]
-        world = make_world(boxes=[dict(center=c, half_size=h) for c, h in boxes], table_height=0.0)
-        box_rows = tuple(tuple(c) + tuple(h) for c, h in boxes)
+        scene = scene_config(scene_name)
+        world = scene.world()
+        # The cost gets the same obstacles as static fields (baked into the compiled step); a
+        # controller whose goals carry `world` instead would take a new scene without recompiling.
+        box_rows = tuple(b.center + b.half_size + b.quaternion for b in scene.boxes)
         cost_sets = {
             "reacher": sj.reacher_costs(),
             "reacher+collision": sj.reacher_costs() + (SelfCollisionCost(),
@@ -141,7 +123,7 @@ def main(argv=None) -> int:
             began = time.perf_counter()
             config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, costs=costs)
             controller = sj.make_mpc(chain, config)
-            plant = obstacle_plant(chain, config.control_dt, boxes)
+            plant = make_plant(chain, config.control_dt, scene)
             steps = int(round(args.duration / config.control_dt))
             loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps))
             log = run_episodes(loop, starts, goals, args.seed, chunk_size=args.episodes)

@@ -175,6 +175,68 @@ def test_scene_options_and_errors(chain):
         sim.Box(center=(0, 0, 0), half_size=(0.1, -1, 0.1))
 
 
+def test_scene_obstacles_build_and_reject_bad_input(chain):
+    turn = (np.cos(0.3), 0.0, 0.0, np.sin(0.3))  # 0.6 rad about z
+    scene = sim.SceneConfig(obstacles=(sim.Box(center=(0.5, 0.0, 0.2), half_size=(0.05, 0.2, 0.2), quaternion=turn),
+                                       sim.Sphere(center=(0.3, 0.4, 0.5), radius=0.08)),
+                            table=sim.Box(center=(0.6, 0.0, 0.05), half_size=(0.3, 0.5, 0.05)))
+    model = sim.build_model(chain.joint_names, scene)
+    box, ball = model.geom("obstacle_0"), model.geom("obstacle_1")
+    assert box.type == mujoco.mjtGeom.mjGEOM_BOX and ball.type == mujoco.mjtGeom.mjGEOM_SPHERE
+    np.testing.assert_allclose(model.geom_quat[box.id], turn, atol=1e-7)
+    assert model.ngeom == 82 + 1 + 1 + 2  # spheres, floor, table, obstacles
+    # Every robot-sphere / box pair (table and the box obstacle) stays in MJX's candidate list.
+    assert int(model.numeric("max_geom_pairs").data[0]) == 82 * 2
+    world = scene.world()
+    assert int(world.box_mask.sum()) == 2 and int(world.sphere_mask.sum()) == 1 and bool(world.table_enabled)
+    with pytest.raises(TypeError, match="single obstacle"):
+        sim.SceneConfig(obstacles=sim.Sphere(center=(0, 0, 1), radius=0.1))
+    with pytest.raises(TypeError, match=r"obstacles\[0\] must be a Box or a Sphere"):
+        sim.SceneConfig(obstacles=((0, 0, 1, 0.1),))
+    with pytest.raises(ValueError, match="unit quaternion"):
+        sim.Box(center=(0, 0, 0), half_size=(0.1, 0.1, 0.1), quaternion=(1, 1, 0, 0))
+    with pytest.raises(ValueError, match="radius"):
+        sim.Sphere(center=(0, 0, 0), radius=0.0)
+    with pytest.raises(ValueError, match="center must be 3 finite"):
+        sim.Sphere(center=(0, np.nan, 0), radius=0.1)
+
+
+def test_scene_obstacles_match_the_controller_world(chain):
+    """MuJoCo's signed distance of every moving robot sphere to a rotated box and a sphere obstacle
+    (2 m margin: every pair reports one) equals the controller's world SDF of the posed spheres
+    minus their radii: the plant and the collision costs see the same obstacles. (The margin is
+    set in the spec: MuJoCo ignores geom_margin changed after compiling for static world geoms.
+    The base link's spheres are static too, so MuJoCo never pairs them with the world.)"""
+    from storm_jax.costs.collision import moving_spheres
+    from storm_jax.robot.kinematics import forward_kinematics
+    from storm_jax.robot.spheres import posed_spheres
+    from storm_jax.world import world_signed_distance
+
+    turn = (np.cos(0.4), 0.2 * np.sin(0.4), 0.0, np.sqrt(0.96) * np.sin(0.4))  # 0.8 rad about a tilted axis
+    scene = sim.SceneConfig(floor=False, self_collision=False,
+                            obstacles=(sim.Box(center=(0.45, 0.1, 0.35), half_size=(0.04, 0.25, 0.3), quaternion=turn),
+                                       sim.Sphere(center=(0.3, -0.35, 0.45), radius=0.1)))
+    spec = sim.build_spec(chain.joint_names, scene)
+    for geom in spec.geoms:
+        geom.margin = 2.0
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    spheres = moving_spheres(chain, None, ("panda_link0",))
+    rng = np.random.default_rng(5)
+    lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
+    penetrating = 0
+    for q in rng.uniform(lower, upper, (12, chain.dof)):
+        data.qpos[:] = q
+        mujoco.mj_forward(model, data)
+        reference = data.contact.dist[: data.ncon].min()
+        poses = forward_kinematics(chain, q)
+        centres = posed_spheres(spheres, poses.positions, poses.rotations)
+        ours = float((world_signed_distance(scene.world(), centres) - spheres.radii).min())
+        assert abs(reference - ours) < 2e-4, (q, reference, ours)
+        penetrating += ours < 0
+    assert penetrating >= 2  # some samples are inside an obstacle (checks the sign there too)
+
+
 # --- plant tracking (no controller) -----------------------------------------------------------
 
 
@@ -406,3 +468,56 @@ def test_episode_metrics_and_summary_on_a_synthetic_log(chain):
     assert summary["success_rate"] == 0.5 and summary["median_time_to_reach"] == pytest.approx(0.02)
     assert summary["median_final_position_error"] == pytest.approx(0.05, abs=1e-6)
     assert summary["max_self_penetration"] == pytest.approx(0.004)
+
+
+def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, start):
+    """Two blocks on the table between the start and the goals (the experiments/obstacles.py
+    scene). Without a collision cost the arm runs into them on the MJX plant (the control case:
+    the obstacle is in the way); with WorldCollisionCost on the scene's own world it never touches
+    them and still gets most of the way. Measured (100 x 20, 3 s, 4 goals): without 4.3-7.8 mm
+    penetration; with +1.86 to +2.0 cm minimum clearance, no contact, 0.83-0.91 m -> 3.9-9.7 cm
+    from the goals. (In other runs with other keys one goal in four stayed in front of the blocks,
+    ~0.55 m away: a local minimum at this small size, hence "most" below.)"""
+    from storm_jax.costs.collision import WorldCollisionCost
+    from storm_jax.robot.kinematics import forward_kinematics
+    from storm_jax.world import world_signed_distance
+    from storm_jax.costs.collision import moving_spheres
+    from storm_jax.robot.spheres import posed_spheres
+
+    scene = sim.SceneConfig(obstacles=(sim.Box(center=(0.45, 0.05, 0.2), half_size=(0.07, 0.07, 0.2)),
+                                       sim.Box(center=(0.62, -0.12, 0.15), half_size=(0.06, 0.06, 0.15))))
+    world = scene.world()
+    start_pose = forward_kinematics(chain, start)
+    down = np.asarray(matrix_to_quaternion(start_pose.rotations[chain.end_effector]), np.float64)
+    goals = [storm_jax.make_goal(chain, position, down / np.linalg.norm(down))
+             for position in ((0.472, -0.428, 0.195), (0.373, -0.362, 0.3), (0.467, -0.372, 0.255), (0.52, -0.362, 0.19))]
+    spheres = moving_spheres(chain, None, ("panda_link0",))
+
+    @jax.jit
+    def clearance(q):  # [worlds, steps, dof] -> [worlds]: min over steps and spheres of sd - r
+        def one(q):
+            poses = forward_kinematics(chain, q)
+            return (world_signed_distance(world, posed_spheres(spheres, poses.positions, poses.rotations))
+                    - spheres.radii).min()
+        return jax.vmap(jax.vmap(one))(q).min(-1)
+
+    box_rows = tuple(b.center + b.half_size for b in scene.boxes)
+    results = {}
+    for name, extra in (("without", ()), ("with", (WorldCollisionCost(boxes=box_rows, table_height=0.0),))):
+        controller = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=100, horizon=20,
+                                                                   costs=storm_jax.reacher_costs() + extra))
+        plant = sim.make_plant(chain, controller.config.control_dt, scene)
+        loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=STEPS))
+        log = loop.run(np.repeat(start[None], len(goals), 0), sim.stack_goals(goals),
+                       jax.random.split(jax.random.key(0), len(goals)))
+        results[name] = (sim.episode_metrics(log, chain), np.asarray(clearance(jnp.asarray(log.joint_positions))))
+    without, closest_without = results["without"]
+    assert without["max_scene_penetration"].max() > 1e-3 and closest_without.min() < 0  # the blocks are in the way
+    metrics, closest = results["with"]
+    assert metrics["max_scene_penetration"].max() == 0 and metrics["scene_contact_steps"].max() == 0
+    assert closest.min() > 0, closest
+    initial = np.linalg.norm(np.asarray(start_pose.positions[chain.end_effector])[None]
+                             - np.stack([np.asarray(g.position) for g in goals]), axis=-1)
+    final = metrics["final_position_error"]
+    assert initial.min() > 0.8 and (initial - final).min() > 0.2, final  # every arm moved towards its goal ...
+    assert (final < 0.15).sum() >= 2, final  # ... and most went around the blocks, not stopped in front

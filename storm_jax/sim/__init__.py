@@ -33,11 +33,20 @@ from storm_jax.sim.plant import (
     reset_mujoco,
     simulate_commands,
 )
-from storm_jax.sim.scene import PANDA_DAMPING, PANDA_STIFFNESS, Box, SceneConfig, build_model, build_spec, scene_xml
+from storm_jax.sim.scene import (
+    PANDA_DAMPING,
+    PANDA_STIFFNESS,
+    Box,
+    SceneConfig,
+    Sphere,
+    build_model,
+    build_spec,
+    scene_xml,
+)
 
 __all__ = [
     "Box", "ClosedLoop", "ContactSummary", "EpisodeLog", "LoopConfig", "PANDA_DAMPING", "PANDA_STIFFNESS", "Plant",
-    "SceneConfig", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
+    "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
     "finite_difference_jerk", "joint_reference", "limit_violation", "make_closed_loop", "make_plant",
     "plant_advance", "plant_reset", "pose_errors", "reset_mujoco", "scene_xml", "simulate_commands",
     "stack_goals", "summarize", "time_to_reach", "velocity_violation",

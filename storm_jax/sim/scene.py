@@ -8,7 +8,7 @@ The URDF stays the one source of truth for kinematics, inertias, joint limits an
 
 - joints the controller does not drive (the Panda's fingers) are removed, which welds their
   bodies at a frozen position (0 clipped into the joint's range, as `load_chain` freezes them);
-- a floor plane (z = 0) and an optional table box;
+- a floor plane (z = 0), an optional table box and static obstacles (boxes, spheres);
 - contact filtering: robot vs scene, and robot vs itself between links that are neither
   parent/child (MuJoCo skips those itself) nor listed in `collision_spheres.json`'s "skip_pairs";
 - one joint-impedance actuator per driven joint (see `SceneConfig` for the control law and gains);
@@ -44,21 +44,50 @@ _ROBOT_BIT, _SCENE_BIT = 1, 2
 _INTEGRATORS = {"implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST, "euler": mujoco.mjtIntegrator.mjINT_EULER}
 
 
+def _finite_tuple(owner: str, name: str, value, size: int) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{owner}.{name} must be {size} finite numbers, got {value!r}") from None
+    if len(values) != size or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{owner}.{name} must be {size} finite numbers, got {value!r}")
+    return values
+
+
 @dataclasses.dataclass(frozen=True)
 class Box:
-    """An axis-aligned box in the world (robot base) frame: centre [3] and half sizes [3], metres."""
+    """A box in the world (robot base) frame: centre [3], half sizes [3] (metres), and orientation
+    as a unit quaternion (w, x, y, z) from the box frame to the world (default: axis-aligned)."""
 
     center: tuple[float, float, float]
     half_size: tuple[float, float, float]
+    quaternion: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self):
-        for name in ("center", "half_size"):
-            value = tuple(float(v) for v in getattr(self, name))
-            if len(value) != 3 or not all(math.isfinite(v) for v in value):
-                raise ValueError(f"Box.{name} must be 3 finite numbers, got {getattr(self, name)!r}")
-            object.__setattr__(self, name, value)
+        object.__setattr__(self, "center", _finite_tuple("Box", "center", self.center, 3))
+        object.__setattr__(self, "half_size", _finite_tuple("Box", "half_size", self.half_size, 3))
+        quaternion = _finite_tuple("Box", "quaternion", self.quaternion, 4)
+        norm = math.sqrt(sum(v * v for v in quaternion))
         if not all(v > 0 for v in self.half_size):
             raise ValueError(f"Box.half_size must be positive, got {self.half_size}")
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(f"Box.quaternion must be a unit quaternion (w, x, y, z), got {quaternion} (norm {norm:.4f})")
+        object.__setattr__(self, "quaternion", tuple(v / norm for v in quaternion))
+
+
+@dataclasses.dataclass(frozen=True)
+class Sphere:
+    """A sphere obstacle in the world (robot base) frame: centre [3] and radius, metres."""
+
+    center: tuple[float, float, float]
+    radius: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", _finite_tuple("Sphere", "center", self.center, 3))
+        if isinstance(self.radius, bool) or not isinstance(self.radius, (int, float)) or not self.radius > 0 \
+                or not math.isfinite(self.radius):
+            raise ValueError(f"Sphere.radius must be a finite number > 0, got {self.radius!r}")
+        object.__setattr__(self, "radius", float(self.radius))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +114,10 @@ class SceneConfig:
     joint_damping: float = 0.0  # passive viscous joint friction [Nm s/rad] (URDF: none)
     floor: bool = True  # a plane at z = 0 (the robot base stands on it)
     table: Box | None = None
+    # Static obstacles (robot vs obstacle contacts only; they never touch the floor or each other).
+    # `world()` turns table + obstacles into the controller's PrimitiveWorld: one description for
+    # the plant and the collision costs.
+    obstacles: tuple[Box | Sphere, ...] = ()
     self_collision: bool = True
     # MJX tests every candidate geom pair and hands every contact to the solver, statically sized
     # (the Panda's 82 spheres give ~2,200 pairs). Per pair type (sphere-sphere, sphere-box; not
@@ -92,7 +125,8 @@ class SceneConfig:
     # closest, and the solver gets the `max_contacts` deepest contacts. Bounding spheres are exact
     # for spheres but loose for a box (a table's is ~0.5 m), so with a table every robot-table
     # pair must be kept: None picks max_contacts without a table and the number of robot geoms
-    # with one (measured: ~30% fewer MJX steps/s at 32 worlds). Plain MuJoCo ignores both.
+    # with one (measured: ~30% fewer MJX steps/s at 32 worlds); every box (table or obstacle) adds
+    # one pair per robot geom to the sphere-box budget. Plain MuJoCo ignores both.
     max_contacts: int = 16
     max_contact_pairs: int | None = None
     solver_iterations: int = 4
@@ -126,11 +160,46 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.integrator must be one of {tuple(_INTEGRATORS)}, got {self.integrator!r}")
         if self.table is not None and not isinstance(self.table, Box):
             raise TypeError(f"SceneConfig.table must be a Box or None, got {type(self.table).__name__}")
+        if isinstance(self.obstacles, (Box, Sphere)):
+            raise TypeError("SceneConfig.obstacles must be a tuple of Box / Sphere, got a single obstacle: "
+                            "write obstacles=(obstacle,)")
+        obstacles = tuple(self.obstacles)
+        for index, obstacle in enumerate(obstacles):
+            if not isinstance(obstacle, (Box, Sphere)):
+                raise TypeError(f"SceneConfig.obstacles[{index}] must be a Box or a Sphere, "
+                                f"got {type(obstacle).__name__}")
+        object.__setattr__(self, "obstacles", obstacles)
         object.__setattr__(self, "frozen_joint_positions",
                            tuple((str(k), float(v)) for k, v in dict(self.frozen_joint_positions).items()))
 
     def replace(self, **changes) -> "SceneConfig":
         return dataclasses.replace(self, **changes)
+
+    @property
+    def boxes(self) -> tuple[Box, ...]:
+        """The table (if any) and the box obstacles, in that order."""
+        return ((self.table,) if self.table is not None else ()) + tuple(o for o in self.obstacles if isinstance(o, Box))
+
+    @property
+    def spheres(self) -> tuple[Sphere, ...]:
+        return tuple(o for o in self.obstacles if isinstance(o, Sphere))
+
+    def world(self, *, floor: bool | None = None, max_spheres: int | None = None, max_boxes: int | None = None,
+              max_capsules: int = 0):
+        """The scene's obstacles as a `storm_jax.world.PrimitiveWorld` for the collision costs.
+
+        Table and box obstacles become (oriented) boxes, sphere obstacles spheres, and the floor
+        (when `floor`, default: the scene's) the half-space z < 0. max_*: padded counts (default:
+        exactly this scene's); keep them equal across the worlds one jitted controller sees.
+        """
+        from storm_jax.world import make_world
+
+        boxes = [dict(center=b.center, half_size=b.half_size, quaternion=b.quaternion) for b in self.boxes]
+        spheres = [s.center + (s.radius,) for s in self.spheres]
+        floor = self.floor if floor is None else bool(floor)
+        return make_world(spheres=spheres, boxes=boxes, table_height=0.0 if floor else None,
+                          max_spheres=len(spheres) if max_spheres is None else max_spheres,
+                          max_boxes=len(boxes) if max_boxes is None else max_boxes, max_capsules=max_capsules)
 
 
 def _urdf_efforts(urdf_path: Path) -> dict[str, float]:
@@ -237,15 +306,21 @@ def build_spec(joint_names: Sequence[str], config: SceneConfig = SceneConfig(),
     robot_affinity = _SCENE_BIT | (_ROBOT_BIT if config.self_collision else 0)
     for geom in spec.geoms:
         geom.contype, geom.conaffinity = _ROBOT_BIT, robot_affinity
+    robot_geom_count = len(spec.geoms)
     if config.floor:
         floor = spec.worldbody.add_geom()
         floor.name, floor.type, floor.size = "floor", mujoco.mjtGeom.mjGEOM_PLANE, [0.0, 0.0, 0.05]
         floor.contype, floor.conaffinity = _SCENE_BIT, _ROBOT_BIT
-    if config.table is not None:
-        table = spec.worldbody.add_geom()
-        table.name, table.type = "table", mujoco.mjtGeom.mjGEOM_BOX
-        table.pos, table.size = list(config.table.center), list(config.table.half_size)
-        table.contype, table.conaffinity = _SCENE_BIT, _ROBOT_BIT
+    named = ([("table", config.table)] if config.table is not None else []) + \
+        [(f"obstacle_{i}", o) for i, o in enumerate(config.obstacles)]
+    for name, shape in named:
+        geom = spec.worldbody.add_geom()
+        geom.name, geom.pos = name, list(shape.center)
+        if isinstance(shape, Box):
+            geom.type, geom.size, geom.quat = mujoco.mjtGeom.mjGEOM_BOX, list(shape.half_size), list(shape.quaternion)
+        else:
+            geom.type, geom.size = mujoco.mjtGeom.mjGEOM_SPHERE, [shape.radius, 0.0, 0.0]
+        geom.contype, geom.conaffinity = _SCENE_BIT, _ROBOT_BIT
     body_names = {body.name for body in spec.bodies}
     for first, second in _skip_pairs(path):
         if first in body_names and second in body_names:
@@ -271,7 +346,8 @@ def build_spec(joint_names: Sequence[str], config: SceneConfig = SceneConfig(),
     spec.option.ls_iterations = config.line_search_iterations
     pairs = config.max_contact_pairs
     if pairs is None:
-        pairs = len(spec.geoms) - int(config.floor) - 1 if config.table is not None else config.max_contacts
+        # A box's bounding sphere is loose: keep every robot-geom / box pair (spheres are exact).
+        pairs = max(config.max_contacts, robot_geom_count * len(config.boxes))
     spec.add_numeric(name="max_geom_pairs", data=[pairs])
     spec.add_numeric(name="max_contact_points", data=[config.max_contacts])
     return spec
