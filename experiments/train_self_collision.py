@@ -49,7 +49,11 @@ def parse_args(argv=None):
     parser.add_argument("--uniform", type=int, default=60_000, help="uniform training samples")
     parser.add_argument("--halton", type=int, default=30_000, help="Halton training samples")
     parser.add_argument("--near", type=int, default=30_000, help="extra near-contact samples")
-    parser.add_argument("--features", type=int, nargs="+", default=[256, 256, 64], help="hidden widths")
+    # 128-64: 1.3 mm MAE, accuracy 0.990 at 1/6 of 256-256-64's evaluation time (1.1 mm, 0.992;
+    # 22.6 vs 3.8 ms for 15,000 configurations on 2 CPU cores): the cost runs on every rollout step.
+    parser.add_argument("--features", type=int, nargs="+", default=[128, 64], help="hidden widths")
+    parser.add_argument("--ablation-features", type=int, nargs="*", default=[256, 256, 64],
+                        help="hidden widths of a second sin/cos net trained for the report (none: skip)")
     parser.add_argument("--epochs", type=int, default=120, help="maximum epochs")
     parser.add_argument("--patience", type=int, default=12, help="early stopping: epochs without improvement")
     parser.add_argument("--batch", type=int, default=512)
@@ -161,6 +165,20 @@ def evaluate(net, q, d) -> dict:
     }
 
 
+def evaluation_ms(net, q_sample, count: int = 15_000, calls: int = 30) -> float:
+    """Median time [ms] of one jitted net evaluation on `count` configurations (500 x 30 rollout
+    states: what the cost evaluates per MPC step)."""
+    q = jnp.asarray(np.repeat(np.asarray(q_sample[:1], np.float32), count, 0))
+    run = jax.jit(lambda q: net(q))
+    run(q).block_until_ready()
+    times = []
+    for _ in range(calls):
+        began = time.perf_counter()
+        run(q).block_until_ready()
+        times.append(time.perf_counter() - began)
+    return round(1e3 * float(np.median(times)), 2)
+
+
 def plot(path: Path, histories: dict) -> None:
     import matplotlib
 
@@ -168,7 +186,7 @@ def plot(path: Path, histories: dict) -> None:
     import matplotlib.pyplot as plt
 
     figure, axis = plt.subplots(figsize=(7, 4))
-    for (name, history), colour in zip(histories.items(), ("tab:blue", "tab:orange")):
+    for (name, history), colour in zip(histories.items(), ("tab:blue", "tab:orange", "tab:green")):
         axis.plot(history["train"], color=colour, ls="--", label=f"{name} train")
         axis.plot(history["val"], color=colour, label=f"{name} validation")
     axis.set(yscale="log", xlabel="epoch", ylabel="MSE [dm^2]", title="jointNERF self-distance training")
@@ -181,7 +199,8 @@ def plot(path: Path, histories: dict) -> None:
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.quick:
-        args.uniform, args.halton, args.near, args.epochs, args.features = 2000, 1000, 500, 2, [32, 32]
+        args.uniform, args.halton, args.near, args.epochs, args.features, args.ablation_features = (
+            2000, 1000, 500, 2, [32, 32], [16])
     started = time.perf_counter()
     chain = sj.load_panda()
     q, d = sample_dataset(chain, args.uniform, args.halton, args.near, args.seed)
@@ -198,21 +217,28 @@ def main(argv=None) -> int:
               "train_samples": int(len(training)), "val_samples": int(n_val),
               "data": {"uniform": args.uniform, "halton": args.halton, "near_contact": args.near}, "models": {}}
     nets, histories = {}, {}
-    for encoding in ("sincos", "scaled"):
-        net, history = train(chain, q[training], d[training], q[val], d[val], args.features, encoding, args)
-        nets[encoding], histories[encoding] = net, history
-        report["models"][encoding] = {
+    variants = [("sincos", "sincos", list(args.features)), ("scaled", "scaled", list(args.features))]
+    if args.ablation_features and list(args.ablation_features) != list(args.features):
+        variants.append((f"sincos_{'x'.join(map(str, args.ablation_features))}", "sincos", list(args.ablation_features)))
+    for name, encoding, features in variants:
+        net, history = train(chain, q[training], d[training], q[val], d[val], features, encoding, args)
+        nets[name], histories[name] = net, history
+        report["models"][name] = {
+            "features": features, "encoding": encoding,
             "epochs": len(history["val"]), "train_seconds": round(history["seconds"], 1),
             "best_val_mse_dm2": float(min(history["val"])),
             "test_uniform": evaluate(net, q_test[uniform_test], d_test[uniform_test]),
             "test_all": evaluate(net, q_test, d_test),
+            "eval_ms_15000": evaluation_ms(net, q_test[:1]),
         }
-        m = report["models"][encoding]
-        print(f"{encoding:>7}: {m['epochs']} epochs in {m['train_seconds']} s; uniform test MAE "
+        m = report["models"][name]
+        print(f"{name:>7}: {m['epochs']} epochs in {m['train_seconds']} s; uniform test MAE "
               f"{100 * m['test_uniform']['mae_m']:.2f} cm, near-contact MAE {100 * m['test_all']['mae_near_contact_m']:.2f} cm, "
               f"accuracy {m['test_uniform']['collision_accuracy']:.3f}, "
-              f"false negatives {m['test_uniform']['false_negative_rate']:.3f}")
+              f"false negatives {m['test_uniform']['false_negative_rate']:.3f}; "
+              f"{m['eval_ms_15000']:.1f} ms per 15,000 evaluations")
     report["total_seconds"] = round(time.perf_counter() - started, 1)
+    report["device"] = str(jax.devices()[0].device_kind)
     print(json.dumps(report, indent=1))
     if args.quick:
         return 0

@@ -26,13 +26,13 @@ import numpy as np
 
 from storm_jax.costs.base import CostTerm, Rollout
 from storm_jax.robot.chain import KinematicChain
-from storm_jax.robot.spheres import LinkSpheres, load_skip_pairs, load_spheres, posed_spheres
+from storm_jax.robot.spheres import LinkSpheres, load_skip_pairs, load_spheres, posed_sphere_groups, posed_spheres
 
 __all__ = [
     "RobotCollisionModel", "SelfCollisionCost", "StaticData", "VoxelCollisionCost", "WorldCollisionCost",
     "moving_spheres", "configuration_self_distance",
-    "default_spheres_file", "link_hinge_sum",
-    "robot_collision_model", "self_collision_pairs", "self_distance", "sphere_penetrations",
+    "default_spheres_file",
+    "robot_collision_model", "self_collision_pairs", "self_distance", "self_distance_xyz",
 ]
 
 
@@ -131,11 +131,18 @@ def self_distance(model: RobotCollisionModel, centres: jnp.ndarray) -> jnp.ndarr
     max over the model's pairs of r_i + r_j - ||c_i - c_j||: the deepest penetration when positive,
     minus the smallest gap between non-adjacent spheres when negative.
     """
-    best = []
-    for i, lo, hi in model.rows:  # static: one slice per first sphere
-        gap = centres[..., lo:hi, :] - centres[..., i : i + 1, :]  # [..., hi - lo, 3]
-        best.append((model.offsets[i, lo:hi] - jnp.sqrt((gap**2).sum(-1) + 1e-12)).max(-1))
-    return jnp.stack(best, -1).max(-1)
+    return self_distance_xyz(model, centres[..., 0], centres[..., 1], centres[..., 2])
+
+
+def self_distance_xyz(model: RobotCollisionModel, x, y, z) -> jnp.ndarray:
+    """`self_distance` of sphere centres given as coordinate planes x, y, z, each [..., spheres]."""
+    best = None
+    for i, lo, hi in model.rows:  # static: one slice per first sphere, a running maximum
+        squared = ((x[..., lo:hi] - x[..., i, None]) ** 2 + (y[..., lo:hi] - y[..., i, None]) ** 2
+                   + (z[..., lo:hi] - z[..., i, None]) ** 2)
+        row = (model.offsets[i, lo:hi] - jnp.sqrt(squared + 1e-12)).max(-1)
+        best = row if best is None else jnp.maximum(best, row)
+    return best
 
 
 def configuration_self_distance(chain: KinematicChain, joint_positions: jnp.ndarray,
@@ -181,15 +188,12 @@ class SelfCollisionCost(CostTerm):
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
         model = robot_collision_model(chain, self.spheres_file)
-        centres = posed_spheres(model.spheres, rollout.link_positions, rollout.link_rotations)
-        return self.weight * jnp.maximum(self_distance(model, centres) + self.margin, 0.0)
-
-
-def sphere_penetrations(world, centres: jnp.ndarray, radii: jnp.ndarray) -> jnp.ndarray:
-    """Penetration depth [..., spheres] of posed spheres into a world: r - sd(centre) (> 0 inside)."""
-    from storm_jax.world import world_signed_distance
-
-    return radii - world_signed_distance(world, centres)
+        groups = posed_sphere_groups(model.spheres, rollout.link_positions, rollout.link_rotations)
+        order = np.argsort(np.concatenate([g.indices for g in groups]))
+        x, y, z = (jnp.concatenate([getattr(g, axis) for g in groups], -1) for axis in "xyz")
+        if np.any(order != np.arange(len(order))):
+            x, y, z = x[..., order], y[..., order], z[..., order]
+        return self.weight * jnp.maximum(self_distance_xyz(model, x, y, z) + self.margin, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,10 +217,15 @@ class LinkSphereCost(CostTerm):
             object.__setattr__(self, "spheres_file", str(self.spheres_file))
 
     def sphere_cost(self, rollout: Rollout, chain, penetration_of) -> jnp.ndarray:
-        """penetration_of(centres [H, S, 3], radii [S]) -> [H, S] (positive inside an obstacle)."""
+        """penetration_of(x, y, z, radii) -> [H, k]: penetration (positive inside an obstacle) of k
+        spheres given as coordinate planes [H, k] and radii [k]; called once per link."""
         spheres = moving_spheres(chain, self.spheres_file, self.ignore_links)
-        centres = posed_spheres(spheres, rollout.link_positions, rollout.link_rotations)
-        return self.weight * link_hinge_sum(penetration_of(centres, spheres.radii), spheres.link_indices, self.margin)
+        radii = np.asarray(spheres.radii, np.float32)
+        total = 0.0
+        for group in posed_sphere_groups(spheres, rollout.link_positions, rollout.link_rotations):
+            worst = penetration_of(group.x, group.y, group.z, radii[group.indices]).max(-1)
+            total = total + jnp.maximum(worst + self.margin, 0.0)
+        return self.weight * total
 
 
 @dataclasses.dataclass(frozen=True)
@@ -264,12 +273,14 @@ class WorldCollisionCost(LinkSphereCost):
                           max_spheres=len(self.spheres), max_boxes=len(boxes), max_capsules=len(self.capsules))
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        from storm_jax.world import world_signed_distance_xyz
+
         world = getattr(goal, "world", None)
         if world is None:
             world = self.static_world()
         if world is None:
             return jnp.zeros(rollout.link_positions.shape[0], jnp.float32)
-        return self.sphere_cost(rollout, chain, lambda centres, radii: sphere_penetrations(world, centres, radii))
+        return self.sphere_cost(rollout, chain, lambda x, y, z, radii: radii - world_signed_distance_xyz(world, x, y, z))
 
 
 def moving_spheres(chain: KinematicChain, spheres_file=None, ignore_links=()) -> LinkSpheres:
@@ -327,19 +338,5 @@ class VoxelCollisionCost(LinkSphereCost):
             sdf = self.sdf.value
         if sdf is None:
             return jnp.zeros(rollout.link_positions.shape[0], jnp.float32)
-        return self.sphere_cost(rollout, chain, lambda centres, radii: radii - query_sdf(sdf, centres))
-
-
-def link_hinge_sum(penetration: jnp.ndarray, link_indices, margin: float) -> jnp.ndarray:
-    """sum over links of max(0, worst sphere penetration of the link + margin). [..., S] -> [...]"""
-    links = np.asarray(link_indices)
-    # Static, small loop over links (11 for the Panda); contiguous slices when spheres are grouped by
-    # link (as load_spheres returns them), else boolean selections.
-    worst = []
-    for link in np.unique(links):
-        where = np.flatnonzero(links == link)
-        if where[-1] - where[0] + 1 == len(where):
-            worst.append(penetration[..., where[0] : where[-1] + 1].max(-1))
-        else:
-            worst.append(penetration[..., where].max(-1))
-    return jnp.maximum(jnp.stack(worst, -1) + margin, 0.0).sum(-1)
+        return self.sphere_cost(rollout, chain,
+                                lambda x, y, z, radii: radii - query_sdf(sdf, jnp.stack([x, y, z], -1)))

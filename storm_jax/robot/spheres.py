@@ -56,23 +56,49 @@ def sphere_centres(spheres: LinkSpheres, link_positions: jnp.ndarray, link_rotat
     return transform_points(link_positions, link_rotations, spheres.link_indices, spheres.centres)
 
 
-def posed_spheres(spheres: LinkSpheres, link_positions: jnp.ndarray, link_rotations: jnp.ndarray) -> jnp.ndarray:
-    """World centres [..., spheres, 3] from batched link poses ([..., links, 3], [..., links, 3, 3]).
+class PosedSphereGroup(NamedTuple):
+    """The spheres of one link, posed: indices into the LinkSpheres (static) and world coordinate
+    planes x, y, z, each [..., spheres of the link]."""
 
-    centre = p_link + R_link c, computed per link (a static loop over the links that have spheres)
-    with the link-frame centres as constants: ~5x faster on the CPU than gathering a rotation per
-    sphere. Spheres keep their order in `spheres`.
+    link: int
+    indices: np.ndarray
+    x: jnp.ndarray
+    y: jnp.ndarray
+    z: jnp.ndarray
+
+
+def posed_sphere_groups(spheres: LinkSpheres, link_positions: jnp.ndarray,
+                        link_rotations: jnp.ndarray) -> list[PosedSphereGroup]:
+    """World sphere centres per link, from batched link poses ([..., links, 3], [..., links, 3, 3]).
+
+    centre = p_link + R_link c with the link-frame centres c as constants, one group per link that
+    has spheres (static loop), as coordinate planes. Per-link planes let a cost reduce each link
+    without concatenating or gathering: XLA then fuses pose -> distance -> per-link max into one
+    loop (on the CPU ~4x faster than the [..., spheres, 3] layout for the world cost).
     """
     links = np.asarray(spheres.link_indices)
     local = np.asarray(spheres.centres, np.float32)
-    order = np.argsort(links, kind="stable")
-    parts = []
+    groups = []
     for link in np.unique(links):
         where = np.flatnonzero(links == link)
-        rotation = link_rotations[..., link, :, :]  # [..., 3, 3]
-        parts.append(link_positions[..., link, None, :] + jnp.einsum("...ij,kj->...ki", rotation, local[where]))
-    centres = jnp.concatenate(parts, -2)  # spheres sorted by link
-    if np.any(order != np.arange(len(links))):
+        c = local[where]  # [k, 3]
+        rotation = link_rotations[..., link, :, :]
+        position = link_positions[..., link, :]
+        x, y, z = (position[..., i, None] + rotation[..., i, 0, None] * c[:, 0] + rotation[..., i, 1, None] * c[:, 1]
+                   + rotation[..., i, 2, None] * c[:, 2] for i in range(3))
+        groups.append(PosedSphereGroup(int(link), where, x, y, z))
+    return groups
+
+
+def posed_spheres(spheres: LinkSpheres, link_positions: jnp.ndarray, link_rotations: jnp.ndarray) -> jnp.ndarray:
+    """World centres [..., spheres, 3] from batched link poses ([..., links, 3], [..., links, 3, 3]).
+
+    The groups of `posed_sphere_groups`, stacked; spheres keep their order in `spheres`.
+    """
+    groups = posed_sphere_groups(spheres, link_positions, link_rotations)
+    centres = jnp.concatenate([jnp.stack([g.x, g.y, g.z], -1) for g in groups], -2)  # sorted by link
+    order = np.concatenate([g.indices for g in groups])
+    if np.any(order != np.arange(len(order))):
         centres = centres[..., np.argsort(order), :]  # back to the given order
     return centres
 

@@ -118,12 +118,42 @@ def make_world(spheres=(), boxes=(), capsules=(), table_height: float | None = N
         table_enabled=jnp.asarray(table_height is not None))
 
 
-# The distance functions work on x, y, z planes [...] with a static loop over the shapes (counts are
-# small and static): on the CPU this is ~30x faster than [..., K, 3] arrays with a trailing axis of 3.
+# The distance functions work on coordinate planes x, y, z (each [...]) with a static loop over
+# the shapes (counts are small and static): on the CPU this is ~30x faster than [..., K, 3] arrays
+# with a trailing axis of 3. `world_signed_distance_xyz` keeps a running minimum (no stacked
+# [..., K] intermediate), so XLA fuses a whole world query into one loop.
 
 
 def _planes(points):
+    points = jnp.asarray(points, jnp.float32)
     return points[..., 0], points[..., 1], points[..., 2]
+
+
+def _sphere_distances(x, y, z, centres, radii):
+    return [jnp.sqrt((x - centres[k, 0]) ** 2 + (y - centres[k, 1]) ** 2 + (z - centres[k, 2]) ** 2 + 1e-12)
+            - radii[k] for k in range(centres.shape[0])]
+
+
+def _box_distances(x, y, z, centres, half_sizes, rotations):
+    out = []
+    for k in range(centres.shape[0]):
+        dx, dy, dz = x - centres[k, 0], y - centres[k, 1], z - centres[k, 2]
+        r = rotations[k]
+        q = [jnp.abs(dx * r[0, i] + dy * r[1, i] + dz * r[2, i]) - half_sizes[k, i] for i in range(3)]
+        largest = jnp.maximum(jnp.maximum(q[0], q[1]), q[2])
+        outside = jnp.sqrt(sum(jnp.maximum(v, 0.0) ** 2 for v in q) + 1e-12) * (largest > 0)
+        out.append(outside + jnp.minimum(largest, 0.0))
+    return out
+
+
+def _capsule_distances(x, y, z, starts, ends, radii):
+    out = []
+    for k in range(starts.shape[0]):
+        ax, ay, az = (ends[k, i] - starts[k, i] for i in range(3))
+        dx, dy, dz = x - starts[k, 0], y - starts[k, 1], z - starts[k, 2]
+        t = jnp.clip((dx * ax + dy * ay + dz * az) / jnp.maximum(ax * ax + ay * ay + az * az, 1e-12), 0.0, 1.0)
+        out.append(jnp.sqrt((dx - t * ax) ** 2 + (dy - t * ay) ** 2 + (dz - t * az) ** 2 + 1e-12) - radii[k])
+    return out
 
 
 def _stack(values, like):
@@ -133,8 +163,7 @@ def _stack(values, like):
 def sphere_signed_distance(points, centres, radii):
     """[..., S] for points [..., 3], centres [S, 3], radii [S]: ||p - c|| - r."""
     x, y, z = _planes(points)
-    return _stack([jnp.sqrt((x - centres[k, 0]) ** 2 + (y - centres[k, 1]) ** 2 + (z - centres[k, 2]) ** 2 + 1e-12)
-                   - radii[k] for k in range(centres.shape[0])], x)
+    return _stack(_sphere_distances(x, y, z, centres, radii), x)
 
 
 def box_signed_distance(points, centres, half_sizes, rotations):
@@ -143,38 +172,29 @@ def box_signed_distance(points, centres, half_sizes, rotations):
     In each box frame, q = |R^T (p - c)| - h: outside ||max(q, 0)||, inside max_axis(q) (<= 0).
     """
     x, y, z = _planes(points)
-    out = []
-    for k in range(centres.shape[0]):
-        dx, dy, dz = x - centres[k, 0], y - centres[k, 1], z - centres[k, 2]
-        r = rotations[k]
-        q = [jnp.abs(dx * r[0, i] + dy * r[1, i] + dz * r[2, i]) - half_sizes[k, i] for i in range(3)]
-        largest = jnp.maximum(jnp.maximum(q[0], q[1]), q[2])
-        outside = jnp.sqrt(sum(jnp.maximum(v, 0.0) ** 2 for v in q) + 1e-12) * (largest > 0)
-        out.append(outside + jnp.minimum(largest, 0.0))
-    return _stack(out, x)
+    return _stack(_box_distances(x, y, z, centres, half_sizes, rotations), x)
 
 
 def capsule_signed_distance(points, starts, ends, radii):
     """[..., C]: distance from points [..., 3] to the segments start-end [C, 3] minus the radii."""
     x, y, z = _planes(points)
-    out = []
-    for k in range(starts.shape[0]):
-        ax, ay, az = (ends[k, i] - starts[k, i] for i in range(3))
-        dx, dy, dz = x - starts[k, 0], y - starts[k, 1], z - starts[k, 2]
-        t = jnp.clip((dx * ax + dy * ay + dz * az) / jnp.maximum(ax * ax + ay * ay + az * az, 1e-12), 0.0, 1.0)
-        out.append(jnp.sqrt((dx - t * ax) ** 2 + (dy - t * ay) ** 2 + (dz - t * az) ** 2 + 1e-12) - radii[k])
-    return _stack(out, x)
+    return _stack(_capsule_distances(x, y, z, starts, ends, radii), x)
+
+
+def world_signed_distance_xyz(world: PrimitiveWorld, x, y, z) -> jnp.ndarray:
+    """Signed distance [...] of the points (x, y, z) (coordinate planes, each [...]) to the union
+    of the world's obstacles (FAR where there are none)."""
+    distance = jnp.where(world.table_enabled, z - world.table_height, FAR)
+    parts = ((world.sphere_mask, _sphere_distances(x, y, z, world.sphere_centres, world.sphere_radii)),
+             (world.box_mask, _box_distances(x, y, z, world.box_centres, world.box_half_sizes, world.box_rotations)),
+             (world.capsule_mask, _capsule_distances(x, y, z, world.capsule_starts, world.capsule_ends,
+                                                     world.capsule_radii)))
+    for mask, distances in parts:
+        for k, value in enumerate(distances):
+            distance = jnp.minimum(distance, jnp.where(mask[k], value, FAR))
+    return jnp.minimum(distance, FAR)
 
 
 def world_signed_distance(world: PrimitiveWorld, points: jnp.ndarray) -> jnp.ndarray:
     """Signed distance [...] of points [..., 3] to the union of the world's obstacles (FAR if none)."""
-    points = jnp.asarray(points, jnp.float32)
-    parts = [
-        jnp.where(world.sphere_mask, sphere_signed_distance(points, world.sphere_centres, world.sphere_radii), FAR),
-        jnp.where(world.box_mask, box_signed_distance(points, world.box_centres, world.box_half_sizes,
-                                                      world.box_rotations), FAR),
-        jnp.where(world.capsule_mask, capsule_signed_distance(points, world.capsule_starts, world.capsule_ends,
-                                                              world.capsule_radii), FAR),
-        jnp.where(world.table_enabled, points[..., 2] - world.table_height, FAR)[..., None],
-    ]
-    return jnp.minimum(jnp.concatenate(parts, -1).min(-1), FAR)
+    return world_signed_distance_xyz(world, *_planes(points))
