@@ -24,7 +24,10 @@ are skipped and reported; the JSON is rewritten after every row, so it is comple
 that ran last. A compile cannot be interrupted: leave a margin (e.g. --max-seconds 480 in a
 600 s window; the largest rows compile for tens of seconds). Cost stacks: "pose" = GoalPoseCost only; "full" = every built-in term with a
 nonzero weight (GoalPose, Stop, JointBounds, Manipulability, Posture(1.0), Smoothness(0.01),
-EndEffectorVelocity(1.0)); "reacher" = STORM's reacher set (MPCConfig's default), not in the grid.
+EndEffectorVelocity(1.0)); "reacher" = STORM's reacher set (MPCConfig's default); "all" = full +
+the learned self-collision net + a primitive world (2 boxes and the table), i.e. every kind of cost
+term the code has; "collision" / "collision_exact" = reacher + the same collision terms (learned /
+exact self-distance). Only pose and full are in the default grid.
 
 JSON (`--output`): a list of rows with particles, horizon, iterations, cost_stack, batch, status
 ("ok", "skipped", "oom", "error"), calls, median_ms / p10_ms / p90_ms / min_ms / mean_ms (per call
@@ -90,6 +93,7 @@ QUICK_ROWS = (  # (particles, horizon, iterations, cost_stack, batch)
     (500, 30, 1, "pose", 1),
     (500, 30, 1, "full", 1),
     (500, 30, 3, "full", 1),
+    (500, 30, 1, "all", 1),
     (100, 15, 1, "full", 64),
 )
 TINY_ROWS = (

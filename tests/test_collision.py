@@ -53,7 +53,34 @@ def test_pairs_exclude_same_link_adjacent_and_skipped(chain):
         assert frozenset((chain.link_index(first), chain.link_index(second))) not in pairs
     for child, parent in enumerate(chain.parents):
         assert frozenset((child, parent)) not in pairs
+    # Rigidly connected links (link7 - link8 - hand - fingers) never change distance: not pairs.
+    hand_group = {chain.link_index(n) for n in ("panda_link7", "panda_hand", "panda_leftfinger", "panda_rightfinger")}
+    assert not any(pair <= hand_group for pair in pairs)
     assert robot_collision_model(chain) is model  # cached: built once
+
+
+def test_pairs_are_mujocos_candidate_pairs(chain):
+    """With a 2 m margin MuJoCo reports one contact per sphere pair its filter keeps (weld groups,
+    weld parents, the scene's excludes): the same number of pairs, between the same links."""
+    import mujoco
+
+    from storm_jax.sim import SceneConfig, build_spec
+
+    spec = build_spec(chain.joint_names, SceneConfig(floor=False))
+    for geom in spec.geoms:
+        geom.margin = 2.0
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    data.qpos[:] = [0.8, 0.3, 0.0, -1.57, 0.0, 1.86, 0.0]
+    mujoco.mj_forward(model, data)
+    body = lambda geom: mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, model.geom_bodyid[geom])  # noqa: E731
+    theirs = sorted(tuple(sorted((body(data.contact.geom1[i]), body(data.contact.geom2[i])))) for i in range(data.ncon))
+    ours_model = robot_collision_model(chain)
+    links = ours_model.spheres.link_indices
+    ours = sorted(tuple(sorted((chain.link_names[links[a]], chain.link_names[links[b]])))
+                  for a, b in zip(ours_model.pair_first, ours_model.pair_second))
+    assert len(ours) == data.ncon == 2081
+    assert ours == theirs
 
 
 def test_self_distance_matches_mujoco(chain, samples):

@@ -65,21 +65,31 @@ def default_spheres_file(chain: KinematicChain) -> Path:
 def self_collision_pairs(chain: KinematicChain, link_indices, skip_pairs=()) -> tuple[np.ndarray, np.ndarray]:
     """Sphere index pairs (i < j) [pairs] that may self-collide.
 
-    Excluded: spheres of the same link, of a link and its parent in the chain (joint-adjacent links
-    always overlap at the joint), and of the link pairs in `skip_pairs` (names, either order).
+    Links are grouped into rigid bodies first (a link joined to its parent by a fixed or frozen
+    joint moves with it, e.g. the Panda's link7, link8, hand and fingers). Excluded, as MuJoCo's
+    contact filter does: spheres of the same rigid body (their distances never change), of a body
+    and its parent body (joint-adjacent bodies always overlap at the joint), and of the link pairs
+    in `skip_pairs` (names, either order).
     """
     links = np.asarray(link_indices)
+    body = []  # per link: the nearest ancestor (itself included) moved by a joint, or the base
+    for link in range(len(chain.parents)):
+        while chain.parents[link] >= 0 and chain.dof_indices[link] < 0:
+            link = chain.parents[link]
+        body.append(link)
+    parent_body = [body[chain.parents[b]] if chain.parents[b] >= 0 else -1 for b in body]
     skipped = set()
     for a, b in skip_pairs:
         if a in chain.link_names and b in chain.link_names:
             ia, ib = chain.link_index(a), chain.link_index(b)
             skipped |= {(ia, ib), (ib, ia)}
-    for child, parent in enumerate(chain.parents):
-        if parent >= 0:
-            skipped |= {(child, parent), (parent, child)}
+
+    def may_collide(a: int, b: int) -> bool:
+        return (body[a] != body[b] and parent_body[a] != body[b] and parent_body[b] != body[a]
+                and (a, b) not in skipped)
+
     first, second = np.triu_indices(len(links), k=1)
-    keep = links[first] != links[second]
-    keep &= np.array([(int(a), int(b)) not in skipped for a, b in zip(links[first], links[second])], bool)
+    keep = np.array([may_collide(int(a), int(b)) for a, b in zip(links[first], links[second])], bool)
     return first[keep], second[keep]
 
 
