@@ -91,3 +91,27 @@ def test_readme_loop_example_runs():
     distance = float(((position - namespace["goal"].position) ** 2).sum() ** 0.5)
     assert distance < 0.02, distance
     assert namespace["controller"].mpc_step._cache_size() == 1
+
+
+def test_readme_collision_example_runs():
+    """The README's collision block (after the loop block's imports) builds a controller, a goal
+    carrying the scene's world and the MJX plant of the same scene, and the step runs."""
+    import re
+
+    import jax
+    import numpy as np
+
+    text = (ROOT / "README.md").read_text()
+    setup = re.search(r"## Use it from your own loop\n\n```python\n(.*?)\nfor _ in", text, re.S)
+    block = re.search(r"## Collision avoidance\n\n```python\n(.*?)```", text, re.S)
+    assert setup is not None and block is not None, "README lost its loop or collision example"
+    namespace = {}
+    exec(compile(setup.group(1), "README.md", "exec"), namespace)
+    exec(compile(block.group(1), "README.md", "exec"), namespace)
+    controller, goal, plant = namespace["controller"], namespace["goal"], namespace["plant"]
+    assert int(goal.world.box_mask.sum()) == 1 and int(goal.world.sphere_mask.sum()) == 1
+    assert plant.model.ngeom == 82 + 1 + 2  # robot spheres, floor, the two obstacles
+    params = controller.init(namespace["state"], goal, jax.random.key(0))
+    command, params, info = controller.step(namespace["state"], params)
+    assert np.all(np.isfinite(np.asarray(command.joint_positions)))
+    assert {"learned_self_collision", "world_collision"} <= set(info.term_costs)
