@@ -12,7 +12,7 @@ signed distance of the link spheres to the obstacles and the table over the epis
 excluded; < 0: penetration), control steps with MJX scene contact (floor included) and with self
 contact, and time to reach.
 
-    python experiments/obstacles.py                          # 2 scenes x 2 cost sets x 4 goals, ~6 min on 2 cores
+    python experiments/obstacles.py                          # 2 scenes x 2 cost sets x 4 goals, ~4 min on 2 cores
     python experiments/obstacles.py --episodes 2 --duration 2 --particles 200 --horizon 20   # quick
 
 One description per scene: a `storm_jax.sim.SceneConfig` with the boxes as `obstacles` builds the
@@ -38,6 +38,7 @@ import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
 from storm_jax.costs.collision import SelfCollisionCost, WorldCollisionCost, moving_spheres  # noqa: E402
+from storm_jax.learned import LearnedSelfCollisionCost  # noqa: E402
 from storm_jax.robot.kinematics import _frames  # noqa: E402
 from storm_jax.robot.spheres import posed_spheres  # noqa: E402
 from storm_jax.world import world_signed_distance  # noqa: E402
@@ -53,6 +54,7 @@ def scene_config(name: str):
     from storm_jax.sim import Box, SceneConfig
 
     return SceneConfig(obstacles=tuple(Box(center=c, half_size=h) for c, h in SCENES[name]))
+COST_SETS = ("reacher", "reacher+collision")
 GOAL_CENTRE = np.array([0.45, -0.4, 0.25])
 GOAL_SPREAD = np.array([0.08, 0.06, 0.06])
 
@@ -64,6 +66,10 @@ def parse_args(argv=None):
     parser.add_argument("--duration", type=float, default=6.0, help="simulated seconds per episode")
     parser.add_argument("--particles", type=int, default=500)
     parser.add_argument("--horizon", type=int, default=30)
+    parser.add_argument("--self-collision", choices=("learned", "exact"), default="learned",
+                        help="self-collision term of the collision cost set: the jointNERF net (STORM's "
+                             "choice) or the exact sphere check (~7x slower per step)")
+    parser.add_argument("--cost-sets", nargs="+", default=list(COST_SETS), choices=list(COST_SETS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("results/obstacles"))
     args = parser.parse_args(argv)
@@ -113,13 +119,15 @@ def main(argv=None) -> int:
         # The cost gets the same obstacles as static fields (baked into the compiled step); a
         # controller whose goals carry `world` instead would take a new scene without recompiling.
         box_rows = tuple(b.center + b.half_size + b.quaternion for b in scene.boxes)
+        self_collision = SelfCollisionCost() if args.self_collision == "exact" else LearnedSelfCollisionCost()
         cost_sets = {
             "reacher": sj.reacher_costs(),
-            "reacher+collision": sj.reacher_costs() + (SelfCollisionCost(),
+            "reacher+collision": sj.reacher_costs() + (self_collision,
                                                        WorldCollisionCost(boxes=box_rows, table_height=0.0)),
         }
         results["scenes"][scene_name] = {}
-        for cost_name, costs in cost_sets.items():
+        for cost_name in args.cost_sets:
+            costs = cost_sets[cost_name]
             began = time.perf_counter()
             config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, costs=costs)
             controller = sj.make_mpc(chain, config)

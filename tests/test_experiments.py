@@ -115,3 +115,15 @@ def test_readme_collision_example_runs():
     command, params, info = controller.step(namespace["state"], params)
     assert np.all(np.isfinite(np.asarray(command.joint_positions)))
     assert {"learned_self_collision", "world_collision"} <= set(info.term_costs)
+
+
+def test_obstacles_script_writes_its_table(tmp_path):
+    """One scene, the collision cost set, one short episode: the script runs and records clearance
+    and contact for the scene it built (the MJX closed-loop property is tests/test_sim.py's)."""
+    run_script("experiments/obstacles.py", "--scenes", "blocks", "--cost-sets", "reacher+collision", "--episodes", "1",
+               "--duration", "0.2", "--particles", "16", "--horizon", "6", "--output", str(tmp_path))
+    record = json.loads((tmp_path / "results.json").read_text())["scenes"]["blocks"]["reacher+collision"]
+    for key in ("success_rate", "min_clearance_m", "scene_contact_steps_mean", "self_contact_steps_mean",
+                "max_scene_penetration_m", "median_final_position_error_m", "episodes"):
+        assert key in record, key
+    assert len(record["episodes"]) == 1 and record["min_clearance_m"] > 0  # 0.2 s from the start: far from the blocks
