@@ -28,7 +28,10 @@ def set_xla_flags(*flags: str) -> str:
     (at the latest before the first computation). CPU_FLAG makes MJX and the controller compile
     ~20x faster on the CPU (shared/notes/dependencies.md) and is ignored by the GPU backend.
     """
-    flags = flags or (CPU_FLAG,)
+    if not flags:
+        # XLA aborts on a flag it does not know: jaxlib 0.11.2 (the GPU machine's) dropped this
+        # one. Add it only where it is known to exist (jaxlib 0.9, which pyproject pins here).
+        flags = (CPU_FLAG,) if _jaxlib_version() < (0, 10) else ()
     current = os.environ.get("XLA_FLAGS", "")
     for flag in flags:
         name = flag.split("=", 1)[0]
@@ -38,6 +41,16 @@ def set_xla_flags(*flags: str) -> str:
     if "jax" in sys.modules:
         _warn_if_backend_started()
     return current
+
+
+def _jaxlib_version() -> tuple[int, int]:
+    from importlib import metadata
+
+    try:
+        major, minor = metadata.version("jaxlib").split(".")[:2]
+        return int(major), int(minor)
+    except (metadata.PackageNotFoundError, ValueError):
+        return (0, 0)
 
 
 def _warn_if_backend_started() -> None:

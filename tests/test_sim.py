@@ -472,10 +472,11 @@ def test_episode_metrics_and_summary_on_a_synthetic_log(chain):
 
 def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, start):
     """Two blocks on the table between the start and the goals (the experiments/obstacles.py
-    scene). Without a collision cost the arm runs into them on the MJX plant (the control case:
-    the obstacle is in the way); with WorldCollisionCost on the scene's own world it never touches
-    them and still gets most of the way. Measured (100 x 20, 3 s, 4 goals): without 4.3-7.8 mm
-    penetration; with +1.86 to +2.0 cm minimum clearance, no contact, 0.83-0.91 m -> 3.9-9.7 cm
+    scene). Without a collision cost the controller's own plan runs through them (the control
+    case, run on the kinematic model to save an MJX compile: 3 of 4 plans pass 3.1-5.1 cm inside a
+    block; on MJX the same controller penetrates 4.3-7.8 mm, the plant's contact pushing back); with WorldCollisionCost on the scene's own world the
+    MJX closed loop never touches them and still gets most of the way. Measured (100 x 20, 3 s,
+    4 goals): with +1.86 to +2.0 cm minimum clearance, no contact, 0.83-0.91 m -> 3.9-9.7 cm
     from the goals. (In other runs with other keys one goal in four stayed in front of the blocks,
     ~0.55 m away: a local minimum at this small size, hence "most" below.)"""
     from storm_jax.costs.collision import WorldCollisionCost
@@ -501,19 +502,30 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, 
                     - spheres.radii).min()
         return jax.vmap(jax.vmap(one))(q).min(-1)
 
+
+    def config(extra=()):
+        return storm_jax.MPCConfig(num_particles=100, horizon=20, costs=storm_jax.reacher_costs() + extra)
+
+    # Control case: no collision cost, the model as its own plant.
+    blind = storm_jax.make_mpc(chain, config())
+    state = storm_jax.make_state(start)
+    states = storm_jax.stack_problems([state] * len(goals))
+    params = storm_jax.stack_problems([blind.init(state, g, jax.random.key(i)) for i, g in enumerate(goals)])
+    step = jax.jit(jax.vmap(blind.mpc_step))
+    visited = []
+    for _ in range(STEPS):
+        command, params, _ = step(states, params)
+        states = storm_jax.RobotState(*command)
+        visited.append(states.joint_positions)
+    assert np.asarray(clearance(jnp.stack(visited, 1))).min() < -0.005  # the blocks are in the way
+
     box_rows = tuple(b.center + b.half_size for b in scene.boxes)
-    results = {}
-    for name, extra in (("without", ()), ("with", (WorldCollisionCost(boxes=box_rows, table_height=0.0),))):
-        controller = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=100, horizon=20,
-                                                                   costs=storm_jax.reacher_costs() + extra))
-        plant = sim.make_plant(chain, controller.config.control_dt, scene)
-        loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=STEPS))
-        log = loop.run(np.repeat(start[None], len(goals), 0), sim.stack_goals(goals),
-                       jax.random.split(jax.random.key(0), len(goals)))
-        results[name] = (sim.episode_metrics(log, chain), np.asarray(clearance(jnp.asarray(log.joint_positions))))
-    without, closest_without = results["without"]
-    assert without["max_scene_penetration"].max() > 1e-3 and closest_without.min() < 0  # the blocks are in the way
-    metrics, closest = results["with"]
+    controller = storm_jax.make_mpc(chain, config((WorldCollisionCost(boxes=box_rows, table_height=0.0),)))
+    plant = sim.make_plant(chain, controller.config.control_dt, scene)
+    loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=STEPS))
+    log = loop.run(np.repeat(start[None], len(goals), 0), sim.stack_goals(goals),
+                   jax.random.split(jax.random.key(0), len(goals)))
+    metrics, closest = sim.episode_metrics(log, chain), np.asarray(clearance(jnp.asarray(log.joint_positions)))
     assert metrics["max_scene_penetration"].max() == 0 and metrics["scene_contact_steps"].max() == 0
     assert closest.min() > 0, closest
     initial = np.linalg.norm(np.asarray(start_pose.positions[chain.end_effector])[None]
