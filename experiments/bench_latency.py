@@ -382,8 +382,6 @@ def run_stages(args, chain, start, meta):
     dof, sampled = chain.dof, config.num_sampled_particles
     dt = jnp.asarray(controller.dt)
     discount = jnp.asarray(config.gamma ** np.arange(horizon), jnp.float32)
-    limit = jnp.asarray(np.minimum(np.asarray(chain.acceleration_limits), config.max_acceleration or np.inf),
-                        jnp.float32)
     print(f"stages of one step: {particles} particles x horizon {horizon}, {iterations} iteration(s), "
           f"cost stack {stack} ({', '.join(t.name for t in config.costs if t.active)}); {calls} calls each")
 
@@ -415,14 +413,8 @@ def run_stages(args, chain, start, meta):
                        step_size_covariance=config.step_size_covariance, covariance_type=config.covariance_type,
                        adapt_covariance=config.adapt_covariance, covariance_floor=config.covariance_floor)
 
-    def epilogue(state, policy, controls, totals, goal):  # mirrors the end of controller.mpc_step
-        _, top = jax.lax.top_k(-totals, max(config.num_top_paths, 1))
-        top_rollouts = rollouts_of(state, controls[top[: config.num_top_paths]])
-        mean = jnp.clip(policy.mean, -limit, limit)
-        mean_rollout = controller.rollout(state, mean)
-        best_rollout = controller.rollout(state, controls[top[0]])
-        _, total = controller.trajectory_costs(mean_rollout, goal)
-        return top_rollouts.ee_positions, mean_rollout.joint_positions, best_rollout.joint_positions, total
+    def epilogue(state, policy, controls, totals, goal):
+        return controller.step_outputs(state, policy, jax.random.key(0), controls, totals, goal)
 
     # materialised inputs of the later stages
     controls = jax.jit(sample)(keys[0], policy)
@@ -460,7 +452,7 @@ def run_stages(args, chain, start, meta):
           [(state, controls, goal)], "detail")
     stage("MPPI update (weights, mean, covariance)", lambda p, u, c: update_policy(p, u, c, **update_args),
           [(policy, controls, totals)], "step")
-    stage("epilogue (top-k, 7 rollouts, mean costs)", epilogue, [(state, updated, controls, totals, goal)],
+    stage(f"epilogue (top-k, {config.num_top_paths + 2} rollouts, mean costs)", epilogue, [(state, updated, controls, totals, goal)],
           "epilogue")
 
     step_goals = goal_sequence(chain, start, 1, 1 + warmup + calls, args.seed + 1)

@@ -166,6 +166,7 @@ class Controller(NamedTuple):
     rollout: Any  # (state, controls [H, dof]) -> Rollout
     trajectory_costs: Any  # (rollout, goal) -> ({name: [H]}, total [H])
     particle_controls: Any  # (policy, noise [sampled, H, dof]) -> clipped controls [particles, H, dof]
+    step_outputs: Any  # (state, policy, key, controls, totals, goal) -> mpc_step's outputs (its epilogue)
     config: MPCConfig
     chain: KinematicChain
     dt: np.ndarray  # [horizon]
@@ -260,17 +261,20 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
         empty = (jnp.zeros((config.num_particles, horizon, dof), jnp.float32), jnp.zeros(config.num_particles, jnp.float32))
         return jax.lax.fori_loop(0, config.iterations, iteration, (policy, params.key) + empty)
 
-    def mpc_step(state: RobotState, params: MPCParams):
-        state = RobotState(*(jnp.asarray(x, jnp.float32) for x in state))
-        policy, key, controls, totals = optimise(state, params)
-
+    def step_outputs(state: RobotState, policy: GaussianPolicy, key, controls, totals, goal):
+        """The end of a step: the command, the carried params and the diagnostics, from the last
+        iteration's policy, particle controls [particles, H, dof] and discounted costs [particles]."""
         _, top = jax.lax.top_k(-totals, max(config.num_top_paths, 1))
         best_controls = controls[top[0]]
-        top_rollouts = jax.vmap(rollout, in_axes=(None, 0))(state, controls[top[: config.num_top_paths]])
         mean = jnp.clip(policy.mean, -acceleration_limit, acceleration_limit)
-        mean_rollout = rollout(state, mean)
-        best_rollout = rollout(state, best_controls)
-        terms, total = trajectory_costs(mean_rollout, params.goal)
+        # Mean, best and the top paths re-run as one batch rather than three rollouts: the same
+        # time on the CPU (measured); on a GPU, where this epilogue is latency-bound (0.29 ms of a
+        # 0.50 ms step on an H100), fewer separate kernel strings (not measured yet).
+        shown = jnp.concatenate([mean[None], best_controls[None], controls[top[: config.num_top_paths]]], 0)
+        shown_rollouts = jax.vmap(rollout, in_axes=(None, 0))(state, shown)
+        mean_rollout = jax.tree_util.tree_map(lambda x: x[0], shown_rollouts)
+        best_rollout = jax.tree_util.tree_map(lambda x: x[1], shown_rollouts)
+        terms, total = trajectory_costs(mean_rollout, goal)
 
         first = (mean if config.command_from == "mean" else best_controls)[0]
         velocity = state.joint_velocities + config.control_dt * first
@@ -284,10 +288,15 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
             best_trajectory=JointTrajectory(best_rollout.joint_positions, best_rollout.joint_velocities,
                                             best_rollout.joint_accelerations),
             mean_ee_path=mean_rollout.ee_positions,
-            top_ee_paths=top_rollouts.ee_positions,
+            top_ee_paths=shown_rollouts.ee_positions[2:],
             covariance=policy.covariance,
         )
-        return command, MPCParams(policy=policy, goal=params.goal, key=key), info
+        return command, MPCParams(policy=policy, goal=goal, key=key), info
+
+    def mpc_step(state: RobotState, params: MPCParams):
+        state = RobotState(*(jnp.asarray(x, jnp.float32) for x in state))
+        policy, key, controls, totals = optimise(state, params)
+        return step_outputs(state, policy, key, controls, totals, params.goal)
 
     jitted_step = jax.jit(mpc_step)
 
@@ -312,5 +321,6 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
         return jitted_step(state, params)
 
     return Controller(init=init, step=step, mpc_step=jitted_step, rollout=rollout,
-                      trajectory_costs=trajectory_costs, particle_controls=particle_controls, config=config,
+                      trajectory_costs=trajectory_costs, particle_controls=particle_controls,
+                      step_outputs=step_outputs, config=config,
                       chain=chain, dt=dt)
