@@ -26,7 +26,14 @@ import numpy as np
 
 from storm_jax.costs.base import CostTerm, Rollout
 from storm_jax.robot.chain import KinematicChain
-from storm_jax.robot.spheres import LinkSpheres, load_skip_pairs, load_spheres, posed_sphere_groups, posed_spheres
+from storm_jax.robot.spheres import (
+    LinkSpheres,
+    load_skip_pairs,
+    load_spheres,
+    posed_sphere_groups,
+    posed_sphere_planes,
+    posed_spheres,
+)
 
 __all__ = [
     "RobotCollisionModel", "SelfCollisionCost", "StaticData", "VoxelCollisionCost", "WorldCollisionCost",
@@ -198,11 +205,7 @@ class SelfCollisionCost(CostTerm):
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
         model = robot_collision_model(chain, self.spheres_file)
-        groups = posed_sphere_groups(model.spheres, rollout.link_positions, rollout.link_rotations)
-        order = np.argsort(np.concatenate([g.indices for g in groups]))
-        x, y, z = (jnp.concatenate([getattr(g, axis) for g in groups], -1) for axis in "xyz")
-        if np.any(order != np.arange(len(order))):
-            x, y, z = x[..., order], y[..., order], z[..., order]
+        x, y, z = posed_sphere_planes(model.spheres, rollout.link_positions, rollout.link_rotations)
         return self.weight * jnp.maximum(self_distance_xyz(model, x, y, z) + self.margin, 0.0)
 
 

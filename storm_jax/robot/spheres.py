@@ -90,17 +90,24 @@ def posed_sphere_groups(spheres: LinkSpheres, link_positions: jnp.ndarray,
     return groups
 
 
+def posed_sphere_planes(spheres: LinkSpheres, link_positions: jnp.ndarray,
+                        link_rotations: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """World sphere centres as coordinate planes x, y, z, each [..., spheres] in the order of
+    `spheres`: the groups of `posed_sphere_groups`, joined."""
+    groups = posed_sphere_groups(spheres, link_positions, link_rotations)
+    planes = [jnp.concatenate([getattr(g, axis) for g in groups], -1) for axis in "xyz"]  # sorted by link
+    order = np.argsort(np.concatenate([g.indices for g in groups]))
+    if np.any(order != np.arange(len(order))):
+        planes = [plane[..., order] for plane in planes]  # back to the given order
+    return tuple(planes)
+
+
 def posed_spheres(spheres: LinkSpheres, link_positions: jnp.ndarray, link_rotations: jnp.ndarray) -> jnp.ndarray:
     """World centres [..., spheres, 3] from batched link poses ([..., links, 3], [..., links, 3, 3]).
 
-    The groups of `posed_sphere_groups`, stacked; spheres keep their order in `spheres`.
+    `posed_sphere_planes` stacked; spheres keep their order in `spheres`.
     """
-    groups = posed_sphere_groups(spheres, link_positions, link_rotations)
-    centres = jnp.concatenate([jnp.stack([g.x, g.y, g.z], -1) for g in groups], -2)  # sorted by link
-    order = np.concatenate([g.indices for g in groups])
-    if np.any(order != np.arange(len(order))):
-        centres = centres[..., np.argsort(order), :]  # back to the given order
-    return centres
+    return jnp.stack(posed_sphere_planes(spheres, link_positions, link_rotations), -1)
 
 
 def load_skip_pairs(path: str | Path) -> tuple[tuple[str, str], ...]:
