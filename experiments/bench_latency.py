@@ -54,6 +54,7 @@ from common import (  # noqa: I001  (must come before jax: it sets XLA_FLAGS)
     run_metadata,
     set_xla_flags,
     summarize_ms,
+    time_calls,
     write_json,
 )
 
@@ -352,24 +353,6 @@ def run_grid(args, chain, start, meta, t0):
 # ---------------------------------------------------------------------------------------------
 
 
-def time_fn(fn, arg_sets, calls, warmup):
-    """compile_s and per-call ms of fn(*args) cycling through `arg_sets`."""
-    begin = time.perf_counter()
-    jax.block_until_ready(fn(*arg_sets[0]))
-    compile_s = time.perf_counter() - begin
-    for k in range(warmup):
-        jax.block_until_ready(fn(*arg_sets[k % len(arg_sets)]))
-    times = np.empty(calls)
-    for k in range(calls):
-        args = arg_sets[k % len(arg_sets)]
-        begin = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times[k] = time.perf_counter() - begin
-    out = dict(compile_s=compile_s, calls=calls)
-    out.update(summarize_ms(times))
-    return out
-
-
 def run_stages(args, chain, start, meta):
     particles = (args.particles or [TINY_SIZES["particles"] if args.tiny else 500])[0]
     horizon = (args.horizon or [TINY_SIZES["horizon"] if args.tiny else 30])[0]
@@ -426,7 +409,7 @@ def run_stages(args, chain, start, meta):
     stages = []
 
     def stage(name, fn, arg_sets, group):
-        result = time_fn(jax.jit(fn), arg_sets, calls, warmup)
+        result = time_calls(jax.jit(fn), arg_sets, calls, warmup)
         result.update(stage=name, group=group)
         stages.append(result)
         print(f"  {name:44s} {result['median_ms']:9.3f} ms  (p10 {result['p10_ms']:.3f}, p90 {result['p90_ms']:.3f};"

@@ -159,6 +159,28 @@ def summarize_ms(seconds) -> dict:
     }
 
 
+def time_calls(fn, arg_sets, calls: int, warmup: int) -> dict:
+    """compile_s (the first call: trace + compile + one run), calls, and `summarize_ms` of `calls`
+    timed calls of fn(*args) after `warmup` more untimed ones, cycling through `arg_sets`; every
+    call is waited for with `jax.block_until_ready`."""
+    import time
+
+    import jax
+
+    begin = time.perf_counter()
+    jax.block_until_ready(fn(*arg_sets[0]))
+    compile_s = time.perf_counter() - begin
+    for k in range(warmup):
+        jax.block_until_ready(fn(*arg_sets[k % len(arg_sets)]))
+    times = []
+    for k in range(calls):
+        args = arg_sets[k % len(arg_sets)]
+        begin = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - begin)
+    return dict(compile_s=compile_s, calls=calls, **summarize_ms(times))
+
+
 def write_json(path, data) -> None:
     """Writes `data` as indented JSON, atomically (a partial file never replaces a complete one)."""
     path = os.fspath(path)

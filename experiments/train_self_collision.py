@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import set_xla_flags
+from common import set_xla_flags, time_calls
 
 set_xla_flags()
 
@@ -169,14 +169,7 @@ def evaluation_ms(net, q_sample, count: int = 15_000, calls: int = 30) -> float:
     """Median time [ms] of one jitted net evaluation on `count` configurations (500 x 30 rollout
     states: what the cost evaluates per MPC step)."""
     q = jnp.asarray(np.repeat(np.asarray(q_sample[:1], np.float32), count, 0))
-    run = jax.jit(lambda q: net(q))
-    run(q).block_until_ready()
-    times = []
-    for _ in range(calls):
-        began = time.perf_counter()
-        run(q).block_until_ready()
-        times.append(time.perf_counter() - began)
-    return round(1e3 * float(np.median(times)), 2)
+    return round(time_calls(jax.jit(lambda q: net(q)), [(q,)], calls, warmup=0)["median_ms"], 2)
 
 
 def plot(path: Path, histories: dict) -> None:
