@@ -37,11 +37,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.costs.collision import SelfCollisionCost, WorldCollisionCost, moving_spheres  # noqa: E402
+from storm_jax.costs.collision import SelfCollisionCost, WorldCollisionCost, world_clearance  # noqa: E402
 from storm_jax.learned import LearnedSelfCollisionCost  # noqa: E402
 from storm_jax.robot.kinematics import _frames  # noqa: E402
-from storm_jax.robot.spheres import posed_spheres  # noqa: E402
-from storm_jax.world import world_signed_distance  # noqa: E402
 
 # (centre [3], half size [3]) per box, metres.
 SCENES = {
@@ -90,20 +88,6 @@ def scene_goals(chain, count: int, seed: int):
     return start, goals
 
 
-def clearance(chain, joint_positions, world):
-    """Minimum over steps and moving spheres of sd(centre) - r [worlds]: the closest approach."""
-    spheres = moving_spheres(chain, None, ("panda_link0",))
-
-    def one(q):
-        rotations, positions = _frames(chain, q)
-        centres = posed_spheres(spheres, jnp.stack(positions), jnp.stack(rotations))
-        return (world_signed_distance(world, centres) - spheres.radii).min()
-
-    q = jnp.asarray(joint_positions, jnp.float32)
-    values = jax.jit(jax.vmap(jax.vmap(one)))(q)
-    return np.asarray(values).min(-1)
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant
@@ -136,7 +120,8 @@ def main(argv=None) -> int:
             loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps))
             log = run_episodes(loop, starts, goals, args.seed, chunk_size=args.episodes)
             metrics = episode_metrics(log, chain)
-            closest = clearance(chain, log.joint_positions, world)
+            # per episode: the closest approach over all steps
+            closest = np.asarray(jax.jit(lambda q: world_clearance(chain, world, q))(log.joint_positions)).min(-1)
             record = {
                 "success_rate": float(metrics["success"].mean()),
                 "median_time_to_reach_s": (float(np.median(metrics["time_to_reach"][metrics["success"]]))

@@ -202,15 +202,12 @@ def test_scene_obstacles_build_and_reject_bad_input(chain):
 
 
 def test_scene_obstacles_match_the_controller_world(chain):
-    """MuJoCo's signed distance of every moving robot sphere to a rotated box and a sphere obstacle
-    (2 m margin: every pair reports one) equals the controller's world SDF of the posed spheres
-    minus their radii: the plant and the collision costs see the same obstacles. (The margin is
+    """MuJoCo's smallest signed distance of the moving robot spheres to a rotated box and a sphere
+    obstacle (2 m margin: every pair reports one) equals `world_clearance` on the scene's world:
+    the plant and the collision costs see the same obstacles. (The margin is
     set in the spec: MuJoCo ignores geom_margin changed after compiling for static world geoms.
     The base link's spheres are static too, so MuJoCo never pairs them with the world.)"""
-    from storm_jax.costs.collision import moving_spheres
-    from storm_jax.robot.kinematics import forward_kinematics
-    from storm_jax.robot.spheres import posed_spheres
-    from storm_jax.world import world_signed_distance
+    from storm_jax.costs.collision import world_clearance
 
     turn = (np.cos(0.4), 0.2 * np.sin(0.4), 0.0, np.sqrt(0.96) * np.sin(0.4))  # 0.8 rad about a tilted axis
     scene = sim.SceneConfig(floor=False, self_collision=False,
@@ -221,7 +218,7 @@ def test_scene_obstacles_match_the_controller_world(chain):
         geom.margin = 2.0
     model = spec.compile()
     data = mujoco.MjData(model)
-    spheres = moving_spheres(chain, None, ("panda_link0",))
+    world = scene.world()
     rng = np.random.default_rng(5)
     lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
     penetrating = 0
@@ -229,9 +226,7 @@ def test_scene_obstacles_match_the_controller_world(chain):
         data.qpos[:] = q
         mujoco.mj_forward(model, data)
         reference = data.contact.dist[: data.ncon].min()
-        poses = forward_kinematics(chain, q)
-        centres = posed_spheres(spheres, poses.positions, poses.rotations)
-        ours = float((world_signed_distance(scene.world(), centres) - spheres.radii).min())
+        ours = float(world_clearance(chain, world, q))
         assert abs(reference - ours) < 2e-4, (q, reference, ours)
         penetrating += ours < 0
     assert penetrating >= 2  # some samples are inside an obstacle (checks the sign there too)
@@ -479,11 +474,8 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, 
     4 goals): with +1.86 to +2.0 cm minimum clearance, no contact, 0.83-0.91 m -> 3.9-9.7 cm
     from the goals. (In other runs with other keys one goal in four stayed in front of the blocks,
     ~0.55 m away: a local minimum at this small size, hence "most" below.)"""
-    from storm_jax.costs.collision import WorldCollisionCost
+    from storm_jax.costs.collision import WorldCollisionCost, world_clearance
     from storm_jax.robot.kinematics import forward_kinematics
-    from storm_jax.world import world_signed_distance
-    from storm_jax.costs.collision import moving_spheres
-    from storm_jax.robot.spheres import posed_spheres
 
     scene = sim.SceneConfig(obstacles=(sim.Box(center=(0.45, 0.05, 0.2), half_size=(0.07, 0.07, 0.2)),
                                        sim.Box(center=(0.62, -0.12, 0.15), half_size=(0.06, 0.06, 0.15))))
@@ -492,15 +484,10 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, 
     down = np.asarray(matrix_to_quaternion(start_pose.rotations[chain.end_effector]), np.float64)
     goals = [storm_jax.make_goal(chain, position, down / np.linalg.norm(down))
              for position in ((0.472, -0.428, 0.195), (0.373, -0.362, 0.3), (0.467, -0.372, 0.255), (0.52, -0.362, 0.19))]
-    spheres = moving_spheres(chain, None, ("panda_link0",))
 
     @jax.jit
-    def clearance(q):  # [worlds, steps, dof] -> [worlds]: min over steps and spheres of sd - r
-        def one(q):
-            poses = forward_kinematics(chain, q)
-            return (world_signed_distance(world, posed_spheres(spheres, poses.positions, poses.rotations))
-                    - spheres.radii).min()
-        return jax.vmap(jax.vmap(one))(q).min(-1)
+    def clearance(q):  # [worlds, steps, dof] -> [worlds]: closest approach over the episode
+        return world_clearance(chain, world, q).min(-1)
 
 
     def config(extra=()):

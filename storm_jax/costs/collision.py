@@ -37,7 +37,7 @@ from storm_jax.robot.spheres import (
 
 __all__ = [
     "RobotCollisionModel", "SelfCollisionCost", "StaticData", "VoxelCollisionCost", "WorldCollisionCost",
-    "moving_spheres", "configuration_self_distance",
+    "moving_spheres", "configuration_self_distance", "world_clearance",
     "default_spheres_file",
     "robot_collision_model", "self_collision_pairs", "self_distance", "self_distance_xyz",
 ]
@@ -172,6 +172,26 @@ def configuration_self_distance(chain: KinematicChain, joint_positions: jnp.ndar
     def one(q):
         rotations, positions = _frames(chain, q)
         return self_distance(model, posed_spheres(model.spheres, jnp.stack(positions), jnp.stack(rotations)))
+
+    q = jnp.asarray(joint_positions, jnp.float32)
+    flat = q.reshape(-1, q.shape[-1])
+    return jax.vmap(one)(flat).reshape(q.shape[:-1])
+
+
+def world_clearance(chain: KinematicChain, world, joint_positions: jnp.ndarray, spheres_file: str | Path | None = None,
+                    ignore_links=("panda_link0",)) -> jnp.ndarray:
+    """Closest approach [...] of the link spheres to a PrimitiveWorld for configurations [..., dof]:
+    min over the spheres (those of `ignore_links` left out) of sd(centre) - r; < 0 is penetration.
+    jit/vmap-able (the measure WorldCollisionCost's hinge is built on)."""
+    from storm_jax.robot.kinematics import _frames
+    from storm_jax.world import world_signed_distance_xyz
+
+    spheres = moving_spheres(chain, spheres_file, ignore_links)
+
+    def one(q):
+        rotations, positions = _frames(chain, q)
+        x, y, z = posed_sphere_planes(spheres, jnp.stack(positions), jnp.stack(rotations))
+        return (world_signed_distance_xyz(world, x, y, z) - spheres.radii).min(-1)
 
     q = jnp.asarray(joint_positions, jnp.float32)
     flat = q.reshape(-1, q.shape[-1])
