@@ -379,7 +379,8 @@ def run_stages(args, chain, start, meta):
 
     def sample(key, policy):
         return controller.particle_controls(shift_policy(policy, config.shift_steps, config.shift_fill),
-                                 sample_noise(config.sampler, key, sampled, horizon, dof))
+                                            sample_noise(config.sampler, key, sampled, horizon, dof),
+                                            state.joint_velocities)
 
     def kinematics(q):
         position, rotation, jac = sj.pose_and_jacobian(chain, q)

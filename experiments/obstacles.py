@@ -7,7 +7,7 @@ Scenes (robot base frame, the floor z = 0 is the table the robot stands on):
 The start is robot.json's "start" (end effector at y ~ +0.47); the goals lie beyond the
 obstacles (y < -0.3), gripper pointing down, with a few cm of random offset per goal.
 
-Per scene and cost set: success (episode_metrics' held-reach criterion), minimum clearance (exact
+Per scene and cost set: success (episode_metrics': reached and held to the end), minimum clearance (exact
 signed distance of the link spheres to the obstacles and the table over the episode, base link
 excluded; < 0: penetration), control steps with MJX scene contact (floor included) and with self
 contact, and time to reach.
@@ -124,8 +124,8 @@ def main(argv=None) -> int:
             closest = np.asarray(jax.jit(lambda q: world_clearance(chain, world, q))(log.joint_positions)).min(-1)
             record = {
                 "success_rate": float(metrics["success"].mean()),
-                "median_time_to_reach_s": (float(np.median(metrics["time_to_reach"][metrics["success"]]))
-                                           if metrics["success"].any() else None),
+                "median_time_to_reach_s": (float(np.median(metrics["time_to_reach"][metrics["reached"]]))
+                                           if metrics["reached"].any() else None),
                 "min_clearance_m": float(closest.min()),
                 "median_min_clearance_m": float(np.median(closest)),
                 "scene_contact_steps_mean": float(metrics["scene_contact_steps"].mean()),

@@ -1,8 +1,10 @@
 """Reaching benchmark on the MJX plant: the README's main demo.
 
-Samples N reachable goal poses (FK of random in-limit configurations near the start, seeded,
-away from the start), runs them all through the MPC + MJX closed loop, prints a summary table and
-writes DIR/results.json, DIR/errors.png and, with --rerun, DIR/episodes.rrd.
+Samples N reachable goal poses (the "local" goal set: FK of random collision-free, in-limit
+configurations near the start, seeded, away from the start), runs them all through the MPC + MJX
+closed loop, prints a summary table and writes DIR/results.json, DIR/errors.png and, with --rerun,
+DIR/episodes.rrd. Success is "held to the end": within 1 cm / 0.05 rad from the first time the goal
+is reached (and held 0.2 s) to the end of the episode.
 
     python experiments/reach.py                       # 32 goals, STORM's defaults, < 3 min on 2 CPU cores
     python experiments/reach.py --episodes 4 --particles 64 --horizon 15 --duration 1 --rerun
@@ -25,7 +27,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.goals import default_min_manipulability, sample_reaching_goals  # noqa: E402
+from storm_jax.goals import GOAL_SETS, default_min_manipulability, sample_goal_set  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -37,8 +39,9 @@ def parse_args(argv=None):
     parser.add_argument("--particles", type=int, default=500, help="MPC particles (default 500, STORM's)")
     parser.add_argument("--horizon", type=int, default=30, help="MPC horizon steps (default 30, STORM's)")
     parser.add_argument("--iterations", type=int, default=1, help="MPPI iterations per control step (default 1)")
-    parser.add_argument("--spread", type=float, default=1.0,
-                        help="goal configurations are the start plus U[-spread, spread] rad per joint (default 1)")
+    parser.add_argument("--goal-set", default="local", choices=GOAL_SETS,
+                        help="which goal set (storm_jax.goals.sample_goal_set; default local: the start plus "
+                             "U[-1, 1] rad per joint)")
     parser.add_argument("--min-manipulability", type=float, default=None,
                         help="keep goals whose configuration has sqrt(det(J J^T)) at least this (default: the "
                              "manipulability cost's threshold, 0.05: below it that cost pulls away from the goal)")
@@ -88,7 +91,7 @@ def plot_errors(path: Path, metrics: dict, control_dt: float) -> None:
         bottom.plot(time_axis, orientation[i], color=colour, alpha=0.5, lw=1)
     top.axhline(1.0, color="k", ls="--", lw=0.8)
     bottom.axhline(0.05, color="k", ls="--", lw=0.8)
-    top.set(yscale="log", ylabel="position error [cm]", title="MPC on the MJX plant (green: reached)")
+    top.set(yscale="log", ylabel="position error [cm]", title="MPC on the MJX plant (green: held to the end)")
     bottom.set(yscale="log", ylabel="orientation error [rad]", xlabel="time [s]")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
@@ -105,8 +108,9 @@ def main(argv=None) -> int:
     controller = sj.make_mpc(chain, config)
     if args.min_manipulability is None:
         args.min_manipulability = default_min_manipulability(config.costs)
-    goals, goal_configurations = sample_reaching_goals(chain, args.episodes, args.seed, start, spread=args.spread,
-                                                       min_manipulability=args.min_manipulability)
+    goal_set = sample_goal_set(chain, args.goal_set, args.episodes, args.seed, start,
+                               min_manipulability=args.min_manipulability)
+    goals, goal_configurations = list(goal_set.goals), goal_set.configurations
 
     from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant, summarize
     from storm_jax.sim.episodes import run_episodes
@@ -125,7 +129,10 @@ def main(argv=None) -> int:
 
     args.output.mkdir(parents=True, exist_ok=True)
     results = {
-        "success_rate": summary["success_rate"],
+        "success_rate": summary["success_rate"],  # held to the end of the episode
+        "reach_rate": summary["reach_rate"],  # reached (and held 0.2 s) at some point
+        "num_left_after_reach": summary["num_left_after_reach"],
+        "median_settling_time_s": summary["median_settling_time"],
         "median_final_position_error_m": summary["median_final_position_error"],
         "p95_final_position_error_m": summary["p95_final_position_error"],
         "median_final_orientation_error_rad": summary["median_final_orientation_error"],
@@ -140,6 +147,8 @@ def main(argv=None) -> int:
                    "mpc": config_record(config), "loop": config_record(loop.config),
                    "scene": config_record(plant.scene), "tracking": config_record(plant.tracking),
                    "start_configuration": start.tolist(), "jax_version": jax.__version__,
+                   "goal_set": {"name": goal_set.name, "version": goal_set.version, "tries": goal_set.tries,
+                                "rejected": goal_set.rejected},
                    "devices": [str(d) for d in jax.devices()]},
         "episodes": [
             {
@@ -147,7 +156,9 @@ def main(argv=None) -> int:
                 "goal_quaternion": np.asarray(goal.quaternion).tolist(),
                 "goal_configuration": goal_configurations[i].tolist(),
                 "success": bool(metrics["success"][i]),
-                "time_to_reach_s": float(metrics["time_to_reach"][i]) if metrics["success"][i] else None,
+                "reached": bool(metrics["reached"][i]),
+                "time_to_reach_s": float(metrics["time_to_reach"][i]) if metrics["reached"][i] else None,
+                "settling_time_s": float(metrics["settling_time"][i]) if metrics["success"][i] else None,
                 "final_position_error_m": float(metrics["final_position_error"][i]),
                 "final_orientation_error_rad": float(metrics["final_orientation_error"][i]),
                 "joint_limit_violation_rad": float(metrics["joint_limit_violation"][i]),
@@ -173,7 +184,8 @@ def main(argv=None) -> int:
         record_episodes(args.output / "episodes.rrd", chain, spheres, chosen, config.control_dt)
 
     rows = [
-        ("success rate", f"{100 * results['success_rate']:.0f} % of {args.episodes}"),
+        ("held to the end (success)", f"{100 * results['success_rate']:.0f} % of {args.episodes}"),
+        ("reached at some point", f"{100 * results['reach_rate']:.0f} % ({results['num_left_after_reach']} left again)"),
         ("final position error, median / p95", f"{100 * results['median_final_position_error_m']:.2f} / "
                                                f"{100 * results['p95_final_position_error_m']:.2f} cm"),
         ("final orientation error, median", f"{results['median_final_orientation_error_rad']:.3f} rad"),

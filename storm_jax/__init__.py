@@ -23,6 +23,7 @@ from storm_jax.costs import (
     BUILTIN_COSTS,
     CostTerm,
     EndEffectorVelocityCost,
+    JointVelocityCost,
     GoalPoseCost,
     JointBoundsCost,
     ManipulabilityCost,
@@ -33,7 +34,7 @@ from storm_jax.costs import (
     costs_from_dict,
     reacher_costs,
 )
-from storm_jax.goals import sample_reaching_goals
+from storm_jax.goals import GOAL_SETS, GoalSet, sample_goal_set, sample_reaching_goals
 from storm_jax.geometry import matrix_to_quaternion, quaternion_to_matrix, rotation_angle
 from storm_jax.integrate import JointTrajectory, dt_schedule, integrate
 from storm_jax.policy import GaussianPolicy, mppi_weights, shift_policy, update_policy

@@ -33,6 +33,7 @@ class MPCConfig:
     control_dt: float = 0.02  # period of the control loop: the command is integrated over it [s]
 
     beta: float = 1.0  # MPPI temperature
+    relative_temperature: bool = False  # beta in units of median(C) - min(C) over the particles
     gamma: float = 0.98  # discount per step
     step_size_mean: float = 0.98
     step_size_covariance: float = 0.7
@@ -42,10 +43,13 @@ class MPCConfig:
     covariance_floor: float = 0.005  # kappa
 
     num_null_particles: int = 5  # zero-acceleration particles
+    # One particle per time T [s]: decelerate from the measured velocity to rest in T, then stay.
+    brake_times: tuple[float, ...] = ()
     include_mean_particle: bool = True  # the current mean as one particle
     max_acceleration: float | None = 5.0  # clamp on sampled accelerations (and the chain's limits)
     shift_steps: int = 1
     shift_fill: str = "repeat"  # or "zero"
+    shift_mode: str = "index"  # "index": drop the first shift_steps rows; "time": resample in time (time_shift_matrix)
     command_from: str = "mean"  # or "best": the first action of the lowest-cost particle
     num_top_paths: int = 5  # end-effector paths of the best particles in `info`
 
@@ -53,6 +57,13 @@ class MPCConfig:
     costs: tuple[CostTerm, ...] = dataclasses.field(default_factory=reacher_costs)
     terminal_costs: tuple[CostTerm, ...] = ()  # evaluated on the last state only, added at h = H-1
     state_limit_tolerance: float = 0.02  # how far [rad or m] a measured state may lie past its limits
+    # Particles split between noise scales: ((scale, fraction), ...) multiplies the policy's standard
+    # deviation for that fraction of the sampled particles; () = all at scale 1.
+    noise_scales: tuple[tuple[float, float], ...] = ()
+    # The start state of each step is last_command + feedback * (measured - last_command), per
+    # position and velocity: 1 plans from the measurement, 0 from the last command (open loop).
+    feedback_position: float = 1.0
+    feedback_velocity: float = 1.0
 
     def __post_init__(self):
         def positive_int(name, minimum=1):
@@ -64,9 +75,18 @@ class MPCConfig:
             positive_int(name)
         for name in ("num_null_particles", "shift_steps", "num_top_paths"):
             positive_int(name, 0)
-        reserved = self.num_null_particles + int(self.include_mean_particle)
+        object.__setattr__(self, "noise_scales", tuple((float(a), float(b)) for a, b in self.noise_scales))
+        if self.noise_scales and (not all(a > 0 and b > 0 for a, b in self.noise_scales)
+                                  or abs(sum(b for _, b in self.noise_scales) - 1.0) > 1e-6):
+            raise ValueError(f"MPCConfig.noise_scales must be ((scale > 0, fraction > 0), ...) with fractions "
+                             f"summing to 1, got {self.noise_scales!r}")
+        object.__setattr__(self, "brake_times", tuple(float(t) for t in self.brake_times))
+        if not all(t > 0 and t == t for t in self.brake_times):
+            raise ValueError(f"MPCConfig.brake_times must be durations > 0 [s], got {self.brake_times!r}")
+        reserved = self.num_null_particles + int(self.include_mean_particle) + len(self.brake_times)
         if reserved >= self.num_particles:
-            raise ValueError(f"num_particles ({self.num_particles}) must exceed the null and mean particles ({reserved})")
+            raise ValueError(f"num_particles ({self.num_particles}) must exceed the null, mean and brake particles "
+                             f"({reserved})")
         if self.num_top_paths > self.num_particles:
             raise ValueError("num_top_paths cannot exceed num_particles")
         if self.shift_steps >= self.horizon:
@@ -76,13 +96,15 @@ class MPCConfig:
                 raise ValueError(f"MPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if self.max_dt < self.dt:
             raise ValueError(f"max_dt ({self.max_dt}) must be >= dt ({self.dt})")
-        for name in ("gamma", "step_size_mean", "step_size_covariance"):
+        for name in ("gamma", "step_size_mean", "step_size_covariance", "feedback_position", "feedback_velocity"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"MPCConfig.{name} must be in [0, 1], got {getattr(self, name)!r}")
         if self.covariance_type not in COVARIANCE_TYPES:
             raise ValueError(f"covariance_type must be one of {COVARIANCE_TYPES}, got {self.covariance_type!r}")
         if self.shift_fill not in ("repeat", "zero"):
             raise ValueError(f"shift_fill must be 'repeat' or 'zero', got {self.shift_fill!r}")
+        if self.shift_mode not in ("index", "time"):
+            raise ValueError(f"shift_mode must be 'index' or 'time', got {self.shift_mode!r}")
         if self.command_from not in ("mean", "best"):
             raise ValueError(f"command_from must be 'mean' or 'best', got {self.command_from!r}")
         if self.max_acceleration is not None and not self.max_acceleration > 0:
@@ -98,9 +120,20 @@ class MPCConfig:
         if not any(term.active for term in self.costs + self.terminal_costs):
             raise ValueError("MPCConfig.costs (with terminal_costs) needs at least one term with a weight > 0")
 
+    def particle_noise_scales(self):
+        """[num_sampled_particles] the noise scale of each sampled particle (numpy float32)."""
+        import numpy as np
+
+        n = self.num_sampled_particles
+        if not self.noise_scales:
+            return np.ones(n, np.float32)
+        counts = [int(round(fraction * n)) for _, fraction in self.noise_scales]
+        counts[-1] = n - sum(counts[:-1])
+        return np.concatenate([np.full(c, scale, np.float32) for (scale, _), c in zip(self.noise_scales, counts)])
+
     @property
     def num_sampled_particles(self) -> int:
-        return self.num_particles - self.num_null_particles - int(self.include_mean_particle)
+        return self.num_particles - self.num_null_particles - int(self.include_mean_particle) - len(self.brake_times)
 
     def replace(self, **changes) -> "MPCConfig":
         return dataclasses.replace(self, **changes)

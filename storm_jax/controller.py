@@ -21,7 +21,7 @@ from flax import struct
 from storm_jax.config import MPCConfig
 from storm_jax.costs.base import Rollout, evaluate_terms
 from storm_jax.integrate import JointTrajectory, dt_schedule, integrate
-from storm_jax.policy import GaussianPolicy, shift_policy, update_policy
+from storm_jax.policy import GaussianPolicy, shift_policy, time_shift_matrix, update_policy
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.kinematics import _frames, _jacobian_from_frames, check_joint_vector
 from storm_jax.sampling import make_noise_bank, sample_noise
@@ -61,11 +61,18 @@ class Goal:
 
 @struct.dataclass
 class MPCParams:
-    """What one step carries to the next: the policy, the goal, and the PRNG key."""
+    """What one step carries to the next: the policy, the goal, the PRNG key and the last command.
+
+    `command` is the JointCommand the previous step issued (after `init`: the initial state). The
+    step's start state blends it with the measurement (MPCConfig.feedback_position /
+    feedback_velocity), so a plant that executes commands imperfectly does not feed its error back
+    into the next command.
+    """
 
     policy: GaussianPolicy
     goal: Any
     key: jax.Array
+    command: Any = None
 
 
 @struct.dataclass
@@ -97,6 +104,25 @@ def stack_problems(trees):
     if not trees:
         raise ValueError("stack_problems needs at least one pytree")
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def brake_profile(dt, brake_times) -> np.ndarray:
+    """[len(brake_times), horizon]: per brake particle, the share of the start velocity each step removes.
+
+    A brake particle decelerates at a constant rate from the start velocity to rest in T seconds
+    and then stays at rest: step h (lasting dt[h]) gets acceleration -qd_0 * profile[h] with
+    profile[h] = (its time inside [0, T]) / (dt[h] T), so the velocities reach exactly 0 at T (or
+    at the end of the horizon, if T is longer). The controller clips them to the acceleration limit
+    like every particle, so from a high speed a short brake stops later than T.
+    """
+    dt = np.asarray(dt, np.float64)
+    ends = np.cumsum(dt)
+    profiles = []
+    for duration in brake_times:
+        duration = min(float(duration), float(ends[-1]))
+        inside = np.clip(np.minimum(ends, duration) - (ends - dt), 0.0, None)
+        profiles.append(inside / (dt * duration))
+    return np.asarray(profiles, np.float32).reshape(len(profiles), dt.shape[0])
 
 
 def _concrete(x) -> bool:
@@ -165,7 +191,7 @@ class Controller(NamedTuple):
     mpc_step: Any  # the same, jitted, no checks
     rollout: Any  # (state, controls [H, dof]) -> Rollout
     trajectory_costs: Any  # (rollout, goal) -> ({name: [H]}, total [H])
-    particle_controls: Any  # (policy, noise [sampled, H, dof]) -> clipped controls [particles, H, dof]
+    particle_controls: Any  # (policy, noise [sampled, H, dof], start velocities [dof]) -> controls [particles, H, dof]
     step_outputs: Any  # (state, policy, key, controls, totals, goal) -> mpc_step's outputs (its epilogue)
     config: MPCConfig
     chain: KinematicChain
@@ -229,13 +255,24 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
     def discounted(per_step):
         return (per_step * discount).sum(-1)
 
-    def particle_controls(policy: GaussianPolicy, noise: jnp.ndarray) -> jnp.ndarray:
-        sampled = policy.mean + jnp.sqrt(policy.covariance) * noise  # [sampled, H, dof]
+    time_shift = jnp.asarray(time_shift_matrix(dt, config.shift_steps, config.shift_fill))
+    noise_scale = jnp.asarray(config.particle_noise_scales()[:, None, None], jnp.float32)  # [sampled, 1, 1]
+
+    brake_profiles = jnp.asarray(brake_profile(dt, config.brake_times))  # [brakes, H]
+
+    def particle_controls(policy: GaussianPolicy, noise: jnp.ndarray, start_velocities: jnp.ndarray) -> jnp.ndarray:
+        """Sampled, mean, null and brake particles, clipped: [particles, H, dof].
+
+        noise [sampled, H, dof]; start_velocities [dof]: the brake particles decelerate from them.
+        """
+        sampled = policy.mean + jnp.sqrt(policy.covariance) * noise_scale * noise  # [sampled, H, dof]
         parts = [sampled]
         if config.include_mean_particle:
             parts.append(policy.mean[None])
         if config.num_null_particles:
             parts.append(jnp.zeros((config.num_null_particles, horizon, dof), jnp.float32))
+        if config.brake_times:
+            parts.append(-brake_profiles[:, :, None] * start_velocities)
         controls = jnp.concatenate(parts, axis=0)
         return jnp.clip(controls, -acceleration_limit, acceleration_limit)
 
@@ -249,15 +286,19 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
             policy, key, _, _ = carry
             key, noise_key = jax.random.split(key)
             noise = bank if bank is not None else sample_noise(config.sampler, noise_key, num_sampled, horizon, dof)
-            controls = particle_controls(policy, noise)
+            controls = particle_controls(policy, noise, state.joint_velocities)
             _, totals = evaluate(state, params.goal, controls)
             policy = update_policy(
                 policy, controls, totals, beta=config.beta, step_size_mean=config.step_size_mean,
                 step_size_covariance=config.step_size_covariance, covariance_type=config.covariance_type,
-                adapt_covariance=config.adapt_covariance, covariance_floor=config.covariance_floor)
+                adapt_covariance=config.adapt_covariance, covariance_floor=config.covariance_floor,
+                relative_temperature=config.relative_temperature)
             return policy, key, controls, totals
 
-        policy = shift_policy(params.policy, config.shift_steps, config.shift_fill)
+        if config.shift_mode == "time":
+            policy = params.policy.replace(mean=time_shift @ params.policy.mean)
+        else:
+            policy = shift_policy(params.policy, config.shift_steps, config.shift_fill)
         empty = (jnp.zeros((config.num_particles, horizon, dof), jnp.float32), jnp.zeros(config.num_particles, jnp.float32))
         return jax.lax.fori_loop(0, config.iterations, iteration, (policy, params.key) + empty)
 
@@ -291,24 +332,32 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
             top_ee_paths=shown_rollouts.ee_positions[2:],
             covariance=policy.covariance,
         )
-        return command, MPCParams(policy=policy, goal=goal, key=key), info
+        return command, MPCParams(policy=policy, goal=goal, key=key, command=command), info
+
+    def start_state(measured: RobotState, last: JointCommand) -> RobotState:
+        """The state the step plans from: the last command corrected toward the measurement."""
+        q = last.joint_positions + config.feedback_position * (measured.joint_positions - last.joint_positions)
+        qd = last.joint_velocities + config.feedback_velocity * (measured.joint_velocities - last.joint_velocities)
+        return RobotState(q, qd, measured.joint_accelerations)
 
     def mpc_step(state: RobotState, params: MPCParams):
         state = RobotState(*(jnp.asarray(x, jnp.float32) for x in state))
+        state = start_state(state, params.command)
         policy, key, controls, totals = optimise(state, params)
         return step_outputs(state, policy, key, controls, totals, params.goal)
 
     jitted_step = jax.jit(mpc_step)
 
     def init(state, goal, key) -> MPCParams:
-        """Initial params: zero mean, the configured covariance, the goal, and the PRNG key."""
-        check_state(chain, state, config.state_limit_tolerance)
+        """Initial params: zero mean, the configured covariance, the goal, the PRNG key, and the
+        state as the last command."""
+        state = check_state(chain, state, config.state_limit_tolerance)
         goal = check_goal(chain, goal)
         if not (isinstance(key, jax.Array) and (jnp.issubdtype(key.dtype, jax.dtypes.prng_key) or key.shape == (2,))):
             raise TypeError("key must be a JAX PRNG key, e.g. jax.random.key(0)")
         policy = GaussianPolicy(mean=jnp.zeros((horizon, dof), jnp.float32),
                                 covariance=jnp.full((dof,), config.initial_covariance, jnp.float32))
-        return MPCParams(policy=policy, goal=goal, key=key)
+        return MPCParams(policy=policy, goal=goal, key=key, command=JointCommand(*state))
 
     def step(state, params: MPCParams):
         """Checks the state and goal (clear errors before tracing), then runs the jitted step."""
@@ -318,6 +367,8 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
         params = params.replace(goal=check_goal(chain, params.goal))
         if params.policy.mean.shape != (horizon, dof):
             raise ValueError(f"params.policy.mean must have shape {(horizon, dof)}, got {params.policy.mean.shape}")
+        if not isinstance(params.command, JointCommand):
+            raise TypeError("params.command must be the JointCommand of the last step (use the params init returns)")
         return jitted_step(state, params)
 
     return Controller(init=init, step=step, mpc_step=jitted_step, rollout=rollout,

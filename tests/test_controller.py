@@ -187,3 +187,60 @@ def test_goal_carrying_a_world_changes_every_call_without_recompiling(panda):
         costs.append(float(info.term_costs["world_collision"]))
     assert controller.mpc_step._cache_size() == 1
     assert costs == sorted(costs) and costs[-1] > costs[0]  # the cost saw each new world
+
+
+def test_brake_particles_come_to_rest_at_their_time(panda):
+    from storm_jax.controller import brake_profile
+
+    dt = sj.dt_schedule(30, 0.02, 0.2)
+    velocity = np.array([0.5, -0.3, 0.2, 0.4, -0.1, 0.6, -0.7], np.float32)
+    profiles = brake_profile(dt, (0.1, 0.33, 10.0))
+    ends = np.cumsum(dt.astype(np.float64))
+    for profile, duration in zip(profiles, (0.1, 0.33, ends[-1])):
+        accelerations = -profile[:, None] * velocity
+        trajectory = sj.integrate(np.zeros(7, np.float32), velocity, jnp.asarray(accelerations), dt)
+        speeds = np.abs(np.asarray(trajectory.joint_velocities))
+        after = ends >= duration - 1e-6
+        assert speeds[after].max() < 1e-5  # at rest from T on
+        assert (speeds[~after] > 1e-3).all()  # still moving before
+        rates = accelerations[~after & (ends <= duration)] / -velocity  # constant deceleration
+        np.testing.assert_allclose(rates, 1.0 / duration, rtol=1e-5)
+    config = sj.MPCConfig(num_particles=40, horizon=30, brake_times=(0.1, 0.33))
+    controller = sj.make_mpc(panda, config)
+    policy = sj.GaussianPolicy(jnp.zeros((30, 7)), jnp.full(7, 0.1))
+    controls = controller.particle_controls(policy, jnp.zeros((config.num_sampled_particles, 30, 7)), velocity)
+    assert controls.shape == (40, 30, 7)
+    # like every particle, clipped to the acceleration limit (5 rad/s^2: 0.7 rad/s cannot stop in 0.1 s)
+    np.testing.assert_allclose(controls[-2:], np.clip(-profiles[:2, :, None] * velocity, -5.0, 5.0), atol=1e-6)
+
+
+def test_noise_scales_split_the_sampled_particles(panda):
+    config = sj.MPCConfig(num_particles=106, horizon=6, noise_scales=((1.0, 0.7), (0.1, 0.3)))
+    scales = config.particle_noise_scales()
+    assert scales.shape == (100,) and (scales == 1.0).sum() == 70 and (scales == np.float32(0.1)).sum() == 30
+    controller = sj.make_mpc(panda, config)
+    policy = sj.GaussianPolicy(jnp.zeros((6, 7)), jnp.full(7, 0.04))
+    noise = jnp.ones((100, 6, 7))
+    controls = np.asarray(controller.particle_controls(policy, noise, jnp.zeros(7)))
+    np.testing.assert_allclose(controls[:100, 0, 0], 0.2 * scales, rtol=1e-6)
+    with pytest.raises(ValueError, match="noise_scales"):
+        sj.MPCConfig(noise_scales=((1.0, 0.5), (0.1, 0.4)))
+
+
+def test_start_state_blends_the_last_command_and_the_measurement(panda):
+    """feedback_position / feedback_velocity: where the step plans from (oracle: the first row of
+    the mean trajectory is start + dt * (v0 + dt a0))."""
+    config = sj.MPCConfig(num_particles=32, horizon=8, feedback_position=0.25, feedback_velocity=0.0)
+    controller = sj.make_mpc(panda, config)
+    state = sj.make_state(START, np.full(7, 0.1))
+    params = controller.init(state, reachable_goals(panda, 1, seed=2)[0], jax.random.key(1))
+    command, params, _ = controller.mpc_step(state, params)
+    np.testing.assert_allclose(params.command.joint_positions, command.joint_positions)
+    measured = sj.make_state(np.asarray(command.joint_positions) + 0.04, np.asarray(command.joint_velocities) * 1.5)
+    command2, params2, info = controller.mpc_step(measured, params)
+    start_q = np.asarray(command.joint_positions) + 0.25 * 0.04
+    start_qd = np.asarray(command.joint_velocities)  # velocity feedback 0: the commanded velocity
+    first = np.asarray(command2.joint_accelerations)
+    dt = config.control_dt
+    np.testing.assert_allclose(command2.joint_velocities, start_qd + dt * first, atol=1e-6)
+    np.testing.assert_allclose(command2.joint_positions, start_q + dt * (start_qd + dt * first), atol=1e-6)

@@ -211,7 +211,9 @@ def np_stop(qd, dt, a_max, weight):
     horizon = qd.shape[0]
     cost = np.zeros(horizon)
     for h in range(horizon):
-        limit = a_max * dt[h:].sum()  # time left until the end of the horizon, from step h
+        # row h is the state after step h: the time left to the end of the horizon is the
+        # duration of the steps after it (0 for the last row, which must be at rest)
+        limit = a_max * dt[h + 1:].sum()
         excess = np.maximum(np.abs(qd[h]) - limit, 0.0)
         cost[h] = weight * np.linalg.norm(excess) if np.any(excess > 0) else 0.0
     return cost
@@ -230,19 +232,21 @@ def test_stop_cost_matches_eq9():
 
 def test_stop_cost_zero_under_limit_positive_over():
     dt = dt_schedule(30, 0.02, 0.2).astype(np.float64)
-    time_left = np.cumsum(dt[::-1])[::-1]
+    time_left = np.cumsum(dt[::-1])[::-1] - dt  # after row h; 0 after the last
     a_max = 2.0
-    # every joint at 95% of its step's limit (which shrinks to a_max * dt_last at the end)
+    # every joint at 95% of its row's limit (which shrinks to 0 at the last row)
     qd = 0.95 * a_max * time_left[:, None] * np.array([1, -1, 0.5, -0.2, 1, 0.9, -1.0])
     term = StopCost(weight=100.0, max_acceleration=a_max)
     cost = np.asarray(term(make_rollout(30, joint_velocities=qd, dt=dt), None, None))
     np.testing.assert_array_equal(cost, 0.0)
-    # 10% over: one joint at the last step
+    # 10% over: one joint at the second-last row; any speed at the last row
     qd_over = qd.copy()
-    qd_over[-1, 2] = 1.1 * a_max * dt[-1]
+    qd_over[-2, 2] = 1.1 * a_max * dt[-1]
+    qd_over[-1, 4] = 0.05
     cost = np.asarray(term(make_rollout(30, joint_velocities=qd_over, dt=dt), None, None))
-    np.testing.assert_array_equal(cost[:-1], 0.0)
-    np.testing.assert_allclose(cost[-1], 100.0 * 0.1 * a_max * dt[-1], rtol=1e-4)
+    np.testing.assert_array_equal(cost[:-2], 0.0)
+    np.testing.assert_allclose(cost[-2], 100.0 * 0.1 * a_max * dt[-1], rtol=1e-4)
+    np.testing.assert_allclose(cost[-1], 100.0 * 0.05, rtol=1e-4)
     # the same speed is fine at the start of the horizon, where there is time left to brake
     qd_early = np.zeros_like(qd)
     qd_early[0, 2] = 1.1 * a_max * dt[-1]
@@ -400,6 +404,19 @@ def test_posture_cost(panda):
                                3.0 * np.linalg.norm((q - posture) * np.asarray(weights), axis=-1), rtol=RTOL)
     with pytest.raises(ValueError, match="joint_weights"):
         PostureCost(weight=1.0, joint_weights=(1.0, 2.0))(rollout, goal, panda)
+
+
+def test_joint_velocity_cost(panda):
+    rng = np.random.default_rng(7)
+    qd = rng.uniform(-2, 2, (12, 7))
+    weights = (1.0, 2.0, 0.5, 1.0, 0.0, 1.0, 3.0)
+    rollout = make_rollout(12, joint_velocities=qd)
+    np.testing.assert_allclose(storm_jax.JointVelocityCost(weight=4.0)(rollout, None, panda),
+                               4.0 * np.linalg.norm(qd, axis=-1), rtol=1e-5)
+    np.testing.assert_allclose(storm_jax.JointVelocityCost(weight=2.0, joint_weights=weights)(rollout, None, panda),
+                               2.0 * np.linalg.norm(qd * np.asarray(weights), axis=-1), rtol=1e-5)
+    with pytest.raises(ValueError, match="joint_weights needs 7"):
+        storm_jax.JointVelocityCost(weight=1.0, joint_weights=(1.0,) * 6)(rollout, None, panda)
 
 
 def test_smoothness_cost():

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from storm_jax.policy import GaussianPolicy, mppi_weights, shift_policy, update_policy
+from storm_jax.integrate import dt_schedule, integrate
+from storm_jax.policy import GaussianPolicy, mppi_weights, shift_policy, time_shift_matrix, update_policy
 
 
 def np_softmax_weights(costs, beta):
@@ -181,3 +182,54 @@ def test_shift_bad_arguments():
     for steps in (-1, 6, 7):
         with pytest.raises(ValueError, match="steps"):
             shift_policy(policy, steps, "repeat")
+
+
+def test_relative_temperature_scales_beta_by_the_cost_spread():
+    rng = np.random.default_rng(1)
+    costs = rng.uniform(20, 400, 101).astype(np.float32)
+    spread = np.median(costs.astype(np.float64)) - costs.min()
+    w = np.asarray(mppi_weights(jnp.asarray(costs), 0.1, relative=True))
+    np.testing.assert_allclose(w, np_softmax_weights(costs, 0.1 * spread), atol=1e-6, rtol=1e-4)
+    # the same share of the particles whatever the cost units
+    np.testing.assert_allclose(np.asarray(mppi_weights(jnp.asarray(1000 * costs), 0.1, relative=True)), w, atol=1e-5)
+
+
+def _average_on_grid(accelerations, dt, start, stop):
+    """Oracle: the mean over [start, stop] of the piecewise-constant acceleration of a plan (float64,
+    fine-grid integration; past the plan's end the last acceleration continues)."""
+    ends = np.cumsum(dt)
+    times = np.linspace(start, stop, 4001)[:-1] + (stop - start) / 8000
+    index = np.minimum(np.searchsorted(ends, times, side="right"), len(dt) - 1)
+    return accelerations[index].mean(0)
+
+
+@pytest.mark.parametrize("steps", [1, 2])
+def test_time_shift_matrix_resamples_the_plan_in_time(steps):
+    dt = dt_schedule(30, 0.02, 0.2).astype(np.float64)
+    rng = np.random.default_rng(4)
+    plan = rng.normal(size=(30, 3))
+    shifted = time_shift_matrix(dt, steps) @ plan
+    ends = np.cumsum(dt)
+    delta = ends[steps - 1]
+    for h in range(30):
+        expected = _average_on_grid(plan, dt, delta + ends[h] - dt[h], delta + ends[h])
+        np.testing.assert_allclose(shifted[h], expected, atol=2e-3)
+    # the velocity the shifted plan reaches at each of its step ends is the old plan's at the same time
+    velocities = np.asarray(integrate(np.zeros(3), np.zeros(3), jnp.asarray(plan, jnp.float32), dt).joint_velocities)
+    new = np.asarray(integrate(np.zeros(3), np.asarray(velocities[steps - 1]), jnp.asarray(shifted, jnp.float32),
+                               dt).joint_velocities)
+    inside = delta + ends <= ends[-1] + 1e-9
+    old_at = np.array([np.interp(t, np.concatenate([[0.0], ends]), np.concatenate([[0.0], velocities[:, j]]))
+                       for j in range(3) for t in (delta + ends)[inside]]).reshape(3, -1).T
+    np.testing.assert_allclose(new[inside], old_at, atol=1e-4)
+
+
+def test_time_shift_matrix_is_the_index_shift_on_a_uniform_grid():
+    dt = np.full(8, 0.02)
+    policy, mean = _policy(8)
+    for fill in ("repeat", "zero"):
+        np.testing.assert_allclose(time_shift_matrix(dt, 2, fill) @ mean, shift_policy(policy, 2, fill).mean, atol=1e-6)
+    with pytest.raises(ValueError, match="fill"):
+        time_shift_matrix(dt, 1, "repeats")
+    with pytest.raises(ValueError, match="steps"):
+        time_shift_matrix(dt, 8)

@@ -247,6 +247,36 @@ def test_plant_tracks_a_joint_sinusoid(plant, open_loop, start):
     assert np.asarray(contacts.num_contacts).max() == 0
 
 
+VELOCITY = np.array([0.2, 0.1, -0.1, 0.15, 0.1, -0.1, 0.2])  # [rad/s], |v| = 0.38 rad/s
+
+
+def test_plant_tracks_a_constant_velocity_stream_without_drift(plant, start):
+    # Commands q0 + v t, qd = v, qdd = 0 for 1 s (C MuJoCo, from rest: the first period accelerates).
+    # The reference is compared with the state at each substep's start; a reference one substep
+    # ahead made the plant run ahead of it (measured then: velocity error ~1.5 % per period).
+    data = sim.reset_mujoco(plant, start, VELOCITY)
+    previous = JointCommand(start, VELOCITY, np.zeros(7))
+    for k in range(1, 51):
+        command = JointCommand(start + VELOCITY * 0.02 * k, VELOCITY, np.zeros(7))
+        sim.advance_mujoco(plant, data, previous, command)
+        previous = command
+    np.testing.assert_allclose(data.qvel, VELOCITY, atol=2e-3)  # measured 2.7e-4 rad/s
+    np.testing.assert_allclose(data.qpos, previous.joint_positions, atol=2e-4)
+
+
+def test_zero_acceleration_commands_from_the_measured_state_do_not_grow(plant, start):
+    # The loop of a controller that builds each command from the measured state (q + dt qd, qd, 0):
+    # any excess the plant adds per period compounds. With the reference one substep ahead, |qd|
+    # grew from 0.38 to 2.2 rad/s in 2 s; at the substep start it stays at 0.378 (measured).
+    data = sim.reset_mujoco(plant, start, VELOCITY)
+    previous = JointCommand(start, VELOCITY, np.zeros(7))
+    for _ in range(100):
+        command = JointCommand(data.qpos + 0.02 * data.qvel, data.qvel.copy(), np.zeros(7))
+        sim.advance_mujoco(plant, data, previous, command)
+        previous = command
+    assert abs(np.linalg.norm(data.qvel) / np.linalg.norm(VELOCITY) - 1.0) < 0.01
+
+
 def test_mjx_plant_matches_mujoco_open_loop(plant, open_loop, start):
     # Same commands, no contacts: float32 MJX vs float64 C stay within 1e-6 rad over 1.5 s.
     commands = sinusoid(start, OPEN_LOOP_STEPS)
@@ -520,3 +550,49 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, 
     final = metrics["final_position_error"]
     assert initial.min() > 0.8 and (initial - final).min() > 0.2, final  # every arm moved towards its goal ...
     assert (final < 0.15).sum() >= 2, final  # ... and most went around the blocks, not stopped in front
+
+
+def test_kinematic_plant_executes_the_commanded_velocity_with_its_gain(chain):
+    plant = sim.make_kinematic_plant(chain, 0.02, velocity_gain=1.05)
+    state = sim.kinematic_reset(plant, READY)
+    velocity = np.linspace(-0.3, 0.3, 7)
+    command = JointCommand(READY + 0.02 * velocity, velocity, np.zeros(7))
+    after = sim.kinematic_advance(plant, state, command)
+    np.testing.assert_allclose(after.qvel, 1.05 * velocity, rtol=1e-6)
+    np.testing.assert_allclose(after.qpos, READY + 0.02 * 1.05 * velocity, atol=1e-6)
+    exact = sim.kinematic_advance(sim.make_kinematic_plant(chain, 0.02), state, command)
+    np.testing.assert_allclose(exact.qpos, command.joint_positions, atol=1e-6)  # gain 1: the command
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="velocity_gain"):
+            sim.make_kinematic_plant(chain, 0.02, velocity_gain=bad)
+    with pytest.raises(TypeError, match="KinematicPlant"):
+        sim.make_closed_loop(storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=16, horizon=4)), object())
+
+
+def test_loop_latency_noise_and_unmeasured_acceleration(chain, start):
+    controller = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=32, horizon=8))
+    plant = sim.make_kinematic_plant(chain, controller.config.control_dt)
+    goal = pose_goal(chain, start + 0.3)
+    starts = np.asarray(start, np.float32)[None]
+
+    def run(**changes):
+        return sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=6, **changes)).run(starts, [goal], 3)
+
+    plain, late = run(), run(latency_steps=1)
+    # one period late: the plant holds the start for the first period, then executes the command
+    # issued one step earlier (which itself was planned from the held start)
+    np.testing.assert_allclose(late.joint_positions[0, 0], start, atol=1e-6)
+    np.testing.assert_allclose(late.joint_velocities[0, 0], 0.0, atol=1e-7)
+    np.testing.assert_allclose(late.commanded_positions[0, 1], plain.commanded_positions[0, 0], atol=1e-5)
+    noisy, noisy_again = run(velocity_noise=0.01), run(velocity_noise=0.01)
+    np.testing.assert_array_equal(noisy.joint_positions, noisy_again.joint_positions)  # seeded
+    assert np.abs(noisy.joint_positions - plain.joint_positions).max() > 1e-6  # the controller saw the noise
+    blind = run(acceleration_estimate="zero")
+    assert np.isfinite(blind.joint_positions).all()
+    with pytest.raises(ValueError, match="latency_steps"):
+        sim.LoopConfig(latency_steps=-1)
+    with pytest.raises(ValueError, match="velocity_noise"):
+        sim.LoopConfig(velocity_noise=-0.1)
+    with pytest.raises(ValueError, match="run_mujoco"):
+        sim.make_closed_loop(controller, sim.make_plant(chain, 0.02), sim.LoopConfig(latency_steps=1)).run_mujoco(
+            start, goal, 0)

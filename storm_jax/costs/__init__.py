@@ -4,6 +4,7 @@ from storm_jax.costs.base import CostTerm, Rollout, check_cost_terms, evaluate_t
 from storm_jax.costs.terms import (
     BUILTIN_COSTS,
     EndEffectorVelocityCost,
+    JointVelocityCost,
     GoalPoseCost,
     JointBoundsCost,
     ManipulabilityCost,

@@ -68,8 +68,10 @@ class GoalPoseCost(CostTerm):
 class StopCost(CostTerm):
     """Stopping for contingencies (eq. 9): penalise joint speeds above max_acceleration * (time left).
 
-    The limit at step h is a_max * sum_{k>=h} dt_k: from there the robot could still brake to rest
-    by the end of the horizon. Cost: || max(|qd| - limit, 0) ||_2 over the joints.
+    Rollout row h is the state after step h, at time sum_{k<=h} dt_k, so the time left to the end
+    of the horizon is sum_{k>h} dt_k and the limit there is a_max * that: from there the robot could
+    still brake to rest by the end of the horizon (the last row must be at rest). Cost:
+    || max(|qd| - limit, 0) ||_2 over the joints.
     """
 
     name: ClassVar[str] = "stop"
@@ -77,7 +79,7 @@ class StopCost(CostTerm):
     max_acceleration: float = 1.0
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
-        time_left = jnp.cumsum(rollout.dt[::-1])[::-1]
+        time_left = jnp.cumsum(rollout.dt[::-1])[::-1] - rollout.dt
         limit = self.max_acceleration * time_left[:, None]
         excess = jnp.maximum(jnp.abs(rollout.joint_velocities) - limit, 0.0)
         return self.weight * jnp.sqrt((excess**2).sum(-1) + 1e-12) * (excess.max(-1) > 0)
@@ -150,6 +152,15 @@ def gram_determinant(gram: jnp.ndarray) -> jnp.ndarray:
     return determinant
 
 
+def _weighted_joint_norm(values, joint_weights, chain, owner: str):
+    """||diag(joint_weights) values|| over the joints of values [H, dof] (weights None: all 1)."""
+    if joint_weights is not None:
+        if len(joint_weights) != chain.dof:
+            raise ValueError(f"{owner}.joint_weights needs {chain.dof} values, got {len(joint_weights)}")
+        values = values * jnp.asarray(joint_weights, jnp.float32)
+    return jnp.sqrt((values**2).sum(-1) + 1e-12)
+
+
 @dataclasses.dataclass(frozen=True)
 class PostureCost(CostTerm):
     """Retract / null-space posture: weighted distance of the joints to `goal.posture`."""
@@ -159,12 +170,8 @@ class PostureCost(CostTerm):
     joint_weights: tuple[float, ...] | None = None  # one per joint; None: all 1
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
-        difference = rollout.joint_positions - goal.posture
-        if self.joint_weights is not None:
-            if len(self.joint_weights) != chain.dof:
-                raise ValueError(f"PostureCost.joint_weights needs {chain.dof} values, got {len(self.joint_weights)}")
-            difference = difference * jnp.asarray(self.joint_weights, jnp.float32)
-        return self.weight * jnp.sqrt((difference**2).sum(-1) + 1e-12)
+        return self.weight * _weighted_joint_norm(rollout.joint_positions - goal.posture, self.joint_weights, chain,
+                                                  "PostureCost")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,8 +199,26 @@ class EndEffectorVelocityCost(CostTerm):
         return self.weight * jnp.sqrt((velocity**2).sum(-1) + 1e-12)
 
 
+@dataclasses.dataclass(frozen=True)
+class JointVelocityCost(CostTerm):
+    """Joint speed, ||diag(joint_weights) qd||: damps motion the pose cost does not see.
+
+    A 7-joint arm reaching a 6-D pose has a one-dimensional null space where the pose cost is flat;
+    without a price on joint speed the sampled best particle random-walks along it after the goal is
+    reached, until a joint's drift moves the end-effector out of tolerance.
+    """
+
+    name: ClassVar[str] = "joint_velocity"
+    weight: float = 0.0
+    joint_weights: tuple[float, ...] | None = None  # one per joint; None: all 1
+
+    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+        return self.weight * _weighted_joint_norm(rollout.joint_velocities, self.joint_weights, chain,
+                                                  "JointVelocityCost")
+
+
 BUILTIN_COSTS = {cls.name: cls for cls in (GoalPoseCost, StopCost, JointBoundsCost, ManipulabilityCost,
-                                           PostureCost, SmoothnessCost, EndEffectorVelocityCost)}
+                                           PostureCost, SmoothnessCost, EndEffectorVelocityCost, JointVelocityCost)}
 
 
 def reacher_costs() -> tuple[CostTerm, ...]:

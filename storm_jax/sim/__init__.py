@@ -12,6 +12,7 @@ On the CPU, set XLA_FLAGS=--xla_cpu_use_fusion_emitters=false before JAX starts 
 """
 
 from storm_jax.sim.closed_loop import ClosedLoop, EpisodeLog, LoopConfig, make_closed_loop, stack_goals
+from storm_jax.sim.kinematic import KinematicPlant, KinematicState, kinematic_advance, kinematic_reset, make_kinematic_plant
 from storm_jax.sim.metrics import (
     episode_metrics,
     finite_difference_jerk,
@@ -45,9 +46,9 @@ from storm_jax.sim.scene import (
 )
 
 __all__ = [
-    "Box", "ClosedLoop", "ContactSummary", "EpisodeLog", "LoopConfig", "PANDA_DAMPING", "PANDA_STIFFNESS", "Plant",
+    "Box", "ClosedLoop", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "PANDA_DAMPING", "PANDA_STIFFNESS", "Plant",
     "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
-    "finite_difference_jerk", "joint_reference", "limit_violation", "make_closed_loop", "make_plant",
+    "finite_difference_jerk", "joint_reference", "kinematic_advance", "kinematic_reset", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant",
     "plant_advance", "plant_reset", "pose_errors", "reset_mujoco", "scene_xml", "simulate_commands",
     "stack_goals", "summarize", "time_to_reach", "velocity_violation",
 ]

@@ -26,7 +26,9 @@ from flax import struct
 
 from storm_jax.controller import Controller, Goal, JointCommand, MPCParams, RobotState, make_state, stack_problems
 from storm_jax.robot.kinematics import link_pose
+from storm_jax.sim.kinematic import KinematicPlant, kinematic_advance, kinematic_reset
 from storm_jax.sim.plant import (
+    ContactSummary,
     Plant,
     advance_mujoco,
     check_joint_array,
@@ -35,7 +37,7 @@ from storm_jax.sim.plant import (
     reset_mujoco,
 )
 
-ACCELERATION_ESTIMATES = ("command", "finite_difference")
+ACCELERATION_ESTIMATES = ("command", "finite_difference", "zero")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,21 +45,32 @@ class LoopConfig:
     """Static settings of a closed-loop episode (a change means a new compile).
 
     acceleration_estimate: the joint accelerations fed back to the controller: "command" (the
-        acceleration it commanded for the period just tracked, as STORM feeds back) or
-        "finite_difference" of the plant's joint velocities over the last period.
+        acceleration commanded for the period just executed, as STORM feeds back),
+        "finite_difference" of the plant's joint velocities over the last period, or "zero" (a
+        robot that does not measure accelerations).
+    latency_steps: the plant executes the command issued this many control periods earlier (0:
+        the one just issued; before the first arrives it holds the start configuration).
+    velocity_noise: standard deviation [rad/s] of Gaussian noise on the measured joint velocities
+        (the controller sees it; the log records the true plant state).
     log_top_paths: also log `info.top_ee_paths` ([worlds, steps, top, horizon, 3]: large).
     """
 
     num_steps: int = 100
     acceleration_estimate: str = "command"
+    latency_steps: int = 0
+    velocity_noise: float = 0.0
     log_top_paths: bool = False
 
     def __post_init__(self):
-        if not isinstance(self.num_steps, int) or isinstance(self.num_steps, bool) or self.num_steps < 1:
-            raise ValueError(f"LoopConfig.num_steps must be an integer >= 1, got {self.num_steps!r}")
+        for name, minimum in (("num_steps", 1), ("latency_steps", 0)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+                raise ValueError(f"LoopConfig.{name} must be an integer >= {minimum}, got {value!r}")
         if self.acceleration_estimate not in ACCELERATION_ESTIMATES:
             raise ValueError(f"LoopConfig.acceleration_estimate must be one of {ACCELERATION_ESTIMATES}, "
                              f"got {self.acceleration_estimate!r}")
+        if not (np.isfinite(self.velocity_noise) and self.velocity_noise >= 0):
+            raise ValueError(f"LoopConfig.velocity_noise must be a finite number >= 0, got {self.velocity_noise!r}")
 
 
 @struct.dataclass
@@ -142,12 +155,34 @@ def _key_list(keys, worlds: int) -> list:
     return keys
 
 
-def make_closed_loop(controller: Controller, plant: Plant, config: LoopConfig = LoopConfig()) -> ClosedLoop:
-    """Builds the MJX and C MuJoCo closed loops for a controller and a plant of the same robot."""
+class _PlantFunctions(NamedTuple):
+    """How the loop drives one world of a plant: reset(q0), advance(state, previous, command)."""
+
+    reset: Any  # (q [dof]) -> plant state
+    advance: Any  # (state, previous JointCommand, command) -> (state, ContactSummary)
+    torques: Any  # (state) -> [dof]
+
+
+def _plant_functions(plant) -> _PlantFunctions:
+    if isinstance(plant, Plant):
+        return _PlantFunctions(lambda q: plant_reset(plant, q), lambda d, p, c: plant_advance(plant, d, p, c),
+                               lambda d: d.actuator_force)
+    if isinstance(plant, KinematicPlant):
+        def advance(state, previous, command):
+            zero = jnp.zeros((), jnp.float32)
+            return kinematic_advance(plant, state, command), ContactSummary(zero, zero, jnp.zeros((), jnp.int32))
+
+        return _PlantFunctions(lambda q: kinematic_reset(plant, q), advance, lambda state: jnp.zeros_like(state.qpos))
+    raise TypeError(f"plant must be a Plant (make_plant) or a KinematicPlant (make_kinematic_plant), "
+                    f"got {type(plant).__name__}")
+
+
+def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopConfig()) -> ClosedLoop:
+    """Builds the closed loop of a controller and a plant of the same robot: the MJX `Plant`
+    (`run` batched in MJX, `run_mujoco` one world in C MuJoCo) or a `KinematicPlant` (`run` only)."""
     if not isinstance(controller, Controller):
         raise TypeError(f"controller must be a Controller (see make_mpc), got {type(controller).__name__}")
-    if not isinstance(plant, Plant):
-        raise TypeError(f"plant must be a Plant (see make_plant), got {type(plant).__name__}")
+    functions = _plant_functions(plant)
     if not isinstance(config, LoopConfig):
         raise TypeError(f"config must be a LoopConfig, got {type(config).__name__}")
     chain = controller.chain
@@ -156,37 +191,54 @@ def make_closed_loop(controller: Controller, plant: Plant, config: LoopConfig = 
     control_dt = controller.config.control_dt
     if abs(control_dt - plant.control_dt) > 1e-9:
         raise ValueError(f"the plant was built for control_dt {plant.control_dt}, the controller runs at {control_dt}")
-    steps = config.num_steps
-    finite_difference = config.acceleration_estimate == "finite_difference"
+    steps, latency = config.num_steps, config.latency_steps
 
-    def measured(q, qd, previous: JointCommand, last_velocity):
-        qdd = (qd - last_velocity) / control_dt if finite_difference else previous.joint_accelerations
-        return RobotState(q, qd, qdd)
+    def measured(q, qd, executed: JointCommand, last_velocity, noise):
+        """What the controller sees of the plant (q, qd [, noise]) after it executed `executed`."""
+        if config.acceleration_estimate == "finite_difference":
+            qdd = (qd - last_velocity) / control_dt
+        elif config.acceleration_estimate == "zero":
+            qdd = jnp.zeros_like(qd)
+        else:
+            qdd = executed.joint_accelerations
+        return RobotState(q, qd + config.velocity_noise * noise, qdd)
 
     def simulate(start_positions, params: MPCParams) -> EpisodeLog:
-        data = jax.vmap(lambda q: plant_reset(plant, q))(start_positions)
+        plant_state = jax.vmap(functions.reset)(start_positions)
         zeros = jnp.zeros_like(start_positions)
-        previous = JointCommand(start_positions, zeros, zeros)
+        at_rest = JointCommand(start_positions, zeros, zeros)
+        # commands issued but not yet executed, oldest first: [latency, worlds, dof] per field
+        pending = jax.tree.map(lambda x: jnp.repeat(x[None], latency, axis=0), at_rest)
+        noise_keys = jax.vmap(lambda key: jax.random.fold_in(key, 0x5EED))(params.key)
 
         def control_step(carry, _):
-            data, params, previous, last_velocity = carry
-            state = measured(data.qpos, data.qvel, previous, last_velocity)
+            plant_state, params, executed, pending, last_velocity, noise_keys = carry
+            split = jax.vmap(jax.random.split)(noise_keys)
+            noise_keys, draw = split[:, 0], split[:, 1]
+            noise = jax.vmap(lambda key: jax.random.normal(key, (chain.dof,)))(draw)
+            state = measured(plant_state.qpos, plant_state.qvel, executed, last_velocity, noise)
             command, params, info = jax.vmap(controller.mpc_step)(state, params)
-            data, contacts = jax.vmap(lambda d, p, c: plant_advance(plant, d, p, c))(data, previous, command)
-            ee_positions, ee_rotations = jax.vmap(lambda q: link_pose(chain, q))(data.qpos)
+            if latency:
+                queue = jax.tree.map(lambda p, c: jnp.concatenate([p, c[None]], 0), pending, command)
+                current = jax.tree.map(lambda x: x[0], queue)
+                pending = jax.tree.map(lambda x: x[1:], queue)
+            else:
+                current = command
+            plant_state, contacts = jax.vmap(functions.advance)(plant_state, executed, current)
+            ee_positions, ee_rotations = jax.vmap(lambda q: link_pose(chain, q))(plant_state.qpos)
             record = dict(
-                joint_positions=data.qpos, joint_velocities=data.qvel,
-                commanded_positions=command.joint_positions, commanded_velocities=command.joint_velocities,
-                commanded_accelerations=command.joint_accelerations,
-                ee_positions=ee_positions, ee_rotations=ee_rotations, torques=data.actuator_force,
+                joint_positions=plant_state.qpos, joint_velocities=plant_state.qvel,
+                commanded_positions=current.joint_positions, commanded_velocities=current.joint_velocities,
+                commanded_accelerations=current.joint_accelerations,
+                ee_positions=ee_positions, ee_rotations=ee_rotations, torques=jax.vmap(functions.torques)(plant_state),
                 self_penetration=contacts.self_penetration, scene_penetration=contacts.scene_penetration,
                 num_contacts=contacts.num_contacts, cost=info.total_cost,
             )
             if config.log_top_paths:
                 record["top_ee_paths"] = info.top_ee_paths
-            return (data, params, command, state.joint_velocities), record
+            return (plant_state, params, current, pending, state.joint_velocities, noise_keys), record
 
-        carry = (data, params, previous, zeros)
+        carry = (plant_state, params, at_rest, pending, zeros, noise_keys)
         _, records = jax.lax.scan(control_step, carry, None, length=steps)
         records = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), records)  # [steps, worlds] -> [worlds, steps]
         return EpisodeLog(start_positions=start_positions, goal_positions=params.goal.position,
@@ -202,7 +254,7 @@ def make_closed_loop(controller: Controller, plant: Plant, config: LoopConfig = 
         return stack_problems([controller.init(make_state(q), goal, key) for q, goal, key in zip(starts, goals, keys)])
 
     def run(start_positions, goals, keys) -> EpisodeLog:
-        """MJX closed loop over a batch of worlds.
+        """The closed loop over a batch of worlds (MJX, or the kinematic plant), one jitted call.
 
         start_positions: [W, dof]; goals: W Goals (a list, or a Goal with [W, ...] fields); keys:
         an int seed, a PRNG key array [W], or a list of W keys. Returns an EpisodeLog of numpy.
@@ -216,6 +268,10 @@ def make_closed_loop(controller: Controller, plant: Plant, config: LoopConfig = 
     def run_mujoco(start_position, goal, key) -> EpisodeLog:
         """The same loop for one world with the plant in plain MuJoCo (float64, C); the controller is
         still the jitted `controller.mpc_step`. Returns an EpisodeLog with one world."""
+        if not isinstance(plant, Plant):
+            raise TypeError("run_mujoco needs the MuJoCo Plant (make_plant), not a kinematic plant")
+        if latency or config.velocity_noise:
+            raise ValueError("run_mujoco runs without latency or measurement noise: use `run` (MJX) for those")
         start = check_joint_array(plant, start_position, "start_position")
         if not isinstance(goal, Goal):
             raise TypeError(f"goal must be a single Goal (see make_goal), got {type(goal).__name__}")
@@ -229,7 +285,7 @@ def make_closed_loop(controller: Controller, plant: Plant, config: LoopConfig = 
         rows = []
         for _ in range(steps):
             q, qd = data.qpos.astype(np.float32), data.qvel.astype(np.float32)
-            state = measured(q, qd, previous, last_velocity)
+            state = measured(q, qd, previous, last_velocity, zeros)
             command, params, info = controller.mpc_step(RobotState(*(jnp.asarray(x) for x in state)), params)
             command = JointCommand(*(np.asarray(x) for x in command))
             contacts = advance_mujoco(plant, data, previous, command)

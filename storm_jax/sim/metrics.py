@@ -5,6 +5,11 @@
 
 Errors are measured on the plant's joint positions through the chain's forward kinematics of the
 end-effector link; orientation errors are geodesic angles (`storm_jax.geometry.rotation_angle`).
+
+A goal is *reached* when both errors come within tolerance and stay there for HOLD_TIME (once);
+it is *held to the end* (`success`, the success that counts) when they also stay within
+tolerance from then to the last sample. A goal that is reached and then drifted away from is a
+failure; `reach_metrics` says how it failed (left_after_reach, overshoot, settling_time).
 """
 
 from __future__ import annotations
@@ -28,6 +33,30 @@ def _hold_samples(hold_time: float, dt: float) -> int:
     return int(math.ceil(hold_time / dt - 1e-9))
 
 
+def _within_tolerance(position_error, orientation_error, dt: float, position_tolerance: float,
+                      orientation_tolerance: float, hold_time: float):
+    """(position error [..., steps] float64, within [..., steps] bool, hold window in samples)."""
+    position_error = np.asarray(position_error, np.float64)
+    orientation_error = np.asarray(orientation_error, np.float64)
+    if position_error.shape != orientation_error.shape or position_error.ndim < 1:
+        raise ValueError(f"position and orientation errors need the same shape [..., steps], got "
+                         f"{position_error.shape} and {orientation_error.shape}")
+    window = _hold_samples(hold_time, dt) + 1
+    # NaN compares False: a NaN error is outside the tolerance.
+    within = (position_error <= position_tolerance) & (orientation_error <= orientation_tolerance)
+    return position_error, within, window
+
+
+def _first_hold(within: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """(index [...] of the first sample that starts `window` samples within tolerance (0 where
+    none), whether there is one [...]) of within [..., steps]."""
+    steps = within.shape[-1]
+    if steps < window:
+        return np.zeros(within.shape[:-1], np.int64), np.zeros(within.shape[:-1], bool)
+    held = np.lib.stride_tricks.sliding_window_view(within, window, axis=-1).all(-1)  # [..., steps - window + 1]
+    return np.argmax(held, axis=-1), held.any(-1)
+
+
 def time_to_reach(position_error, orientation_error, dt: float, position_tolerance: float = POSITION_TOLERANCE,
                   orientation_tolerance: float = ORIENTATION_TOLERANCE, hold_time: float = HOLD_TIME,
                   first_time: float | None = None) -> np.ndarray:
@@ -38,20 +67,52 @@ def time_to_reach(position_error, orientation_error, dt: float, position_toleran
     k + ceil(hold_time / dt) all lie within tolerance, so one that starts less than `hold_time`
     before the end of the episode does not count. NaN errors count as outside. Returns [...].
     """
-    position_error = np.asarray(position_error, np.float64)
-    orientation_error = np.asarray(orientation_error, np.float64)
-    if position_error.shape != orientation_error.shape or position_error.ndim < 1:
-        raise ValueError(f"position and orientation errors need the same shape [..., steps], got "
-                         f"{position_error.shape} and {orientation_error.shape}")
+    _, within, window = _within_tolerance(position_error, orientation_error, dt, position_tolerance,
+                                          orientation_tolerance, hold_time)
+    first, reached = _first_hold(within, window)
     first_time = dt if first_time is None else first_time
-    window = _hold_samples(hold_time, dt) + 1
-    within = (position_error <= position_tolerance) & (orientation_error <= orientation_tolerance)
+    return np.where(reached, first_time + first * dt, np.inf)
+
+
+def reach_metrics(position_error, orientation_error, dt: float, position_tolerance: float = POSITION_TOLERANCE,
+                  orientation_tolerance: float = ORIENTATION_TOLERANCE, hold_time: float = HOLD_TIME,
+                  first_time: float | None = None) -> dict:
+    """Whether and how the errors [..., steps] reach the tolerance and stay there; each [...].
+
+    Sampling as in `time_to_reach` (every `dt` from `first_time`, default dt; NaN is outside).
+    reached (bool): within tolerance for `hold_time` at some point; time_to_reach [s]: the first
+        such time (inf if never).
+    held_to_end (bool): reached, and every sample from time_to_reach to the last within tolerance.
+    settling_time [s]: the start of the final run of samples within tolerance (the one ending at
+        the last sample) when that run lasts at least `hold_time`, else inf; equals time_to_reach
+        for the episodes held to the end, and is later for one that left and came back.
+    left_after_reach (bool): reached but not held to the end.
+    overshoot [m]: the largest position error at the samples after time_to_reach that lie outside
+        the tolerance (position or orientation): 0 if it never left, NaN if it never reached (or
+        if a position error after the reach is NaN).
+    """
+    position_error, within, window = _within_tolerance(position_error, orientation_error, dt, position_tolerance,
+                                                       orientation_tolerance, hold_time)
+    first_time = dt if first_time is None else first_time
+    first, reached = _first_hold(within, window)
     steps = within.shape[-1]
-    if steps < window:
-        return np.full(within.shape[:-1], np.inf)
-    held = np.lib.stride_tricks.sliding_window_view(within, window, axis=-1).all(-1)  # [..., steps - window + 1]
-    first = np.argmax(held, axis=-1)
-    return np.where(held.any(-1), first_time + first * dt, np.inf)
+    # The final in-tolerance run: every sample after the last one outside (-1: none outside).
+    outside = ~within
+    last_outside = np.where(outside, np.arange(steps), -1).max(-1, initial=-1)
+    settle = last_outside + 1  # [...] first sample of the final run (= steps: no final run)
+    settled = steps - settle >= window
+    held = reached & (settle <= first)  # the final run began by the reach: never left afterwards
+    after_reach = np.arange(steps) >= first[..., None]
+    excursions = np.where(after_reach & outside, position_error, -np.inf).max(-1, initial=-np.inf)
+    overshoot = np.where(reached, np.where(excursions == -np.inf, 0.0, excursions), np.nan)
+    return dict(
+        reached=reached,
+        time_to_reach=np.where(reached, first_time + first * dt, np.inf),
+        held_to_end=held,
+        settling_time=np.where(settled, first_time + settle * dt, np.inf),
+        left_after_reach=reached & ~held,
+        overshoot=overshoot,
+    )
 
 
 def limit_violation(values, lower, upper) -> np.ndarray:
@@ -94,7 +155,9 @@ def episode_metrics(log, chain: KinematicChain, position_tolerance: float = POSI
     """Per-episode metrics of an EpisodeLog ([worlds] arrays unless noted), all numpy.
 
     position_error / orientation_error [W, T]; final_position_error, final_orientation_error;
-    time_to_reach [s] (inf if never, see `time_to_reach`), success (reached); joint_limit_violation
+    reached, time_to_reach [s] (inf if never), held_to_end, settling_time [s], left_after_reach,
+    overshoot [m] (see `reach_metrics`); success = held_to_end (reached and kept within tolerance
+    to the end of the episode; a goal reached and then left is not a success); joint_limit_violation
     [rad] and velocity_limit_violation [rad/s] (0 if none); max_self_penetration,
     max_scene_penetration [m]; contact_steps, self_contact_steps, scene_contact_steps (control
     steps with any penetrating contact); jerk_rms, jerk_max [rad/s^3] (finite differences of the
@@ -109,7 +172,7 @@ def episode_metrics(log, chain: KinematicChain, position_tolerance: float = POSI
         raise ValueError(f"log.joint_positions must be [worlds, steps, {chain.dof}], got {q.shape}")
     dt = float(log.control_dt)
     position, orientation = pose_errors(log)
-    reach = time_to_reach(position, orientation, dt, position_tolerance, orientation_tolerance, hold_time)
+    reach = reach_metrics(position, orientation, dt, position_tolerance, orientation_tolerance, hold_time)
     jerk = finite_difference_jerk(q, dt)
     tracking = np.asarray(log.commanded_positions, np.float64) - q
     self_depth = np.asarray(log.self_penetration, np.float64)
@@ -119,8 +182,8 @@ def episode_metrics(log, chain: KinematicChain, position_tolerance: float = POSI
         orientation_error=orientation,
         final_position_error=position[:, -1],
         final_orientation_error=orientation[:, -1],
-        time_to_reach=reach,
-        success=np.isfinite(reach),
+        **reach,
+        success=reach["held_to_end"],
         joint_limit_violation=limit_violation(q, chain.lower_limits, chain.upper_limits),
         velocity_limit_violation=velocity_violation(log.joint_velocities, chain.velocity_limits),
         max_self_penetration=self_depth.max(-1),
@@ -141,23 +204,47 @@ def episode_metrics(log, chain: KinematicChain, position_tolerance: float = POSI
     return metrics
 
 
+_SUMMARY_INPUTS = ("success", "reached", "held_to_end", "left_after_reach", "time_to_reach", "settling_time",
+                   "overshoot", "final_position_error", "final_orientation_error", "joint_limit_violation",
+                   "velocity_limit_violation", "max_self_penetration", "max_scene_penetration", "tracking_error_max",
+                   "jerk_rms")
+
+
 def summarize(metrics: dict) -> dict:
     """Scalars over a batch of episodes from `episode_metrics`.
 
-    success_rate; median / p95 final position error; median final orientation error; median time
-    to reach over the episodes that reached (NaN if none did); maxima of the limit violations,
-    penetrations and tracking error; median RMS jerk.
+    success_rate (held to the end); reach_rate (reached, held or not); num_left_after_reach;
+    median / p95 final position error; median final orientation error; median time to reach over
+    the episodes that reached and median settling time over those held to the end (NaN if none);
+    median and max overshoot over the episodes that reached (NaN if none); maxima of the limit
+    violations, penetrations and tracking error; median RMS jerk.
     """
+    missing = [name for name in _SUMMARY_INPUTS if name not in metrics]
+    if missing:
+        raise ValueError(f"summarize takes the dict of episode_metrics; this one lacks {', '.join(missing)}")
     success = np.asarray(metrics["success"], bool)
-    reached = np.asarray(metrics["time_to_reach"])[success]
+    reached = np.asarray(metrics["reached"], bool)
+    held = np.asarray(metrics["held_to_end"], bool)
+    reach_times = np.asarray(metrics["time_to_reach"])[reached]
+    settling_times = np.asarray(metrics["settling_time"])[held]
+    overshoot = np.asarray(metrics["overshoot"])[reached]
     final_position = np.asarray(metrics["final_position_error"])
+
+    def median(values) -> float:
+        return float(np.median(values)) if values.size else math.nan
+
     summary = dict(
         num_episodes=int(success.size),
         success_rate=float(success.mean()) if success.size else math.nan,
+        reach_rate=float(reached.mean()) if reached.size else math.nan,
+        num_left_after_reach=int(np.sum(metrics["left_after_reach"])),
         median_final_position_error=float(np.median(final_position)),
         p95_final_position_error=float(np.percentile(final_position, 95)),
         median_final_orientation_error=float(np.median(metrics["final_orientation_error"])),
-        median_time_to_reach=float(np.median(reached)) if reached.size else math.nan,
+        median_time_to_reach=median(reach_times),
+        median_settling_time=median(settling_times),
+        median_overshoot=median(overshoot),
+        max_overshoot=float(np.max(overshoot)) if overshoot.size else math.nan,
         max_joint_limit_violation=float(np.max(metrics["joint_limit_violation"])),
         max_velocity_limit_violation=float(np.max(metrics["velocity_limit_violation"])),
         max_self_penetration=float(np.max(metrics["max_self_penetration"])),

@@ -155,12 +155,18 @@ def check_joint_array(plant: Plant, values, name: str, batched: bool = False) ->
 def joint_reference(plant: Plant, previous: JointCommand, command: JointCommand, substep):
     """(q_ref, qd_ref, qdd_ref), each [dof], for substep `substep` (0-based) of a control period.
 
-    The reference is the one for the end of the substep, (substep + 1) / substeps of the way: the
-    torque set at a substep acts until its end. Works on jnp and np arrays alike.
+    The reference is the one for the substep's start time, `substep / substeps` of the way: the
+    torque of a substep is computed from the state at its start (the last measurement), as a real
+    1 kHz impedance loop compares the measured joint state with the reference interpolated at the
+    same instant. A reference for the substep's *end* (one simulator step ahead of the state it is
+    compared with) adds stiffness * qd * timestep of torque in the direction of motion, so the plant
+    ends each period ~1.5 % faster than commanded; a controller that builds its next command from
+    the measured state then compounds that (zero-acceleration commands grew |qd| from 0.38 to 2.2
+    rad/s in 2 s). Works on jnp and np arrays alike.
     """
     if plant.tracking.interpolation == "hold":
         return command.joint_positions, command.joint_velocities, command.joint_accelerations
-    fraction = (substep + 1) / plant.substeps
+    fraction = substep / plant.substeps
     q = previous.joint_positions + fraction * (command.joint_positions - previous.joint_positions)
     qd = previous.joint_velocities + fraction * (command.joint_velocities - previous.joint_velocities)
     return q, qd, command.joint_accelerations

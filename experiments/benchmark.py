@@ -1,0 +1,176 @@
+"""Control-quality benchmark: goal sets x plants, with "held to the end of the episode" as success.
+
+Goal sets (`storm_jax.goals.sample_goal_set`, collision-free goal configurations, versioned):
+local (near the start), global (the whole workspace), hard (near joint limits, low manipulability,
+> 120 degree rotations). Plants: the kinematic model itself, the kinematic model with execution
+and sensing errors (velocity gain 0.95 / 1.05, one control period of latency, 0.01 rad/s velocity
+noise, accelerations not measured), and the MJX physics plant. Every run prints one table row per
+(set, plant) and writes DIR/results.json (summaries, the rejected-goal counts, per-episode records,
+the full configuration).
+
+    python experiments/benchmark.py                                   # every set x plant, 32 goals each
+    python experiments/benchmark.py --sets local --plants kinematic mjx --episodes 16 --seed 9001
+    python experiments/benchmark.py --episodes 4 --particles 64 --horizon 15 --duration 1   # smoke size
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from common import format_table, run_metadata, set_xla_flags, write_json
+
+set_xla_flags()
+
+import numpy as np  # noqa: E402
+
+import storm_jax as sj  # noqa: E402
+from storm_jax.goals import GOAL_SETS, default_min_manipulability, sample_goal_set  # noqa: E402
+
+# name: (velocity gain of the kinematic plant, or None for MJX; LoopConfig fields)
+PLANTS = {
+    "kinematic": (1.0, {}),
+    "gain_0.95": (0.95, {}),
+    "gain_1.05": (1.05, {}),
+    "latency_1": (1.0, {"latency_steps": 1}),
+    "velocity_noise_0.01": (1.0, {"velocity_noise": 0.01}),
+    "no_acceleration": (1.0, {"acceleration_estimate": "zero"}),
+    "mjx": (None, {}),
+}
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sets", nargs="+", default=list(GOAL_SETS), choices=GOAL_SETS, help="goal sets")
+    parser.add_argument("--plants", nargs="+", default=list(PLANTS), choices=list(PLANTS), help="plants")
+    parser.add_argument("--episodes", type=int, default=32, help="goals per set (default 32)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the goal sets and the controllers' keys (default 0; 9001 is the held-out seed)")
+    parser.add_argument("--duration", type=float, default=4.0, help="simulated seconds per episode (default 4)")
+    parser.add_argument("--particles", type=int, default=None, help="MPC particles (default: MPCConfig's)")
+    parser.add_argument("--horizon", type=int, default=None, help="MPC horizon steps (default: MPCConfig's)")
+    parser.add_argument("--iterations", type=int, default=None, help="MPPI iterations (default: MPCConfig's)")
+    parser.add_argument("--chunk-size", type=int, default=16, help="worlds per call of the compiled loop")
+    parser.add_argument("--output", type=Path, default=Path("results/benchmark"), help="folder for results.json")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    for name in ("episodes", "chunk_size", "particles", "horizon", "iterations"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    if not args.duration > 0:
+        parser.error("--duration must be > 0")
+    return args
+
+
+def make_plant(name: str, chain, control_dt: float):
+    from storm_jax import sim
+
+    gain, _ = PLANTS[name]
+    return sim.make_plant(chain, control_dt) if gain is None else sim.make_kinematic_plant(chain, control_dt, gain)
+
+
+def episode_records(metrics: dict, goal_set) -> list[dict]:
+    def number(value):
+        value = float(value)
+        return value if np.isfinite(value) else None
+
+    return [
+        {
+            "kind": goal_set.kinds[i],
+            "goal_configuration": goal_set.configurations[i].tolist(),
+            "held_to_end": bool(metrics["held_to_end"][i]),
+            "reached": bool(metrics["reached"][i]),
+            "time_to_reach_s": number(metrics["time_to_reach"][i]),
+            "settling_time_s": number(metrics["settling_time"][i]),
+            "overshoot_m": number(metrics["overshoot"][i]),
+            "final_position_error_m": float(metrics["final_position_error"][i]),
+            "final_orientation_error_rad": float(metrics["final_orientation_error"][i]),
+            "joint_limit_violation_rad": float(metrics["joint_limit_violation"][i]),
+            "jerk_rms_rad_s3": number(metrics["jerk_rms"][i]),
+            "max_self_penetration_m": float(metrics["max_self_penetration"][i]),
+            "max_scene_penetration_m": float(metrics["max_scene_penetration"][i]),
+        }
+        for i in range(len(goal_set.goals))
+    ]
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    started = time.perf_counter()
+    from storm_jax import sim
+    from storm_jax.sim.episodes import run_episodes
+
+    chain = sj.load_panda()
+    robot = json.loads(sj.robot_file("franka_panda", "robot.json").read_text())
+    start = np.asarray(robot["configurations"]["start"], np.float32)
+    overrides = {name: value for name, value in (("num_particles", args.particles), ("horizon", args.horizon),
+                                                 ("iterations", args.iterations)) if value is not None}
+    config = sj.MPCConfig(**overrides)
+    controller = sj.make_mpc(chain, config)
+    steps = int(round(args.duration / config.control_dt))
+    threshold = default_min_manipulability(config.costs)
+    goal_sets = {name: sample_goal_set(chain, name, args.episodes, args.seed, start,
+                                       min_manipulability=max(threshold, 0.03)) for name in args.sets}
+    for name, goal_set in goal_sets.items():
+        rejected = ", ".join(f"{reason} {n}" for reason, n in goal_set.rejected.items() if n)
+        print(f"goal set {name} (v{goal_set.version}, seed {args.seed}): {len(goal_set.goals)} goals from "
+              f"{goal_set.tries} candidates; rejected: {rejected or 'none'}", flush=True)
+
+    starts = np.repeat(start[None], args.episodes, axis=0)
+    rows, runs = [], []
+    for plant_name in args.plants:
+        plant = make_plant(plant_name, chain, config.control_dt)
+        loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps, **PLANTS[plant_name][1]))
+        torque_limits = plant.torque_limits if isinstance(plant, sim.Plant) else None
+        for set_name, goal_set in goal_sets.items():
+            began = time.perf_counter()
+            log = run_episodes(loop, starts, list(goal_set.goals), args.seed, chunk_size=args.chunk_size,
+                               progress=not args.no_progress)
+            metrics = sim.episode_metrics(log, chain, torque_limits=torque_limits)
+            summary = sim.summarize(metrics)
+            seconds = time.perf_counter() - began
+            rows.append(dict(set=set_name, plant=plant_name, held=f"{summary['success_rate']:.1%}",
+                             reached=f"{summary['reach_rate']:.1%}", ttr=summary["median_time_to_reach"],
+                             settle=summary["median_settling_time"], final_mm=1000 * summary["median_final_position_error"],
+                             p95_mm=1000 * summary["p95_final_position_error"],
+                             overshoot_mm=1000 * summary["max_overshoot"] if np.isfinite(summary["max_overshoot"]) else np.nan,
+                             limit=summary["max_joint_limit_violation"],
+                             self_mm=1000 * summary["max_self_penetration"],
+                             scene_mm=1000 * summary["max_scene_penetration"], jerk=summary["median_jerk_rms"],
+                             wall_s=seconds))
+            runs.append({"set": set_name, "plant": plant_name, "summary": summary, "wall_time_s": seconds,
+                         "episodes": episode_records(metrics, goal_set)})
+            print(f"{set_name} x {plant_name}: held {summary['success_rate']:.1%}, reached "
+                  f"{summary['reach_rate']:.1%}, median time to reach {summary['median_time_to_reach']:.2f} s "
+                  f"({seconds:.0f} s)", flush=True)
+
+    columns = [("set", "set", "s"), ("plant", "plant", "s"), ("held", "held to end", "s"),
+               ("reached", "reached", "s"), ("ttr", "median time to reach [s]", ".2f"),
+               ("settle", "median settling [s]", ".2f"), ("final_mm", "median final error [mm]", ".1f"),
+               ("p95_mm", "p95 final error [mm]", ".1f"), ("overshoot_mm", "max overshoot [mm]", ".1f"),
+               ("limit", "max joint-limit violation [rad]", ".4f"), ("self_mm", "max self penetration [mm]", ".1f"),
+               ("scene_mm", "max floor/table penetration [mm]", ".1f"), ("jerk", "median RMS jerk [rad/s^3]", ".1f")]
+    print(format_table(rows, columns))
+    from reach import config_record  # one JSON view of the configs for both scripts
+
+    results = {
+        "metadata": run_metadata(),
+        "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "mpc": config_record(config),
+        "goal_sets": {name: {"version": s.version, "seed": s.seed, "count": len(s.goals), "tries": s.tries,
+                             "rejected": s.rejected} for name, s in goal_sets.items()},
+        "runs": runs,
+        "wall_time_s": time.perf_counter() - started,
+    }
+    args.output.mkdir(parents=True, exist_ok=True)
+    write_json(args.output / "results.json", results)
+    print(f"wrote {args.output / 'results.json'} ({results['wall_time_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""Static collision checks of joint configurations in plain (C) MuJoCo: no MJX, no compile.
+
+    checker = ConfigurationChecker(chain, SceneConfig())
+    depths = checker.penetrations(q)      # CollisionDepths: self / scene penetration [m], [] or [n]
+    checker.in_collision(q)               # bool, or [n] bool: either depth above the tolerance
+    checker.penetrating_contacts(q)       # [(body, body, depth)] of one configuration, deepest first
+
+The model is the plant's own scene (`build_model`), so a configuration counts as colliding
+exactly when the simulator would report penetrating contacts there: same spheres, same floor /
+table / obstacles, same contact filtering (parent/child bodies and collision_spheres.json's
+"skip_pairs" excluded; no self-contacts at all when `SceneConfig.self_collision` is off).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+
+from storm_jax.robot.chain import KinematicChain
+from storm_jax.sim.scene import SceneConfig, build_model
+
+DEFAULT_COLLISION_TOLERANCE = 1e-3  # [m] penetration depth below which a contact is not a collision
+
+
+class CollisionDepths(NamedTuple):
+    """Penetration depths [m] (0 without a penetrating contact), each [] or [n].
+
+    self_penetration: robot vs robot (both geoms on robot bodies); scene_penetration: robot vs the
+    floor, table and obstacles (geoms on the world body).
+    """
+
+    self_penetration: np.ndarray
+    scene_penetration: np.ndarray
+
+
+class ConfigurationChecker:
+    """Collision checks of joint configurations in the MuJoCo scene of `chain`'s joints.
+
+    Built once (model compile ~5 ms); each check sets qpos and runs mj_forward (~10 us). The
+    checker owns one MjData that every call overwrites: not safe to share between threads.
+
+    chain: the controller's chain; the scene's joints must be its joints in its order, with its
+        limits (as `make_plant` checks).
+    scene: the SceneConfig (floor, table, obstacles, self_collision) to check against.
+    tolerance: [m] a configuration is in collision when either penetration depth exceeds it.
+    """
+
+    def __init__(self, chain: KinematicChain, scene: SceneConfig | None = None, *,
+                 tolerance: float = DEFAULT_COLLISION_TOLERANCE, urdf_path=None):
+        if not isinstance(chain, KinematicChain):
+            raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
+        scene = SceneConfig() if scene is None else scene
+        if not isinstance(scene, SceneConfig):
+            raise TypeError(f"scene must be a SceneConfig, got {type(scene).__name__}")
+        if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not math.isfinite(tolerance) \
+                or tolerance < 0:
+            raise ValueError(f"tolerance must be a finite number >= 0 (metres), got {tolerance!r}")
+        model = build_model(chain.joint_names, scene, urdf_path)
+        names = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt))
+        # qpos is set directly from q: the joint order must be the chain's.
+        if names != tuple(chain.joint_names) or model.nq != chain.dof:
+            raise ValueError(f"the scene's joints {names} do not match the chain's {chain.joint_names}")
+        limits = np.stack([np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)], -1)
+        if not np.allclose(model.jnt_range, limits, atol=1e-5):
+            raise ValueError("the scene's joint ranges differ from the chain's limits (different URDFs?)")
+        self.chain = chain
+        self.scene = scene
+        self.tolerance = float(tolerance)
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.robot_geoms = model.geom_bodyid != 0  # [ngeom] geoms on robot bodies (as the plant splits them)
+
+    @property
+    def dof(self) -> int:
+        return self.chain.dof
+
+    def _configurations(self, joint_positions) -> tuple[np.ndarray, bool]:
+        """q as float64 [n, dof] and whether the input was one configuration [dof]."""
+        q = np.asarray(joint_positions)
+        if not np.issubdtype(q.dtype, np.number) or np.issubdtype(q.dtype, np.complexfloating):
+            raise TypeError(f"joint_positions must be real numbers, got dtype {q.dtype}")
+        if q.ndim not in (1, 2) or q.shape[-1] != self.dof:
+            raise ValueError(f"joint_positions must have shape [{self.dof}] or [n, {self.dof}] "
+                             f"(joints {', '.join(self.chain.joint_names)}), got {q.shape}")
+        q = q.astype(np.float64)
+        if not np.all(np.isfinite(q)):
+            raise ValueError("joint_positions contains NaN or inf")
+        return q.reshape(-1, self.dof), q.ndim == 1
+
+    def _forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Contacts of one configuration: (dist [ncon], is_self [ncon])."""
+        self.data.qpos[:] = q
+        self.data.qvel[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+        n = self.data.ncon
+        contact = self.data.contact
+        dist = np.asarray(contact.dist[:n], np.float64)
+        is_self = self.robot_geoms[contact.geom1[:n]] & self.robot_geoms[contact.geom2[:n]]
+        return dist, is_self
+
+    def penetrations(self, joint_positions) -> CollisionDepths:
+        """Deepest self and scene penetration [m] of q [dof] (-> [] each) or [n, dof] (-> [n] each):
+        max of -dist over the contacts with dist < 0, split by whether both geoms are robot's."""
+        configurations, single = self._configurations(joint_positions)
+        depths = np.zeros((len(configurations), 2))
+        for row, q in enumerate(configurations):
+            dist, is_self = self._forward(q)
+            depth = np.maximum(-dist, 0.0)
+            if depth.size:
+                depths[row] = np.max(np.where(is_self, depth, 0.0)), np.max(np.where(is_self, 0.0, depth))
+        if single:
+            return CollisionDepths(depths[0, 0], depths[0, 1])
+        return CollisionDepths(depths[:, 0], depths[:, 1])
+
+    def in_collision(self, joint_positions):
+        """Whether either penetration depth exceeds `tolerance`: bool for q [dof], [n] bool for [n, dof]."""
+        depths = self.penetrations(joint_positions)
+        colliding = np.maximum(depths.self_penetration, depths.scene_penetration) > self.tolerance
+        return bool(colliding) if np.ndim(colliding) == 0 else colliding
+
+    def penetrating_contacts(self, joint_positions) -> list[tuple[str, str, float]]:
+        """(body 1, body 2, depth [m]) of every contact with dist < 0 at one q [dof], deepest first.
+        Scene geoms belong to the body "world"."""
+        configurations, single = self._configurations(joint_positions)
+        if not single:
+            raise ValueError(f"penetrating_contacts takes one configuration [{self.dof}], got {configurations.shape}")
+        dist, _ = self._forward(configurations[0])
+        contact = self.data.contact
+
+        def body_name(geom) -> str:
+            return mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, int(self.model.geom_bodyid[geom]))
+
+        found = [(body_name(contact.geom1[i]), body_name(contact.geom2[i]), float(-dist[i]))
+                 for i in range(len(dist)) if dist[i] < 0]
+        return sorted(found, key=lambda item: -item[2])

@@ -1,0 +1,67 @@
+"""The controller's own model as a plant: each command is executed exactly (or with a gain error).
+
+    plant = make_kinematic_plant(chain, control_dt=0.02)                     # perfect execution
+    plant = make_kinematic_plant(chain, 0.02, velocity_gain=1.05)            # actuators 5 % fast
+    loop = make_closed_loop(controller, plant, LoopConfig(num_steps=150))    # the same loop as MJX
+
+The plant integrates the commanded velocity over the period, scaled by `velocity_gain` g:
+qd' = g qd_cmd, q' = q + g control_dt qd_cmd (a velocity-driven joint: the commanded position is not
+servoed, so an execution error accumulates unless the controller corrects it from the measured
+positions). The controller's command is q_cmd = q_start + control_dt qd_cmd, so with g = 1 the
+command becomes the next state (no dynamics, no tracking error): the loop then tests the controller
+alone. A gain error is the simplest model error a real arm has (actuator gains, a timing error of
+the control period); together with the loop's latency and measurement noise (`LoopConfig`) it is
+the robustness matrix of the benchmark. No contacts and no torques are simulated (both log as 0).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from storm_jax.robot.chain import KinematicChain
+
+
+class KinematicState(NamedTuple):
+    """The kinematic plant's state: joint positions and velocities, each [dof]."""
+
+    qpos: jnp.ndarray
+    qvel: jnp.ndarray
+
+
+class KinematicPlant(NamedTuple):
+    """A built kinematic plant (see the module docstring)."""
+
+    joint_names: tuple[str, ...]
+    control_dt: float
+    velocity_gain: float
+
+    @property
+    def dof(self) -> int:
+        return len(self.joint_names)
+
+
+def make_kinematic_plant(chain: KinematicChain, control_dt: float, velocity_gain: float = 1.0) -> KinematicPlant:
+    """The kinematic plant of `chain`'s joints; velocity_gain > 0 scales the executed motion."""
+    if not isinstance(chain, KinematicChain):
+        raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
+    if not control_dt > 0:
+        raise ValueError(f"control_dt must be > 0, got {control_dt!r}")
+    if not (np.isfinite(velocity_gain) and velocity_gain > 0):
+        raise ValueError(f"velocity_gain must be a finite number > 0, got {velocity_gain!r}")
+    return KinematicPlant(tuple(chain.joint_names), float(control_dt), float(velocity_gain))
+
+
+def kinematic_reset(plant: KinematicPlant, joint_positions, joint_velocities=None) -> KinematicState:
+    """The plant at q [dof] (velocities default to 0)."""
+    q = jnp.asarray(joint_positions, jnp.float32)
+    qd = jnp.zeros_like(q) if joint_velocities is None else jnp.asarray(joint_velocities, jnp.float32)
+    return KinematicState(q, qd)
+
+
+def kinematic_advance(plant: KinematicPlant, state: KinematicState, command) -> KinematicState:
+    """One control period: the command's velocity (a JointCommand of [dof]) executed with the gain."""
+    velocity = plant.velocity_gain * command.joint_velocities
+    return KinematicState(state.qpos + plant.control_dt * velocity, velocity)
