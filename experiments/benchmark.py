@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import format_table, run_metadata, set_xla_flags, write_json
+from common import config_record, format_table, mpc_overrides, run_metadata, set_xla_flags, write_json
 
 set_xla_flags()
 
@@ -29,6 +29,10 @@ import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
 from storm_jax.goals import GOAL_SETS, default_min_manipulability, sample_goal_set  # noqa: E402
+
+PREVIOUS_DEFAULTS = dict(iterations=1, feedback_position=1.0, feedback_velocity=1.0, brake_times=(),
+                         covariance_floor=0.005, noise_scales=())
+DEFAULT_MIN_MANIPULABILITY = 0.05  # when the cost set has no manipulability term
 
 # name: (velocity gain of the kinematic plant, or None for MJX; LoopConfig fields)
 PLANTS = {
@@ -53,6 +57,10 @@ def parse_args(argv=None):
     parser.add_argument("--particles", type=int, default=None, help="MPC particles (default: MPCConfig's)")
     parser.add_argument("--horizon", type=int, default=None, help="MPC horizon steps (default: MPCConfig's)")
     parser.add_argument("--iterations", type=int, default=None, help="MPPI iterations (default: MPCConfig's)")
+    parser.add_argument("--preset", choices=("default", "previous"), default="default",
+                        help="controller settings: MPCConfig's defaults, or 'previous': the defaults before the "
+                             "control-quality changes (1 iteration, plan from the measured state, no brake particles, "
+                             "covariance floor 0.005, one noise scale, stop cost at 1 rad/s^2)")
     parser.add_argument("--chunk-size", type=int, default=16, help="worlds per call of the compiled loop")
     parser.add_argument("--output", type=Path, default=Path("results/benchmark"), help="folder for results.json")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -107,14 +115,19 @@ def main(argv=None) -> int:
     chain = sj.load_panda()
     robot = json.loads(sj.robot_file("franka_panda", "robot.json").read_text())
     start = np.asarray(robot["configurations"]["start"], np.float32)
-    overrides = {name: value for name, value in (("num_particles", args.particles), ("horizon", args.horizon),
-                                                 ("iterations", args.iterations)) if value is not None}
+    overrides = mpc_overrides(args)
+    if args.preset == "previous":
+        costs = tuple(sj.StopCost(max_acceleration=1.0) if isinstance(term, sj.StopCost) else term
+                      for term in sj.reacher_costs())
+        overrides = dict(PREVIOUS_DEFAULTS, costs=costs, **overrides)
     config = sj.MPCConfig(**overrides)
     controller = sj.make_mpc(chain, config)
     steps = int(round(args.duration / config.control_dt))
-    threshold = default_min_manipulability(config.costs)
-    goal_sets = {name: sample_goal_set(chain, name, args.episodes, args.seed, start,
-                                       min_manipulability=max(threshold, 0.03)) for name in args.sets}
+    # goals above the manipulability cost's threshold (below it that cost pulls away from them); the
+    # hard set's low-manipulability goals lie below it
+    threshold = default_min_manipulability(config.costs) or DEFAULT_MIN_MANIPULABILITY
+    goal_sets = {name: sample_goal_set(chain, name, args.episodes, args.seed, start, min_manipulability=threshold)
+                 for name in args.sets}
     for name, goal_set in goal_sets.items():
         rejected = ", ".join(f"{reason} {n}" for reason, n in goal_set.rejected.items() if n)
         print(f"goal set {name} (v{goal_set.version}, seed {args.seed}): {len(goal_set.goals)} goals from "
@@ -133,7 +146,7 @@ def main(argv=None) -> int:
             metrics = sim.episode_metrics(log, chain, torque_limits=torque_limits)
             summary = sim.summarize(metrics)
             seconds = time.perf_counter() - began
-            rows.append(dict(set=set_name, plant=plant_name, held=f"{summary['success_rate']:.1%}",
+            rows.append(dict(set=set_name, plant=plant_name, preset=args.preset, held=f"{summary['success_rate']:.1%}",
                              reached=f"{summary['reach_rate']:.1%}", ttr=summary["median_time_to_reach"],
                              settle=summary["median_settling_time"], final_mm=1000 * summary["median_final_position_error"],
                              p95_mm=1000 * summary["p95_final_position_error"],
@@ -142,20 +155,19 @@ def main(argv=None) -> int:
                              self_mm=1000 * summary["max_self_penetration"],
                              scene_mm=1000 * summary["max_scene_penetration"], jerk=summary["median_jerk_rms"],
                              wall_s=seconds))
-            runs.append({"set": set_name, "plant": plant_name, "summary": summary, "wall_time_s": seconds,
+            runs.append({"set": set_name, "plant": plant_name, "preset": args.preset, "summary": summary, "wall_time_s": seconds,
                          "episodes": episode_records(metrics, goal_set)})
             print(f"{set_name} x {plant_name}: held {summary['success_rate']:.1%}, reached "
                   f"{summary['reach_rate']:.1%}, median time to reach {summary['median_time_to_reach']:.2f} s "
                   f"({seconds:.0f} s)", flush=True)
 
-    columns = [("set", "set", "s"), ("plant", "plant", "s"), ("held", "held to end", "s"),
+    columns = [("set", "set", "s"), ("plant", "plant", "s"), ("preset", "settings", "s"), ("held", "held to end", "s"),
                ("reached", "reached", "s"), ("ttr", "median time to reach [s]", ".2f"),
                ("settle", "median settling [s]", ".2f"), ("final_mm", "median final error [mm]", ".1f"),
                ("p95_mm", "p95 final error [mm]", ".1f"), ("overshoot_mm", "max overshoot [mm]", ".1f"),
                ("limit", "max joint-limit violation [rad]", ".4f"), ("self_mm", "max self penetration [mm]", ".1f"),
                ("scene_mm", "max floor/table penetration [mm]", ".1f"), ("jerk", "median RMS jerk [rad/s^3]", ".1f")]
     print(format_table(rows, columns))
-    from reach import config_record  # one JSON view of the configs for both scripts
 
     results = {
         "metadata": run_metadata(),

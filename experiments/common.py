@@ -65,6 +65,27 @@ def _warn_if_backend_started() -> None:
               file=sys.stderr)
 
 
+def config_record(value):
+    """JSON-able view of (nested) frozen config dataclasses; cost terms keep their names."""
+    import dataclasses
+
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        record = {f.name: config_record(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        name = getattr(type(value), "name", None)  # a CostTerm's ClassVar name
+        if isinstance(name, str):
+            record = {"name": name, **record}
+        return record
+    if isinstance(value, (tuple, list)):
+        return [config_record(v) for v in value]
+    return value
+
+
+def mpc_overrides(args) -> dict:
+    """MPCConfig fields from a script's --particles / --horizon / --iterations (None: MPCConfig's default)."""
+    pairs = (("num_particles", args.particles), ("horizon", args.horizon), ("iterations", args.iterations))
+    return {name: value for name, value in pairs if value is not None}
+
+
 def now_iso() -> str:
     """Local date and time, ISO 8601 with the UTC offset, to the second."""
     return datetime.datetime.now().astimezone().isoformat(timespec="seconds")

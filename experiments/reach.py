@@ -13,13 +13,12 @@ is reached (and held 0.2 s) to the end of the episode.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
-from common import set_xla_flags
+from common import config_record, mpc_overrides, set_xla_flags
 
 set_xla_flags()
 
@@ -36,9 +35,10 @@ def parse_args(argv=None):
     parser.add_argument("--seed", type=int, default=0, help="seed of the goals and of the controllers' PRNG keys")
     parser.add_argument("--output", type=Path, default=Path("results/reach"), help="folder for the result files")
     parser.add_argument("--duration", type=float, default=4.0, help="simulated seconds per episode (default 4)")
-    parser.add_argument("--particles", type=int, default=500, help="MPC particles (default 500, STORM's)")
-    parser.add_argument("--horizon", type=int, default=30, help="MPC horizon steps (default 30, STORM's)")
-    parser.add_argument("--iterations", type=int, default=1, help="MPPI iterations per control step (default 1)")
+    parser.add_argument("--particles", type=int, default=None, help="MPC particles (default: MPCConfig's, 500)")
+    parser.add_argument("--horizon", type=int, default=None, help="MPC horizon steps (default: MPCConfig's, 30)")
+    parser.add_argument("--iterations", type=int, default=None,
+                        help="MPPI iterations per control step (default: MPCConfig's, 3)")
     parser.add_argument("--goal-set", default="local", choices=GOAL_SETS,
                         help="which goal set (storm_jax.goals.sample_goal_set; default local: the start plus "
                              "U[-1, 1] rad per joint)")
@@ -53,7 +53,7 @@ def parse_args(argv=None):
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     for name in ("episodes", "particles", "horizon", "iterations", "chunk_size"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     if not args.duration > 0:
         parser.error("--duration must be > 0")
@@ -61,18 +61,6 @@ def parse_args(argv=None):
     if bad:
         parser.error(f"--rerun-episodes {bad} out of range for {args.episodes} episodes")
     return args
-
-
-def config_record(value):
-    """JSON-able view of (nested) frozen config dataclasses; cost terms keep their names."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        record = {f.name: config_record(getattr(value, f.name)) for f in dataclasses.fields(value)}
-        if isinstance(value, sj.CostTerm):
-            record = {"name": value.name, **record}
-        return record
-    if isinstance(value, (tuple, list)):
-        return [config_record(v) for v in value]
-    return value
 
 
 def plot_errors(path: Path, metrics: dict, control_dt: float) -> None:
@@ -104,7 +92,7 @@ def main(argv=None) -> int:
     chain = sj.load_panda()
     robot = json.loads(sj.robot_file("franka_panda", "robot.json").read_text())
     start = np.asarray(robot["configurations"]["start"], np.float32)
-    config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, iterations=args.iterations)
+    config = sj.MPCConfig(**mpc_overrides(args))
     controller = sj.make_mpc(chain, config)
     if args.min_manipulability is None:
         args.min_manipulability = default_min_manipulability(config.costs)
@@ -120,7 +108,7 @@ def main(argv=None) -> int:
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps, log_top_paths=args.rerun))
     starts = np.repeat(start[None], args.episodes, axis=0)
     print(f"{args.episodes} episodes of {args.duration:g} s ({steps} control steps at {config.control_dt} s), "
-          f"{args.particles} particles x {args.horizon} steps, {args.iterations} iteration(s), "
+          f"{config.num_particles} particles x {config.horizon} steps, {config.iterations} iteration(s), "
           f"devices: {', '.join(str(d) for d in jax.devices())}", flush=True)
     log = run_episodes(loop, starts, goals, args.seed, chunk_size=args.chunk_size, progress=not args.no_progress)
     metrics = episode_metrics(log, chain, torque_limits=plant.torque_limits)

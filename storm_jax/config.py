@@ -15,41 +15,59 @@ COVARIANCE_TYPES = ("scalar", "per_joint")
 class MPCConfig:
     """Everything static about one controller. Changing a field means a new compile.
 
-    Defaults follow STORM's Franka reacher: 500 particles, horizon 30 with dt 0.02 s rising to 0.2
-    s, 1 iteration, beta 1, gamma 0.98, 5 null particles, Halton + B-spline samples, max joint
-    acceleration 5 rad/s^2, mean step 0.98, pose / stop / bounds / manipulability costs. Two
-    defaults differ from STORM's, each measured (2026-12-13): fresh randomly shifted Halton
-    samples each call (STORM draws one bank: see SamplerConfig.fixed_bank) and orientation weight
-    25 (STORM 15: see GoalPoseCost). A mean step of 0.8 held the kinematic reacher's goals better
-    but reached fewer goals on the MJX plant (19% vs 44% of 16 goals, experiments/sweep.py).
+    Defaults start from STORM's Franka reacher: 500 particles, horizon 30 with dt 0.02 s rising to
+    0.2 s, beta 1, gamma 0.98, 5 null particles, Halton + B-spline samples, max joint acceleration
+    5 rad/s^2, mean step 0.98, pose / stop / bounds / manipulability costs. Measured changes
+    (2026-12-15; "held" = within 1 cm / 0.05 rad from the first reach to the end of a 4 s episode;
+    32 "local" goals, seed 0, kinematic plant unless said; experiments/benchmark.py):
+
+    - fresh randomly shifted Halton samples each call (STORM draws one bank: SamplerConfig.fixed_bank)
+      and orientation weight 25 (STORM 15: GoalPoseCost), both measured 2026-12-13;
+    - feedback_position 0.2, feedback_velocity 0 (STORM's real-robot loop also blends its own
+      command state with the measurement): planning from the measured state compounds any velocity
+      execution error; with a 2.5 % velocity gain error 2 of 16 goals were reached, with the
+      commanded velocity 16 of 16;
+    - brake_times (0.1, 0.3) s: after reaching, the zero-acceleration particles won and let the arm
+      coast away at ~0.03 rad/s (4-10 of 32 goals left tolerance again); with brake particles no
+      goal that was reached was left again;
+    - 3 iterations (1: 24-28 of 32 held; 3: 30-32; it triples the step time: 4.9 -> ~14 ms on
+      2 CPU cores, still within the 20 ms period), covariance floor 0.02 with 30 % of the particles
+      at a tenth of the noise (noise_scales): the large noise moves the arm, the small noise finds
+      the last millimetres (floor 0.005 alone: median final error ~5 mm);
+    - StopCost max_acceleration 2 rad/s^2 (1: median time to reach 1.78 s; 2: 1.63 s).
     """
 
     num_particles: int = 500
     horizon: int = 30
-    iterations: int = 1
+    iterations: int = 3
     dt: float = 0.02  # first rollout step [s]
     max_dt: float = 0.2  # last rollout step [s]
     fixed_dt_steps: int | None = None  # steps at `dt` before the ramp; None: horizon // 2
     control_dt: float = 0.02  # period of the control loop: the command is integrated over it [s]
 
     beta: float = 1.0  # MPPI temperature
-    relative_temperature: bool = False  # beta in units of median(C) - min(C) over the particles
+    # beta in units of median(C) - min(C) over the particles (an ablation knob: with beta 0.1 / 0.03
+    # it held 13 / 19 of 32 kinematic goals where the absolute beta 1 held 21, 1 iteration, 2026-12-15)
+    relative_temperature: bool = False
     gamma: float = 0.98  # discount per step
     step_size_mean: float = 0.98
     step_size_covariance: float = 0.7
     initial_covariance: float = 0.25  # variance of the accelerations [(rad/s^2)^2]
     covariance_type: str = "per_joint"
     adapt_covariance: bool = True
-    covariance_floor: float = 0.005  # kappa
+    covariance_floor: float = 0.02  # kappa
 
     num_null_particles: int = 5  # zero-acceleration particles
     # One particle per time T [s]: decelerate from the measured velocity to rest in T, then stay.
-    brake_times: tuple[float, ...] = ()
+    brake_times: tuple[float, ...] = (0.1, 0.3)
     include_mean_particle: bool = True  # the current mean as one particle
     max_acceleration: float | None = 5.0  # clamp on sampled accelerations (and the chain's limits)
     shift_steps: int = 1
     shift_fill: str = "repeat"  # or "zero"
-    shift_mode: str = "index"  # "index": drop the first shift_steps rows; "time": resample in time (time_shift_matrix)
+    # "index": drop the first shift_steps rows (STORM); "time": resample the plan in time
+    # (policy.time_shift_matrix). The time shift keeps the plan's tail where it was planned; measured
+    # slower (median time to reach 2.6 vs 2.0 s on 32 kinematic goals), so the index shift stays.
+    shift_mode: str = "index"
     command_from: str = "mean"  # or "best": the first action of the lowest-cost particle
     num_top_paths: int = 5  # end-effector paths of the best particles in `info`
 
@@ -59,11 +77,11 @@ class MPCConfig:
     state_limit_tolerance: float = 0.02  # how far [rad or m] a measured state may lie past its limits
     # Particles split between noise scales: ((scale, fraction), ...) multiplies the policy's standard
     # deviation for that fraction of the sampled particles; () = all at scale 1.
-    noise_scales: tuple[tuple[float, float], ...] = ()
+    noise_scales: tuple[tuple[float, float], ...] = ((1.0, 0.7), (0.1, 0.3))
     # The start state of each step is last_command + feedback * (measured - last_command), per
     # position and velocity: 1 plans from the measurement, 0 from the last command (open loop).
-    feedback_position: float = 1.0
-    feedback_velocity: float = 1.0
+    feedback_position: float = 0.2
+    feedback_velocity: float = 0.0
 
     def __post_init__(self):
         def positive_int(name, minimum=1):

@@ -255,7 +255,8 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
     def discounted(per_step):
         return (per_step * discount).sum(-1)
 
-    time_shift = jnp.asarray(time_shift_matrix(dt, config.shift_steps, config.shift_fill))
+    time_shift = (jnp.asarray(time_shift_matrix(dt, config.shift_steps, config.shift_fill))
+                  if config.shift_mode == "time" else None)
     noise_scale = jnp.asarray(config.particle_noise_scales()[:, None, None], jnp.float32)  # [sampled, 1, 1]
 
     brake_profiles = jnp.asarray(brake_profile(dt, config.brake_times))  # [brakes, H]

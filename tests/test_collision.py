@@ -108,7 +108,7 @@ def test_self_distance_matches_mujoco(chain, samples):
 def test_self_collision_cost_on_a_rollout(chain, samples):
     q, d = samples
     colliding = q[np.argmax(d)]
-    controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=8, horizon=4))
+    controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=16, horizon=4))
     state = sj.make_state(colliding)
     rollout = controller.rollout(state, jnp.zeros((4, chain.dof)))
     term = SelfCollisionCost(margin=0.01)

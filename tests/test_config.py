@@ -21,11 +21,11 @@ from storm_jax import (
 )
 
 
-def test_defaults_are_storms_franka_values():
+def test_defaults_are_storms_franka_values_and_the_measured_changes():
     config = MPCConfig()
     assert config.num_particles == 500
     assert config.horizon == 30
-    assert config.iterations == 1
+    assert config.iterations == 3
     assert config.beta == 1.0
     assert config.gamma == 0.98
     assert config.step_size_mean == 0.98
@@ -35,14 +35,20 @@ def test_defaults_are_storms_franka_values():
     assert [type(t) for t in config.costs] == [GoalPoseCost, StopCost, JointBoundsCost, ManipulabilityCost]
     # and the docstring states those numbers
     doc = " ".join(MPCConfig.__doc__.split())
-    for text in ("500 particles", "horizon 30", "1 iteration", "beta 1", "gamma 0.98", "mean step 0.98",
-                 "5 null particles", "5 rad/s^2"):
+    for text in ("500 particles", "horizon 30", "beta 1", "gamma 0.98", "mean step 0.98",
+                 "5 null particles", "5 rad/s^2", "3 iterations", "feedback_position 0.2", "feedback_velocity 0",
+                 "brake_times (0.1, 0.3)", "covariance floor 0.02", "StopCost max_acceleration 2"):
         assert text in doc, text
+    assert (config.feedback_position, config.feedback_velocity) == (0.2, 0.0)
+    assert config.brake_times == (0.1, 0.3) and config.covariance_floor == 0.02
+    assert config.noise_scales == ((1.0, 0.7), (0.1, 0.3))
 
 
 def test_num_sampled_particles():
-    assert MPCConfig().num_sampled_particles == 500 - 5 - 1
-    assert MPCConfig(num_particles=10, num_null_particles=0, include_mean_particle=False).num_sampled_particles == 10
+    assert MPCConfig().num_sampled_particles == 500 - 5 - 1 - 2
+    assert MPCConfig(num_particles=10, num_null_particles=0, include_mean_particle=False,
+                     brake_times=()).num_sampled_particles == 10
+    assert MPCConfig(num_particles=10, num_null_particles=0, include_mean_particle=False).num_sampled_particles == 8
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,57 +29,51 @@ def reachable_goals(chain, count, seed, spread=0.8, min_manipulability=0.06):
     return goals
 
 
-def run_kinematic_loop(controller, goals, steps, start=START):
-    """All goals at once (vmap over problems); returns position/orientation errors [steps, goals]
-    and the joint positions and velocities visited [steps, goals, dof]."""
-    chain = controller.chain
-    state = sj.make_state(start)
-    params = sj.stack_problems([controller.init(state, goal, jax.random.key(i)) for i, goal in enumerate(goals)])
-    states = sj.stack_problems([state] * len(goals))
-    step = jax.jit(jax.vmap(controller.mpc_step))
-    pose = jax.jit(jax.vmap(lambda q: sj.link_pose(chain, q)))
-    goal_batch = sj.stack_problems(goals)
-    goal_rotations = sj.quaternion_to_matrix(goal_batch.quaternion)
-    position_errors, orientation_errors, positions, velocities = [], [], [], []
-    for _ in range(steps):
-        command, params, _ = step(states, params)
-        states = sj.RobotState(*command)
-        ee_position, ee_rotation = pose(states.joint_positions)
-        position_errors.append(np.linalg.norm(np.asarray(ee_position - goal_batch.position), axis=-1))
-        relative = jnp.swapaxes(goal_rotations, -1, -2) @ ee_rotation
-        orientation_errors.append(np.asarray(sj.rotation_angle(relative)))
-        positions.append(np.asarray(states.joint_positions))
-        velocities.append(np.asarray(states.joint_velocities))
-    return np.array(position_errors), np.array(orientation_errors), np.array(positions), np.array(velocities)
+# The robustness matrix: the default controller on the kinematic plant (its own model) and on the
+# kinematic plant with the execution and sensing errors a real arm has. Success is "held to the
+# end": within 1 cm / 0.05 rad from the first time the goal is reached (and held 0.2 s) to the end.
+PERTURBATIONS = {
+    "nominal": (1.0, {}),
+    "velocity_gain_0.95": (0.95, {}),
+    "velocity_gain_1.05": (1.05, {}),
+    "latency_one_period": (1.0, {"latency_steps": 1}),
+    "velocity_noise_0.01": (1.0, {"velocity_noise": 0.01}),
+    "acceleration_not_measured": (1.0, {"acceleration_estimate": "zero"}),
+}
+MATRIX_GOALS = 5
+MATRIX_SECONDS = 4.0  # as experiments/benchmark.py: the median time to reach is ~1.6 s, the slowest ~3 s
 
 
-@pytest.fixture(scope="module", params=[1, 3], ids=["K1", "K3"])
-def kinematic_reach(request, panda):
-    """Four goals from STORM's start with the model as its own plant, 3 s, at default settings."""
-    controller = sj.make_mpc(panda, sj.MPCConfig(iterations=request.param))
-    goals = reachable_goals(panda, 4, seed=1)
-    steps = int(round(3.0 / controller.config.control_dt))
-    return run_kinematic_loop(controller, goals, steps)
+@pytest.fixture(scope="module")
+def matrix_goals(panda):
+    return sj.sample_goal_set(panda, "local", MATRIX_GOALS, 11, START)
 
 
-def test_reaches_goals_within_three_seconds_inside_limits(panda, kinematic_reach):
-    position_error, orientation_error, positions, velocities = kinematic_reach
-    reached = (position_error < 0.01) & (orientation_error < 0.05)
-    assert reached.any(axis=0).all(), (
-        f"not all goals reached within 3 s: final position errors {position_error[-1]}, "
-        f"orientation errors {orientation_error[-1]}")
-    lower, upper = np.asarray(panda.lower_limits), np.asarray(panda.upper_limits)
-    assert np.all(positions >= lower) and np.all(positions <= upper)
-    assert np.all(np.abs(velocities) <= np.asarray(panda.velocity_limits))
+@pytest.fixture(scope="module", params=list(PERTURBATIONS))
+def perturbed_run(request, panda, matrix_goals):
+    from storm_jax import sim
+
+    gain, loop_changes = PERTURBATIONS[request.param]
+    controller = sj.make_mpc(panda, sj.MPCConfig())
+    plant = sim.make_kinematic_plant(panda, controller.config.control_dt, velocity_gain=gain)
+    steps = int(round(MATRIX_SECONDS / controller.config.control_dt))
+    loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps, **loop_changes))
+    log = loop.run(np.repeat(START[None], MATRIX_GOALS, 0), list(matrix_goals.goals), 11)
+    return request.param, log, sim.episode_metrics(log, panda)
 
 
-@pytest.mark.xfail(reason="known gap: after reaching, the controller can drift back out of 1 cm / 0.05 rad "
-                          "(measured: 1 of 4 goals at 1.06 cm after 3 s with K=1); see the MPC core issue's note",
-                   strict=False)
-def test_stays_at_goals_after_reaching(kinematic_reach):
-    position_error, orientation_error, _, _ = kinematic_reach
-    assert ((position_error[-1] < 0.01) & (orientation_error[-1] < 0.05)).all(), (position_error[-1],
-                                                                                  orientation_error[-1])
+def test_goals_are_held_to_the_end_under_model_errors(perturbed_run):
+    name, _, metrics = perturbed_run
+    held = metrics["held_to_end"]
+    assert held.mean() >= 0.95, (
+        f"{name}: {held.sum()}/{held.size} held to the end; reached {metrics['reached'].sum()}; final position "
+        f"errors {np.round(metrics['final_position_error'], 4)}, orientation {np.round(metrics['final_orientation_error'], 3)}")
+
+
+def test_kinematic_runs_stay_inside_the_joint_limits(panda, perturbed_run):
+    name, log, metrics = perturbed_run
+    assert metrics["joint_limit_violation"].max() == 0.0, name
+    assert np.all(np.abs(log.joint_velocities) <= np.asarray(panda.velocity_limits)), name
 
 
 def test_no_recompilation_over_100_calls_with_changing_goal(panda):
@@ -215,7 +209,7 @@ def test_brake_particles_come_to_rest_at_their_time(panda):
 
 
 def test_noise_scales_split_the_sampled_particles(panda):
-    config = sj.MPCConfig(num_particles=106, horizon=6, noise_scales=((1.0, 0.7), (0.1, 0.3)))
+    config = sj.MPCConfig(num_particles=106, horizon=6, brake_times=(), noise_scales=((1.0, 0.7), (0.1, 0.3)))
     scales = config.particle_noise_scales()
     assert scales.shape == (100,) and (scales == 1.0).sum() == 70 and (scales == np.float32(0.1)).sum() == 30
     controller = sj.make_mpc(panda, config)

@@ -57,6 +57,25 @@ def test_reach_is_reproducible_from_the_seed(tmp_path):
         assert a["final_position_error_m"] == pytest.approx(b["final_position_error_m"], abs=1e-5)
 
 
+def test_benchmark_writes_goal_sets_and_one_run_per_set_and_plant(tmp_path):
+    result = run_script("experiments/benchmark.py", "--sets", "local", "hard", "--plants", "kinematic", "latency_1",
+                        "--episodes", "3", "--particles", "24", "--horizon", "6", "--iterations", "1", "--duration",
+                        "0.3", "--no-progress", "--output", str(tmp_path))
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert set(results["goal_sets"]) == {"local", "hard"}
+    for record in results["goal_sets"].values():
+        assert record["count"] == 3 and record["tries"] == 3 + sum(record["rejected"].values())
+    assert [(run["set"], run["plant"]) for run in results["runs"]] == [
+        ("local", "kinematic"), ("hard", "kinematic"), ("local", "latency_1"), ("hard", "latency_1")]
+    for run in results["runs"]:
+        assert 0.0 <= run["summary"]["success_rate"] <= run["summary"]["reach_rate"] <= 1.0
+        assert len(run["episodes"]) == 3
+    assert [episode["kind"] for episode in results["runs"][1]["episodes"]] == ["near_limit", "low_manipulability",
+                                                                                 "large_rotation"]
+    assert results["mpc"]["num_particles"] == 24
+    assert "held to end" in result.stdout
+
+
 def test_sweep_on_two_host_devices_writes_csv_and_plot(tmp_path):
     out = tmp_path / "sweep"
     flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()

@@ -76,7 +76,9 @@ class StopCost(CostTerm):
 
     name: ClassVar[str] = "stop"
     weight: float = 100.0
-    max_acceleration: float = 1.0
+    # 2 rad/s^2: with the time left counted from the end of each row (the last row must be at
+    # rest), 1 rad/s^2 slowed the median time to reach from 1.63 to 1.78 s (MPCConfig's docstring)
+    max_acceleration: float = 2.0
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
         time_left = jnp.cumsum(rollout.dt[::-1])[::-1] - rollout.dt

@@ -1,7 +1,7 @@
 """The physics plant the controller is judged on: an MJX / MuJoCo scene of the robot, batched
 closed loops with the controller, and evaluation metrics.
 
-    plant = make_plant(chain, controller.config.control_dt)
+    plant = make_plant(chain, controller.config.control_dt)      # or make_kinematic_plant(chain, dt)
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=100))
     log = loop.run(start_positions, goals, keys)
     summary = summarize(episode_metrics(log, chain))
@@ -11,6 +11,7 @@ On the CPU, set XLA_FLAGS=--xla_cpu_use_fusion_emitters=false before JAX starts 
 ~20x faster): see shared/notes/dependencies.md.
 """
 
+from storm_jax.sim.checks import CollisionDepths, ConfigurationChecker
 from storm_jax.sim.closed_loop import ClosedLoop, EpisodeLog, LoopConfig, make_closed_loop, stack_goals
 from storm_jax.sim.kinematic import KinematicPlant, KinematicState, kinematic_advance, kinematic_reset, make_kinematic_plant
 from storm_jax.sim.metrics import (
@@ -18,6 +19,7 @@ from storm_jax.sim.metrics import (
     finite_difference_jerk,
     limit_violation,
     pose_errors,
+    reach_metrics,
     summarize,
     time_to_reach,
     velocity_violation,
@@ -46,9 +48,9 @@ from storm_jax.sim.scene import (
 )
 
 __all__ = [
-    "Box", "ClosedLoop", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "PANDA_DAMPING", "PANDA_STIFFNESS", "Plant",
+    "Box", "ClosedLoop", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "PANDA_DAMPING", "PANDA_STIFFNESS", "Plant",
     "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
     "finite_difference_jerk", "joint_reference", "kinematic_advance", "kinematic_reset", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant",
-    "plant_advance", "plant_reset", "pose_errors", "reset_mujoco", "scene_xml", "simulate_commands",
+    "plant_advance", "plant_reset", "pose_errors", "reach_metrics", "reset_mujoco", "scene_xml", "simulate_commands",
     "stack_goals", "summarize", "time_to_reach", "velocity_violation",
 ]

@@ -1,16 +1,20 @@
-"""The controller in the loop with the physics plant: a batch of worlds in MJX, or one in C MuJoCo.
+"""The controller in the loop with a plant: a batch of worlds (MJX or the kinematic model), or one
+world in C MuJoCo.
 
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=100))
-    log = loop.run(start_positions, goals, keys)      # [worlds, steps, ...], one jitted call (MJX)
+    log = loop.run(start_positions, goals, keys)      # [worlds, steps, ...], one jitted call
     log1 = loop.run_mujoco(start_position, goal, key)  # one world, plant in plain MuJoCo (C)
 
-One control step k: the plant's state at t_k = k * control_dt is measured (q, qd from the plant,
-qdd estimated, see `LoopConfig`), `controller.mpc_step` returns a command for t_{k+1}, and the
-plant tracks it for `plant.substeps` simulator steps. The log's row k is the state at the end of
-that period, t_{k+1}, next to the command it was meant to reach, so `commanded_positions[:, k] -
-joint_positions[:, k]` is the tracking error.
+`plant` is the MJX `Plant` (make_plant) or a `KinematicPlant` (make_kinematic_plant: the model
+itself, optionally with a velocity gain error). One control step k: the plant's state at t_k = k *
+control_dt is measured (q, qd from the plant, plus Gaussian velocity noise if configured; qdd as
+`LoopConfig.acceleration_estimate` says), `controller.mpc_step` returns a command for t_{k+1}, and
+the plant executes the command issued `LoopConfig.latency_steps` periods earlier (0: this one)
+for one control period. The log's row k is the state at the end of that period, t_{k+1}, next to
+the command the plant executed, so `commanded_positions[:, k] - joint_positions[:, k]` is the
+tracking error.
 
-The MJX loop is one `jax.jit`: `lax.scan` over control steps of `vmap` over worlds of
+The batched loop is one `jax.jit`: `lax.scan` over control steps of `vmap` over worlds of
 (controller step, plant period). Each world has its own start configuration, goal and PRNG key.
 """
 
@@ -82,7 +86,7 @@ class EpisodeLog:
 
     joint_positions: Any  # [worlds, steps, dof] plant qpos
     joint_velocities: Any  # [worlds, steps, dof] plant qvel
-    commanded_positions: Any  # [worlds, steps, dof] the command issued at step k (target for row k)
+    commanded_positions: Any  # [worlds, steps, dof] the command executed in period k (target for row k)
     commanded_velocities: Any  # [worlds, steps, dof]
     commanded_accelerations: Any  # [worlds, steps, dof]
     ee_positions: Any  # [worlds, steps, 3] chain FK of the plant qpos (end-effector link)

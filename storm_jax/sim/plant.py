@@ -13,6 +13,15 @@ tau_ff (the actuator bias subtracts stiffness * q + damping * qd, see `SceneConf
 tau_ff = M(q) qdd_ref + c(q, qd) (gravity, Coriolis) when `feedforward` is on, else gravity and
 Coriolis only: the real Panda's joint impedance mode compensates gravity itself.
 
+What this models: a robot whose joint controller runs at 1 kHz / 500 Hz (here: every 2 ms
+simulator step) and receives a position / velocity / acceleration target every control period
+(50 Hz), like a joint-impedance interface streaming a trajectory (franka_ros's joint impedance
+example, libfranka's joint-impedance gains). The controller interpolates the 50 Hz targets
+linearly (or holds them) and, at each of its own ticks, compares the reference *for that instant*
+with the state it has just measured: tau = K (q_ref(t) - q(t)) + D (qd_ref(t) - qd(t)) + M(q) qdd_ref
++ c(q, qd). The command for period k is the state the controller wants at its end, so the plant
+lags a smooth reference by the impedance tracking error only (~1e-4 rad at the Panda's gains).
+
 M and c are read from the data of the previous substep (MuJoCo fills them during `mj_step`
 before integrating), so they lag the state by one simulator step (2 ms): the same in MJX and in
 C MuJoCo, and like a real torque loop working from the last measurement.
