@@ -194,9 +194,9 @@ def initial_problem(controller, start, goal, batch, seed):
     if batch == 1:
         return state, params.replace(goal=goal)
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), state)
-    policy = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), params.policy)
+    policy, command = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), (params.policy, params.command))
     keys = jax.random.split(jax.random.key(seed), batch)
-    return sj.RobotState(*states), sj.MPCParams(policy=policy, goal=goal, key=keys)
+    return sj.RobotState(*states), sj.MPCParams(policy=policy, goal=goal, key=keys, command=command)
 
 
 def cache_size(fn):

@@ -72,7 +72,7 @@ class MPCParams:
     policy: GaussianPolicy
     goal: Any
     key: jax.Array
-    command: Any = None
+    command: Any  # JointCommand of [dof] arrays (batched in front under vmap)
 
 
 @struct.dataclass

@@ -41,7 +41,7 @@ def test_committed_net_meets_its_report(chain, report):
 
 def test_learned_cost_on_a_rollout(chain):
     net = load_self_collision_net()
-    controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=8, horizon=4))
+    controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=16, horizon=4))
     start = np.asarray([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8], np.float32)
     rollout = controller.rollout(sj.make_state(start), jnp.zeros((4, chain.dof)))
     cost = np.asarray(LearnedSelfCollisionCost(margin=0.5)(rollout, None, chain))

@@ -500,10 +500,10 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, 
     scene). Without a collision cost the controller's own plan runs through them (the control
     case, run on the kinematic model to save an MJX compile: 3 of 4 plans pass 3.1-5.1 cm inside a
     block; on MJX the same controller penetrates 4.3-7.8 mm, the plant's contact pushing back); with WorldCollisionCost on the scene's own world the
-    MJX closed loop never touches them and still gets most of the way. Measured (100 x 20, 3 s,
-    4 goals): with +1.86 to +2.0 cm minimum clearance, no contact, 0.83-0.91 m -> 3.9-9.7 cm
-    from the goals. (In other runs with other keys one goal in four stayed in front of the blocks,
-    ~0.55 m away: a local minimum at this small size, hence "most" below.)"""
+    MJX closed loop never touches them and still gets most of the way. Run at the default size
+    (500 x 30): at 100 x 20 the horizon is 1.3 s, and with the stop cost requiring rest at its end
+    one arm in four stayed at the start (0.83 m away; without the stop cost all four reached the
+    goals). Measured at 500 x 30, 3 s, 4 goals: no contact, 0.83-0.91 m -> 2-5 mm from the goals."""
     from storm_jax.costs.collision import WorldCollisionCost, world_clearance
     from storm_jax.robot.kinematics import forward_kinematics
 
@@ -521,7 +521,7 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, 
 
 
     def config(extra=()):
-        return storm_jax.MPCConfig(num_particles=100, horizon=20, costs=storm_jax.reacher_costs() + extra)
+        return storm_jax.MPCConfig(costs=storm_jax.reacher_costs() + extra)
 
     # Control case: no collision cost, the model as its own plant.
     blind = storm_jax.make_mpc(chain, config())
@@ -584,9 +584,18 @@ def test_loop_latency_noise_and_unmeasured_acceleration(chain, start):
     np.testing.assert_allclose(late.joint_positions[0, 0], start, atol=1e-6)
     np.testing.assert_allclose(late.joint_velocities[0, 0], 0.0, atol=1e-7)
     np.testing.assert_allclose(late.commanded_positions[0, 1], plain.commanded_positions[0, 0], atol=1e-5)
-    noisy, noisy_again = run(velocity_noise=0.01), run(velocity_noise=0.01)
-    np.testing.assert_array_equal(noisy.joint_positions, noisy_again.joint_positions)  # seeded
-    assert np.abs(noisy.joint_positions - plain.joint_positions).max() > 1e-6  # the controller saw the noise
+    # the default controller plans from its commanded velocity (feedback_velocity 0): velocity
+    # noise does not reach it; one that plans from the measured velocity sees it
+    np.testing.assert_array_equal(run(velocity_noise=0.01).joint_positions, plain.joint_positions)
+    measuring = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=32, horizon=8, feedback_velocity=1.0))
+
+    def run_measuring(**changes):
+        loop = sim.make_closed_loop(measuring, plant, sim.LoopConfig(num_steps=6, **changes))
+        return loop.run(starts, [goal], 3).joint_positions
+
+    noisy = run_measuring(velocity_noise=0.01)
+    np.testing.assert_array_equal(noisy, run_measuring(velocity_noise=0.01))  # seeded
+    assert np.abs(noisy - run_measuring()).max() > 1e-6  # the controller saw the noise
     blind = run(acceleration_estimate="zero")
     assert np.isfinite(blind.joint_positions).all()
     with pytest.raises(ValueError, match="latency_steps"):

@@ -97,7 +97,7 @@ class WorldGoal:
 @pytest.fixture(scope="module")
 def panda_rollout():
     chain = sj.load_panda()
-    controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=8, horizon=4))
+    controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=16, horizon=4))
     start = np.asarray([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8], np.float32)
     return chain, controller.rollout(sj.make_state(start), jnp.zeros((4, chain.dof)))
 
