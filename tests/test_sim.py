@@ -500,10 +500,11 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, 
     scene). Without a collision cost the controller's own plan runs through them (the control
     case, run on the kinematic model to save an MJX compile: 3 of 4 plans pass 3.1-5.1 cm inside a
     block; on MJX the same controller penetrates 4.3-7.8 mm, the plant's contact pushing back); with WorldCollisionCost on the scene's own world the
-    MJX closed loop never touches them and still gets most of the way. Run at the default size
-    (500 x 30): at 100 x 20 the horizon is 1.3 s, and with the stop cost requiring rest at its end
+    MJX closed loop never touches them and still gets most of the way. Run at 200 x 30 (the default
+    horizon): at 100 x 20 the horizon is 1.3 s, and with the stop cost requiring rest at its end
     one arm in four stayed at the start (0.83 m away; without the stop cost all four reached the
-    goals). Measured at 500 x 30, 3 s, 4 goals: no contact, 0.83-0.91 m -> 2-5 mm from the goals."""
+    goals). Measured at 200 x 30, 3 s, 4 goals: no contact, 0.83-0.91 m -> 2-10 mm from the goals
+    (2-5 mm at 500 x 30)."""
     from storm_jax.costs.collision import WorldCollisionCost, world_clearance
     from storm_jax.robot.kinematics import forward_kinematics
 
@@ -521,7 +522,7 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, 
 
 
     def config(extra=()):
-        return storm_jax.MPCConfig(costs=storm_jax.reacher_costs() + extra)
+        return storm_jax.MPCConfig(num_particles=200, costs=storm_jax.reacher_costs() + extra)
 
     # Control case: no collision cost, the model as its own plant.
     blind = storm_jax.make_mpc(chain, config())
