@@ -6,7 +6,7 @@ closed loop, prints a summary table and writes DIR/results.json, DIR/errors.png 
 DIR/episodes.rrd. Success is "held to the end": within 1 cm / 0.05 rad from the first time the goal
 is reached (and held 0.2 s) to the end of the episode.
 
-    python experiments/reach.py                       # 32 goals, the default controller, ~3-4 min on 2 CPU cores
+    python experiments/reach.py                       # 32 goals, the default controller, ~2-4 min on 2 CPU cores
     python experiments/reach.py --episodes 4 --particles 64 --horizon 15 --duration 1 --rerun
 """
 
