@@ -30,8 +30,8 @@ class MPCConfig:
     - brake_times (0.1, 0.3) s: after reaching, the zero-acceleration particles won and let the arm
       coast away at ~0.03 rad/s (4-10 of 32 goals left tolerance again); with brake particles no
       goal that was reached was left again;
-    - 3 iterations (1: 24-28 of 32 held; 3: 30-32; it triples the step time: 4.9 -> ~14 ms on
-      2 CPU cores, still within the 20 ms period), covariance floor 0.02 with 30 % of the particles
+    - 3 iterations (1: 24-28 of 32 held; 3: 30-32; it multiplies the step time by ~2.3: 5.7 ->
+      13.2 ms on 2 CPU cores with the reacher costs, still within the 20 ms period), covariance floor 0.02 with 30 % of the particles
       at a tenth of the noise (noise_scales): the large noise moves the arm, the small noise finds
       the last millimetres (floor 0.005 alone: median final error ~5 mm);
     - StopCost max_acceleration 2 rad/s^2 (1: median time to reach 1.78 s; 2: 1.63 s).

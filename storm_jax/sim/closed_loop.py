@@ -197,15 +197,17 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         raise ValueError(f"the plant was built for control_dt {plant.control_dt}, the controller runs at {control_dt}")
     steps, latency = config.num_steps, config.latency_steps
 
-    def measured(q, qd, executed: JointCommand, last_velocity, noise):
-        """What the controller sees of the plant (q, qd [, noise]) after it executed `executed`."""
+    def measured(q, qd, executed: JointCommand, last_velocity, noise=None):
+        """What the controller sees of the plant (q, qd [+ noise]) after it executed `executed`."""
         if config.acceleration_estimate == "finite_difference":
             qdd = (qd - last_velocity) / control_dt
         elif config.acceleration_estimate == "zero":
             qdd = jnp.zeros_like(qd)
         else:
             qdd = executed.joint_accelerations
-        return RobotState(q, qd + config.velocity_noise * noise, qdd)
+        if noise is not None:
+            qd = qd + config.velocity_noise * noise
+        return RobotState(q, qd, qdd)
 
     def simulate(start_positions, params: MPCParams) -> EpisodeLog:
         plant_state = jax.vmap(functions.reset)(start_positions)
@@ -217,9 +219,11 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
 
         def control_step(carry, _):
             plant_state, params, executed, pending, last_velocity, noise_keys = carry
-            split = jax.vmap(jax.random.split)(noise_keys)
-            noise_keys, draw = split[:, 0], split[:, 1]
-            noise = jax.vmap(lambda key: jax.random.normal(key, (chain.dof,)))(draw)
+            noise = None
+            if config.velocity_noise:  # static: a noise-free loop draws no random numbers
+                split = jax.vmap(jax.random.split)(noise_keys)
+                noise_keys, draw = split[:, 0], split[:, 1]
+                noise = jax.vmap(lambda key: jax.random.normal(key, (chain.dof,)))(draw)
             state = measured(plant_state.qpos, plant_state.qvel, executed, last_velocity, noise)
             command, params, info = jax.vmap(controller.mpc_step)(state, params)
             if latency:
@@ -289,7 +293,7 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         rows = []
         for _ in range(steps):
             q, qd = data.qpos.astype(np.float32), data.qvel.astype(np.float32)
-            state = measured(q, qd, previous, last_velocity, zeros)
+            state = measured(q, qd, previous, last_velocity)
             command, params, info = controller.mpc_step(RobotState(*(jnp.asarray(x) for x in state)), params)
             command = JointCommand(*(np.asarray(x) for x in command))
             contacts = advance_mujoco(plant, data, previous, command)
