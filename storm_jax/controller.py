@@ -20,27 +20,12 @@ from flax import struct
 
 from storm_jax.config import MPCConfig
 from storm_jax.costs.base import Rollout, evaluate_terms
-from storm_jax.integrate import JointTrajectory, dt_schedule, integrate
+from storm_jax.integrate import dt_schedule, integrate
 from storm_jax.policy import GaussianPolicy, shift_policy, time_shift_matrix, update_policy
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.kinematics import _frames, _jacobian_from_frames, check_joint_vector
 from storm_jax.sampling import make_noise_bank, sample_noise
-
-
-class RobotState(NamedTuple):
-    """The measured joint state, each [dof]."""
-
-    joint_positions: jnp.ndarray
-    joint_velocities: jnp.ndarray
-    joint_accelerations: jnp.ndarray
-
-
-class JointCommand(NamedTuple):
-    """The next command, each [dof]: the mean's first acceleration integrated over control_dt."""
-
-    joint_positions: jnp.ndarray
-    joint_velocities: jnp.ndarray
-    joint_accelerations: jnp.ndarray
+from storm_jax.types import JointCommand, JointTrajectory, RobotState
 
 
 @struct.dataclass

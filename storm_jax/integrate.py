@@ -7,18 +7,10 @@ operations: no `lax.scan` and no Python loop over time.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax.numpy as jnp
 import numpy as np
 
-
-class JointTrajectory(NamedTuple):
-    """Joint states along a horizon: each field [horizon, dof] (or batched in front)."""
-
-    joint_positions: jnp.ndarray
-    joint_velocities: jnp.ndarray
-    joint_accelerations: jnp.ndarray
+from storm_jax.types import JointTrajectory  # re-exported here: fields [horizon, dof]
 
 
 def dt_schedule(horizon: int, dt: float = 0.02, max_dt: float = 0.2, fixed_steps: int | None = None) -> np.ndarray:

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from storm_jax.controller import JointCommand
+from storm_jax.types import JointCommand
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.sim.scene import SceneConfig, build_model
 
