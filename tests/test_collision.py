@@ -10,7 +10,9 @@ from storm_jax.costs.collision import (
     SelfCollisionCost,
     WorldCollisionCost,
     configuration_self_distance,
+    default_spheres_file,
     robot_collision_model,
+    self_collision_pairs,
     self_distance,
 )
 from storm_jax.robot.kinematics import _frames
@@ -149,3 +151,16 @@ def test_posed_spheres_any_link_order():
     expected = positions[:, spheres.link_indices] + np.einsum("bsij,sj->bsi", rotations[:, spheres.link_indices],
                                                               spheres.centres)
     np.testing.assert_allclose(np.asarray(posed_spheres(spheres, positions, rotations)), expected, atol=1e-6)
+
+
+def test_collision_model_cache_tells_apart_chains_that_drive_more_joints():
+    # Regression: the cache key once left out dof_indices, so the 8-joint chain (arm + one finger)
+    # got the 7-joint chain's pair list. A driven finger is its own rigid body: more pairs.
+    arm = sj.load_panda()
+    with_finger = sj.load_panda(joint_names=arm.joint_names + ("panda_finger_joint1",))
+    arm_pairs = len(robot_collision_model(arm).pair_first)
+    finger_pairs = len(robot_collision_model(with_finger).pair_first)
+    fresh = self_collision_pairs(with_finger, robot_collision_model(with_finger).spheres.link_indices,
+                                 load_skip_pairs(default_spheres_file(with_finger)))
+    assert finger_pairs == len(fresh[0])
+    assert finger_pairs > arm_pairs

@@ -138,7 +138,9 @@ def robot_collision_model(chain: KinematicChain, spheres_file: str | Path | None
     if not isinstance(chain, KinematicChain):
         raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
     path = str(Path(spheres_file) if spheres_file is not None else default_spheres_file(chain))
-    key = (chain.name, chain.link_names, chain.parents)
+    # Everything static that decides the pairs: which links move with which joint (dof_indices)
+    # changes the rigid bodies, so a chain that also drives a finger has more pairs.
+    key = (chain.name, chain.link_names, chain.parents, chain.joint_kinds, chain.dof_indices)
     return _model_cache(key, path, _HashById(chain))
 
 
