@@ -13,7 +13,7 @@ import os
 
 from common import set_xla_flags
 
-set_xla_flags()  # before jax is imported (shared/notes/dependencies.md)
+set_xla_flags()  # before jax is imported (README: "XLA flag on the CPU")
 
 import argparse  # noqa: E402
 import contextlib  # noqa: E402

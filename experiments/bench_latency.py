@@ -6,8 +6,9 @@
     python experiments/bench_latency.py --stages                      # where the time of one step goes
     python experiments/bench_latency.py --closed-loop --worlds 64     # MJX closed loop (needs mujoco-mjx)
 
-Grid mode. Each row builds a controller (MPCConfig(num_particles, horizon, iterations, costs)) and
-runs it in a realistic loop: the command of one call is the next call's state, the policy params
+Grid mode. Each row builds a controller (MPCConfig(num_particles, horizon, iterations) and a
+ReachTask(costs)) and runs it in a realistic loop: the kinematic plant (storm_jax.sim) executes each
+command and its state is the next call's measurement, the policy params
 returned by one call go into the next, and the goal moves a little every call (a precomputed list
 of device-resident goals, so nothing but the call itself is timed). The first call is timed as
 `compile_s` (trace + compile + one run); then `--warmup` untimed calls; then `--calls` timed calls,
@@ -63,7 +64,6 @@ set_xla_flags()
 import argparse  # noqa: E402
 import gc  # noqa: E402
 import itertools  # noqa: E402
-import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import traceback  # noqa: E402
@@ -84,8 +84,8 @@ from storm_jax.costs.terms import (  # noqa: E402
     reacher_costs,
 )
 from storm_jax.integrate import integrate  # noqa: E402
-from storm_jax.policy import shift_policy, update_policy  # noqa: E402
 from storm_jax.sampling import sample_noise  # noqa: E402
+from storm_jax.sim.kinematic import kinematic_advance, kinematic_reset, make_kinematic_plant  # noqa: E402
 
 GRID = dict(particles=(100, 500, 1000, 4000), horizon=(15, 30, 60), iterations=(1, 3),
             cost_stack=("pose", "full"), batch=(1, 64, 1024))
@@ -121,17 +121,15 @@ def cost_stack(name: str) -> tuple:
         from storm_jax.costs import SelfCollisionCost, WorldCollisionCost
         from storm_jax.learned import LearnedSelfCollisionCost
 
+        from storm_jax.world import Box, World
+
         self_collision = SelfCollisionCost() if name == "collision_exact" else LearnedSelfCollisionCost()
-        world = WorldCollisionCost(boxes=((0.45, -0.25, 0.15, 0.08, 0.08, 0.15), (0.45, 0.25, 0.15, 0.08, 0.08, 0.15)),
-                                   table_height=0.0)
+        world = WorldCollisionCost(world=World(boxes=(Box((0.45, -0.25, 0.15), (0.08, 0.08, 0.15)),
+                                                      Box((0.45, 0.25, 0.15), (0.08, 0.08, 0.15))),
+                                               table_height=0.0))
         base = cost_stack("full") if name == "all" else reacher_costs()
         return base + (self_collision, world)
     raise ValueError(f"unknown cost stack {name!r}: pose, full, reacher, collision, collision_exact or all")
-
-
-def start_configuration(chain) -> np.ndarray:
-    configurations = json.loads(sj.robot_file("franka_panda", "robot.json").read_text())["configurations"]
-    return np.asarray(configurations["start"], np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -192,11 +190,11 @@ def initial_problem(controller, start, goal, batch, seed):
                                                  np.asarray(first_goal.quaternion),
                                                  np.asarray(first_goal.posture)), jax.random.key(seed))
     if batch == 1:
-        return state, params.replace(goal=goal)
+        return state, params.replace(task_params=goal)
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), state)
-    policy, command = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), (params.policy, params.command))
+    params = sj.stack_problems([params] * batch)
     keys = jax.random.split(jax.random.key(seed), batch)
-    return sj.RobotState(*states), sj.MPCParams(policy=policy, goal=goal, key=keys, command=command)
+    return sj.RobotState(*states), params.replace(task_params=goal, key=keys)
 
 
 def cache_size(fn):
@@ -215,24 +213,33 @@ def measure_row(chain, start, particles, horizon, iterations, stack, batch, call
 
     seed: the PRNG keys of the controller; goal_seed: the goals (the same in every row of a batch size).
     """
-    config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, costs=cost_stack(stack))
-    controller = sj.make_mpc(chain, config)
+    config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations)
+    controller = sj.make_mpc(chain, config, sj.ReachTask(costs=cost_stack(stack)))
     step = controller.mpc_step if batch == 1 else jax.jit(jax.vmap(controller.mpc_step))
     goals = goal_sequence(chain, start, batch, 1 + warmup + calls, goal_seed)
     state, params = initial_problem(controller, start, goals[0], batch, seed)
+    # the controller's own model executes each command (no tracking error): its state is the next measurement
+    plant = make_kinematic_plant(chain, config.control_dt)
+    advance = jax.jit(lambda s, c: kinematic_advance(plant, s, c))
+    plant_state = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape) if batch > 1 else x,
+                               kinematic_reset(plant, start))
 
-    def call(state, params, goal):
-        command, params, info = step(state, params.replace(goal=goal))
+    def measured(plant_state, command):
+        return sj.RobotState(plant_state.qpos, plant_state.qvel, command.joint_accelerations)
+
+    def call(state, params, goal, plant_state):
+        command, params, info = step(state, params.replace(task_params=goal))
         jax.block_until_ready((command, params, info))
-        return sj.RobotState(*command), params
+        plant_state = advance(plant_state, command)
+        return measured(plant_state, command), params, plant_state
 
     begin = time.perf_counter()
-    state, params = call(state, params, goals[0])
+    state, params, plant_state = call(state, params, goals[0], plant_state)
     compile_s = time.perf_counter() - begin
     warm = []  # at least one: its time projects the timed calls for --max-seconds
     for k in range(1, 1 + warmup):
         begin = time.perf_counter()
-        state, params = call(state, params, goals[k])
+        state, params, plant_state = call(state, params, goals[k], plant_state)
         warm.append(time.perf_counter() - begin)
     projected = calls * min(warm)
     if deadline is not None and time.monotonic() + projected > deadline:
@@ -243,13 +250,13 @@ def measure_row(chain, start, particles, horizon, iterations, stack, batch, call
 
     times = np.empty(calls)
     for i, k in enumerate(range(1 + warmup, 1 + warmup + calls)):
-        goal = goals[k]
-        params = params.replace(goal=goal)
+        params = params.replace(task_params=goals[k])
         begin = time.perf_counter()
         command, params, info = step(state, params)
         jax.block_until_ready((command, params, info))
         times[i] = time.perf_counter() - begin
-        state = sj.RobotState(*command)
+        plant_state = advance(plant_state, command)
+        state = measured(plant_state, command)
 
     if not bool(np.all(np.isfinite(np.asarray(command.joint_positions)))):
         raise FloatingPointError("the command became non-finite during the timed loop")
@@ -360,25 +367,25 @@ def run_stages(args, chain, start, meta):
     stack = (args.cost_stack or ["full"])[0]
     calls = args.calls if args.calls is not None else (5 if args.tiny else 100)
     warmup = args.warmup if args.warmup is not None else (1 if args.tiny else 5)
-    config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, costs=cost_stack(stack))
-    controller = sj.make_mpc(chain, config)
+    config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations)
+    controller = sj.make_mpc(chain, config, sj.ReachTask(costs=cost_stack(stack)))
     dof, sampled = chain.dof, config.num_sampled_particles
     dt = jnp.asarray(controller.dt)
     discount = jnp.asarray(config.gamma ** np.arange(horizon), jnp.float32)
     print(f"stages of one step: {particles} particles x horizon {horizon}, {iterations} iteration(s), "
-          f"cost stack {stack} ({', '.join(t.name for t in config.costs if t.active)}); {calls} calls each")
+          f"cost stack {stack} ({', '.join(t.name for t in controller.task.costs if t.active)}); {calls} calls each")
 
     # A realistic operating point: run the controller for a few steps first (nonzero mean, moving robot).
     goals = goal_sequence(chain, start, 1, 20, args.seed)
     state, params = initial_problem(controller, start, goals[0], 1, args.seed)
     for goal in goals[:10]:
-        command, params, _ = controller.mpc_step(state, params.replace(goal=goal))
+        command, params, _ = controller.mpc_step(state, params.replace(task_params=goal))
         state = sj.RobotState(*command)
-    policy, goal = params.policy, params.goal
+    policy, goal, weights, temperature = params.policy, params.task_params, params.weights, params.temperature
     keys = list(jax.random.split(jax.random.key(args.seed), 8))
 
     def sample(key, policy):
-        return controller.particle_controls(shift_policy(policy, config.shift_steps, config.shift_fill),
+        return controller.particle_controls(controller.shift(policy),
                                             sample_noise(config.sampler, key, sampled, horizon, dof),
                                             state.joint_velocities)
 
@@ -390,22 +397,22 @@ def run_stages(args, chain, start, meta):
         return jax.vmap(controller.rollout, in_axes=(None, 0))(state, controls)
 
     def total_costs(rollouts, goal):
-        _, per_step = jax.vmap(controller.trajectory_costs, in_axes=(0, None))(rollouts, goal)
+        _, per_step = jax.vmap(controller.trajectory_costs, in_axes=(0, None, None))(rollouts, goal, weights)
         return (per_step * discount).sum(-1)
 
-    update_args = dict(beta=config.beta, step_size_mean=config.step_size_mean,
-                       step_size_covariance=config.step_size_covariance, covariance_type=config.covariance_type,
-                       adapt_covariance=config.adapt_covariance, covariance_floor=config.covariance_floor)
+    def update(policy, controls, totals):
+        return controller.update(policy, controls, totals, temperature)
 
     def epilogue(state, policy, controls, totals, goal):
-        return controller.step_outputs(state, policy, jax.random.key(0), controls, totals, goal)
+        return controller.step_outputs(state, policy, jax.random.key(0), controls, totals,
+                                       params.replace(task_params=goal))
 
     # materialised inputs of the later stages
     controls = jax.jit(sample)(keys[0], policy)
     trajectory = jax.jit(lambda s, u: integrate(s.joint_positions, s.joint_velocities, u, dt))(state, controls)
     rollouts = jax.jit(rollouts_of)(state, controls)
     totals = jax.jit(total_costs)(rollouts, goal)
-    updated = jax.jit(lambda p, u, c: update_policy(p, u, c, **update_args))(policy, controls, totals)
+    updated = jax.jit(update)(policy, controls, totals)
 
     stages = []
 
@@ -426,16 +433,15 @@ def run_stages(args, chain, start, meta):
     stage(f"FK + Jacobian ({particles}x{horizon} states, EE)", jax.vmap(jax.vmap(kinematics)),
           [(trajectory.joint_positions,)], "step")
     stage("rollout (integration + FK + J, all links)", rollouts_of, [(state, controls)], "detail")
-    for term in config.costs:
+    for term in controller.task.costs:
         if term.active:
             stage(f"cost: {term.name}",
                   lambda r, g, term=term: (jax.vmap(lambda x: term(x, g, chain))(r) * discount).sum(-1),
                   [(rollouts, goal)], "detail")
     stage("costs: all terms, discounted totals", total_costs, [(rollouts, goal)], "step")
-    stage("rollout + all costs, fused", lambda s, u, g: total_costs(rollouts_of(s, u), g),
-          [(state, controls, goal)], "detail")
-    stage("MPPI update (weights, mean, covariance)", lambda p, u, c: update_policy(p, u, c, **update_args),
-          [(policy, controls, totals)], "step")
+    stage("rollout + all costs, fused (controller.discounted_costs)",
+          lambda s, u, g: controller.discounted_costs(s, g, weights, u)[1], [(state, controls, goal)], "detail")
+    stage("MPPI update (weights, mean, covariance)", update, [(policy, controls, totals)], "step")
     stage(f"epilogue (top-k, {config.num_top_paths + 2} rollouts, mean costs)", epilogue, [(state, updated, controls, totals, goal)],
           "epilogue")
 
@@ -446,7 +452,7 @@ def run_stages(args, chain, start, meta):
     times = []
     for k, g in enumerate(step_goals):
         begin = time.perf_counter()
-        command, loop_params, info = controller.mpc_step(loop_state, loop_params.replace(goal=g))
+        command, loop_params, info = controller.mpc_step(loop_state, loop_params.replace(task_params=g))
         jax.block_until_ready((command, loop_params, info))
         if k > warmup:
             times.append(time.perf_counter() - begin)
@@ -489,9 +495,9 @@ def run_closed_loop(args, chain, start, meta):
     worlds_list = args.worlds or [TINY_SIZES["worlds"] if args.tiny else 4]
     steps = args.loop_steps if args.loop_steps is not None else (TINY_SIZES["loop_steps"] if args.tiny else 25)
     repeats = args.calls if args.calls is not None else (1 if args.tiny else 3)
-    config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, costs=cost_stack(stack))
-    controller = sj.make_mpc(chain, config)
-    plant = make_plant(chain, config.control_dt)
+    config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations)
+    controller = sj.make_mpc(chain, config, sj.ReachTask(costs=cost_stack(stack)))
+    plant = make_plant(sj.load_robot("franka_panda"), config.control_dt)
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps))
     print(f"MJX closed loop: {particles} particles x horizon {horizon}, {iterations} iteration(s), costs {stack}; "
           f"{steps} control steps x {plant.substeps} substeps of {plant.timestep * 1e3:.1f} ms; {repeats} timed runs")
@@ -574,8 +580,8 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     t0 = time.monotonic()
     args = parse_args(argv)
-    chain = sj.load_panda()
-    start = start_configuration(chain)
+    robot = sj.load_robot("franka_panda")
+    chain, start = robot.chain, robot.configuration("start")
     meta = run_metadata()
     print(f"{meta['date']} | jax {meta['jax_version']} (jaxlib {meta['jaxlib_version']}) | device {meta['device']} "
           f"({meta['platform']} x{meta['device_count']}) | {meta['cpu_count']} host cpus "

@@ -16,7 +16,6 @@ the full configuration).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -74,11 +73,11 @@ def parse_args(argv=None):
     return args
 
 
-def make_plant(name: str, chain, control_dt: float):
+def make_plant(name: str, robot, control_dt: float):
     from storm_jax import sim
 
     gain, _ = PLANTS[name]
-    return sim.make_plant(chain, control_dt) if gain is None else sim.make_kinematic_plant(chain, control_dt, gain)
+    return sim.make_plant(robot, control_dt) if gain is None else sim.make_kinematic_plant(robot.chain, control_dt, gain)
 
 
 def episode_records(metrics: dict, goal_set) -> list[dict]:
@@ -112,21 +111,21 @@ def main(argv=None) -> int:
     from storm_jax import sim
     from storm_jax.sim.episodes import run_episodes
 
-    chain = sj.load_panda()
-    robot = json.loads(sj.robot_file("franka_panda", "robot.json").read_text())
-    start = np.asarray(robot["configurations"]["start"], np.float32)
+    robot = sj.load_robot("franka_panda")
+    chain, start = robot.chain, robot.configuration("start")
     overrides = mpc_overrides(args)
+    task = sj.ReachTask()
     if args.preset == "previous":
-        costs = tuple(sj.StopCost(max_acceleration=1.0) if isinstance(term, sj.StopCost) else term
-                      for term in sj.reacher_costs())
-        overrides = dict(PREVIOUS_DEFAULTS, costs=costs, **overrides)
+        task = sj.ReachTask(costs=tuple(sj.StopCost(max_acceleration=1.0) if isinstance(term, sj.StopCost) else term
+                                        for term in sj.reacher_costs()))
+        overrides = dict(PREVIOUS_DEFAULTS, **overrides)
     config = sj.MPCConfig(**overrides)
-    controller = sj.make_mpc(chain, config)
+    controller = sj.make_mpc(chain, config, task)
     steps = int(round(args.duration / config.control_dt))
     # goals above the manipulability cost's threshold (below it that cost pulls away from them); the
     # hard set's low-manipulability goals lie below it
-    threshold = default_min_manipulability(config.costs) or DEFAULT_MIN_MANIPULABILITY
-    goal_sets = {name: sample_goal_set(chain, name, args.episodes, args.seed, start, min_manipulability=threshold)
+    threshold = default_min_manipulability(task.costs) or DEFAULT_MIN_MANIPULABILITY
+    goal_sets = {name: sample_goal_set(robot, name, args.episodes, args.seed, start, min_manipulability=threshold)
                  for name in args.sets}
     for name, goal_set in goal_sets.items():
         rejected = ", ".join(f"{reason} {n}" for reason, n in goal_set.rejected.items() if n)
@@ -136,7 +135,7 @@ def main(argv=None) -> int:
     starts = np.repeat(start[None], args.episodes, axis=0)
     rows, runs = [], []
     for plant_name in args.plants:
-        plant = make_plant(plant_name, chain, config.control_dt)
+        plant = make_plant(plant_name, robot, config.control_dt)
         loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps, **PLANTS[plant_name][1]))
         torque_limits = plant.torque_limits if isinstance(plant, sim.Plant) else None
         for set_name, goal_set in goal_sets.items():
@@ -173,6 +172,7 @@ def main(argv=None) -> int:
         "metadata": run_metadata(),
         "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
         "mpc": config_record(config),
+        "task": config_record(task),
         "goal_sets": {name: {"version": s.version, "seed": s.seed, "count": len(s.goals), "tries": s.tries,
                              "rejected": s.rejected} for name, s in goal_sets.items()},
         "runs": runs,

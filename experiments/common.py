@@ -26,7 +26,7 @@ def set_xla_flags(*flags: str) -> str:
 
     XLA reads XLA_FLAGS when JAX initialises its first backend, so call this before importing jax
     (at the latest before the first computation). CPU_FLAG makes MJX and the controller compile
-    ~20x faster on the CPU (shared/notes/dependencies.md) and is ignored by the GPU backend.
+    ~20x faster on the CPU (README: "XLA flag on the CPU") and is ignored by the GPU backend.
     """
     if not flags:
         # XLA aborts on a flag it does not know: jaxlib 0.11.2 (the GPU machine's) dropped this
@@ -66,7 +66,7 @@ def _warn_if_backend_started() -> None:
 
 
 def config_record(value):
-    """JSON-able view of (nested) frozen config dataclasses; cost terms keep their names."""
+    """JSON-able view of (nested) frozen config dataclasses; cost terms keep their names, tasks their type."""
     import dataclasses
 
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
@@ -74,6 +74,10 @@ def config_record(value):
         name = getattr(type(value), "name", None)  # a CostTerm's ClassVar name
         if isinstance(name, str):
             record = {"name": name, **record}
+        from storm_jax.tasks import Task
+
+        if isinstance(value, Task):
+            record = {"type": type(value).__name__, **record}
         return record
     if isinstance(value, (tuple, list)):
         return [config_record(v) for v in value]

@@ -15,9 +15,9 @@ contact, and time to reach.
     python experiments/obstacles.py                          # 2 scenes x 2 cost sets x 4 goals, ~4 min on 2 cores
     python experiments/obstacles.py --episodes 2 --duration 2 --particles 200 --horizon 20   # quick
 
-One description per scene: a `storm_jax.sim.SceneConfig` with the boxes as `obstacles` builds the
-MJX plant, and its `world()` (boxes + the floor as a half-space) is what the collision costs and
-the clearance measure see.
+One description per scene: a `storm_jax.world.World` of boxes, the `obstacles` of the
+`storm_jax.sim.SceneConfig` that builds the MJX plant; the scene's `obstacle_world()` (the boxes +
+the floor as a half-space) is what the collision cost and the clearance measure see.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 import storm_jax as sj  # noqa: E402
 from storm_jax.costs.collision import SelfCollisionCost, WorldCollisionCost, world_clearance  # noqa: E402
 from storm_jax.learned import LearnedSelfCollisionCost  # noqa: E402
-from storm_jax.robot.kinematics import _frames  # noqa: E402
+from storm_jax.robot.kinematics import frames  # noqa: E402
 
 # (centre [3], half size [3]) per box, metres.
 SCENES = {
@@ -49,9 +49,10 @@ SCENES = {
 
 
 def scene_config(name: str):
-    from storm_jax.sim import Box, SceneConfig
+    from storm_jax.sim import SceneConfig
+    from storm_jax.world import Box, World
 
-    return SceneConfig(obstacles=tuple(Box(center=c, half_size=h) for c, h in SCENES[name]))
+    return SceneConfig(obstacles=World(boxes=tuple(Box(center=c, half_size=h) for c, h in SCENES[name])))
 COST_SETS = ("reacher", "reacher+collision")
 GOAL_CENTRE = np.array([0.45, -0.4, 0.25])
 GOAL_SPREAD = np.array([0.08, 0.06, 0.06])
@@ -76,11 +77,10 @@ def parse_args(argv=None):
     return args
 
 
-def scene_goals(chain, count: int, seed: int):
+def scene_goals(robot, count: int, seed: int):
     """Goals beyond the obstacles: GOAL_CENTRE + U[-spread, spread], the start's orientation."""
-    start = np.asarray(json.loads(sj.robot_file("franka_panda", "robot.json").read_text())["configurations"]["start"],
-                       np.float32)
-    rotations, _ = _frames(chain, jnp.asarray(start))
+    chain, start = robot.chain, robot.configuration("start")
+    rotations, _ = frames(chain, jnp.asarray(start))
     quaternion = np.asarray(sj.matrix_to_quaternion(rotations[chain.end_effector]), np.float64)
     rng = np.random.default_rng(seed)
     goals = [sj.make_goal(chain, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion / np.linalg.norm(quaternion))
@@ -93,29 +93,30 @@ def main(argv=None) -> int:
     from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant
     from storm_jax.sim.episodes import run_episodes
 
-    chain = sj.load_panda()
-    start, goals = scene_goals(chain, args.episodes, args.seed)
+    robot = sj.load_robot("franka_panda")
+    chain = robot.chain
+    start, goals = scene_goals(robot, args.episodes, args.seed)
     starts = np.repeat(start[None], args.episodes, axis=0)
     results = {"args": {k: str(v) for k, v in vars(args).items()}, "scenes": {}}
     for scene_name in args.scenes:
         scene = scene_config(scene_name)
-        world = scene.world()
-        # The cost gets the same obstacles as static fields (baked into the compiled step); a
-        # controller whose goals carry `world` instead would take a new scene without recompiling.
-        box_rows = tuple(b.center + b.half_size + b.quaternion for b in scene.boxes)
+        obstacle_world = scene.obstacle_world()  # the blocks and the floor: what the plant has
+        world = obstacle_world.arrays()
+        # The cost gets the same World as static config (baked into the compiled step); a
+        # controller whose goals carry `world` (its arrays) would take a new scene without recompiling.
         self_collision = SelfCollisionCost() if args.self_collision == "exact" else LearnedSelfCollisionCost()
         cost_sets = {
             "reacher": sj.reacher_costs(),
             "reacher+collision": sj.reacher_costs() + (self_collision,
-                                                       WorldCollisionCost(boxes=box_rows, table_height=0.0)),
+                                                       WorldCollisionCost(world=obstacle_world)),
         }
         results["scenes"][scene_name] = {}
         for cost_name in args.cost_sets:
             costs = cost_sets[cost_name]
             began = time.perf_counter()
-            config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, costs=costs)
-            controller = sj.make_mpc(chain, config)
-            plant = make_plant(chain, config.control_dt, scene)
+            config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon)
+            controller = sj.make_mpc(chain, config, sj.ReachTask(costs=costs))
+            plant = make_plant(robot, config.control_dt, scene)
             steps = int(round(args.duration / config.control_dt))
             loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps))
             log = run_episodes(loop, starts, goals, args.seed, chunk_size=args.episodes)

@@ -89,21 +89,20 @@ def plot_errors(path: Path, metrics: dict, control_dt: float) -> None:
 def main(argv=None) -> int:
     args = parse_args(argv)
     started = time.perf_counter()
-    chain = sj.load_panda()
-    robot = json.loads(sj.robot_file("franka_panda", "robot.json").read_text())
-    start = np.asarray(robot["configurations"]["start"], np.float32)
+    robot = sj.load_robot("franka_panda")
+    chain, start = robot.chain, robot.configuration("start")
     config = sj.MPCConfig(**mpc_overrides(args))
-    controller = sj.make_mpc(chain, config)
+    controller = sj.make_mpc(chain, config, sj.ReachTask())
     if args.min_manipulability is None:
-        args.min_manipulability = default_min_manipulability(config.costs)
-    goal_set = sample_goal_set(chain, args.goal_set, args.episodes, args.seed, start,
+        args.min_manipulability = default_min_manipulability(controller.task.costs)
+    goal_set = sample_goal_set(robot, args.goal_set, args.episodes, args.seed, start,
                                min_manipulability=args.min_manipulability)
     goals, goal_configurations = list(goal_set.goals), goal_set.configurations
 
     from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant, summarize
     from storm_jax.sim.episodes import run_episodes
 
-    plant = make_plant(chain, config.control_dt)
+    plant = make_plant(robot, config.control_dt)
     steps = int(round(args.duration / config.control_dt))
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps, log_top_paths=args.rerun))
     starts = np.repeat(start[None], args.episodes, axis=0)
@@ -132,7 +131,8 @@ def main(argv=None) -> int:
         "median_jerk_rms_rad_s3": summary["median_jerk_rms"],
         "wall_time_s": elapsed,
         "config": {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-                   "mpc": config_record(config), "loop": config_record(loop.config),
+                   "mpc": config_record(config), "task": config_record(controller.task),
+                   "loop": config_record(loop.config),
                    "scene": config_record(plant.scene), "tracking": config_record(plant.tracking),
                    "start_configuration": start.tolist(), "jax_version": jax.__version__,
                    "goal_set": {"name": goal_set.name, "version": goal_set.version, "tries": goal_set.tries,
@@ -166,8 +166,8 @@ def main(argv=None) -> int:
         from storm_jax.viz.rerun_log import record_episodes
 
         spheres = load_spheres(chain, sj.robot_file("franka_panda", "collision_spheres.json"))
-        chosen = [dict(joint_positions=log.joint_positions[i], goal_position=log.goal_positions[i],
-                       goal_quaternion=log.goal_quaternions[i], top_ee_paths=log.top_ee_paths[i])
+        chosen = [dict(joint_positions=log.joint_positions[i], goal_position=log.goal_positions[i, -1],
+                       goal_quaternion=log.goal_quaternions[i, -1], top_ee_paths=log.top_ee_paths[i])
                   for i in args.rerun_episodes]
         record_episodes(args.output / "episodes.rrd", chain, spheres, chosen, config.control_dt)
 

@@ -5,12 +5,20 @@ same goals and seeds; the script writes DIR/sweep.csv (a row per setting: the se
 summary metrics) and DIR/sweep.png. Episodes are sharded over `jax.devices()`.
 
     python experiments/sweep.py --grid particles=100,500 sampler=halton_bspline,random_bspline
+    python experiments/sweep.py --grid beta=0.3,1,3,10 goal_pose.orientation_weight=10,25,40,60   # one compile
     python experiments/sweep.py --list settings.json      # [{"particles": 500, "beta": 10}, ...]
 
-Settings: particles, horizon, iterations, beta, gamma, step_size_mean, step_size_covariance,
-initial_covariance, covariance_floor, covariance_type (scalar, per_joint), adapt_covariance,
-null_particles, sampler (halton_bspline, random_bspline, halton_comb, random_comb, halton, random),
-fixed_bank, num_knots.
+Static settings (each distinct combination compiles its own loop): particles, horizon, iterations,
+gamma, step_size_mean, step_size_covariance, initial_covariance, covariance_floor, covariance_type
+(scalar, per_joint), adapt_covariance, null_particles, sampler (halton_bspline, random_bspline,
+halton_comb, random_comb, halton, random), fixed_bank, num_knots.
+
+Runtime settings (data in the controller's params: all the settings that share their static part
+run as one batch of worlds through ONE compiled loop): beta (the MPPI temperature) and any cost
+weight as TERM.FIELD, e.g. goal_pose.orientation_weight, stop.weight, manipulability.weight (the
+terms of ReachTask(): goal_pose, stop, joint_bounds, manipulability; fields ending in "weight").
+`--compile-each` bakes each setting's runtime values into its own task / config instead (one compile
+per setting, as a controller with static weights needs): the same numbers, for comparing the cost.
 """
 
 from __future__ import annotations
@@ -38,7 +46,6 @@ SETTINGS = {
     "particles": (int, lambda c, v: c.replace(num_particles=v)),
     "horizon": (int, lambda c, v: c.replace(horizon=v)),
     "iterations": (int, lambda c, v: c.replace(iterations=v)),
-    "beta": (float, lambda c, v: c.replace(beta=v)),
     "gamma": (float, lambda c, v: c.replace(gamma=v)),
     "step_size_mean": (float, lambda c, v: c.replace(step_size_mean=v)),
     "step_size_covariance": (float, lambda c, v: c.replace(step_size_covariance=v)),
@@ -58,13 +65,35 @@ METRICS = ("success_rate", "median_final_position_error", "p95_final_position_er
            "max_self_penetration", "max_scene_penetration", "median_jerk_rms", "max_tracking_error")
 
 
+def is_runtime(name: str) -> bool:
+    """beta or TERM.FIELD: a value in the params pytree, not in the static config."""
+    return name == "beta" or "." in name
+
+
+def check_runtime_name(name: str, where: str) -> None:
+    if name == "beta":
+        return
+    term, _, field = name.partition(".")
+    terms = {t.name: t for t in sj.ReachTask().costs}
+    if term not in terms or field not in terms[term].weight_fields():
+        known = ", ".join(f"{t}.{f}" for t, c in terms.items() for f in c.weight_fields())
+        raise SystemExit(f"{where}: unknown setting {name!r}; runtime weights: beta, {known}")
+
+
+def parse_value(name: str, value):
+    return float(value) if is_runtime(name) else SETTINGS[name][0](value)
+
+
 def parse_grid(items: list[str]) -> list[dict]:
     axes = []
     for item in items:
         name, _, values = item.partition("=")
-        if name not in SETTINGS or not values:
-            raise SystemExit(f"bad --grid item {item!r}: use NAME=V1,V2 with NAME in {', '.join(SETTINGS)}")
-        parse = SETTINGS[name][0]
+        if not values or not (name in SETTINGS or is_runtime(name)):
+            raise SystemExit(f"bad --grid item {item!r}: use NAME=V1,V2 with NAME in {', '.join(SETTINGS)}, beta "
+                             "or a cost weight TERM.FIELD")
+        if is_runtime(name):
+            check_runtime_name(name, "--grid")
+        parse = lambda v, name=name: parse_value(name, v)  # noqa: E731
         axes.append([(name, parse(v)) for v in values.split(",")])
     return [dict(combo) for combo in itertools.product(*axes)] if axes else [{}]
 
@@ -74,17 +103,41 @@ def parse_list(path: Path) -> list[dict]:
     if not isinstance(settings, list) or not all(isinstance(s, dict) for s in settings):
         raise SystemExit(f"{path} must hold a JSON list of objects")
     for setting in settings:
-        unknown = set(setting) - set(SETTINGS)
+        unknown = {k for k in setting if k not in SETTINGS and not is_runtime(k)}
         if unknown:
-            raise SystemExit(f"{path}: unknown setting(s) {sorted(unknown)}; known: {', '.join(SETTINGS)}")
-    return [{k: SETTINGS[k][0](v) for k, v in s.items()} for s in settings]
+            raise SystemExit(f"{path}: unknown setting(s) {sorted(unknown)}; known: {', '.join(SETTINGS)}, beta, "
+                             "TERM.FIELD")
+        for name in setting:
+            if is_runtime(name):
+                check_runtime_name(name, str(path))
+    return [{k: parse_value(k, v) for k, v in s.items()} for s in settings]
 
 
 def build_config(base: sj.MPCConfig, setting: dict) -> sj.MPCConfig:
+    """The static part of a setting applied to `base`."""
     config = base
     for name, value in setting.items():
-        config = SETTINGS[name][1](config, value)
+        if not is_runtime(name):
+            config = SETTINGS[name][1](config, value)
     return config
+
+
+def baked_task(task: sj.ReachTask, weights: dict) -> sj.ReachTask:
+    """The task with `weights` ({term: {field: value}}) written into its terms' static config."""
+    import dataclasses
+
+    return dataclasses.replace(task, costs=tuple(dataclasses.replace(term, **weights.get(term.name, {}))
+                                                 for term in task.costs))
+
+
+def runtime_weights(setting: dict) -> tuple[dict, float | None]:
+    """The runtime part of a setting: ({term: {field: value}}, temperature or None)."""
+    weights = {}
+    for name, value in setting.items():
+        if is_runtime(name) and name != "beta":
+            term, _, field = name.partition(".")
+            weights.setdefault(term, {})[field] = value
+    return weights, setting.get("beta")
 
 
 def plot(path: Path, rows: list[dict]) -> None:
@@ -118,17 +171,21 @@ def main(argv=None) -> int:
                         help="keep goals above this manipulability (default: the default cost stack's threshold)")
     parser.add_argument("--chunk-size", type=int, default=None, help="worlds per loop call (default: all)")
     parser.add_argument("--output", type=Path, default=Path("results/sweep"))
+    parser.add_argument("--compile-each", action="store_true",
+                        help="bake every setting's weights into its own task and compile one loop per setting "
+                             "(the way a static-weight controller must; for comparing compile counts and time)")
     args = parser.parse_args(argv)
+    begun = time.perf_counter()
     if args.episodes < 1 or not args.duration > 0:
         parser.error("--episodes must be >= 1 and --duration > 0")
 
     settings = parse_list(args.list) if args.list else parse_grid(args.grid)
-    chain = sj.load_panda()
-    robot = json.loads(sj.robot_file("franka_panda", "robot.json").read_text())
-    start = np.asarray(robot["configurations"]["start"], np.float32)
+    robot = sj.load_robot("franka_panda")
+    chain, start = robot.chain, robot.configuration("start")
     base = sj.MPCConfig()
+    task = sj.ReachTask()
     if args.min_manipulability is None:
-        args.min_manipulability = default_min_manipulability(base.costs)
+        args.min_manipulability = default_min_manipulability(task.costs)
     goals, _ = sample_reaching_goals(chain, args.episodes, args.seed, start, spread=args.spread,
                                      min_manipulability=args.min_manipulability)
     configs = [build_config(base, s) for s in settings]  # all validated before anything runs
@@ -138,24 +195,49 @@ def main(argv=None) -> int:
     from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant, summarize
     from storm_jax.sim.episodes import run_episodes
 
-    plant = make_plant(chain, base.control_dt)
+    plant = make_plant(robot, base.control_dt)
     steps = int(round(args.duration / base.control_dt))
     starts = np.repeat(start[None], args.episodes, axis=0)
     args.output.mkdir(parents=True, exist_ok=True)
     print(f"{len(settings)} setting(s) x {args.episodes} episodes of {args.duration:g} s on "
           f"{len(jax.devices())} device(s): {', '.join(str(d) for d in jax.devices())}", flush=True)
-    rows = []
-    for setting, config in tqdm(list(zip(settings, configs)), desc="settings", unit="setting"):
+    # settings that differ only in runtime values share one compiled loop: a batch of
+    # settings x episodes worlds, each setting's episodes with the same keys as any other's
+    # groups: (config, task, the settings run through that loop, whether their weights are runtime)
+    if args.compile_each:  # the runtime values become static: a task and a config per setting
+        groups = []
+        for setting, config in zip(settings, configs):
+            values, temperature = runtime_weights(setting)
+            config = config if temperature is None else config.replace(beta=temperature)
+            groups.append((config, baked_task(task, values), [setting], False))
+    else:
+        shared: dict = {}
+        for setting, config in zip(settings, configs):
+            shared.setdefault(config, []).append(setting)
+        groups = [(config, task, members, True) for config, members in shared.items()]
+    keys = list(jax.random.split(jax.random.key(args.seed), args.episodes))
+    rows, compiles = [], 0
+    for config, group_task, members, runtime in tqdm(groups, desc="compiled loops", unit="loop"):
         started = time.perf_counter()
-        loop = make_closed_loop(sj.make_mpc(chain, config), plant, LoopConfig(num_steps=steps))
-        log = run_episodes(loop, starts, goals, args.seed, chunk_size=args.chunk_size)
-        summary = summarize(episode_metrics(log, chain))
-        row = {"setting": " ".join(f"{k}={v}" for k, v in setting.items()), **setting,
-               **{k: summary[k] for k in METRICS}, "wall_time_s": time.perf_counter() - started}
-        rows.append(row)
-        tqdm.write(f"{row['setting'] or 'default'}: success {100 * row['success_rate']:.0f} %, "
-                   f"median final error {100 * row['median_final_position_error']:.2f} cm, "
-                   f"{row['wall_time_s']:.0f} s")
+        loop = make_closed_loop(sj.make_mpc(chain, config, group_task), plant, LoopConfig(num_steps=steps))
+        weights = []
+        for setting in members:
+            values, temperature = runtime_weights(setting) if runtime else ({}, None)
+            weights += [(values, temperature)] * args.episodes
+        log = run_episodes(loop, np.tile(starts, (len(members), 1)), goals * len(members), args.seed,
+                           chunk_size=args.chunk_size, keys=keys * len(members), weights=weights)
+        compiles += loop.simulate._cache_size()
+        wall = (time.perf_counter() - started) / len(members)
+        for index, setting in enumerate(members):
+            part = jax.tree.map(lambda x, i=index: x[i * args.episodes:(i + 1) * args.episodes], log)
+            summary = summarize(episode_metrics(part, chain))
+            row = {"setting": " ".join(f"{k}={v}" for k, v in setting.items()), **setting,
+                   **{k: summary[k] for k in METRICS}, "wall_time_s": wall}
+            rows.append(row)
+            tqdm.write(f"{row['setting'] or 'default'}: success {100 * row['success_rate']:.0f} %, "
+                       f"median final error {100 * row['median_final_position_error']:.2f} cm")
+    print(f"{len(settings)} setting(s) ran through {compiles} compiled loop(s) in {time.perf_counter() - begun:.0f} s",
+          flush=True)
     columns = ["setting", *sorted({k for s in settings for k in s}), *METRICS, "wall_time_s"]
     with open(args.output / "sweep.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")

@@ -5,20 +5,7 @@ Importing this package sets no JAX or XLA option and imports no plotting or logg
 
 from storm_jax.assets import load_panda, load_planar_arm, load_point_robot, robot_file, robots_dir
 from storm_jax.config import MPCConfig
-from storm_jax.controller import (
-    Controller,
-    Goal,
-    JointCommand,
-    MPCParams,
-    RobotState,
-    StepInfo,
-    check_goal,
-    check_state,
-    make_goal,
-    make_mpc,
-    make_state,
-    stack_problems,
-)
+from storm_jax.controller import Controller, MPCParams, StepInfo, check_state, make_mpc, make_state, stack_problems
 from storm_jax.costs import (
     BUILTIN_COSTS,
     CostTerm,
@@ -36,9 +23,10 @@ from storm_jax.costs import (
 )
 from storm_jax.goals import GOAL_SETS, GoalSet, sample_goal_set, sample_reaching_goals
 from storm_jax.geometry import matrix_to_quaternion, quaternion_to_matrix, rotation_angle
-from storm_jax.integrate import JointTrajectory, dt_schedule, integrate
+from storm_jax.integrate import dt_schedule, integrate
 from storm_jax.policy import GaussianPolicy, mppi_weights, shift_policy, update_policy
 from storm_jax.robot.chain import KinematicChain, load_chain
+from storm_jax.robot.robot import SHIPPED_ROBOTS, Robot, load_robot
 from storm_jax.robot.kinematics import (
     LinkPoses,
     forward_kinematics,
@@ -49,5 +37,7 @@ from storm_jax.robot.kinematics import (
     pose_and_jacobian,
 )
 from storm_jax.sampling import SamplerConfig, bspline_basis, halton, make_noise_bank, sample_noise
+from storm_jax.tasks import Goal, ReachTask, Task, check_goal, make_goal
+from storm_jax.types import JointCommand, JointState, JointTrajectory, RobotState
 
 __version__ = "0.1.0"

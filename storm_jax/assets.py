@@ -1,23 +1,41 @@
-"""Where the robot descriptions shipped in `robots/` live, and shortcuts to load them."""
+"""Where the robot descriptions shipped with storm_jax live, and shortcuts to load them.
+
+The repository keeps them in its top-level `robots/` folder; an installed wheel carries the same
+files as `storm_jax/robots/` (pyproject.toml maps one onto the other), so `robots_dir()` finds
+them in an installed package and in a source checkout (editable install) alike.
+"""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-from storm_jax.robot.chain import KinematicChain, load_chain
+from storm_jax.robot.chain import KinematicChain
+
+_PACKAGE = Path(__file__).resolve().parent
 
 
 def robots_dir() -> Path:
-    """The `robots/` folder of this checkout (or `$STORM_JAX_ROBOTS` when set)."""
+    """The shipped `robots/` folder: `$STORM_JAX_ROBOTS` when set, else the installed package's
+    `storm_jax/robots/`, else the `robots/` folder of the source checkout this package runs from."""
     override = os.environ.get("STORM_JAX_ROBOTS")
-    folder = Path(override) if override else Path(__file__).resolve().parent.parent / "robots"
-    if not folder.is_dir():
-        raise FileNotFoundError(
-            f"robot descriptions not found at {folder}: install storm_jax from its checkout "
-            "(pip install -e .) or set STORM_JAX_ROBOTS to the robots/ folder"
-        )
-    return folder
+    if override:
+        folder = Path(override)
+        if not folder.is_dir():
+            raise FileNotFoundError(f"STORM_JAX_ROBOTS={override!r} is not a folder")
+        return folder
+    installed = _PACKAGE / "robots"
+    if installed.is_dir():
+        return installed
+    # A checkout (editable install): robots/ beside the package, next to pyproject.toml. The
+    # pyproject check keeps an unrelated site-packages/robots from being taken for ours.
+    checkout = _PACKAGE.parent / "robots"
+    if checkout.is_dir() and (_PACKAGE.parent / "pyproject.toml").is_file():
+        return checkout
+    raise FileNotFoundError(
+        f"robot descriptions not found (neither {installed} nor a checkout's {checkout}): reinstall "
+        "storm_jax, or set STORM_JAX_ROBOTS to a robots/ folder"
+    )
 
 
 PANDA_URDF = ("franka_panda", "panda.urdf")
@@ -26,22 +44,30 @@ POINT_ROBOT_URDF = ("planar", "point_robot.urdf")
 
 
 def robot_file(*parts: str) -> Path:
+    """A file below `robots_dir()`, e.g. robot_file("franka_panda", "robot.json")."""
     path = robots_dir().joinpath(*parts)
     if not path.exists():
         raise FileNotFoundError(f"robot file not found: {path}")
     return path
 
 
+def _shipped_chain(name: str, end_effector_link: str | None = None, **kwargs) -> KinematicChain:
+    # Imported here: storm_jax.robot.robot imports this module lazily the other way round.
+    from storm_jax.robot.robot import load_robot
+
+    return load_robot(name, end_effector_link=end_effector_link, **kwargs).chain
+
+
 def load_panda(end_effector_link: str = "panda_tcp", **kwargs) -> KinematicChain:
-    """The Franka Panda arm (7 joints) from `robots/franka_panda/panda.urdf`."""
-    return load_chain(robot_file(*PANDA_URDF), "panda_link0", end_effector_link, **kwargs)
+    """The Franka Panda arm's chain (7 joints); `load_robot("franka_panda")` gives the whole robot."""
+    return _shipped_chain("franka_panda", end_effector_link, **kwargs)
 
 
 def load_point_robot(**kwargs) -> KinematicChain:
-    """The 2-D holonomic point robot (two slides) of the paper's Fig. 3."""
-    return load_chain(robot_file(*POINT_ROBOT_URDF), "world_base", "point", **kwargs)
+    """The 2-D holonomic point robot's chain (two slides) of the paper's Fig. 3."""
+    return _shipped_chain("point_robot", **kwargs)
 
 
 def load_planar_arm(**kwargs) -> KinematicChain:
     """A 3-link planar arm with a slide, used by the tests to show nothing is Panda-specific."""
-    return load_chain(robot_file(*PLANAR_ARM_URDF), "base", "tool", **kwargs)
+    return _shipped_chain("planar_arm", **kwargs)

@@ -4,20 +4,21 @@ from __future__ import annotations
 
 import dataclasses
 
-from storm_jax.costs.base import CostTerm, check_cost_terms
-from storm_jax.costs.terms import reacher_costs
 from storm_jax.sampling import SamplerConfig
+from storm_jax.validation import check_int
 
 COVARIANCE_TYPES = ("scalar", "per_joint")
 
 
 @dataclasses.dataclass(frozen=True)
 class MPCConfig:
-    """Everything static about one controller. Changing a field means a new compile.
+    """Everything static about the optimiser. Changing a field means a new compile.
 
+    What is *optimised* (the cost terms) belongs to the task (storm_jax.tasks); `beta` is only the
+    default of the runtime temperature (`MPCParams.temperature`, changeable without a recompile).
     Defaults start from STORM's Franka reacher: 500 particles, horizon 30 with dt 0.02 s rising to
     0.2 s, beta 1, gamma 0.98, 5 null particles, Halton + B-spline samples, max joint acceleration
-    5 rad/s^2, mean step 0.98, pose / stop / bounds / manipulability costs. Measured changes
+    5 rad/s^2, mean step 0.98. Measured changes
     (2026-12-15; "held" = within 1 cm / 0.05 rad from the first reach to the end of a 4 s episode;
     32 "local" goals, seed 0, kinematic plant unless said; experiments/benchmark.py):
 
@@ -45,7 +46,7 @@ class MPCConfig:
     fixed_dt_steps: int | None = None  # steps at `dt` before the ramp; None: horizon // 2
     control_dt: float = 0.02  # period of the control loop: the command is integrated over it [s]
 
-    beta: float = 1.0  # MPPI temperature
+    beta: float = 1.0  # MPPI temperature: the default of MPCParams.temperature
     # beta in units of median(C) - min(C) over the particles (an ablation knob: with beta 0.1 / 0.03
     # it held 13 / 19 of 32 kinematic goals where the absolute beta 1 held 21, 1 iteration, 2026-12-15)
     relative_temperature: bool = False
@@ -72,8 +73,6 @@ class MPCConfig:
     num_top_paths: int = 5  # end-effector paths of the best particles in `info`
 
     sampler: SamplerConfig = SamplerConfig()
-    costs: tuple[CostTerm, ...] = dataclasses.field(default_factory=reacher_costs)
-    terminal_costs: tuple[CostTerm, ...] = ()  # evaluated on the last state only, added at h = H-1
     state_limit_tolerance: float = 0.02  # how far [rad or m] a measured state may lie past its limits
     # Particles split between noise scales: ((scale, fraction), ...) multiplies the policy's standard
     # deviation for that fraction of the sampled particles; () = all at scale 1.
@@ -84,15 +83,9 @@ class MPCConfig:
     feedback_velocity: float = 0.0
 
     def __post_init__(self):
-        def positive_int(name, minimum=1):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
-                raise ValueError(f"MPCConfig.{name} must be an integer >= {minimum}, got {value!r}")
-
-        for name in ("num_particles", "horizon", "iterations"):
-            positive_int(name)
-        for name in ("num_null_particles", "shift_steps", "num_top_paths"):
-            positive_int(name, 0)
+        for name, minimum in (("num_particles", 1), ("horizon", 1), ("iterations", 1), ("num_null_particles", 0),
+                              ("shift_steps", 0), ("num_top_paths", 0)):
+            check_int(f"MPCConfig.{name}", getattr(self, name), minimum)
         object.__setattr__(self, "noise_scales", tuple((float(a), float(b)) for a, b in self.noise_scales))
         if self.noise_scales and (not all(a > 0 and b > 0 for a, b in self.noise_scales)
                                   or abs(sum(b for _, b in self.noise_scales) - 1.0) > 1e-6):
@@ -129,14 +122,6 @@ class MPCConfig:
             raise ValueError(f"max_acceleration must be > 0 or None, got {self.max_acceleration!r}")
         if not isinstance(self.sampler, SamplerConfig):
             raise TypeError(f"MPCConfig.sampler must be a SamplerConfig, got {type(self.sampler).__name__}")
-        for name in ("costs", "terminal_costs"):
-            try:
-                terms = check_cost_terms(getattr(self, name))
-            except (TypeError, ValueError) as error:
-                raise type(error)(f"MPCConfig.{name}: {error}") from None
-            object.__setattr__(self, name, terms)
-        if not any(term.active for term in self.costs + self.terminal_costs):
-            raise ValueError("MPCConfig.costs (with terminal_costs) needs at least one term with a weight > 0")
 
     def particle_noise_scales(self):
         """[num_sampled_particles] the noise scale of each sampled particle (numpy float32)."""

@@ -1,17 +1,25 @@
 """One jitted control step: sample, integrate, kinematics, costs, MPPI update (Algorithm 1).
 
-    controller = make_mpc(chain, MPCConfig())
-    params = controller.init(state, goal, jax.random.key(0))
-    command, params, info = controller.step(state, params)   # checks inputs, then the jitted step
+    controller = make_mpc(robot, MPCConfig(), task=ReachTask())    # robot: a Robot or a KinematicChain
+    params = controller.init(state, goal, jax.random.key(0))       # goal: the task's parameters
+    command, params, info = controller.step(state, params)          # checks inputs, then the jitted step
 
 `controller.mpc_step` is the bare jitted function (no input checks, so it can be `vmap`ped over
-many problems or called inside a user's own `jit`). The goal is part of `params`: changing it
-every call does not recompile.
+many problems or called inside a user's own `jit`). The task parameters, the cost weights and the
+MPPI temperature are all part of `params`: changing any of them every call does not recompile, and
+`jax.vmap(controller.mpc_step)` over params that differ only in their weights runs a whole weight
+sweep through one compiled step (`controller.with_weights`).
+
+`make_mpc` composes the pipeline's stages, each exposed on the returned `Controller` (the latency
+benchmark times these same functions): `rollout` (integration + kinematics of one particle),
+`trajectory_costs` (the task's terms, with the terminal ones), `discounted_costs` (all particles),
+`particle_controls` (sampled, mean, null and brake particles), `update` (the MPPI update) and
+`shift` (the warm start), and `step_outputs` (command, carried params and diagnostics).
 """
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,41 +31,31 @@ from storm_jax.costs.base import Rollout, evaluate_terms
 from storm_jax.integrate import dt_schedule, integrate
 from storm_jax.policy import GaussianPolicy, shift_policy, time_shift_matrix, update_policy
 from storm_jax.robot.chain import KinematicChain
-from storm_jax.robot.kinematics import _frames, _jacobian_from_frames, check_joint_vector
+from storm_jax.robot.kinematics import check_joint_vector, frames, jacobian_from_frames
 from storm_jax.sampling import make_noise_bank, sample_noise
+from storm_jax.tasks.base import TERMINAL_PREFIX, Task, concrete
+from storm_jax.tasks.reach import ReachTask
 from storm_jax.types import JointCommand, JointTrajectory, RobotState
-
-
-@struct.dataclass
-class Goal:
-    """A reaching goal: end-effector position [3], orientation (w, x, y, z) [4], posture [dof].
-
-    `world` (a storm_jax.world.PrimitiveWorld) and `voxel_sdf` (a VoxelSDF) are optional data
-    that collision costs read; like the rest of the goal they can change every call without a
-    recompile (as long as their shapes stay the same).
-    """
-
-    position: jnp.ndarray
-    quaternion: jnp.ndarray
-    posture: jnp.ndarray
-    world: Any = None
-    voxel_sdf: Any = None
-
 
 @struct.dataclass
 class MPCParams:
-    """What one step carries to the next: the policy, the goal, the PRNG key and the last command.
+    """What one step carries to the next (all data: none of it recompiles when it changes).
 
-    `command` is the JointCommand the previous step issued (after `init`: the initial state). The
-    step's start state blends it with the measurement (MPCConfig.feedback_position /
-    feedback_velocity), so a plant that executes commands imperfectly does not feed its error back
-    into the next command.
+    policy: the Gaussian policy (mean [horizon, dof], covariance [dof]); task_params: the task's
+    parameter pytree (for ReachTask a Goal); key: the PRNG key; command: the JointCommand the
+    previous step issued (after `init`: the initial state); the step plans from it blended with the
+    measurement (MPCConfig.feedback_position / feedback_velocity), so a plant that executes commands
+    imperfectly does not feed its error back into the next command. weights: {term name: {weight
+    field: [] float32}} the cost weights (terminal terms as "terminal_<name>"); temperature: []
+    the MPPI temperature beta. All fields gain a leading axis under vmap.
     """
 
     policy: GaussianPolicy
-    goal: Any
+    task_params: Any
     key: jax.Array
-    command: Any  # JointCommand of [dof] arrays (batched in front under vmap)
+    command: JointCommand
+    weights: dict
+    temperature: jnp.ndarray
 
 
 @struct.dataclass
@@ -75,7 +73,7 @@ class StepInfo:
 
 
 def make_state(joint_positions, joint_velocities=None, joint_accelerations=None) -> RobotState:
-    """A RobotState from positions (velocities and accelerations default to zero), float32."""
+    """A RobotState from positions [dof] (velocities and accelerations default to zero), float32."""
     q = jnp.asarray(joint_positions, jnp.float32)
     zeros = jnp.zeros_like(q)
     qd = zeros if joint_velocities is None else jnp.asarray(joint_velocities, jnp.float32)
@@ -110,10 +108,6 @@ def brake_profile(dt, brake_times) -> np.ndarray:
     return np.asarray(profiles, np.float32).reshape(len(profiles), dt.shape[0])
 
 
-def _concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
 def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> RobotState:
     """Shape/dtype/finite checks of a RobotState, and that it lies within the joint limits."""
     if not isinstance(state, RobotState):
@@ -125,7 +119,7 @@ def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> RobotS
     q = check_joint_vector(chain, state.joint_positions, "state.joint_positions")
     qd = check_joint_vector(chain, state.joint_velocities, "state.joint_velocities")
     qdd = check_joint_vector(chain, state.joint_accelerations, "state.joint_accelerations")
-    if _concrete(q):
+    if concrete(q):
         lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
         values = np.asarray(q)
         outside = (values < lower - tolerance) | (values > upper + tolerance)
@@ -136,59 +130,73 @@ def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> RobotS
     return RobotState(q, qd, qdd)
 
 
-def make_goal(chain: KinematicChain, position, quaternion=None, posture=None, world=None, voxel_sdf=None) -> Goal:
-    """A checked Goal: finite position [3], unit quaternion (w, x, y, z) [4], posture [dof]."""
-    position = np.asarray(position, dtype=np.float64) if _concrete(position) else position
-    quaternion = np.array([1.0, 0.0, 0.0, 0.0]) if quaternion is None else quaternion
-    quaternion = np.asarray(quaternion, dtype=np.float64) if _concrete(quaternion) else quaternion
-    if posture is None:
-        lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
-        posture = np.where(np.isfinite(lower) & np.isfinite(upper), 0.5 * (lower + upper), 0.0)
-    goal = Goal(position=position, quaternion=quaternion, posture=posture, world=world, voxel_sdf=voxel_sdf)
-    return check_goal(chain, goal)
-
-
-def check_goal(chain: KinematicChain, goal) -> Goal:
-    if not isinstance(goal, Goal):
-        raise TypeError(f"goal must be a storm_jax Goal (see make_goal), got {type(goal).__name__}")
-    for name, shape in (("position", (3,)), ("quaternion", (4,)), ("posture", (chain.dof,))):
-        value = getattr(goal, name)
-        if tuple(np.shape(value)) != shape:
-            raise ValueError(f"goal.{name} must have shape {shape}, got {tuple(np.shape(value))}")
-        if _concrete(value):
-            array = np.asarray(value)
-            if not np.issubdtype(array.dtype, np.floating):
-                raise TypeError(f"goal.{name} must be floating point, got dtype {array.dtype}")
-            if not np.all(np.isfinite(array)):
-                raise ValueError(f"goal.{name} contains NaN or inf: {array}")
-    if _concrete(goal.quaternion):
-        norm = float(np.linalg.norm(np.asarray(goal.quaternion)))
-        if abs(norm - 1.0) > 1e-3:
-            raise ValueError(f"goal.quaternion must be a unit quaternion (w, x, y, z), its norm is {norm:.6f}")
-    return goal.replace(**{n: jnp.asarray(getattr(goal, n), jnp.float32) for n in ("position", "quaternion", "posture")})
-
-
 class Controller(NamedTuple):
-    """A built controller: pure functions closed over a chain and a config."""
+    """A built controller: pure functions closed over a chain, a task and a static config."""
 
-    init: Any  # (state, goal, key) -> MPCParams
-    step: Any  # (state, params) -> (JointCommand, MPCParams, StepInfo), with input checks
-    mpc_step: Any  # the same, jitted, no checks
-    rollout: Any  # (state, controls [H, dof]) -> Rollout
-    trajectory_costs: Any  # (rollout, goal) -> ({name: [H]}, total [H])
-    particle_controls: Any  # (policy, noise [sampled, H, dof], start velocities [dof]) -> controls [particles, H, dof]
-    step_outputs: Any  # (state, policy, key, controls, totals, goal) -> mpc_step's outputs (its epilogue)
+    init: Callable  # (state, task_params, key, weights=None, temperature=None) -> MPCParams (checked)
+    step: Callable  # (state, params) -> (JointCommand, MPCParams, StepInfo): checks inputs, then mpc_step
+    mpc_step: Callable  # the same, jitted, no checks
+    with_weights: Callable  # (params, weights={name: {field: value}}, temperature=None) -> MPCParams (checked)
+    default_weights: Callable  # () -> {name: {field: value}} the task's configured weights
+    rollout: Callable  # (state, controls [H, dof]) -> Rollout
+    trajectory_costs: Callable  # (rollout, task_params, weights) -> ({name: [H]}, total [H])
+    discounted_costs: Callable  # (state, task_params, weights, controls [P, H, dof]) -> (rollouts, [P])
+    particle_controls: Callable  # (policy, noise [sampled, H, dof], start velocities [dof]) -> [P, H, dof]
+    update: Callable  # (policy, controls [P, H, dof], costs [P], temperature) -> policy (the MPPI update)
+    shift: Callable  # (policy) -> policy shifted one control period (the warm start)
+    step_outputs: Callable  # (state, policy, key, controls, totals, params) -> mpc_step's outputs
     config: MPCConfig
+    task: Task
     chain: KinematicChain
     dt: np.ndarray  # [horizon]
 
 
-def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controller:
-    """Builds the controller for a robot chain and a static config."""
+def _check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, Any]:
+    """Validates runtime weights against the task's active terms; returns float32 arrays."""
+    terms = task.weighted_terms()
+    if not isinstance(weights, dict):
+        raise TypeError(f"weights must be a dict {{term name: {{field: value}}}}, got {type(weights).__name__}")
+    checked = {}
+    for name, fields in weights.items():
+        if name not in terms:
+            off = [t.name for t in task.costs if not t.active] + [TERMINAL_PREFIX + t.name for t in task.terminal_costs
+                                                                   if not t.active]
+            hint = " (it is off in the task: give it a weight > 0 there to sweep it)" if name in off else ""
+            raise ValueError(f"no active cost term {name!r}{hint}; terms with weights: {', '.join(sorted(terms))}")
+        if not isinstance(fields, dict):
+            raise TypeError(f"weights[{name!r}] must be a dict {{field: value}}, got {type(fields).__name__}")
+        allowed = terms[name].weight_fields()
+        values = {}
+        for field, value in fields.items():
+            if field not in allowed:
+                raise ValueError(f"{name!r} has no weight {field!r}; its weights: {', '.join(allowed)}")
+            if concrete(value):
+                array = np.asarray(value)
+                if array.shape != () or not np.issubdtype(array.dtype, np.number) or not (
+                        np.isfinite(array) and array >= 0):
+                    raise ValueError(f"weights[{name!r}][{field!r}] must be a finite number >= 0, got {value!r}")
+            elif jnp.shape(value) != ():
+                raise ValueError(f"weights[{name!r}][{field!r}] must be a scalar, got shape {jnp.shape(value)}")
+            values[field] = jnp.asarray(value, jnp.float32)
+        checked[name] = values
+    if temperature is not None and concrete(temperature):
+        array = np.asarray(temperature)
+        if array.shape != () or not (np.isfinite(array) and array > 0):
+            raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}")
+    return checked, (None if temperature is None else jnp.asarray(temperature, jnp.float32))
+
+
+def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -> Controller:
+    """Builds the controller for a robot (a `Robot` or a bare `KinematicChain`), a static config
+    and a task (default: `ReachTask()`, STORM's reacher)."""
+    chain = getattr(robot, "chain", robot)
     if not isinstance(chain, KinematicChain):
-        raise TypeError(f"chain must be a KinematicChain (see load_chain), got {type(chain).__name__}")
+        raise TypeError(f"robot must be a Robot (see load_robot) or a KinematicChain, got {type(robot).__name__}")
     if not isinstance(config, MPCConfig):
         raise TypeError(f"config must be an MPCConfig, got {type(config).__name__}")
+    task = ReachTask() if task is None else task
+    if not isinstance(task, Task):
+        raise TypeError(f"task must be a storm_jax Task (e.g. ReachTask()), got {type(task).__name__}")
     horizon, dof = config.horizon, chain.dof
     dt = dt_schedule(horizon, config.dt, config.max_dt, config.fixed_dt_steps)
     discount = jnp.asarray(config.gamma ** np.arange(horizon), jnp.float32)
@@ -202,13 +210,19 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
     bank = None
     if config.sampler.fixed_bank:
         bank = jnp.asarray(make_noise_bank(config.sampler, num_sampled, horizon, dof, seed=0))
+    time_shift = (jnp.asarray(time_shift_matrix(dt, config.shift_steps, config.shift_fill))
+                  if config.shift_mode == "time" else None)
+    noise_scale = jnp.asarray(config.particle_noise_scales()[:, None, None], jnp.float32)  # [sampled, 1, 1]
+    brake_profiles = jnp.asarray(brake_profile(dt, config.brake_times))  # [brakes, H]
+    terminal_names = {term.name: TERMINAL_PREFIX + term.name for term in task.terminal_costs}
 
     def rollout(state: RobotState, controls: jnp.ndarray) -> Rollout:
+        """One particle: controls [H, dof] integrated from `state`, with FK and the end-effector Jacobian."""
         trajectory = integrate(state.joint_positions, state.joint_velocities, controls, dt)
 
         def kinematics(q):
-            rotations, positions = _frames(chain, q)
-            jac = _jacobian_from_frames(chain, rotations, positions, chain.end_effector)
+            rotations, positions = frames(chain, q)
+            jac = jacobian_from_frames(chain, rotations, positions, chain.end_effector)
             return jnp.stack(positions), jnp.stack(rotations), jac
 
         link_positions, link_rotations, jacobians = jax.vmap(kinematics)(trajectory.joint_positions)
@@ -225,26 +239,28 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
             start_accelerations=state.joint_accelerations,
         )
 
-    def trajectory_costs(traj: Rollout, goal):
-        terms = evaluate_terms(config.costs, traj, goal, chain)
+    def trajectory_costs(traj: Rollout, task_params, weights: dict):
+        """({name: [H]} weighted cost per term, total [H]) of one rollout; terminal terms at H-1."""
+        terms = evaluate_terms(task.costs, traj, task_params, chain, weights)
         total = sum(terms.values()) if terms else jnp.zeros(horizon, jnp.float32)
-        if config.terminal_costs:
+        if task.terminal_costs:
             last = jax.tree_util.tree_map(lambda x: x[-1:] if x.ndim and x.shape[0] == horizon else x, traj)
-            terminal = evaluate_terms(config.terminal_costs, last, goal, chain)
+            terminal_weights = {term: weights[name] for term, name in terminal_names.items() if name in weights}
+            terminal = evaluate_terms(task.terminal_costs, last, task_params, chain, terminal_weights)
             for name, value in terminal.items():
                 step_cost = jnp.zeros(horizon, jnp.float32).at[-1].set(value[0])
-                terms[f"terminal_{name}"] = step_cost
+                terms[TERMINAL_PREFIX + name] = step_cost
                 total = total + step_cost
         return terms, total
 
     def discounted(per_step):
         return (per_step * discount).sum(-1)
 
-    time_shift = (jnp.asarray(time_shift_matrix(dt, config.shift_steps, config.shift_fill))
-                  if config.shift_mode == "time" else None)
-    noise_scale = jnp.asarray(config.particle_noise_scales()[:, None, None], jnp.float32)  # [sampled, 1, 1]
-
-    brake_profiles = jnp.asarray(brake_profile(dt, config.brake_times))  # [brakes, H]
+    def discounted_costs(state, task_params, weights, controls):
+        """Rollouts of controls [P, H, dof] and their discounted total costs [P]."""
+        rollouts = jax.vmap(rollout, in_axes=(None, 0))(state, controls)
+        _, per_step = jax.vmap(trajectory_costs, in_axes=(0, None, None))(rollouts, task_params, weights)
+        return rollouts, discounted(per_step)
 
     def particle_controls(policy: GaussianPolicy, noise: jnp.ndarray, start_velocities: jnp.ndarray) -> jnp.ndarray:
         """Sampled, mean, null and brake particles, clipped: [particles, H, dof].
@@ -262,10 +278,19 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
         controls = jnp.concatenate(parts, axis=0)
         return jnp.clip(controls, -acceleration_limit, acceleration_limit)
 
-    def evaluate(state, goal, controls):
-        rollouts = jax.vmap(rollout, in_axes=(None, 0))(state, controls)
-        _, per_step = jax.vmap(trajectory_costs, in_axes=(0, None))(rollouts, goal)
-        return rollouts, discounted(per_step)
+    def update(policy: GaussianPolicy, controls, totals, temperature) -> GaussianPolicy:
+        """The MPPI update (eq. 4-5) with the config's step sizes and covariance settings."""
+        return update_policy(
+            policy, controls, totals, beta=temperature, step_size_mean=config.step_size_mean,
+            step_size_covariance=config.step_size_covariance, covariance_type=config.covariance_type,
+            adapt_covariance=config.adapt_covariance, covariance_floor=config.covariance_floor,
+            relative_temperature=config.relative_temperature)
+
+    def shift(policy: GaussianPolicy) -> GaussianPolicy:
+        """The warm start: the plan moved on by one control period (MPCConfig.shift_mode)."""
+        if config.shift_mode == "time":
+            return policy.replace(mean=time_shift @ policy.mean)
+        return shift_policy(policy, config.shift_steps, config.shift_fill)
 
     def optimise(state, params: MPCParams):
         def iteration(_, carry):
@@ -273,22 +298,13 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
             key, noise_key = jax.random.split(key)
             noise = bank if bank is not None else sample_noise(config.sampler, noise_key, num_sampled, horizon, dof)
             controls = particle_controls(policy, noise, state.joint_velocities)
-            _, totals = evaluate(state, params.goal, controls)
-            policy = update_policy(
-                policy, controls, totals, beta=config.beta, step_size_mean=config.step_size_mean,
-                step_size_covariance=config.step_size_covariance, covariance_type=config.covariance_type,
-                adapt_covariance=config.adapt_covariance, covariance_floor=config.covariance_floor,
-                relative_temperature=config.relative_temperature)
-            return policy, key, controls, totals
+            _, totals = discounted_costs(state, params.task_params, params.weights, controls)
+            return update(policy, controls, totals, params.temperature), key, controls, totals
 
-        if config.shift_mode == "time":
-            policy = params.policy.replace(mean=time_shift @ params.policy.mean)
-        else:
-            policy = shift_policy(params.policy, config.shift_steps, config.shift_fill)
         empty = (jnp.zeros((config.num_particles, horizon, dof), jnp.float32), jnp.zeros(config.num_particles, jnp.float32))
-        return jax.lax.fori_loop(0, config.iterations, iteration, (policy, params.key) + empty)
+        return jax.lax.fori_loop(0, config.iterations, iteration, (shift(params.policy), params.key) + empty)
 
-    def step_outputs(state: RobotState, policy: GaussianPolicy, key, controls, totals, goal):
+    def step_outputs(state: RobotState, policy: GaussianPolicy, key, controls, totals, params: MPCParams):
         """The end of a step: the command, the carried params and the diagnostics, from the last
         iteration's policy, particle controls [particles, H, dof] and discounted costs [particles]."""
         _, top = jax.lax.top_k(-totals, max(config.num_top_paths, 1))
@@ -301,7 +317,7 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
         shown_rollouts = jax.vmap(rollout, in_axes=(None, 0))(state, shown)
         mean_rollout = jax.tree_util.tree_map(lambda x: x[0], shown_rollouts)
         best_rollout = jax.tree_util.tree_map(lambda x: x[1], shown_rollouts)
-        terms, total = trajectory_costs(mean_rollout, goal)
+        terms, total = trajectory_costs(mean_rollout, params.task_params, params.weights)
 
         first = (mean if config.command_from == "mean" else best_controls)[0]
         velocity = state.joint_velocities + config.control_dt * first
@@ -318,7 +334,7 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
             top_ee_paths=shown_rollouts.ee_positions[2:],
             covariance=policy.covariance,
         )
-        return command, MPCParams(policy=policy, goal=goal, key=key, command=command), info
+        return command, params.replace(policy=policy, key=key, command=command), info
 
     def start_state(measured: RobotState, last: JointCommand) -> RobotState:
         """The state the step plans from: the last command corrected toward the measurement."""
@@ -330,34 +346,58 @@ def make_mpc(chain: KinematicChain, config: MPCConfig = MPCConfig()) -> Controll
         state = RobotState(*(jnp.asarray(x, jnp.float32) for x in state))
         state = start_state(state, params.command)
         policy, key, controls, totals = optimise(state, params)
-        return step_outputs(state, policy, key, controls, totals, params.goal)
+        return step_outputs(state, policy, key, controls, totals, params)
 
     jitted_step = jax.jit(mpc_step)
 
-    def init(state, goal, key) -> MPCParams:
-        """Initial params: zero mean, the configured covariance, the goal, the PRNG key, and the
-        state as the last command."""
+    def default_weights() -> dict:
+        """{name: {field: value}} of every active term as the task configures it (float32)."""
+        return {name: {field: jnp.asarray(value, jnp.float32) for field, value in term.default_weights().items()}
+                for name, term in task.weighted_terms().items()}
+
+    def with_weights(params: MPCParams, weights: dict | None = None, temperature=None) -> MPCParams:
+        """params with some cost weights ({name: {field: value}}) and/or the temperature replaced
+        (checked: active terms and their weight fields only, finite values >= 0, temperature > 0)."""
+        if not isinstance(params, MPCParams):
+            raise TypeError(f"params must be the MPCParams returned by init, got {type(params).__name__}")
+        checked, temperature = _check_weight_values(task, weights or {}, temperature)
+        merged = {name: dict(fields) for name, fields in params.weights.items()}
+        for name, fields in checked.items():
+            merged[name].update(fields)
+        return params.replace(weights=merged, temperature=params.temperature if temperature is None else temperature)
+
+    def init(state, task_params, key, weights: dict | None = None, temperature=None) -> MPCParams:
+        """Initial params: zero mean, the configured covariance, the checked task parameters, the
+        PRNG key, the state as the last command, the task's weights (updated by `weights`) and the
+        config's temperature (MPCConfig.beta, unless `temperature` is given)."""
         state = check_state(chain, state, config.state_limit_tolerance)
-        goal = check_goal(chain, goal)
+        task_params = task.check_params(chain, task_params)
         if not (isinstance(key, jax.Array) and (jnp.issubdtype(key.dtype, jax.dtypes.prng_key) or key.shape == (2,))):
             raise TypeError("key must be a JAX PRNG key, e.g. jax.random.key(0)")
         policy = GaussianPolicy(mean=jnp.zeros((horizon, dof), jnp.float32),
                                 covariance=jnp.full((dof,), config.initial_covariance, jnp.float32))
-        return MPCParams(policy=policy, goal=goal, key=key, command=JointCommand(*state))
+        params = MPCParams(policy=policy, task_params=task_params, key=key, command=JointCommand(*state),
+                           weights=default_weights(), temperature=jnp.asarray(config.beta, jnp.float32))
+        return with_weights(params, weights, temperature)
 
     def step(state, params: MPCParams):
-        """Checks the state and goal (clear errors before tracing), then runs the jitted step."""
+        """Checks the state, the task parameters and the weights (clear errors before tracing), then
+        runs the jitted step."""
         state = check_state(chain, state, config.state_limit_tolerance)
         if not isinstance(params, MPCParams):
             raise TypeError(f"params must be the MPCParams returned by init, got {type(params).__name__}")
-        params = params.replace(goal=check_goal(chain, params.goal))
+        params = params.replace(task_params=task.check_params(chain, params.task_params))
         if params.policy.mean.shape != (horizon, dof):
             raise ValueError(f"params.policy.mean must have shape {(horizon, dof)}, got {params.policy.mean.shape}")
         if not isinstance(params.command, JointCommand):
             raise TypeError("params.command must be the JointCommand of the last step (use the params init returns)")
+        expected = {name: set(term.weight_fields()) for name, term in task.weighted_terms().items()}
+        if not isinstance(params.weights, dict) or {n: set(f) for n, f in params.weights.items()} != expected:
+            raise ValueError("params.weights must hold every active term's weights (use init / with_weights)")
+        _check_weight_values(task, params.weights, params.temperature)
         return jitted_step(state, params)
 
-    return Controller(init=init, step=step, mpc_step=jitted_step, rollout=rollout,
-                      trajectory_costs=trajectory_costs, particle_controls=particle_controls,
-                      step_outputs=step_outputs, config=config,
-                      chain=chain, dt=dt)
+    return Controller(init=init, step=step, mpc_step=jitted_step, with_weights=with_weights,
+                      default_weights=default_weights, rollout=rollout, trajectory_costs=trajectory_costs,
+                      discounted_costs=discounted_costs, particle_controls=particle_controls, update=update,
+                      shift=shift, step_outputs=step_outputs, config=config, task=task, chain=chain, dt=dt)

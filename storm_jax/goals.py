@@ -1,7 +1,7 @@
 """Reaching goals for experiments and tests: poses the robot can reach, by construction.
 
     goals, q = sample_reaching_goals(chain, 8, seed, start)       # near the start (the original sampler)
-    goal_set = sample_goal_set(chain, "global", 32, seed, start)   # a named, versioned, collision-free set
+    goal_set = sample_goal_set(robot, "global", 32, seed, start)   # a named, versioned, collision-free set
 
 Every goal is the forward kinematics (position + orientation of the end-effector) of a sampled
 joint configuration, so an exact solution exists. The named sets (`GOAL_SETS`) also reject
@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Callable
 import jax
 import numpy as np
 
-from storm_jax.controller import Goal, make_goal
+from storm_jax.tasks.reach import Goal, make_goal
 from storm_jax.geometry import matrix_to_quaternion, quaternion_to_matrix, rotation_angle
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.kinematics import link_pose, pose_and_jacobian
@@ -281,10 +281,11 @@ def _hard_rules(chain: KinematicChain, lower: np.ndarray, upper: np.ndarray, pro
     )
 
 
-def sample_goal_set(chain: KinematicChain, name: str, count: int, seed: int, start, *,
+def sample_goal_set(robot, name: str, count: int, seed: int, start, *,
                     scene: SceneConfig | None = None, min_manipulability: float = 0.05,
                     collision_tolerance: float | None = None, max_tries: int = 100_000) -> GoalSet:
-    """The named goal set `name` (one of GOAL_SETS, see the module docstring) of `count` goals.
+    """The named goal set `name` (one of GOAL_SETS, see the module docstring) of `count` goals of
+    `robot` (a storm_jax Robot: its chain, and its URDF for the collision checks).
 
     Deterministic in (name, count, seed, start, scene, min_manipulability, GOAL_SET_VERSION): one
     numpy default_rng(seed), nothing global. start [dof]: the episodes' start configuration
@@ -297,8 +298,11 @@ def sample_goal_set(chain: KinematicChain, name: str, count: int, seed: int, sta
     that counts as a collision (default: the checker's, 1 mm). Raises RuntimeError when
     `max_tries` candidates do not give `count` goals.
     """
-    if not isinstance(chain, KinematicChain):
-        raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
+    from storm_jax.robot.robot import Robot
+
+    if not isinstance(robot, Robot):
+        raise TypeError(f"robot must be a Robot (storm_jax.load_robot), got {type(robot).__name__}")
+    chain = robot.chain
     if name not in GOAL_SETS:
         raise ValueError(f"unknown goal set {name!r}: choose one of {', '.join(GOAL_SETS)}")
     count = _check_count(count)
@@ -321,7 +325,7 @@ def sample_goal_set(chain: KinematicChain, name: str, count: int, seed: int, sta
     if not isinstance(scene, SceneConfig):
         raise TypeError(f"scene must be a SceneConfig, got {type(scene).__name__}")
     tolerance = {} if collision_tolerance is None else dict(tolerance=collision_tolerance)
-    checker = ConfigurationChecker(chain, scene, **tolerance)
+    checker = ConfigurationChecker(robot, scene, **tolerance)
 
     lower, upper = _joint_ranges(chain)
     if name == "local":
@@ -360,8 +364,3 @@ def default_min_manipulability(costs) -> float:
 
     thresholds = [term.threshold for term in costs if isinstance(term, ManipulabilityCost) and term.active]
     return thresholds[0] if thresholds else 0.0
-
-
-def goal_list(goals: Goal | list) -> list:
-    return goals if isinstance(goals, list) else [jax.tree.map(lambda x, i=i: x[i], goals)
-                                                  for i in range(np.shape(goals.position)[0])]

@@ -26,6 +26,8 @@ import numbers
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from storm_jax.validation import check_int
 from jax.scipy.special import ndtri
 
 __all__ = [
@@ -56,15 +58,6 @@ STRATEGIES = (
 _EPS = 1e-6
 
 
-def _check_int(name: str, value, minimum: int) -> int:
-    """Return ``value`` as a Python int, or raise ValueError naming it."""
-    # bool is an Integral but never a meaningful count here.
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    value = int(value)
-    if value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value}")
-    return value
 
 
 # --------------------------------------------------------------------------
@@ -74,7 +67,7 @@ def _check_int(name: str, value, minimum: int) -> int:
 
 def first_primes(n: int) -> list[int]:
     """The first ``n`` prime numbers, e.g. ``first_primes(4) == [2, 3, 5, 7]``."""
-    n = _check_int("n", n, 0)
+    n = check_int("n", n, 0)
     if n == 0:
         return []
     # Sieve up to an upper bound on the n-th prime (Rosser's theorem:
@@ -117,11 +110,11 @@ def halton(
     Returns:
         ``[num_points, dim]`` float64 array with values in ``[0, 1)``.
     """
-    num_points = _check_int("num_points", num_points, 1)
-    dim = _check_int("dim", dim, 1)
-    skip = _check_int("skip", skip, 0)
+    num_points = check_int("num_points", num_points, 1)
+    dim = check_int("dim", dim, 1)
+    skip = check_int("skip", skip, 0)
     if permute_seed is not None:
-        permute_seed = _check_int("permute_seed", permute_seed, 0)
+        permute_seed = check_int("permute_seed", permute_seed, 0)
         rng = np.random.default_rng(permute_seed)
 
     primes = first_primes(dim)
@@ -198,9 +191,9 @@ def bspline_basis(num_knots: int, horizon: int, degree: int = 3) -> np.ndarray:
         ``[horizon, num_knots]`` float64; ``basis @ control_points`` samples
         the curve, and each row is a non-negative partition of unity.
     """
-    degree = _check_int("degree", degree, 0)
-    num_knots = _check_int("num_knots", num_knots, degree + 1)
-    horizon = _check_int("horizon", horizon, 1)
+    degree = check_int("degree", degree, 0)
+    num_knots = check_int("num_knots", num_knots, degree + 1)
+    horizon = check_int("horizon", horizon, 1)
 
     n, p = num_knots, degree
     interior = np.linspace(0.0, 1.0, n - p + 1)[1:-1]
@@ -251,7 +244,7 @@ def comb_filter_matrix(
         ``[horizon, horizon]`` float64 lower-triangular ``M`` with
         ``filtered = M @ u`` for a sequence ``u`` of shape ``[horizon]``.
     """
-    horizon = _check_int("horizon", horizon, 1)
+    horizon = check_int("horizon", horizon, 1)
     if len(coefficients) != 3:
         raise ValueError(f"coefficients must be (c1, c2, c3), got {coefficients!r}")
     c1, c2, c3 = (float(c) for c in coefficients)
@@ -316,18 +309,18 @@ class SamplerConfig:
 
     def __post_init__(self):
         _check_strategy("strategy", self.strategy)
-        degree = _check_int("bspline_degree", self.bspline_degree, 0)
+        degree = check_int("bspline_degree", self.bspline_degree, 0)
         try:
-            _check_int("num_knots", self.num_knots, 1)
-            _check_int("num_knots", self.num_knots, degree + 1)
+            check_int("num_knots", self.num_knots, 1)
+            check_int("num_knots", self.num_knots, degree + 1)
         except ValueError as err:
             raise ValueError(
                 f"{err} (a degree-{degree} B-spline needs at least "
                 f"bspline_degree + 1 = {degree + 1} control points)"
             ) from None
-        _check_int("halton_skip", self.halton_skip, 0)
+        check_int("halton_skip", self.halton_skip, 0)
         if self.halton_permute_seed is not None:
-            _check_int("halton_permute_seed", self.halton_permute_seed, 0)
+            check_int("halton_permute_seed", self.halton_permute_seed, 0)
         if not isinstance(self.fixed_bank, (bool, np.bool_)):
             raise ValueError(f"fixed_bank must be a bool, got {self.fixed_bank!r}")
 
@@ -417,7 +410,7 @@ def normalized_smoothing_matrix(
         and plain ``halton``/``random`` (identity).
     """
     _check_strategy("strategy", strategy)
-    horizon = _check_int("horizon", horizon, 1)
+    horizon = check_int("horizon", horizon, 1)
     if strategy.endswith("_bspline"):
         mat = bspline_basis(config.num_knots, horizon, config.bspline_degree)
     elif strategy.endswith("_comb"):
@@ -434,7 +427,7 @@ def mixture_counts(config: SamplerConfig, num_samples: int) -> list[tuple[str, i
     the remainder), so they are non-negative and sum exactly to
     ``num_samples``; e.g. ratios (0.7, 0.3) with 10 samples give 7 and 3.
     """
-    num_samples = _check_int("num_samples", num_samples, 1)
+    num_samples = check_int("num_samples", num_samples, 1)
     comps = config.components
     # Rounding the cumulative ratios (monotone) rather than each ratio keeps
     # counts non-negative even when several round-ups would overshoot.
@@ -469,10 +462,10 @@ def make_noise_bank(
     Returns:
         ``[num_samples, horizon, dof]`` float32 np.ndarray.
     """
-    num_samples = _check_int("num_samples", num_samples, 1)
-    horizon = _check_int("horizon", horizon, 1)
-    dof = _check_int("dof", dof, 1)
-    seed = _check_int("seed", seed, 0)
+    num_samples = check_int("num_samples", num_samples, 1)
+    horizon = check_int("horizon", horizon, 1)
+    dof = check_int("dof", dof, 1)
+    seed = check_int("seed", seed, 0)
     rng = np.random.default_rng(seed)
     parts = []
     for strategy, count in mixture_counts(config, num_samples):

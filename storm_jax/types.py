@@ -12,9 +12,14 @@ NamedTuple, `JointState`, under the names that say which role a value plays:
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Union
 
+import jax
 import jax.numpy as jnp
+import numpy as np
+
+# A JAX array inside jitted code, a numpy array after `.to_numpy()` (logs) or on the host.
+Array = Union[jax.Array, np.ndarray]
 
 
 class JointState(NamedTuple):

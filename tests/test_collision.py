@@ -15,7 +15,7 @@ from storm_jax.costs.collision import (
     self_collision_pairs,
     self_distance,
 )
-from storm_jax.robot.kinematics import _frames
+from storm_jax.robot.kinematics import frames
 from storm_jax.robot.spheres import load_skip_pairs, posed_spheres
 
 
@@ -36,7 +36,7 @@ def samples(chain):
 def test_posed_spheres_match_link_poses(chain):
     model = robot_collision_model(chain)
     q = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, chain.dof)), jnp.float32)
-    rotations, positions = jax.vmap(lambda x: tuple(map(jnp.stack, _frames(chain, x))))(q)  # [3, links, ...]
+    rotations, positions = jax.vmap(lambda x: tuple(map(jnp.stack, frames(chain, x))))(q)  # [3, links, ...]
     centres = np.asarray(posed_spheres(model.spheres, positions, rotations))  # [3, S, 3]
     links = model.spheres.link_indices
     expected = (np.asarray(positions)[:, links]
@@ -68,7 +68,7 @@ def test_pairs_are_mujocos_candidate_pairs(chain):
 
     from storm_jax.sim import SceneConfig, build_spec
 
-    spec = build_spec(chain.joint_names, SceneConfig(floor=False))
+    spec = build_spec(sj.load_robot("franka_panda"), SceneConfig(floor=False))
     for geom in spec.geoms:
         geom.margin = 2.0
     model = spec.compile()
@@ -97,7 +97,7 @@ def test_self_distance_matches_mujoco(chain, samples):
     order = np.argsort(-d)
     picked = np.concatenate([order[:6], order[-3:], np.random.default_rng(2).choice(len(d), 6, replace=False)])
     assert (d[picked] > 0).sum() >= 6 and (d[picked] < 0).sum() >= 3
-    model = build_model(chain.joint_names, SceneConfig(floor=False))
+    model = build_model(sj.load_robot("franka_panda"), SceneConfig(floor=False))
     model.geom_margin[:] = 2.0
     data = mujoco.MjData(model)
     for i in picked:
@@ -135,9 +135,15 @@ def test_bad_margins_rejected(bad):
         WorldCollisionCost(margin=bad)
 
 
-def test_bad_world_rows_rejected():
-    with pytest.raises(ValueError, match="boxes"):
-        WorldCollisionCost(boxes=((0.0, 0.0, 0.0),))
+def test_bad_worlds_rejected():
+    from storm_jax.world import Box, World
+
+    with pytest.raises(TypeError, match="World"):
+        WorldCollisionCost(world=((0.0, 0.0, 0.0),))
+    with pytest.raises(ValueError, match="half_size"):
+        World(boxes=(Box((0.0, 0.0, 0.0), (0.1, 0.0, 0.1)),))
+    with pytest.raises(TypeError, match="boxes"):
+        World(boxes=Box((0.0, 0.0, 0.0), (0.1, 0.1, 0.1)))
     with pytest.raises(TypeError):
         sj.costs.VoxelCollisionCost(sdf=np.zeros(3))
 

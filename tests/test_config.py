@@ -5,20 +5,9 @@ restated in MPCConfig's docstring), written out here by hand: a documentation-co
 """
 
 import dataclasses
-from typing import ClassVar
-
 import pytest
 
-from storm_jax import (
-    CostTerm,
-    GoalPoseCost,
-    JointBoundsCost,
-    ManipulabilityCost,
-    MPCConfig,
-    SamplerConfig,
-    StopCost,
-    reacher_costs,
-)
+from storm_jax import MPCConfig, SamplerConfig, reacher_costs
 
 
 def test_defaults_are_storms_franka_values_and_the_measured_changes():
@@ -32,7 +21,6 @@ def test_defaults_are_storms_franka_values_and_the_measured_changes():
     assert config.num_null_particles == 5
     assert config.max_acceleration == 5.0
     assert (config.dt, config.max_dt) == (0.02, 0.2)  # "horizon 30 with dt 0.02 s rising to 0.2 s"
-    assert [type(t) for t in config.costs] == [GoalPoseCost, StopCost, JointBoundsCost, ManipulabilityCost]
     # and the docstring states those numbers
     doc = " ".join(MPCConfig.__doc__.split())
     for text in ("500 particles", "horizon 30", "beta 1", "gamma 0.98", "mean step 0.98",
@@ -49,12 +37,6 @@ def test_num_sampled_particles():
     assert MPCConfig(num_particles=10, num_null_particles=0, include_mean_particle=False,
                      brake_times=()).num_sampled_particles == 10
     assert MPCConfig(num_particles=10, num_null_particles=0, include_mean_particle=False).num_sampled_particles == 8
-
-
-@dataclasses.dataclass(frozen=True)
-class _Zero(CostTerm):
-    name: ClassVar[str] = "zero"
-    weight: float = 0.0
 
 
 @pytest.mark.parametrize("changes,error,field", [
@@ -82,11 +64,8 @@ class _Zero(CostTerm):
     (dict(shift_steps=30), ValueError, "shift_steps"),
     (dict(horizon=4, shift_steps=5), ValueError, "shift_steps"),
     (dict(num_particles=20, num_top_paths=21), ValueError, "num_top_paths"),
-    (dict(costs=(GoalPoseCost(), GoalPoseCost(position_weight=1.0))), ValueError, "costs"),
-    (dict(costs=(GoalPoseCost(), "stop")), TypeError, "costs"),
-    (dict(costs=(GoalPoseCost(weight=0.0), StopCost(weight=0.0), _Zero())), ValueError, "costs"),
-    (dict(costs=()), ValueError, "costs"),
-    (dict(terminal_costs=(object(),)), TypeError, "terminal_costs"),
+    (dict(iterations=0), ValueError, "iterations"),
+    (dict(horizon=True), ValueError, "horizon"),
     (dict(sampler={"strategy": "halton"}), TypeError, "sampler"),
 ])
 def test_invalid_fields_raise_naming_the_field(changes, error, field):
@@ -96,37 +75,19 @@ def test_invalid_fields_raise_naming_the_field(changes, error, field):
         MPCConfig().replace(**changes)
 
 
-def test_duplicate_cost_names_are_listed():
-    with pytest.raises(ValueError, match="goal_pose"):
-        MPCConfig(costs=(GoalPoseCost(), StopCost(), GoalPoseCost(position_weight=1.0)))
-
-
-def test_terminal_costs_alone_are_enough():
-    config = MPCConfig(costs=(), terminal_costs=(GoalPoseCost(),))
-    assert config.costs == () and len(config.terminal_costs) == 1
-
-
-def test_costs_list_becomes_tuple():
-    config = MPCConfig(costs=[GoalPoseCost(), StopCost()])
-    assert isinstance(config.costs, tuple)
-    assert config == MPCConfig(costs=(GoalPoseCost(), StopCost()))
-
-
 def test_configs_are_hashable_and_equal_configs_hash_equal():
     a, b = MPCConfig(), MPCConfig()
     assert a is not b and a == b and hash(a) == hash(b)
-    assert a.costs is not b.costs  # fresh default tuples, still equal
-    c = MPCConfig(num_particles=64, costs=[GoalPoseCost(position_weight=50.0)], sampler=SamplerConfig())
-    d = MPCConfig(num_particles=64, costs=(GoalPoseCost(position_weight=50.0),))
+    c = MPCConfig(num_particles=64, brake_times=[0.2], sampler=SamplerConfig())
+    d = MPCConfig(num_particles=64, brake_times=(0.2,))
     assert c == d and hash(c) == hash(d)
     assert MPCConfig(num_particles=64) != MPCConfig(num_particles=65)
-    assert MPCConfig(costs=(GoalPoseCost(position_weight=50.0),)) != MPCConfig(costs=(GoalPoseCost(),))
     # usable as a static key (what jit needs)
     cache = {a: 1}
     assert cache[b] == 1
     # the replace() shortcut returns a new validated config and leaves the original alone
     e = a.replace(horizon=10)
-    assert e.horizon == 10 and a.horizon == 30 and e.costs == a.costs
+    assert e.horizon == 10 and a.horizon == 30 and e.sampler == a.sampler
 
 
 def test_config_is_frozen():

@@ -4,22 +4,21 @@ The closed loop here uses the kinematic model as its own plant (the command beco
 state); the MJX plant is tested in test_sim.py.
 """
 
-import json
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import storm_jax as sj
+from storm_jax import sim
 
-START = np.array(json.loads(sj.robot_file("franka_panda", "robot.json").read_text())["configurations"]["start"],
-                 np.float32)
+ROBOT = sj.load_robot("franka_panda")
+START = ROBOT.configuration("start")
 
 
 @pytest.fixture(scope="module")
 def panda():
-    return sj.load_panda()
+    return ROBOT.chain
 
 
 def reachable_goals(chain, count, seed, spread=0.8, min_manipulability=0.06):
@@ -46,12 +45,11 @@ MATRIX_SECONDS = 4.0  # as experiments/benchmark.py: the median time to reach is
 
 @pytest.fixture(scope="module")
 def matrix_goals(panda):
-    return sj.sample_goal_set(panda, "local", MATRIX_GOALS, 11, START)
+    return sj.sample_goal_set(ROBOT, "local", MATRIX_GOALS, 11, START)
 
 
 @pytest.fixture(scope="module", params=list(PERTURBATIONS))
 def perturbed_run(request, panda, matrix_goals):
-    from storm_jax import sim
 
     gain, loop_changes = PERTURBATIONS[request.param]
     controller = sj.make_mpc(panda, sj.MPCConfig())
@@ -83,7 +81,7 @@ def test_no_recompilation_over_100_calls_with_changing_goal(panda):
     goals = reachable_goals(panda, 100, seed=3, min_manipulability=0.0)
     params = controller.init(state, goals[0], jax.random.key(0))
     for goal in goals:
-        params = params.replace(goal=goal)
+        params = params.replace(task_params=goal)
         command, params, _ = controller.step(state, params)
         state = sj.RobotState(*command)
     assert controller.mpc_step._cache_size() == 1
@@ -125,16 +123,13 @@ def test_command_integrates_first_mean_action(panda):
 
 def test_planar_point_robot_uses_the_same_controller():
     chain = sj.load_point_robot()
-    config = sj.MPCConfig(num_particles=100, horizon=20, max_acceleration=2.0,
-                          costs=(sj.GoalPoseCost(orientation_weight=0.0), sj.StopCost(), sj.JointBoundsCost()))
-    controller = sj.make_mpc(chain, config)
+    config = sj.MPCConfig(num_particles=100, horizon=20, max_acceleration=2.0)
+    task = sj.ReachTask(costs=(sj.GoalPoseCost(orientation_weight=0.0), sj.StopCost(), sj.JointBoundsCost()))
+    controller = sj.make_mpc(chain, config, task)
     goal = sj.make_goal(chain, [0.5, -0.4, 0.0])
-    state = sj.make_state([-0.5, 0.5])
-    params = controller.init(state, goal, jax.random.key(0))
-    for _ in range(200):
-        command, params, _ = controller.mpc_step(state, params)
-        state = sj.RobotState(*command)
-    assert np.linalg.norm(np.asarray(state.joint_positions) - [0.5, -0.4]) < 0.01
+    plant = sim.make_kinematic_plant(chain, config.control_dt)
+    log = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=200)).run([[-0.5, 0.5]], [goal], 0)
+    assert np.linalg.norm(log.joint_positions[0, -1] - [0.5, -0.4]) < 0.01
 
 
 def test_bad_inputs_raise_before_tracing(panda):
@@ -145,7 +140,7 @@ def test_bad_inputs_raise_before_tracing(panda):
     with pytest.raises(ValueError, match="shape"):
         controller.step(sj.make_state(START[:6]), params)
     with pytest.raises(ValueError, match="NaN"):
-        controller.step(state, params.replace(goal=goal.replace(position=jnp.array([np.nan, 0.0, 0.5]))))
+        controller.step(state, params.replace(task_params=goal.replace(position=jnp.array([np.nan, 0.0, 0.5]))))
     with pytest.raises(ValueError, match="NaN"):
         sj.make_goal(panda, [0.3, np.nan, 0.5])
     with pytest.raises(ValueError, match="unit quaternion"):
@@ -167,8 +162,8 @@ def test_goal_carrying_a_world_changes_every_call_without_recompiling(panda):
     from storm_jax.costs import WorldCollisionCost
     from storm_jax.world import make_world
 
-    config = sj.MPCConfig(num_particles=32, horizon=8, costs=sj.reacher_costs() + (WorldCollisionCost(),))
-    controller = sj.make_mpc(panda, config)
+    config = sj.MPCConfig(num_particles=32, horizon=8)
+    controller = sj.make_mpc(panda, config, sj.ReachTask(costs=sj.reacher_costs() + (WorldCollisionCost(),)))
     state = sj.make_state(START)
     goal = reachable_goals(panda, 1, seed=4, min_manipulability=0.0)[0]
     params = controller.init(state, goal.replace(world=make_world(spheres=[(0.5, 0.0, 0.5, 0.1)])),
@@ -177,7 +172,7 @@ def test_goal_carrying_a_world_changes_every_call_without_recompiling(panda):
     costs = []
     for radius in (0.02, 0.05, 0.1, 0.15, 0.2):  # a ball around the hand, growing
         world = make_world(spheres=[(*ee, radius)], table_height=0.0)
-        command, params, info = controller.step(state, params.replace(goal=goal.replace(world=world)))
+        command, params, info = controller.step(state, params.replace(task_params=goal.replace(world=world)))
         costs.append(float(info.term_costs["world_collision"]))
     assert controller.mpc_step._cache_size() == 1
     assert costs == sorted(costs) and costs[-1] > costs[0]  # the cost saw each new world

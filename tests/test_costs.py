@@ -534,8 +534,8 @@ def test_costs_from_dict_extra():
 
 
 def test_user_defined_cost_in_controller(panda):
-    config = MPCConfig(num_particles=32, horizon=8, costs=reacher_costs() + (EndEffectorHeightCost(),))
-    controller = make_mpc(panda, config)
+    config = MPCConfig(num_particles=32, horizon=8)
+    controller = make_mpc(panda, config, storm_jax.ReachTask(costs=reacher_costs() + (EndEffectorHeightCost(),)))
     q0 = [0.8, 0.3, 0.0, -1.57, 0.0, 1.86, 0.0]
     state = make_state(q0)
     goal = make_goal(panda, [0.4, 0.2, 0.4], [0.0, 1.0, 0.0, 0.0])

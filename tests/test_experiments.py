@@ -34,7 +34,8 @@ def test_reach_writes_results_plot_and_a_readable_recording(tmp_path):
         assert key in results, key
     assert len(results["episodes"]) == 3
     assert results["config"]["mpc"]["num_particles"] == 32
-    assert results["config"]["mpc"]["costs"][0]["name"] == "goal_pose"
+    assert results["config"]["task"]["type"] == "ReachTask"
+    assert results["config"]["task"]["costs"][0]["name"] == "goal_pose"
     assert 0.0 <= results["success_rate"] <= 1.0
     assert all(episode["final_position_error_m"] >= 0 for episode in results["episodes"])
     assert (out / "errors.png").stat().st_size > 1000
@@ -105,7 +106,7 @@ def test_readme_loop_example_runs():
     assert block is not None, "README lost its loop example"
     namespace = {}
     exec(compile(block.group(1), "README.md", "exec"), namespace)
-    sj, chain, state = namespace["sj"], namespace["chain"], namespace["state"]
+    sj, chain, state = namespace["sj"], namespace["robot"].chain, namespace["state"]
     position, _ = sj.link_pose(chain, state.joint_positions)
     distance = float(((position - namespace["goal"].position) ** 2).sum() ** 0.5)
     assert distance < 0.02, distance
@@ -134,6 +135,35 @@ def test_readme_collision_example_runs():
     command, params, info = controller.step(namespace["state"], params)
     assert np.all(np.isfinite(np.asarray(command.joint_positions)))
     assert {"learned_self_collision", "world_collision"} <= set(info.term_costs)
+
+
+def test_readme_task_and_plant_examples_run():
+    """The README's new-task block (after the loop block's setup) builds a controller for a task
+    the library does not ship and steps it; the plant block runs a short closed loop with it."""
+    import re
+
+    import jax
+    import numpy as np
+
+    text = (ROOT / "README.md").read_text()
+    setup = re.search(r"## Use it from your own loop\n\n```python\n(.*?)\nfor _ in", text, re.S)
+    section = text[text.index("## Robots, tasks, plants"):text.index("## XLA flag on the CPU")]
+    task_block, plant_block = re.findall(r"```python\n(.*?)```", section, re.S)
+    namespace = {}
+    exec(compile(setup.group(1), "README.md", "exec"), namespace)
+    exec(compile(task_block, "README.md", "exec"), namespace)
+    controller, state, params = namespace["controller"], namespace["state"], namespace["params"]
+    command, params, info = controller.step(state, params)
+    assert set(info.term_costs) == {"height", "stop", "joint_bounds"}
+    sj = namespace["sj"]
+    namespace["controller"] = sj.make_mpc(namespace["robot"], sj.MPCConfig(num_particles=16, horizon=6, iterations=1),
+                                          namespace["HeightTask"]())
+    namespace.update(starts=np.asarray(state.joint_positions)[None], goals=[params.task_params], keys=0,
+                     moving=namespace["HeightParams"](np.full((1, 200), 0.45, np.float32)))
+    exec(compile(plant_block, "README.md", "exec"), namespace)
+    log = namespace["log"]
+    np.testing.assert_allclose(log.task_log["height"], 0.45)
+    assert log.joint_positions.shape == (1, 200, 7) and np.all(np.isfinite(log.joint_positions))
 
 
 def test_obstacles_script_writes_its_table(tmp_path):

@@ -20,22 +20,27 @@ from storm_jax.robot.kinematics import forward_kinematics
 from storm_jax.robot.spheres import load_spheres, sphere_centres
 from storm_jax.sim.checks import ConfigurationChecker
 from storm_jax.sim.scene import Box, SceneConfig, Sphere
+from storm_jax.world import World
 
 
 @pytest.fixture(scope="module")
-def chain():
-    return storm_jax.load_panda()
+def robot():
+    return storm_jax.load_robot("franka_panda")
 
 
 @pytest.fixture(scope="module")
-def start():
-    meta = json.loads(storm_jax.robot_file("franka_panda", "robot.json").read_text())
-    return np.asarray(meta["configurations"]["start"], np.float64)
+def chain(robot):
+    return robot.chain
 
 
 @pytest.fixture(scope="module")
-def checker(chain):
-    return ConfigurationChecker(chain)
+def start(robot):
+    return robot.configuration("start").astype(np.float64)
+
+
+@pytest.fixture(scope="module")
+def checker(robot):
+    return ConfigurationChecker(robot)
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +51,8 @@ def random_configurations(chain):
 
 
 @pytest.fixture(scope="module")
-def sets(chain, start):
-    return {name: storm_jax.sample_goal_set(chain, name, 6 if name != "hard" else 9, 0, start)
+def sets(robot, chain, start):
+    return {name: storm_jax.sample_goal_set(robot, name, 6 if name != "hard" else 9, 0, start)
             for name in storm_jax.GOAL_SETS}
 
 
@@ -64,7 +69,7 @@ def ee_pose(chain, q):
 # --- the configuration checker -------------------------------------------------------------------
 
 
-def test_checker_finds_no_collision_at_the_start_and_ready_configurations(chain, checker, start):
+def test_checker_finds_no_collision_at_the_start_and_ready_configurations(robot, chain, checker, start):
     meta = json.loads(storm_jax.robot_file("franka_panda", "robot.json").read_text())
     for q in (start, meta["configurations"]["ready"]):
         depths = checker.penetrations(q)
@@ -75,7 +80,7 @@ def test_checker_finds_no_collision_at_the_start_and_ready_configurations(chain,
     assert float(configuration_self_distance(chain, start)) == pytest.approx(-0.0339, abs=1e-4)
 
 
-def test_checker_detects_the_floor(chain, checker, random_configurations):
+def test_checker_detects_the_floor(robot, chain, checker, random_configurations):
     flange = chain.link_index("panda_link8")
     flange_height = np.asarray(jax.vmap(lambda q: forward_kinematics(chain, q).positions[flange, 2])(
         random_configurations))
@@ -87,18 +92,18 @@ def test_checker_detects_the_floor(chain, checker, random_configurations):
     assert contacts[0][0] == "world" and contacts[0][2] == pytest.approx(depths.scene_penetration[0])
 
 
-def test_checker_scene_depth_is_the_exact_sphere_penetration(chain, random_configurations):
+def test_checker_scene_depth_is_the_exact_sphere_penetration(robot, chain, random_configurations):
     # Floor, a table and a sphere obstacle: MuJoCo's deepest robot-scene contact is the deepest
     # penetration of a link sphere into the world's primitives (costs.collision.world_clearance).
     scene = SceneConfig(table=Box(center=(0.55, 0.0, 0.15), half_size=(0.2, 0.4, 0.15)),
-                        obstacles=(Sphere(center=(0.3, 0.3, 0.5), radius=0.1),))
-    depths = ConfigurationChecker(chain, scene).penetrations(random_configurations)
-    clearance = np.asarray(world_clearance(chain, scene.world(), random_configurations), np.float64)
+                        obstacles=World(spheres=(Sphere(center=(0.3, 0.3, 0.5), radius=0.1),)))
+    depths = ConfigurationChecker(robot, scene).penetrations(random_configurations)
+    clearance = np.asarray(world_clearance(chain, scene.obstacle_world().arrays(), random_configurations), np.float64)
     np.testing.assert_allclose(depths.scene_penetration, np.maximum(-clearance, 0.0), atol=1e-5)
     assert (depths.scene_penetration > 1e-3).sum() > 30  # measured 66 of 300
 
 
-def test_checker_detects_self_collision(chain, checker, random_configurations):
+def test_checker_detects_self_collision(robot, chain, checker, random_configurations):
     depths = checker.penetrations(random_configurations)
     # The scene's contact filter and the cost's pair list agree: same depth everywhere.
     exact = np.asarray(configuration_self_distance(chain, random_configurations), np.float64)
@@ -120,15 +125,15 @@ def test_checker_detects_self_collision(chain, checker, random_configurations):
     assert overlap.max() == pytest.approx(depth, abs=1e-5) and overlap.max() > checker.tolerance
 
 
-def test_checker_follows_the_scene_settings(chain, random_configurations):
-    without = ConfigurationChecker(chain, SceneConfig(self_collision=False, floor=False))
+def test_checker_follows_the_scene_settings(robot, chain, random_configurations):
+    without = ConfigurationChecker(robot, SceneConfig(self_collision=False, floor=False))
     depths = without.penetrations(random_configurations)
     assert np.all(depths.self_penetration == 0.0) and np.all(depths.scene_penetration == 0.0)
-    loose = ConfigurationChecker(chain, tolerance=1.0)  # 1 m: nothing counts
+    loose = ConfigurationChecker(robot, tolerance=1.0)  # 1 m: nothing counts
     assert not loose.in_collision(random_configurations).any()
 
 
-def test_checker_rejects_bad_input(chain, checker):
+def test_checker_rejects_bad_input(robot, chain, checker):
     with pytest.raises(ValueError, match=r"shape \[7\] or \[n, 7\]"):
         checker.penetrations(np.zeros(6))
     with pytest.raises(ValueError, match="NaN or inf"):
@@ -136,31 +141,31 @@ def test_checker_rejects_bad_input(chain, checker):
     with pytest.raises(ValueError, match="one configuration"):
         checker.penetrating_contacts(np.zeros((2, 7)))
     with pytest.raises(ValueError, match="tolerance"):
-        ConfigurationChecker(chain, tolerance=-0.001)
+        ConfigurationChecker(robot, tolerance=-0.001)
     with pytest.raises(TypeError, match="SceneConfig"):
-        ConfigurationChecker(chain, scene="floor")
+        ConfigurationChecker(robot, scene="floor")
     with pytest.raises(ValueError, match=r"joints \[.shoulder.*not in .*panda.urdf"):
-        ConfigurationChecker(storm_jax.load_planar_arm())
+        ConfigurationChecker(storm_jax.Robot.from_chain(storm_jax.load_planar_arm(), robot.urdf_path))
 
 
 # --- goal sets -----------------------------------------------------------------------------------
 
 
-def test_goal_sets_are_deterministic_per_seed(chain, start, sets):
+def test_goal_sets_are_deterministic_per_seed(robot, chain, start, sets):
     for name, drawn in sets.items():
-        storm_jax.sample_goal_set(chain, "global", 2, 5, start)  # drawing something else in between
+        storm_jax.sample_goal_set(robot, "global", 2, 5, start)  # drawing something else in between
         np.random.seed(123)  # and the global numpy state change nothing
-        again = storm_jax.sample_goal_set(chain, name, len(drawn), 0, start)
+        again = storm_jax.sample_goal_set(robot, name, len(drawn), 0, start)
         np.testing.assert_array_equal(again.configurations, drawn.configurations)
         for first, second in zip(again.goals, drawn.goals):
             np.testing.assert_array_equal(first.position, second.position)
             np.testing.assert_array_equal(first.quaternion, second.quaternion)
         assert (again.kinds, again.rejected, again.tries) == (drawn.kinds, drawn.rejected, drawn.tries)
-        other = storm_jax.sample_goal_set(chain, name, len(drawn), 1, start)
+        other = storm_jax.sample_goal_set(robot, name, len(drawn), 1, start)
         assert not np.any(np.all(other.configurations == drawn.configurations, axis=-1)), name
 
 
-def test_goal_sets_are_collision_free_within_limits_and_match_their_configurations(chain, start, checker, sets):
+def test_goal_sets_are_collision_free_within_limits_and_match_their_configurations(robot, chain, start, checker, sets):
     lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
     start_position, _ = ee_pose(chain, start)
     for name, drawn in sets.items():
@@ -184,7 +189,7 @@ def test_goal_sets_are_collision_free_within_limits_and_match_their_configuratio
     assert np.all(np.abs(sets["global"].configurations - centre) <= half + 1e-6)
 
 
-def test_rejections_are_counted(chain, start, sets):
+def test_rejections_are_counted(robot, chain, start, sets):
     for drawn in sets.values():
         assert tuple(drawn.rejected) == goal_sets.REJECTION_REASONS
         assert drawn.tries == len(drawn) + sum(drawn.rejected.values())
@@ -192,10 +197,10 @@ def test_rejections_are_counted(chain, start, sets):
     # (sample_reaching_goals' goal 4: link7 1.3 cm below z = 0, the end-effector 15 cm above it).
     assert sets["local"].rejected["scene_collision"] >= 1
     with pytest.raises(RuntimeError, match=r"found only \d+ of 12 goals in 5 tries \(rejected: .*\)"):
-        storm_jax.sample_goal_set(chain, "hard", 12, 0, start, max_tries=5)
+        storm_jax.sample_goal_set(robot, "hard", 12, 0, start, max_tries=5)
 
 
-def test_local_set_is_the_reaching_sampler_without_the_colliding_goals(chain, start, checker, sets):
+def test_local_set_is_the_reaching_sampler_without_the_colliding_goals(robot, chain, start, checker, sets):
     unchecked_goals, unchecked = storm_jax.sample_reaching_goals(chain, 10, 0, start, min_manipulability=0.05)
     free = [i for i, q in enumerate(unchecked) if not checker.in_collision(q)]
     assert len(free) < len(unchecked)  # measured: goal 4 collides with the floor
@@ -208,7 +213,7 @@ def test_local_set_is_the_reaching_sampler_without_the_colliding_goals(chain, st
     np.testing.assert_array_equal(sets["local"].configurations, checked)  # same loop, same draws
 
 
-def test_hard_set_kinds_meet_their_definitions(chain, start, sets):
+def test_hard_set_kinds_meet_their_definitions(robot, chain, start, sets):
     drawn = sets["hard"]
     assert drawn.kinds == goal_sets.HARD_KINDS * 3
     lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
@@ -237,11 +242,11 @@ def test_surface_below_the_end_effector_is_the_table_top_over_the_table():
     assert height(np.array([0.5, 0.2, 1.0])) == 0.0  # inside the unturned one only
 
 
-def test_goal_sets_stay_above_a_table(chain, start):
+def test_goal_sets_stay_above_a_table(robot, chain, start):
     table = Box(center=(0.5, 0.0, 0.2), half_size=(0.25, 0.5, 0.2))
     scene = SceneConfig(table=table)
-    drawn = storm_jax.sample_goal_set(chain, "global", 8, 2, start, scene=scene)
-    assert not np.any(ConfigurationChecker(chain, scene).in_collision(drawn.configurations))
+    drawn = storm_jax.sample_goal_set(robot, "global", 8, 2, start, scene=scene)
+    assert not np.any(ConfigurationChecker(robot, scene).in_collision(drawn.configurations))
     over_table = 0
     for goal in drawn.goals:
         x, y, z = np.asarray(goal.position, np.float64)
@@ -251,18 +256,20 @@ def test_goal_sets_stay_above_a_table(chain, start):
     assert over_table >= 1  # measured 1 of 8 (0.6 m high); 4 candidates were rejected as too low
 
 
-def test_goal_sets_reject_bad_input(chain, start):
+def test_goal_sets_reject_bad_input(robot, chain, start):
+    with pytest.raises(TypeError, match="Robot"):
+        storm_jax.sample_goal_set(chain, "local", 4, 0, start)
     with pytest.raises(ValueError, match="unknown goal set 'easy': choose one of local, global, hard"):
-        storm_jax.sample_goal_set(chain, "easy", 4, 0, start)
+        storm_jax.sample_goal_set(robot, "easy", 4, 0, start)
     with pytest.raises(ValueError, match="count must be a positive integer"):
-        storm_jax.sample_goal_set(chain, "local", 0, 0, start)
+        storm_jax.sample_goal_set(robot, "local", 0, 0, start)
     with pytest.raises(ValueError, match=r"start must have shape \(7,\)"):
-        storm_jax.sample_goal_set(chain, "local", 4, 0, start[:6])
+        storm_jax.sample_goal_set(robot, "local", 4, 0, start[:6])
     with pytest.raises(ValueError, match="seed must be a non-negative integer"):
-        storm_jax.sample_goal_set(chain, "local", 4, -1, start)
+        storm_jax.sample_goal_set(robot, "local", 4, -1, start)
     with pytest.raises(ValueError, match="min_manipulability > 0.02"):
-        storm_jax.sample_goal_set(chain, "hard", 4, 0, start, min_manipulability=0.01)
+        storm_jax.sample_goal_set(robot, "hard", 4, 0, start, min_manipulability=0.01)
     with pytest.raises(TypeError, match="SceneConfig"):
-        storm_jax.sample_goal_set(chain, "local", 4, 0, start, scene={"floor": True})
+        storm_jax.sample_goal_set(robot, "local", 4, 0, start, scene={"floor": True})
     with pytest.raises(ValueError, match=r"start must have shape \(7,\)"):
         storm_jax.sample_reaching_goals(chain, 4, 0, start[:6])

@@ -14,6 +14,7 @@ from storm_jax.learned import LearnedSelfCollisionCost, load_self_collision_net,
 # Fresh samples differ from the report's test set: allow 1 point of accuracy, 30% (+0.5 mm) of MAE.
 ACCURACY_TOLERANCE = 0.01
 MAE_FACTOR, MAE_SLACK = 1.3, 5e-4
+PANDA_NET = sj.load_robot("franka_panda").self_collision_net
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,7 @@ def report():
 
 
 def test_committed_net_meets_its_report(chain, report):
-    net = load_self_collision_net()
+    net = load_self_collision_net(PANDA_NET)
     expected = report["models"][net.encoding]["test_uniform"]
     rng = np.random.default_rng(12345)
     q = rng.uniform(np.asarray(chain.lower_limits), np.asarray(chain.upper_limits), (4000, chain.dof)).astype(np.float32)
@@ -40,7 +41,7 @@ def test_committed_net_meets_its_report(chain, report):
 
 
 def test_learned_cost_on_a_rollout(chain):
-    net = load_self_collision_net()
+    net = load_self_collision_net(PANDA_NET)
     controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=16, horizon=4))
     start = np.asarray([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8], np.float32)
     rollout = controller.rollout(sj.make_state(start), jnp.zeros((4, chain.dof)))
@@ -51,7 +52,7 @@ def test_learned_cost_on_a_rollout(chain):
 
 
 def test_save_load_roundtrip_and_errors(tmp_path):
-    net = load_self_collision_net()
+    net = load_self_collision_net(PANDA_NET)
     path = tmp_path / "net.npz"
     save_self_collision_net(path, net)
     again = load_self_collision_net(path)

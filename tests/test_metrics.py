@@ -197,7 +197,7 @@ def synthetic_log(chain, position_errors):
         joint_positions=joints, joint_velocities=zeros, commanded_positions=joints,
         ee_positions=position + position_errors[..., None] * np.array([1.0, 0.0, 0.0]),
         ee_rotations=np.broadcast_to(rotation, (worlds, steps, 3, 3)),
-        goal_positions=np.tile(position, (worlds, 1)), goal_quaternions=np.tile(quaternion, (worlds, 1)),
+        goal_positions=np.tile(position, (worlds, steps, 1)), goal_quaternions=np.tile(quaternion, (worlds, steps, 1)),
         self_penetration=np.zeros((worlds, steps)), scene_penetration=np.zeros((worlds, steps)),
         num_contacts=np.zeros((worlds, steps), int), torques=zeros, control_dt=DT)
 

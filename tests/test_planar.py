@@ -1,4 +1,4 @@
-"""The planar reacher of Fig. 3: 2-D signed distances vs hand-computed values, the obstacle cost,
+"""The planar reacher of Fig. 3: signed distances in the plane vs hand-computed values, the obstacle cost,
 and the closed loop from the Fig. 3 start to its goal without entering an obstacle."""
 
 import dataclasses
@@ -9,12 +9,16 @@ import numpy as np
 import pytest
 
 import storm_jax as sj
-from storm_jax.costs import PlanarObstacleCost, planar_signed_distance
-from storm_jax.costs.obstacles import box_signed_distance, circle_signed_distance
-from storm_jax.tasks import FIG3_TASK, markdown_table, planar_reacher_config, planar_summary, run_planar, save_table
-from storm_jax.tasks.planar import sample_start_goal_pairs
+from storm_jax.costs import EndEffectorObstacleCost
+from storm_jax.ablations import FIG3_TASK, markdown_table, planar_reacher_config, planar_summary, run_planar, save_table
+from storm_jax.ablations.planar import PlanarTask, sample_start_goal_pairs
 
 BOX = ((0.0, 0.0), (0.2, 0.1))  # centre, half extents: x in [-0.2, 0.2], y in [-0.1, 0.1]
+
+
+def planar_sd(points, circles=(), boxes=()):
+    """Signed distance of 2-D points to discs / rectangles, through the planar scene's World (z = 0)."""
+    return PlanarTask(circles=circles, boxes=boxes).signed_distance(points)
 
 
 @pytest.mark.parametrize("point, expected", [
@@ -29,24 +33,25 @@ BOX = ((0.0, 0.0), (0.2, 0.1))  # centre, half extents: x in [-0.2, 0.2], y in [
     ((0.2, 0.1), 0.0),           # on a corner
 ])
 def test_box_signed_distance(point, expected):
-    assert float(box_signed_distance(jnp.array(point), *BOX)) == pytest.approx(expected, abs=1e-5)
+    (cx, cy), (hw, hh) = BOX
+    assert float(planar_sd(np.array(point), boxes=((cx, cy, hw, hh),))) == pytest.approx(expected, abs=1e-5)
 
 
 @pytest.mark.parametrize("point, expected", [
     ((1.0, 1.0), -0.5), ((1.3, 1.0), -0.2), ((2.0, 1.0), 0.5), ((1.3, 1.4), 0.0), ((0.0, 0.0), math.sqrt(2) - 0.5),
 ])
 def test_circle_signed_distance(point, expected):
-    assert float(circle_signed_distance(jnp.array(point), (1.0, 1.0), 0.5)) == pytest.approx(expected, abs=1e-5)
+    assert float(planar_sd(np.array(point), circles=((1.0, 1.0, 0.5),))) == pytest.approx(expected, abs=1e-5)
 
 
 def test_union_is_the_minimum_and_batches():
     circles, boxes = ((1.0, 1.0, 0.5),), ((0.0, 0.0, 0.2, 0.1),)
     points = np.array([[0.0, 0.0], [1.0, 1.0], [0.6, 0.5], [-1.0, 0.0]])
-    sd = np.asarray(planar_signed_distance(points, circles, boxes))
+    sd = planar_sd(points, circles, boxes)
     expected = [-0.1, -0.5, min(math.hypot(0.4, 0.5) - 0.5, math.hypot(0.4, 0.4)), 0.8]
     np.testing.assert_allclose(sd, expected, atol=1e-5)
-    assert planar_signed_distance(np.zeros((4, 7, 2)), circles, boxes).shape == (4, 7)
-    assert np.isinf(np.asarray(planar_signed_distance(np.zeros((3, 2))))).all()  # no shapes: free space
+    assert planar_sd(np.zeros((4, 7, 2)), circles, boxes).shape == (4, 7)
+    assert np.isinf(planar_sd(np.zeros((3, 2)))).all()  # no shapes: free space
 
 
 def _rollout(xy):
@@ -61,18 +66,19 @@ def _rollout(xy):
 
 def test_obstacle_cost_is_a_hinge_on_the_signed_distance_plus_an_indicator():
     chain = sj.load_point_robot()
-    term = PlanarObstacleCost(weight=10.0, boxes=[(0.0, 0.0, 0.2, 0.1)], circles=[[1.0, 1.0, 0.5]], margin=0.1,
-                              collision_weight=7.0)
+    world = PlanarTask(boxes=((0.0, 0.0, 0.2, 0.1),), circles=((1.0, 1.0, 0.5),)).world()
+    term = EndEffectorObstacleCost(weight=10.0, world=world, margin=0.1, collision_weight=7.0)
     points = [(0.0, 0.0), (0.25, 0.0), (0.5, 0.0), (1.0, 1.0)]  # sd: -0.1, 0.05, 0.3, -0.5
     cost = np.asarray(term(_rollout(points), None, chain))
     np.testing.assert_allclose(cost, [10 * 0.2 + 7, 10 * 0.05, 0.0, 10 * 0.6 + 7], atol=1e-4)
-    assert term.name == "planar_obstacles" and term.active
-    assert hash(term) == hash(dataclasses.replace(term))  # lists became tuples: static config
-    assert not PlanarObstacleCost().active  # no shapes, nothing to compute
-    for bad in (dict(circles=((0, 0),)), dict(circles=((0, 0, -1.0),)), dict(boxes=((0, 0, 1.0, 0),)),
-                dict(margin=-0.1), dict(weight=-1.0), dict(boxes=((0, 0, float("nan"), 1),))):
+    assert term.name == "ee_obstacles" and term.active
+    assert hash(term) == hash(dataclasses.replace(term))  # static config
+    np.testing.assert_array_equal(EndEffectorObstacleCost()(_rollout(points), None, chain), 0.0)  # no world: free
+    for bad in (dict(margin=-0.1), dict(weight=-1.0), dict(collision_weight=float("nan"))):
         with pytest.raises(ValueError):
-            PlanarObstacleCost(**bad)
+            EndEffectorObstacleCost(**bad)
+    with pytest.raises(TypeError, match="World"):
+        EndEffectorObstacleCost(world=((0.0, 0.0, 0.5),))
 
 
 def test_fig3_task_start_and_goal_are_free():
@@ -125,13 +131,13 @@ def test_comb_filter_run_and_tables(tmp_path, monkeypatch):
 def test_rerunning_a_config_does_not_recompile():
     config = planar_reacher_config(num_particles=16, horizon=8)
     run_planar(config, seeds=[0, 1], num_steps=5, keep_paths=False)
-    from storm_jax.tasks import planar
+    from storm_jax.ablations.planar import planar_loop, planar_reacher_task
 
-    loops = len(planar._LOOPS)
+    built = planar_loop.cache_info().currsize
     run_planar(config, starts=[[-0.7, -0.8], [-0.8, -0.6]], goals=[[0.7, 0.7], [0.6, 0.8]], seeds=[4, 5],
                num_steps=5, keep_paths=False)
-    assert len(planar._LOOPS) == loops
-    loop = next(fn for key, (fn, _) in planar._LOOPS.items() if key[1] == config)
-    assert loop._cache_size() == 1
+    assert planar_loop.cache_info().currsize == built
+    loop = planar_loop(config, planar_reacher_task(), 5, False)
+    assert loop.simulate._cache_size() == 1
     with pytest.raises(ValueError, match="starts and goals"):
         run_planar(config, starts=np.zeros((2, 3)), seeds=[0, 1], num_steps=5)

@@ -456,3 +456,163 @@ def test_flange_at_zero_configuration(panda, mj):
     np.testing.assert_allclose(ydf.get_transform("panda_link8", "panda_link0")[:3, 3], expected, atol=1e-9)
     # the TCP is 0.1034 m further along the flange axis
     np.testing.assert_allclose(ours.positions[panda.end_effector], expected - [0, 0, 0.1034], atol=POS_TOL)
+
+
+# --------------------------------------------------------------------------
+# 10: Robot / load_robot: the chain plus its robot.json facts
+# --------------------------------------------------------------------------
+
+
+def test_panda_robot_carries_its_robot_json(panda):
+    from storm_jax.robot import Robot, load_robot
+
+    robot = load_robot("franka_panda")
+    meta = json.loads(robot_file("franka_panda", "robot.json").read_text())
+    assert isinstance(robot, Robot) and robot.name == "franka_panda" and robot.dof == 7
+    assert robot.joint_names == panda.joint_names == tuple(f"panda_joint{i}" for i in range(1, 8))
+    assert (robot.base_link, robot.end_effector_link) == ("panda_link0", "panda_tcp")
+    assert robot.urdf_path == str(robot_file(*PANDA_URDF))
+    assert robot.spheres_file == str(robot_file("franka_panda", "collision_spheres.json"))
+    assert robot.self_collision_net == str(robot_file("franka_panda", "self_collision_net.npz"))
+    assert robot.static_links == ("panda_link0",)
+    # Franka's joint impedance example gains (libfranka), now data in robot.json
+    assert robot.stiffness == (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0) == tuple(meta["stiffness"])
+    assert robot.damping == (50.0, 50.0, 50.0, 20.0, 20.0, 20.0, 10.0) == tuple(meta["damping"])
+    assert robot.configuration_names == tuple(meta["configurations"]) == ("start", "ready")
+    for name, q in meta["configurations"].items():
+        got = robot.configuration(name)
+        assert got.dtype == np.float32 and got.shape == (7,)
+        np.testing.assert_array_equal(got, np.asarray(q, np.float32))
+    got[0] = 99.0  # a fresh copy each call
+    assert robot.configuration("ready")[0] == np.float32(meta["configurations"]["ready"][0])
+    # the same chain as load_panda's, leaf for leaf
+    for ours, theirs in zip(jax.tree.leaves(robot.chain), jax.tree.leaves(panda)):
+        np.testing.assert_array_equal(ours, theirs)
+    assert jax.tree.structure(robot.chain) == jax.tree.structure(panda)
+    assert "franka_panda" in repr(robot) and "origin_rotation" not in repr(robot)
+
+
+def test_robot_is_a_pytree_with_hashable_static_facts():
+    from storm_jax.robot import load_robot
+
+    robot = load_robot("franka_panda")
+    leaves, treedef = jax.tree.flatten(robot)
+    assert len(leaves) == len(jax.tree.leaves(robot.chain))  # only the chain's arrays are leaves
+    hash(treedef)
+    assert jax.tree.unflatten(treedef, leaves).stiffness == robot.stiffness
+    # a jitted function takes the robot whole; static facts are usable while tracing
+    tcp = jax.jit(lambda r, q: K.link_pose(r.chain, q)[0] + 0.0 * len(r.static_links))(
+        robot, jnp.asarray(robot.configuration("start")))
+    np.testing.assert_allclose(tcp, K.link_pose(robot.chain, jnp.asarray(robot.configuration("start")))[0], atol=1e-6)
+    # end-effector swap keeps every fact
+    flange = robot.with_end_effector("panda_link8")
+    assert flange.end_effector_link == "panda_link8" and flange.configurations == robot.configurations
+
+
+def test_planar_robots_load_by_name(planar, point):
+    from storm_jax.robot import load_robot
+
+    arm, dot = load_robot("planar_arm"), load_robot("point_robot")
+    assert arm.name == "planar_arm" and arm.joint_names == planar.joint_names and arm.dof == 4
+    assert (arm.base_link, arm.end_effector_link) == ("base", "tool")
+    assert dot.name == "point_robot" and dot.joint_names == point.joint_names == ("x", "y")
+    assert (dot.base_link, dot.end_effector_link) == ("world_base", "point")
+    for robot in (arm, dot):
+        assert robot.stiffness is None and robot.damping is None and robot.spheres_file is None
+        assert robot.self_collision_net is None and robot.configurations == () and robot.static_links == ()
+    with pytest.raises(KeyError, match=r"robot 'planar_arm' has no configuration 'start'; known configurations: none"):
+        arm.configuration("start")
+
+
+def test_load_robot_from_folder_json_and_urdf_paths(tmp_path):
+    from storm_jax.robot import load_robot
+
+    by_name = load_robot("franka_panda")
+    folder = robot_file("franka_panda")
+    for source in (folder, str(folder), folder / "robot.json", folder / "panda.urdf"):
+        robot = load_robot(source)
+        # the same static facts (the treedef holds them) and the same chain arrays
+        assert jax.tree.structure(robot) == jax.tree.structure(by_name), source
+        for ours, theirs in zip(jax.tree.leaves(robot), jax.tree.leaves(by_name)):
+            np.testing.assert_array_equal(ours, theirs)
+    # A copied folder with its own robot.json (paths resolve relative to the json).
+    copy = tmp_path / "my_panda"
+    copy.mkdir()
+    for name in ("panda.urdf", "robot.json", "collision_spheres.json", "self_collision_net.npz"):
+        (copy / name).write_bytes((folder / name).read_bytes())
+    robot = load_robot(copy, end_effector_link="panda_link8")
+    assert robot.urdf_path == str(copy / "panda.urdf") and robot.spheres_file == str(copy / "collision_spheres.json")
+    assert robot.end_effector_link == "panda_link8" and robot.stiffness == by_name.stiffness
+    # A folder with exactly one URDF and no robot.json: the bare URDF (no facts beyond the file).
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "arm.urdf").write_bytes(robot_file(*PLANAR_ARM_URDF).read_bytes())
+    robot = load_robot(bare)
+    assert robot.joint_names == ("shoulder", "elbow", "wrist", "slide") and robot.stiffness is None
+    # joint_names= beyond the description's joints: per-joint gains and poses are dropped, not misassigned
+    fingers = load_robot("franka_panda", joint_names=[f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1"])
+    assert fingers.dof == 8 and fingers.stiffness is None and fingers.configurations == ()
+
+
+def test_load_robot_errors(tmp_path):
+    from storm_jax.robot import Robot, load_robot
+
+    with pytest.raises(ValueError, match=r"unknown robot 'panda'; shipped robots: franka_panda, planar_arm, point_robot"):
+        load_robot("panda")
+    with pytest.raises(FileNotFoundError, match=r"robot description not found: .*nothing[/\\]here.urdf"):
+        load_robot(tmp_path / "nothing" / "here.urdf")
+    with pytest.raises(FileNotFoundError, match="no robot.json and no .urdf file in"):
+        load_robot(tmp_path)
+    with pytest.raises(ValueError, match=r"several URDFs \(planar_arm.urdf, point_robot.urdf\)"):
+        load_robot(robot_file("planar"))
+    (tmp_path / "robot.json").write_text(json.dumps({"urdf": "missing.urdf"}))
+    with pytest.raises(FileNotFoundError, match=r"URDF file not found: .*missing.urdf \(named by .*robot.json\)"):
+        load_robot(tmp_path)
+    (tmp_path / "robot.json").write_text("{not json")
+    with pytest.raises(ValueError, match="malformed robot metadata"):
+        load_robot(tmp_path / "robot.json")
+    with pytest.raises(ValueError, match="a robot is a folder, a robot .json or a .urdf file"):
+        load_robot(robot_file("franka_panda", "self_collision_net.npz"))
+    with pytest.raises(TypeError, match="robot name or a path"):
+        load_robot(7)
+
+    robot = load_robot("franka_panda")
+    with pytest.raises(KeyError, match=r"no configuration 'home'; known configurations: 'start', 'ready'"):
+        robot.configuration("home")
+    with pytest.raises(ValueError, match=r"configuration 'bad' has 3 values; the robot has 7 joints"):
+        robot.replace(configurations={"bad": [0.0, 0.0, 0.0]})
+    with pytest.raises(ValueError, match=r"Robot.stiffness must be >= 0"):
+        robot.replace(stiffness=(-1.0,) * 7)
+    with pytest.raises(ValueError, match=r"Robot.damping has 2 values"):
+        robot.replace(damping=(1.0, 2.0))
+    with pytest.raises(ValueError, match=r"static_links \['nope'\] are not links"):
+        robot.replace(static_links=("nope",))
+    with pytest.raises(TypeError, match="write \\('panda_link0',\\)"):
+        robot.replace(static_links="panda_link0")
+    with pytest.raises(TypeError, match="must be a KinematicChain"):
+        Robot.from_chain("panda")
+
+
+def test_robot_from_chain_is_bare(panda):
+    from storm_jax.robot import Robot
+
+    robot = Robot.from_chain(panda, robot_file(*PANDA_URDF), configurations={"zero": np.zeros(7)})
+    assert robot.name == panda.name and robot.urdf_path == str(robot_file(*PANDA_URDF))
+    assert robot.stiffness is None and robot.spheres_file is None and robot.static_links == ()
+    np.testing.assert_array_equal(robot.configuration("zero"), np.zeros(7, np.float32))
+    assert Robot.from_chain(panda).urdf_path is None
+
+
+def test_robot_files_ship_from_an_override_folder(tmp_path, monkeypatch):
+    import shutil
+
+    from storm_jax.assets import robots_dir
+    from storm_jax.robot import load_robot
+
+    shutil.copytree(robots_dir(), tmp_path / "robots")
+    monkeypatch.setenv("STORM_JAX_ROBOTS", str(tmp_path / "robots"))
+    assert robots_dir() == tmp_path / "robots"
+    assert load_robot("point_robot").urdf_path == str(tmp_path / "robots" / "planar" / "point_robot.urdf")
+    monkeypatch.setenv("STORM_JAX_ROBOTS", str(tmp_path / "none"))
+    with pytest.raises(FileNotFoundError, match="STORM_JAX_ROBOTS"):
+        load_robot("franka_panda")

@@ -13,8 +13,10 @@ import pytest
 
 import storm_jax
 from storm_jax import sim
-from storm_jax.controller import JointCommand
+from storm_jax.types import JointCommand
 from storm_jax.geometry import matrix_to_quaternion
+from storm_jax.robot import Robot, load_robot
+from storm_jax.world import Capsule, World
 
 WORLDS = 4
 STEPS = 150  # 3 s at control_dt 0.02
@@ -23,8 +25,13 @@ READY = np.array([0.0, -0.7853, 0.0, -2.356, 0.0, 1.5707, 0.7853])
 
 
 @pytest.fixture(scope="module")
-def chain():
-    return storm_jax.load_panda()
+def robot():
+    return load_robot("franka_panda")
+
+
+@pytest.fixture(scope="module")
+def chain(robot):
+    return robot.chain
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +48,8 @@ def controller(chain):
 
 
 @pytest.fixture(scope="module")
-def plant(chain, controller):
-    return sim.make_plant(chain, controller.config.control_dt)
+def plant(robot, controller):
+    return sim.make_plant(robot, controller.config.control_dt)
 
 
 @pytest.fixture(scope="module")
@@ -115,15 +122,17 @@ def run_mujoco_commands(plant, start, commands):
 # --- scene ------------------------------------------------------------------------------------
 
 
-def test_scene_has_the_chains_joints_primitives_and_urdf_torque_limits(chain, plant):
+def test_scene_has_the_chains_joints_primitives_and_urdf_torque_limits(robot, chain, plant):
     model = plant.model
     assert model.nq == model.nv == model.nu == chain.dof == 7
     assert model.nmesh == 0
     primitives = {int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_PLANE)}
     assert set(np.unique(model.geom_type).tolist()) <= primitives
     np.testing.assert_allclose(plant.torque_limits, [87, 87, 87, 87, 12, 12, 12])
-    np.testing.assert_allclose(plant.stiffness, sim.PANDA_STIFFNESS)
-    np.testing.assert_allclose(plant.damping, sim.PANDA_DAMPING)
+    # Franka's joint impedance example gains, from robot.json (SceneConfig's gains default to the robot's)
+    np.testing.assert_array_equal(plant.stiffness, [600, 600, 600, 600, 250, 150, 50])
+    np.testing.assert_array_equal(plant.damping, [50, 50, 50, 20, 20, 20, 10])
+    assert (tuple(plant.stiffness), tuple(plant.damping)) == (robot.stiffness, robot.damping)
     np.testing.assert_allclose(model.jnt_range, np.stack([chain.lower_limits, chain.upper_limits], -1), atol=1e-6)
     assert plant.substeps == 10 and model.opt.timestep == pytest.approx(0.002)
     # MJX carries a fixed number of contacts instead of all ~2,200 sphere pairs
@@ -159,40 +168,51 @@ def test_scene_filters_contacts(plant):
         assert (data.ncon > 0) == expect_contact
 
 
-def test_scene_options_and_errors(chain):
+def test_scene_options_and_errors(robot, chain):
     table = sim.Box(center=(0.5, 0.0, 0.1), half_size=(0.2, 0.3, 0.1))
-    model = sim.build_model(chain.joint_names, sim.SceneConfig(table=table, floor=False, self_collision=False))
+    model = sim.build_model(robot, sim.SceneConfig(table=table, floor=False, self_collision=False))
     assert model.geom("table").type == mujoco.mjtGeom.mjGEOM_BOX and model.ngeom == 82 + 1  # 82 URDF spheres, no floor
-    xml = sim.scene_xml(chain.joint_names)  # MJCF text that compiles back to the same scene
+    xml = sim.scene_xml(robot)  # MJCF text that compiles back to the same scene
     assert "<actuator>" in xml and mujoco.MjModel.from_xml_string(xml).nu == 7
     with pytest.raises(ValueError, match="whole multiple"):
-        sim.make_plant(chain, 0.025, sim.SceneConfig(timestep=0.002 * 4))
+        sim.make_plant(robot, 0.025, sim.SceneConfig(timestep=0.002 * 4))
     with pytest.raises(ValueError, match="stiffness has 3 values"):
-        sim.build_model(chain.joint_names, sim.SceneConfig(stiffness=(1.0, 2.0, 3.0)))
-    with pytest.raises(ValueError, match="not in"):
-        sim.build_model(("panda_joint1", "nope"))
+        sim.build_model(robot, sim.SceneConfig(stiffness=(1.0, 2.0, 3.0)))
+    with pytest.raises(ValueError, match=r"joints \['shoulder'.*not in .*panda.urdf"):
+        sim.build_model(Robot.from_chain(storm_jax.load_planar_arm(), robot.urdf_path), sim.SceneConfig(
+            stiffness=(1.0,) * 4, damping=(1.0,) * 4))
+    with pytest.raises(ValueError, match=r"no stiffness for robot 'planar_arm'.*SceneConfig\(stiffness=\.\.\.\)"):
+        sim.build_model(load_robot("planar_arm"))
+    with pytest.raises(TypeError, match="not a bare KinematicChain"):
+        sim.make_plant(chain, 0.02)
     with pytest.raises(ValueError, match="half_size"):
         sim.Box(center=(0, 0, 0), half_size=(0.1, -1, 0.1))
 
 
-def test_scene_obstacles_build_and_reject_bad_input(chain):
+def test_scene_obstacles_build_and_reject_bad_input(robot):
     turn = (np.cos(0.3), 0.0, 0.0, np.sin(0.3))  # 0.6 rad about z
-    scene = sim.SceneConfig(obstacles=(sim.Box(center=(0.5, 0.0, 0.2), half_size=(0.05, 0.2, 0.2), quaternion=turn),
-                                       sim.Sphere(center=(0.3, 0.4, 0.5), radius=0.08)),
+    scene = sim.SceneConfig(obstacles=World(boxes=(sim.Box(center=(0.5, 0.0, 0.2), half_size=(0.05, 0.2, 0.2),
+                                                           quaternion=turn),),
+                                            spheres=(sim.Sphere(center=(0.3, 0.4, 0.5), radius=0.08),),
+                                            capsules=(Capsule((-0.5, 0.5, 0.1), (-0.5, 0.5, 0.6), 0.05),)),
                             table=sim.Box(center=(0.6, 0.0, 0.05), half_size=(0.3, 0.5, 0.05)))
-    model = sim.build_model(chain.joint_names, scene)
-    box, ball = model.geom("obstacle_0"), model.geom("obstacle_1")
+    model = sim.build_model(robot, scene)
+    box, ball, rod = model.geom("obstacle_0"), model.geom("obstacle_1"), model.geom("obstacle_2")
     assert box.type == mujoco.mjtGeom.mjGEOM_BOX and ball.type == mujoco.mjtGeom.mjGEOM_SPHERE
+    assert rod.type == mujoco.mjtGeom.mjGEOM_CAPSULE
+    np.testing.assert_allclose(model.geom_size[rod.id][:2], [0.05, 0.25], atol=1e-7)  # radius, half length
+    np.testing.assert_allclose(model.geom_pos[rod.id], [-0.5, 0.5, 0.35], atol=1e-7)
     np.testing.assert_allclose(model.geom_quat[box.id], turn, atol=1e-7)
-    assert model.ngeom == 82 + 1 + 1 + 2  # spheres, floor, table, obstacles
+    assert model.ngeom == 82 + 1 + 1 + 3  # spheres, floor, table, obstacles
     # Every robot-sphere / box pair (table and the box obstacle) stays in MJX's candidate list.
     assert int(model.numeric("max_geom_pairs").data[0]) == 82 * 2
-    world = scene.world()
+    world = scene.obstacle_world().arrays()
     assert int(world.box_mask.sum()) == 2 and int(world.sphere_mask.sum()) == 1 and bool(world.table_enabled)
-    with pytest.raises(TypeError, match="single obstacle"):
-        sim.SceneConfig(obstacles=sim.Sphere(center=(0, 0, 1), radius=0.1))
-    with pytest.raises(TypeError, match=r"obstacles\[0\] must be a Box or a Sphere"):
-        sim.SceneConfig(obstacles=((0, 0, 1, 0.1),))
+    assert int(world.capsule_mask.sum()) == 1
+    with pytest.raises(TypeError, match="World"):
+        sim.SceneConfig(obstacles=(sim.Sphere(center=(0, 0, 1), radius=0.1),))
+    with pytest.raises(ValueError, match="table_height"):
+        sim.SceneConfig(obstacles=World(table_height=0.1))
     with pytest.raises(ValueError, match="unit quaternion"):
         sim.Box(center=(0, 0, 0), half_size=(0.1, 0.1, 0.1), quaternion=(1, 1, 0, 0))
     with pytest.raises(ValueError, match="radius"):
@@ -201,7 +221,7 @@ def test_scene_obstacles_build_and_reject_bad_input(chain):
         sim.Sphere(center=(0, np.nan, 0), radius=0.1)
 
 
-def test_scene_obstacles_match_the_controller_world(chain):
+def test_scene_obstacles_match_the_controller_world(robot, chain):
     """MuJoCo's smallest signed distance of the moving robot spheres to a rotated box and a sphere
     obstacle (2 m margin: every pair reports one) equals `world_clearance` on the scene's world:
     the plant and the collision costs see the same obstacles. (The margin is
@@ -211,14 +231,15 @@ def test_scene_obstacles_match_the_controller_world(chain):
 
     turn = (np.cos(0.4), 0.2 * np.sin(0.4), 0.0, np.sqrt(0.96) * np.sin(0.4))  # 0.8 rad about a tilted axis
     scene = sim.SceneConfig(floor=False, self_collision=False,
-                            obstacles=(sim.Box(center=(0.45, 0.1, 0.35), half_size=(0.04, 0.25, 0.3), quaternion=turn),
-                                       sim.Sphere(center=(0.3, -0.35, 0.45), radius=0.1)))
-    spec = sim.build_spec(chain.joint_names, scene)
+                            obstacles=World(boxes=(sim.Box(center=(0.45, 0.1, 0.35), half_size=(0.04, 0.25, 0.3),
+                                                           quaternion=turn),),
+                                            spheres=(sim.Sphere(center=(0.3, -0.35, 0.45), radius=0.1),)))
+    spec = sim.build_spec(robot, scene)
     for geom in spec.geoms:
         geom.margin = 2.0
     model = spec.compile()
     data = mujoco.MjData(model)
-    world = scene.world()
+    world = scene.obstacle_world().arrays()
     rng = np.random.default_rng(5)
     lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
     penetrating = 0
@@ -307,13 +328,13 @@ def test_plant_reports_contacts_in_mjx_and_mujoco(plant, open_loop, case):
     np.testing.assert_allclose(q_mjx, q_c, atol=5e-3)
 
 
-def test_table_contact_in_mjx_matches_mujoco(chain):
+def test_table_contact_in_mjx_matches_mujoco(robot):
     # A table in front of the ready pose; joint 2 forward by 1 rad presses the hand onto it. Its
     # own compile (~20 s). Measured: penetration MJX 4.2 mm, C 3.6 mm; max |dq| 0.012 rad after
     # the impact (contact dynamics amplify float32 vs float64; with the old 16-pair budget the
     # pairs touching the box were culled and |dq| reached 0.14 rad).
     scene = sim.SceneConfig(table=sim.Box(center=(0.55, 0.0, 0.15), half_size=(0.2, 0.4, 0.15)))
-    plant = sim.make_plant(chain, 0.02, scene)
+    plant = sim.make_plant(robot, 0.02, scene)
     goal = READY + np.array([0, 1.0, 0, 0, 0, 0, 0])
     commands = ramp(READY, goal, OPEN_LOOP_STEPS)
     q_mjx, _, contacts_mjx = jax.jit(lambda c: sim.simulate_commands(plant, READY, c))(commands)
@@ -366,15 +387,23 @@ def test_closed_loop_stays_at_its_goals(default_reach):
     assert metrics["final_orientation_error"].max() < 0.1, metrics["final_orientation_error"]
 
 
-def test_mjx_and_mujoco_closed_loops_agree(loop, reach_log, start, reach_goals):
-    # Same start, goal and key; the controller is the same jitted step (unbatched here). Measured
-    # max |dq| 2e-6 rad after 1 s and 1e-5 rad after 2 s (float32 MJX vs float64 C plant).
-    log_c = loop.run_mujoco(start, reach_goals[0], KEYS[0])
+def test_mjx_and_mujoco_closed_loops_agree(controller, plant, reach_log, start, reach_goals):
+    # Same start, goal and key, the same loop function with the C MuJoCo plant. Measured max |dq|
+    # 2e-6 rad after 1 s and 1e-5 rad after 2 s (float32 MJX vs float64 C plant).
+    c_loop = sim.make_closed_loop(controller, sim.MujocoPlant(plant), sim.LoopConfig(num_steps=STEPS))
+    log_c = c_loop.run(start[None], reach_goals[:1], [KEYS[0]])
     assert log_c.joint_positions.shape == (1, STEPS, 7)
     one_second = 50
     difference = np.abs(log_c.joint_positions[0, :one_second] - reach_log.joint_positions[0, :one_second])
     assert difference.max() < 1e-3, difference.max()
     np.testing.assert_allclose(log_c.ee_positions[0, :one_second], reach_log.ee_positions[0, :one_second], atol=1e-3)
+    # The controller's own model through the same loop: it differs from the simulated arm by the
+    # impedance tracking error only (measured max |dq| 3.1e-4 rad over the 3 s episode).
+    kinematic = sim.make_kinematic_plant(controller.chain, controller.config.control_dt)
+    log_k = sim.make_closed_loop(controller, kinematic, sim.LoopConfig(num_steps=STEPS)).run(
+        start[None], reach_goals[:1], [KEYS[0]])
+    assert np.abs(log_k.joint_positions[0] - reach_log.joint_positions[0]).max() < 2e-3
+    assert np.abs(log_k.joint_positions[0] - log_c.joint_positions[0]).max() < 2e-3
 
 
 def test_goal_outside_the_workspace_fails_safely(loop, chain, start):
@@ -397,23 +426,23 @@ def test_finite_difference_feedback_and_top_paths(controller, plant, start, reac
     log = small.run(np.tile(start, (2, 1)), sim.stack_goals(reach_goals[:2]), keys)
     top, horizon = controller.config.num_top_paths, controller.config.horizon
     assert log.top_ee_paths.shape == (2, 5, top, horizon, 3)
-    log_c = small.run_mujoco(start, reach_goals[0], keys[0])
+    log_c = sim.make_closed_loop(controller, sim.MujocoPlant(plant), config).run(start[None], reach_goals[:1], [keys[0]])
     assert log_c.top_ee_paths.shape == (1, 5, top, horizon, 3)
     np.testing.assert_allclose(log_c.joint_positions[0], log.joint_positions[0], atol=1e-4)
     np.testing.assert_allclose(log_c.top_ee_paths[0], log.top_ee_paths[0], atol=1e-3)
 
 
-def test_closed_loop_rejects_bad_input(loop, start, reach_goals):
+def test_closed_loop_rejects_bad_input(robot, loop, start, reach_goals):
     with pytest.raises(ValueError, match=r"\[worlds, dof\]"):
         loop.run(np.tile(start[:6], (WORLDS, 1)), reach_goals, KEYS)
-    with pytest.raises(ValueError, match="3 goals for 4"):
+    with pytest.raises(ValueError, match="3 task parameters for 4"):
         loop.run(np.tile(start, (WORLDS, 1)), reach_goals[:3], KEYS)
     with pytest.raises(ValueError, match="2 keys for 4"):
         loop.run(np.tile(start, (WORLDS, 1)), reach_goals, KEYS[:2])
     with pytest.raises(ValueError, match="joint limits"):
         loop.run(np.tile(start + np.array([0, 0, 0, 2.0, 0, 0, 0]), (WORLDS, 1)), reach_goals, KEYS)
     with pytest.raises(ValueError, match="control_dt"):
-        sim.make_closed_loop(loop.controller, sim.make_plant(loop.controller.chain, 0.04))
+        sim.make_closed_loop(loop.controller, sim.make_plant(robot, 0.04))
 
 
 # --- metrics on synthetic arrays --------------------------------------------------------------
@@ -470,8 +499,8 @@ def synthetic_log(chain, steps=20):
         ee_positions=ee_positions, ee_rotations=ee_rotations, torques=np.zeros((2, steps, dof)),
         self_penetration=penetration, scene_penetration=np.zeros((2, steps)),
         num_contacts=(penetration > 0).astype(int), cost=np.zeros((2, steps)),
-        start_positions=np.tile(READY, (2, 1)), goal_positions=np.tile(position, (2, 1)),
-        goal_quaternions=np.tile(quaternion, (2, 1)), control_dt=0.02)
+        start_positions=np.tile(READY, (2, 1)), control_dt=0.02,
+        task_log=dict(goal_position=np.tile(position, (2, steps, 1)), goal_quaternion=np.tile(quaternion, (2, steps, 1))))
 
 
 def test_episode_metrics_and_summary_on_a_synthetic_log(chain):
@@ -495,7 +524,7 @@ def test_episode_metrics_and_summary_on_a_synthetic_log(chain):
     assert summary["max_self_penetration"] == pytest.approx(0.004)
 
 
-def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, start):
+def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(robot, chain, start):
     """Two blocks on the table between the start and the goals (the experiments/obstacles.py
     scene). Without a collision cost the controller's own plan runs through them (the control
     case, run on the kinematic model to save an MJX compile: 3 of 4 plans pass 3.1-5.1 cm inside a
@@ -508,9 +537,10 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, 
     from storm_jax.costs.collision import WorldCollisionCost, world_clearance
     from storm_jax.robot.kinematics import forward_kinematics
 
-    scene = sim.SceneConfig(obstacles=(sim.Box(center=(0.45, 0.05, 0.2), half_size=(0.07, 0.07, 0.2)),
-                                       sim.Box(center=(0.62, -0.12, 0.15), half_size=(0.06, 0.06, 0.15))))
-    world = scene.world()
+    scene = sim.SceneConfig(obstacles=World(boxes=(sim.Box(center=(0.45, 0.05, 0.2), half_size=(0.07, 0.07, 0.2)),
+                                                   sim.Box(center=(0.62, -0.12, 0.15), half_size=(0.06, 0.06, 0.15)))))
+    scene_world = scene.obstacle_world()  # the blocks and the floor, for the cost and for the check
+    world = scene_world.arrays()
     start_pose = forward_kinematics(chain, start)
     down = np.asarray(matrix_to_quaternion(start_pose.rotations[chain.end_effector]), np.float64)
     goals = [storm_jax.make_goal(chain, position, down / np.linalg.norm(down))
@@ -521,25 +551,20 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(chain, 
         return world_clearance(chain, world, q).min(-1)
 
 
-    def config(extra=()):
-        return storm_jax.MPCConfig(num_particles=200, costs=storm_jax.reacher_costs() + extra)
+    config = storm_jax.MPCConfig(num_particles=200)
 
-    # Control case: no collision cost, the model as its own plant.
-    blind = storm_jax.make_mpc(chain, config())
-    state = storm_jax.make_state(start)
-    states = storm_jax.stack_problems([state] * len(goals))
-    params = storm_jax.stack_problems([blind.init(state, g, jax.random.key(i)) for i, g in enumerate(goals)])
-    step = jax.jit(jax.vmap(blind.mpc_step))
-    visited = []
-    for _ in range(STEPS):
-        command, params, _ = step(states, params)
-        states = storm_jax.RobotState(*command)
-        visited.append(states.joint_positions)
-    assert np.asarray(clearance(jnp.stack(visited, 1))).min() < -0.005  # the blocks are in the way
+    def task(extra=()):
+        return storm_jax.ReachTask(costs=storm_jax.reacher_costs() + extra)
 
-    box_rows = tuple(b.center + b.half_size for b in scene.boxes)
-    controller = storm_jax.make_mpc(chain, config((WorldCollisionCost(boxes=box_rows, table_height=0.0),)))
-    plant = sim.make_plant(chain, controller.config.control_dt, scene)
+    # Control case: no collision cost, the model as its own plant (the same loop, kinematic plant).
+    blind = storm_jax.make_mpc(chain, config, task())
+    kinematic = sim.make_kinematic_plant(chain, config.control_dt)
+    visited = sim.make_closed_loop(blind, kinematic, sim.LoopConfig(num_steps=STEPS)).run(
+        np.repeat(start[None], len(goals), 0), goals, [jax.random.key(i) for i in range(len(goals))])
+    assert np.asarray(clearance(jnp.asarray(visited.joint_positions))).min() < -0.005  # the blocks are in the way
+
+    controller = storm_jax.make_mpc(chain, config, task((WorldCollisionCost(world=scene_world),)))
+    plant = sim.make_plant(robot, controller.config.control_dt, scene)
     loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=STEPS))
     log = loop.run(np.repeat(start[None], len(goals), 0), sim.stack_goals(goals),
                    jax.random.split(jax.random.key(0), len(goals)))
@@ -570,7 +595,7 @@ def test_kinematic_plant_executes_the_commanded_velocity_with_its_gain(chain):
         sim.make_closed_loop(storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=16, horizon=4)), object())
 
 
-def test_loop_latency_noise_and_unmeasured_acceleration(chain, start):
+def test_loop_latency_noise_and_unmeasured_acceleration(robot, chain, start):
     controller = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=32, horizon=8))
     plant = sim.make_kinematic_plant(chain, controller.config.control_dt)
     goal = pose_goal(chain, start + 0.3)
@@ -603,6 +628,8 @@ def test_loop_latency_noise_and_unmeasured_acceleration(chain, start):
         sim.LoopConfig(latency_steps=-1)
     with pytest.raises(ValueError, match="velocity_noise"):
         sim.LoopConfig(velocity_noise=-0.1)
-    with pytest.raises(ValueError, match="run_mujoco"):
-        sim.make_closed_loop(controller, sim.make_plant(chain, 0.02), sim.LoopConfig(latency_steps=1)).run_mujoco(
-            start, goal, 0)
+    # the C MuJoCo plant runs through the same loop, latency included
+    c_late = sim.make_closed_loop(controller, sim.MujocoPlant(sim.make_plant(robot, 0.02)),
+                                  sim.LoopConfig(num_steps=3, latency_steps=1)).run(starts, [goal], 3)
+    np.testing.assert_allclose(c_late.joint_positions[0, 0], start, atol=1e-3)  # held (gravity-compensated)
+    np.testing.assert_allclose(c_late.commanded_positions[0, 1], late.commanded_positions[0, 1], atol=1e-4)

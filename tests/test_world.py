@@ -10,6 +10,10 @@ import storm_jax as sj
 from storm_jax.costs.collision import VoxelCollisionCost, WorldCollisionCost
 from storm_jax.world import (
     FAR,
+    Box,
+    Capsule,
+    Sphere,
+    World,
     make_world,
     query_sdf,
     voxel_sdf_from_points,
@@ -119,16 +123,17 @@ def test_world_cost_from_goal_does_not_recompile(panda_rollout):
     hit, miss = np.asarray(cost(near)), np.asarray(cost(far))
     assert len(traces) == 1
     assert hit.shape == (4,) and np.all(hit > 0) and np.all(miss == 0)
-    # The static fallback (tuples in the term) gives the same cost as the same world in the goal.
-    static = WorldCollisionCost(margin=0.02, spheres=((*ee, 0.05),))
+    # The static fallback (a World in the term) gives the same cost as the same world in the goal.
+    static = WorldCollisionCost(margin=0.02, world=World(spheres=(Sphere(tuple(ee), 0.05),)))
     np.testing.assert_allclose(np.asarray(static(rollout, None, chain)), hit, rtol=1e-5)
 
 
 def test_world_cost_table_ignores_the_base(panda_rollout):
     chain, rollout = panda_rollout
     # Base spheres reach below z = 0; they are ignored, the raised arm is clear of a z = 0 table.
-    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, table_height=0.0)(rollout, None, chain)) == 0)
-    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, table_height=0.0, ignore_links=())(rollout, None, chain)) > 0)
+    table = World(table_height=0.0)
+    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, world=table)(rollout, None, chain)) == 0)
+    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, world=table, ignore_links=())(rollout, None, chain)) > 0)
 
 
 def test_voxel_sdf_of_a_sphere_cloud():
@@ -158,3 +163,26 @@ def test_voxel_cost(panda_rollout):
     assert cost.shape == (4,) and np.all(cost > 0)
     assert VoxelCollisionCost(sdf=sdf) == VoxelCollisionCost(sdf=sdf)  # same object: same config
     assert hash(VoxelCollisionCost(sdf=sdf))  # hashable (a static jit argument)
+
+
+def test_world_description_and_its_arrays_agree():
+    world = World(boxes=(Box((0.4, 0.0, 0.2), (0.1, 0.1, 0.2), (np.cos(0.3), 0.0, 0.0, np.sin(0.3))),),
+                  spheres=(Sphere((0.5, 0.2, 0.6), 0.1),), capsules=(Capsule((0.0, 0.5, 0.1), (0.0, 0.5, 0.7), 0.05),),
+                  table_height=0.05)
+    rows = make_world(spheres=[(0.5, 0.2, 0.6, 0.1)], capsules=[(0.0, 0.5, 0.1, 0.0, 0.5, 0.7, 0.05)],
+                      boxes=[dict(center=(0.4, 0.0, 0.2), half_size=(0.1, 0.1, 0.2),
+                                  quaternion=(np.cos(0.3), 0.0, 0.0, np.sin(0.3)))], table_height=0.05,
+                      max_spheres=1, max_boxes=1, max_capsules=1)
+    points = np.random.default_rng(0).uniform(-0.2, 0.9, (200, 3)).astype(np.float32)
+    np.testing.assert_allclose(world_signed_distance(world.arrays(), points), world_signed_distance(rows, points),
+                               atol=1e-6)
+    padded = world.arrays(max_spheres=4, max_boxes=3, max_capsules=2)
+    assert padded.sphere_centres.shape == (4, 3)
+    np.testing.assert_allclose(world_signed_distance(padded, points), world_signed_distance(rows, points), atol=1e-6)
+    assert hash(world) == hash(World(boxes=world.boxes, spheres=world.spheres, capsules=world.capsules,
+                                     table_height=0.05))
+    assert World().empty and not world.empty
+    with pytest.raises(ValueError, match="radius"):
+        Capsule((0, 0, 0), (0, 0, 1), 0.0)
+    with pytest.raises(TypeError, match="Sphere"):
+        World(spheres=(Box((0, 0, 0), (1, 1, 1)),))

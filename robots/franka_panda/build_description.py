@@ -33,6 +33,11 @@ VELOCITY = [2.1750, 2.1750, 2.1750, 2.1750, 2.6100, 2.6100, 2.6100]
 ACCELERATION = [15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0]
 JERK = [7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0]
 TORQUE = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
+# The simulated joint impedance controller's gains: Franka's joint impedance example (libfranka
+# examples, joint_impedance_control), stiffness [Nm/rad] and damping [Nm s/rad]. Stiff shoulder and
+# elbow joints, soft wrist joints.
+STIFFNESS = [600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0]
+DAMPING = [50.0, 50.0, 50.0, 20.0, 20.0, 20.0, 10.0]
 
 # Identified inertial parameters (Gaz et al., IEEE RA-L 2019): mass [kg], centre of mass [m],
 # inertia about the centre of mass (ixx, ixy, ixz, iyy, iyz, izz) [kg m^2].
@@ -183,7 +188,9 @@ def spheres_text():
 
 
 def robot_document():
-    """What a URDF has no field for: higher-derivative limits and named configurations."""
+    """What a URDF has no field for (read by `storm_jax.load_robot`; the schema is in
+    storm_jax/robot/robot.py): higher-derivative limits, named configurations, the simulated joint
+    impedance gains, and the files that go with the URDF (paths relative to this folder)."""
     return {
         "base_link": "panda_link0",
         "end_effector_link": "panda_tcp",
@@ -194,6 +201,15 @@ def robot_document():
             "start": [0.8, 0.3, 0.0, -1.57, 0.0, 1.86, 0.0],
             "ready": [0.0, -0.7853, 0.0, -2.356, 0.0, 1.5707, 0.7853],
         },
+        "name": "franka_panda",
+        "urdf": "panda.urdf",
+        "collision_spheres": "collision_spheres.json",
+        # Written by experiments/train_self_collision.py, not by this script.
+        "self_collision_net": "self_collision_net.npz",
+        "stiffness": STIFFNESS,
+        "damping": DAMPING,
+        # The base's spheres never move (it is bolted to the world): world-collision costs skip them.
+        "static_links": ["panda_link0"],
     }
 
 

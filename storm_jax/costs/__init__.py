@@ -14,7 +14,7 @@ from storm_jax.costs.terms import (
     costs_from_dict,
     reacher_costs,
 )
-from storm_jax.costs.obstacles import PlanarObstacleCost, planar_signed_distance
+from storm_jax.costs.obstacles import EndEffectorObstacleCost
 from storm_jax.costs.collision import (
     SelfCollisionCost,
     VoxelCollisionCost,

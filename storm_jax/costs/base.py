@@ -1,8 +1,15 @@
 """What every cost term sees (`Rollout`), what it is (`CostTerm`), and how terms are combined.
 
-A cost term is a frozen dataclass (static, hashable: it lives in the controller's config) that
-maps one rollout, the goal pytree and the robot's chain to a weighted cost per horizon step,
-`[horizon]`. The controller sums the terms it is given; adding a term never touches it.
+A cost term is a frozen dataclass (static, hashable: it lives in a task, see storm_jax.tasks) that
+maps one rollout, the task's parameter pytree and the robot's chain to a weighted cost per horizon
+step, `[horizon]`. The controller sums the terms the task gives it; adding a term never touches it.
+
+Static vs runtime: *which* terms exist and their non-weight fields are static (a change means a new
+compile). The fields whose names end in "weight" are also runtime data: the controller carries them
+in its params (`MPCParams.weights`, a {term name: {field: value}} pytree) and calls each term through
+`term.with_weights(values)`, so a sweep over weights (vmap over params) compiles once. A term's
+weights in its static config are the defaults of that pytree; a weight that is 0 there switches the
+term (or that part of it) off statically: it is not computed, and cannot be raised at runtime.
 """
 
 from __future__ import annotations
@@ -54,10 +61,37 @@ class CostTerm:
 
     @property
     def active(self) -> bool:
-        return self.weight > 0
+        return self.static.weight > 0
 
-    def __call__(self, rollout: Rollout, goal: Any, chain: KinematicChain) -> jnp.ndarray:
-        """Weighted cost per step, [horizon]."""
+    @classmethod
+    def weight_fields(cls) -> tuple[str, ...]:
+        """The names of the fields that are runtime weights (those ending in "weight")."""
+        return tuple(f.name for f in dataclasses.fields(cls) if f.name.endswith("weight"))
+
+    def default_weights(self) -> dict[str, float]:
+        """{field: value} of this term's weights as configured (the runtime defaults)."""
+        return {name: float(getattr(self, name)) for name in self.weight_fields()}
+
+    @property
+    def static(self) -> "CostTerm":
+        """The term as configured: static decisions (is a part computed at all?) read this, never
+        the runtime weights of a term returned by `with_weights`."""
+        return self.__dict__.get("_static", self)
+
+    def with_weights(self, values: dict) -> "CostTerm":
+        """A copy whose weight fields hold `values` (scalars, possibly traced; missing: configured).
+
+        The copy skips validation (its weights may be tracers) and remembers the configured term
+        as `static`.
+        """
+        bound = object.__new__(type(self))
+        bound.__dict__.update(self.__dict__)
+        bound.__dict__.update(values)
+        bound.__dict__["_static"] = self.static
+        return bound
+
+    def __call__(self, rollout: Rollout, params: Any, chain: KinematicChain) -> jnp.ndarray:
+        """Weighted cost per step, [horizon]; `params` is the task's parameter pytree."""
         raise NotImplementedError
 
 
@@ -75,6 +109,12 @@ def check_cost_terms(terms) -> tuple[CostTerm, ...]:
     return terms
 
 
-def evaluate_terms(terms, rollout: Rollout, goal, chain: KinematicChain) -> dict[str, jnp.ndarray]:
-    """{name: weighted cost [horizon]} for every active term."""
-    return {term.name: term(rollout, goal, chain) for term in terms if term.active}
+def evaluate_terms(terms, rollout: Rollout, params, chain: KinematicChain, weights: dict | None = None
+                   ) -> dict[str, jnp.ndarray]:
+    """{name: weighted cost [horizon]} for every active term.
+
+    weights: {name: {field: value}} runtime weights (missing names or fields: as configured).
+    """
+    weights = weights or {}
+    return {term.name: (term.with_weights(weights[term.name]) if term.name in weights else term)(rollout, params, chain)
+            for term in terms if term.active}

@@ -4,7 +4,7 @@
     centres = posed_spheres(model.spheres, rollout.link_positions, rollout.link_rotations)  # [H, S, 3]
     d = self_distance(model, centres)                 # [H] largest penetration (STORM's sign)
     SelfCollisionCost(weight=5000, margin=0.02)       # weight * max(0, d + margin)
-    WorldCollisionCost(weight=5000, margin=0.02, boxes=(...), table_height=0.0)
+    WorldCollisionCost(weight=5000, margin=0.02, world=World(boxes=(Box(...),), table_height=0.0))
 
 Sign convention (STORM's): a *self-distance* is positive when two spheres penetrate (by how much)
 and negative otherwise (minus the smallest gap). World signed distances (storm_jax.world) use the
@@ -61,12 +61,22 @@ class RobotCollisionModel(NamedTuple):
 
 
 def default_spheres_file(chain: KinematicChain) -> Path:
-    """The Panda's collision_spheres.json (the only robot shipped with spheres)."""
-    from storm_jax.assets import robot_file
+    """The collision spheres of the shipped robot `chain` was loaded from (`Robot.spheres_file`)."""
+    from storm_jax.robot.robot import shipped_robot_for
 
-    if "panda_link0" not in chain.link_names:
-        raise ValueError(f"no default collision spheres for chain {chain.name!r}: pass spheres_file")
-    return robot_file("franka_panda", "collision_spheres.json")
+    robot = shipped_robot_for(chain)
+    if robot is None or robot.spheres_file is None:
+        raise ValueError(f"no collision spheres known for chain {chain.name!r}: pass spheres_file "
+                         "(e.g. robot.spheres_file of a Robot with a collision_spheres entry)")
+    return Path(robot.spheres_file)
+
+
+def default_static_links(chain: KinematicChain) -> tuple[str, ...]:
+    """The links whose spheres never move (`Robot.static_links`) of the shipped robot of `chain`, or ()."""
+    from storm_jax.robot.robot import shipped_robot_for
+
+    robot = shipped_robot_for(chain)
+    return () if robot is None else tuple(robot.static_links)
 
 
 def self_collision_pairs(chain: KinematicChain, link_indices, skip_pairs=()) -> tuple[np.ndarray, np.ndarray]:
@@ -167,12 +177,12 @@ def self_distance_xyz(model: RobotCollisionModel, x, y, z) -> jnp.ndarray:
 def configuration_self_distance(chain: KinematicChain, joint_positions: jnp.ndarray,
                                 spheres_file: str | Path | None = None) -> jnp.ndarray:
     """Self-distance [...] of joint configurations [..., dof] (FK + `self_distance`); jit/vmap-able."""
-    from storm_jax.robot.kinematics import _frames
+    from storm_jax.robot.kinematics import frames
 
     model = robot_collision_model(chain, spheres_file)
 
     def one(q):
-        rotations, positions = _frames(chain, q)
+        rotations, positions = frames(chain, q)
         return self_distance(model, posed_spheres(model.spheres, jnp.stack(positions), jnp.stack(rotations)))
 
     q = jnp.asarray(joint_positions, jnp.float32)
@@ -181,17 +191,18 @@ def configuration_self_distance(chain: KinematicChain, joint_positions: jnp.ndar
 
 
 def world_clearance(chain: KinematicChain, world, joint_positions: jnp.ndarray, spheres_file: str | Path | None = None,
-                    ignore_links=("panda_link0",)) -> jnp.ndarray:
+                    ignore_links=None) -> jnp.ndarray:
     """Closest approach [...] of the link spheres to a PrimitiveWorld for configurations [..., dof]:
-    min over the spheres (those of `ignore_links` left out) of sd(centre) - r; < 0 is penetration.
+    min over the spheres (those of `ignore_links` left out; None: the robot's static links) of
+    sd(centre) - r; < 0 is penetration.
     jit/vmap-able (the measure WorldCollisionCost's hinge is built on)."""
-    from storm_jax.robot.kinematics import _frames
+    from storm_jax.robot.kinematics import frames
     from storm_jax.world import world_signed_distance_xyz
 
-    spheres = moving_spheres(chain, spheres_file, ignore_links)
+    spheres = moving_spheres(chain, spheres_file, default_static_links(chain) if ignore_links is None else ignore_links)
 
     def one(q):
-        rotations, positions = _frames(chain, q)
+        rotations, positions = frames(chain, q)
         x, y, z = posed_sphere_planes(spheres, jnp.stack(positions), jnp.stack(rotations))
         return (world_signed_distance_xyz(world, x, y, z) - spheres.radii).min(-1)
 
@@ -211,7 +222,8 @@ class SelfCollisionCost(CostTerm):
     """Exact sphere self-collision (the function jointNERF learns): weight * max(0, d + margin) [H].
 
     d is `self_distance` of each step's configuration; `margin` [m] starts the cost before contact.
-    spheres_file: None = the Panda's collision_spheres.json (its "skip_pairs" are honoured).
+    spheres_file: None = the spheres of the robot the chain was loaded from (`Robot.spheres_file`;
+    its "skip_pairs" are honoured).
     """
 
     name: ClassVar[str] = "self_collision"
@@ -240,21 +252,24 @@ class LinkSphereCost(CostTerm):
 
     weight: float = 5000.0
     margin: float = 0.02
-    # The base link cannot move: its spheres (on the table / floor) would only add a constant.
-    ignore_links: tuple[str, ...] = ("panda_link0",)
+    # The base cannot move: its spheres (on the table / floor) would only add a constant. None: the
+    # robot's static links (Robot.static_links, e.g. the Panda's link0).
+    ignore_links: tuple[str, ...] | None = None
     spheres_file: str | None = None
 
     def __post_init__(self):
         super().__post_init__()
         object.__setattr__(self, "margin", _check_margin(type(self).__name__, self.margin))
-        object.__setattr__(self, "ignore_links", tuple(str(n) for n in self.ignore_links))
+        if self.ignore_links is not None:
+            object.__setattr__(self, "ignore_links", tuple(str(n) for n in self.ignore_links))
         if self.spheres_file is not None:
             object.__setattr__(self, "spheres_file", str(self.spheres_file))
 
     def sphere_cost(self, rollout: Rollout, chain, penetration_of) -> jnp.ndarray:
         """penetration_of(x, y, z, radii) -> [H, k]: penetration (positive inside an obstacle) of k
         spheres given as coordinate planes [H, k] and radii [k]; called once per link."""
-        spheres = moving_spheres(chain, self.spheres_file, self.ignore_links)
+        ignored = default_static_links(chain) if self.ignore_links is None else self.ignore_links
+        spheres = moving_spheres(chain, self.spheres_file, ignored)
         radii = np.asarray(spheres.radii, np.float32)
         total = 0.0
         for group in posed_sphere_groups(spheres, rollout.link_positions, rollout.link_rotations):
@@ -269,48 +284,31 @@ class WorldCollisionCost(LinkSphereCost):
 
     pen = r - sd(centre) is each sphere's penetration (positive inside an obstacle), reduced per link
     by its worst sphere (as STORM does) and summed over links, so two links in contact cost more
-    than one. The world comes from the goal when it carries one (`goal.world`, a
+    than one. The world comes from the task parameters when they carry one (`params.world`, a
     `storm_jax.world.PrimitiveWorld`: data, so a new world every call does not recompile), else from
-    this term's static fields (tuples, baked into the compiled step):
-        spheres: ((x, y, z, r), ...); boxes: ((cx, cy, cz, hx, hy, hz[, qw, qx, qy, qz]), ...);
-        capsules: ((ax, ay, az, bx, by, bz, r), ...); table_height: z of a table top (None: none).
+    this term's static `world` (a `storm_jax.world.World`, baked into the compiled step).
     """
 
     name: ClassVar[str] = "world_collision"
-    spheres: tuple = ()
-    boxes: tuple = ()
-    capsules: tuple = ()
-    table_height: float | None = None
+    world: object = None  # storm_jax.world.World or None
 
     def __post_init__(self):
         super().__post_init__()
-        for field, sizes in (("spheres", (4,)), ("boxes", (6, 10)), ("capsules", (7,))):
-            rows = []
-            for row in getattr(self, field):
-                row = tuple(float(v) for v in row)
-                if len(row) not in sizes or not all(math.isfinite(v) for v in row):
-                    raise ValueError(f"WorldCollisionCost.{field} rows must be {' or '.join(map(str, sizes))} "
-                                     f"finite numbers, got {row!r}")
-                rows.append(row)
-            object.__setattr__(self, field, tuple(rows))
-        if self.table_height is not None:
-            object.__setattr__(self, "table_height", float(self.table_height))
+        from storm_jax.world import World
+
+        if self.world is not None and not isinstance(self.world, World):
+            raise TypeError(f"WorldCollisionCost.world must be a storm_jax.world.World, got {type(self.world).__name__}")
 
     def static_world(self):
         """This term's static obstacles as a PrimitiveWorld (None when it has none)."""
-        from storm_jax.world import make_world
-
-        if not (self.spheres or self.boxes or self.capsules or self.table_height is not None):
+        if self.world is None or self.world.empty:
             return None
-        boxes = [dict(center=b[:3], half_size=b[3:6], quaternion=b[6:] if len(b) == 10 else None) for b in self.boxes]
-        # Exact counts (no padding): nothing computed for absent shapes in the compiled step.
-        return make_world(spheres=self.spheres, boxes=boxes, capsules=self.capsules, table_height=self.table_height,
-                          max_spheres=len(self.spheres), max_boxes=len(boxes), max_capsules=len(self.capsules))
+        return self.world.arrays()  # exact counts (no padding): nothing computed for absent shapes
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, chain) -> jnp.ndarray:
         from storm_jax.world import world_signed_distance_xyz
 
-        world = getattr(goal, "world", None)
+        world = getattr(params, "world", None)
         if world is None:
             world = self.static_world()
         if world is None:

@@ -48,16 +48,17 @@ class GoalPoseCost(CostTerm):
 
     @property
     def active(self) -> bool:
-        return self.weight > 0 and (self.position_weight > 0 or self.orientation_weight > 0)
+        static = self.static
+        return static.weight > 0 and (static.position_weight > 0 or static.orientation_weight > 0)
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
         goal_rotation = quaternion_to_matrix(goal.quaternion)
         cost = 0.0
-        if self.position_weight > 0:
+        if self.static.position_weight > 0:
             offset = (rollout.ee_positions - goal.position) @ goal_rotation  # rows: R_g^T (p - p_g)
             offset = offset * jnp.asarray(self.position_axis_weights, jnp.float32)
             cost = cost + self.position_weight * jnp.sqrt((offset**2).sum(-1) + 1e-12)
-        if self.orientation_weight > 0:
+        if self.static.orientation_weight > 0:
             relative = relative_rotation(goal_rotation, rollout.ee_rotations)
             error = storm_orientation_error(relative) if self.orientation_error == "storm" else rotation_angle(relative)
             cost = cost + self.orientation_weight * error

@@ -1,6 +1,6 @@
 """jointNERF: an MLP from joint angles to the signed self-distance (paper §3.2.3), and its cost.
 
-    net = load_self_collision_net()                    # robots/franka_panda/self_collision_net.npz
+    net = load_self_collision_net(load_robot("franka_panda").self_collision_net)   # a Robot's learned weights
     d = net(q)                                         # [...] for q [..., dof]; > 0: in self-collision
     LearnedSelfCollisionCost(weight=5000, margin=0.02) # weight * max(0, net(q) + margin) per step
 
@@ -74,12 +74,10 @@ def save_self_collision_net(path: str | Path, net: SelfCollisionNet, **extra) ->
 
 
 @functools.lru_cache(maxsize=8)
-def load_self_collision_net(path: str | Path | None = None) -> SelfCollisionNet:
-    """Loads (and caches) a net written by `save_self_collision_net`; default: the Panda's."""
+def load_self_collision_net(path: str | Path) -> SelfCollisionNet:
+    """Loads (and caches) a net written by `save_self_collision_net` (e.g. `Robot.self_collision_net`)."""
     if path is None:
-        from storm_jax.assets import robot_file
-
-        path = robot_file("franka_panda", "self_collision_net.npz")
+        raise ValueError("load_self_collision_net needs a path (e.g. load_robot(name).self_collision_net)")
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"self-collision net weights not found: {path} "
@@ -109,7 +107,8 @@ def load_self_collision_net(path: str | Path | None = None) -> SelfCollisionNet:
 class LearnedSelfCollisionCost(CostTerm):
     """jointNERF cost (paper §3.2.3): weight * max(0, net(q_t) + margin) per step, [H].
 
-    weights_file: None = robots/franka_panda/self_collision_net.npz.
+    weights_file: None = the learned weights of the robot the chain was loaded from
+    (`Robot.self_collision_net`, e.g. robots/franka_panda/self_collision_net.npz).
     """
 
     name: ClassVar[str] = "learned_self_collision"
@@ -124,10 +123,22 @@ class LearnedSelfCollisionCost(CostTerm):
         object.__setattr__(self, "margin", _check_margin(type(self).__name__, self.margin))
         if self.weights_file is not None:
             object.__setattr__(self, "weights_file", str(self.weights_file))
-        load_self_collision_net(self.weights_file)  # fail now (missing file), not inside a trace
+        if self.weights_file is not None:
+            load_self_collision_net(self.weights_file)  # fail now (missing file), not inside a trace
+
+    def weights_for(self, chain) -> str:
+        """The weights file this term uses on `chain`."""
+        if self.weights_file is not None:
+            return self.weights_file
+        from storm_jax.robot.robot import shipped_robot_for
+
+        robot = shipped_robot_for(chain)
+        if robot is None or robot.self_collision_net is None:
+            raise ValueError(f"no learned self-collision net known for chain {chain.name!r}: pass weights_file")
+        return robot.self_collision_net
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
-        net = load_self_collision_net(self.weights_file)
+        net = load_self_collision_net(self.weights_for(chain))
         if rollout.joint_positions.shape[-1] != len(net.lower):
             raise ValueError(f"the net takes {len(net.lower)} joints, the rollout has {rollout.joint_positions.shape[-1]}")
         return self.weight * jnp.maximum(net(rollout.joint_positions) + self.margin, 0.0)

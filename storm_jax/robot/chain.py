@@ -132,15 +132,38 @@ def _load_urdf(path: Path):
     return urdf
 
 
-def _robot_metadata(path: Path) -> dict:
-    """Reads the optional `robot.json` beside a URDF (acceleration/jerk limits, named poses)."""
-    meta = path.parent / "robot.json"
-    if not meta.is_file():
-        return {}
+def read_robot_json(path: str | Path) -> dict:
+    """The JSON object in a robot description file (see storm_jax/robot/robot.py for its keys)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"robot description not found: {path}")
     try:
-        return json.loads(meta.read_text())
+        meta = json.loads(path.read_text())
     except json.JSONDecodeError as error:
-        raise ValueError(f"malformed robot metadata {meta}: {error}") from error
+        raise ValueError(f"malformed robot metadata {path}: {error}") from error
+    if not isinstance(meta, dict):
+        raise ValueError(f"malformed robot metadata {path}: expected a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def robot_json_for(urdf_path: str | Path) -> Path | None:
+    """The robot description of a URDF file, if it has one: `<stem>.json` beside it (one folder can
+    hold several robots, e.g. robots/planar/planar_arm.json), else `robot.json` beside it unless
+    that names another URDF (its "urdf" key)."""
+    path = Path(urdf_path)
+    own = path.with_suffix(".json")
+    if own.is_file():
+        return own
+    shared = path.parent / "robot.json"
+    if shared.is_file() and read_robot_json(shared).get("urdf", path.name) == path.name:
+        return shared
+    return None
+
+
+def _robot_metadata(path: Path) -> dict:
+    """The URDF's robot description (acceleration/jerk limits, links), or {} without one."""
+    meta = robot_json_for(path)
+    return {} if meta is None else read_robot_json(meta)
 
 
 def load_chain(
@@ -155,14 +178,15 @@ def load_chain(
 ) -> KinematicChain:
     """Builds a `KinematicChain` from a URDF file.
 
-    base_link: the root of the chain (world frame of the kinematics); default: `robot.json`'s
-        `base_link` beside the URDF, else the URDF's root link.
-    end_effector_link: must lie below the base; default: `robot.json`'s, else the deepest leaf.
+    base_link: the root of the chain (world frame of the kinematics); default: the `base_link` of
+        the URDF's robot description (`robot_json_for`: `<stem>.json` or `robot.json` beside it),
+        else the URDF's root link.
+    end_effector_link: must lie below the base; default: the robot description's, else the deepest leaf.
     joint_names: the controlled joints in q order; default: the movable joints on the path from
         the base to the end-effector. Other movable joints are frozen at
         `frozen_joint_positions[name]` (default: 0 clipped into the joint's limits).
     acceleration_limits, jerk_limits: per controlled joint; a URDF has no field for them. Default:
-        `robot.json` beside the URDF when it lists one value per controlled joint, else inf.
+        the robot description when it lists one value per controlled joint, else inf.
     """
     path = Path(urdf_path)
     urdf = _load_urdf(path)

@@ -63,7 +63,7 @@ def _joint_values(chain: KinematicChain, q: jnp.ndarray) -> list:
     ]
 
 
-def _frames(chain: KinematicChain, q: jnp.ndarray) -> tuple[list, list]:
+def frames(chain: KinematicChain, q: jnp.ndarray) -> tuple[list, list]:
     """Per-link world rotations and positions, as Python lists (unrolled over the static tree)."""
     values = _joint_values(chain, q)
     rotations = [jnp.eye(3, dtype=jnp.float32)]
@@ -86,7 +86,7 @@ def _frames(chain: KinematicChain, q: jnp.ndarray) -> tuple[list, list]:
 def forward_kinematics(chain: KinematicChain, joint_positions) -> LinkPoses:
     """Poses of all links for one joint vector: positions [links, 3], rotations [links, 3, 3]."""
     q = check_joint_vector(chain, joint_positions)
-    rotations, positions = _frames(chain, q)
+    rotations, positions = frames(chain, q)
     return LinkPoses(jnp.stack(positions), jnp.stack(rotations))
 
 
@@ -94,11 +94,11 @@ def link_pose(chain: KinematicChain, joint_positions, link: str | int | None = N
     """(position [3], rotation [3, 3]) of one link (default: the end-effector)."""
     index = chain.end_effector if link is None else chain.link_index(link)
     q = check_joint_vector(chain, joint_positions)
-    rotations, positions = _frames(chain, q)
+    rotations, positions = frames(chain, q)
     return positions[index], rotations[index]
 
 
-def _jacobian_from_frames(chain: KinematicChain, rotations, positions, index: int) -> jnp.ndarray:
+def jacobian_from_frames(chain: KinematicChain, rotations, positions, index: int) -> jnp.ndarray:
     columns = [jnp.zeros(6, dtype=jnp.float32) for _ in range(chain.dof)]
     target = positions[index]
     for i in chain.ancestors(index):
@@ -124,16 +124,16 @@ def jacobian(chain: KinematicChain, joint_positions, link: str | int | None = No
     """
     index = chain.end_effector if link is None else chain.link_index(link)
     q = check_joint_vector(chain, joint_positions)
-    rotations, positions = _frames(chain, q)
-    return _jacobian_from_frames(chain, rotations, positions, index)
+    rotations, positions = frames(chain, q)
+    return jacobian_from_frames(chain, rotations, positions, index)
 
 
 def pose_and_jacobian(chain: KinematicChain, joint_positions, link: str | int | None = None):
     """(position [3], rotation [3, 3], Jacobian [6, dof]) of one link from one FK pass."""
     index = chain.end_effector if link is None else chain.link_index(link)
     q = check_joint_vector(chain, joint_positions)
-    rotations, positions = _frames(chain, q)
-    return positions[index], rotations[index], _jacobian_from_frames(chain, rotations, positions, index)
+    rotations, positions = frames(chain, q)
+    return positions[index], rotations[index], jacobian_from_frames(chain, rotations, positions, index)
 
 
 def link_velocity(chain: KinematicChain, joint_positions, joint_velocities, link=None) -> jnp.ndarray:
@@ -155,8 +155,8 @@ def link_acceleration(chain: KinematicChain, joint_positions, joint_velocities, 
     qdd = check_joint_vector(chain, joint_accelerations, "joint_accelerations")
 
     def jacobian_at(configuration):
-        rotations, positions = _frames(chain, configuration)
-        return _jacobian_from_frames(chain, rotations, positions, index)
+        rotations, positions = frames(chain, configuration)
+        return jacobian_from_frames(chain, rotations, positions, index)
 
     jac, jac_rate = jax.jvp(jacobian_at, (q,), (qd,))
     return jac_rate @ qd + jac @ qdd

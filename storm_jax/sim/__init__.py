@@ -1,18 +1,27 @@
 """The physics plant the controller is judged on: an MJX / MuJoCo scene of the robot, batched
 closed loops with the controller, and evaluation metrics.
 
-    plant = make_plant(chain, controller.config.control_dt)      # or make_kinematic_plant(chain, dt)
+    plant = make_plant(robot, controller.config.control_dt)      # or make_kinematic_plant(robot.chain, dt)
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=100))
-    log = loop.run(start_positions, goals, keys)
+    log = loop.run(start_positions, goals, keys)                # or MujocoPlant(plant): C MuJoCo
     summary = summarize(episode_metrics(log, chain))
 
 Importing this package does not import `mujoco.mjx` (it prints warnings); the first plant does.
 On the CPU, set XLA_FLAGS=--xla_cpu_use_fusion_emitters=false before JAX starts (MJX compiles
-~20x faster): see shared/notes/dependencies.md.
+~20x faster): see the README, "XLA flag on the CPU".
 """
 
 from storm_jax.sim.checks import CollisionDepths, ConfigurationChecker
-from storm_jax.sim.closed_loop import ClosedLoop, EpisodeLog, LoopConfig, make_closed_loop, stack_goals
+from storm_jax.sim.closed_loop import (
+    ClosedLoop,
+    EpisodeLog,
+    LoopConfig,
+    PlantFunctions,
+    make_closed_loop,
+    plant_functions,
+    stack_goals,
+)
+from storm_jax.sim.mujoco_plant import MujocoPlant, MujocoState
 from storm_jax.sim.kinematic import KinematicPlant, KinematicState, kinematic_advance, kinematic_reset, make_kinematic_plant
 from storm_jax.sim.metrics import (
     episode_metrics,
@@ -37,8 +46,6 @@ from storm_jax.sim.plant import (
     simulate_commands,
 )
 from storm_jax.sim.scene import (
-    PANDA_DAMPING,
-    PANDA_STIFFNESS,
     Box,
     SceneConfig,
     Sphere,
@@ -48,7 +55,7 @@ from storm_jax.sim.scene import (
 )
 
 __all__ = [
-    "Box", "ClosedLoop", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "PANDA_DAMPING", "PANDA_STIFFNESS", "Plant",
+    "Box", "ClosedLoop", "MujocoPlant", "MujocoState", "PlantFunctions", "plant_functions", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "Plant",
     "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
     "finite_difference_jerk", "joint_reference", "kinematic_advance", "kinematic_reset", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant",
     "plant_advance", "plant_reset", "pose_errors", "reach_metrics", "reset_mujoco", "scene_xml", "simulate_commands",

@@ -1,6 +1,6 @@
 """Static collision checks of joint configurations in plain (C) MuJoCo: no MJX, no compile.
 
-    checker = ConfigurationChecker(chain, SceneConfig())
+    checker = ConfigurationChecker(load_robot("franka_panda"), SceneConfig())
     depths = checker.penetrations(q)      # CollisionDepths: self / scene penetration [m], [] or [n]
     checker.in_collision(q)               # bool, or [n] bool: either depth above the tolerance
     checker.penetrating_contacts(q)       # [(body, body, depth)] of one configuration, deepest first
@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 
 from storm_jax.robot.chain import KinematicChain
+from storm_jax.robot.robot import Robot
 from storm_jax.sim.scene import SceneConfig, build_model
 
 DEFAULT_COLLISION_TOLERANCE = 1e-3  # [m] penetration depth below which a contact is not a collision
@@ -37,28 +38,36 @@ class CollisionDepths(NamedTuple):
 
 
 class ConfigurationChecker:
-    """Collision checks of joint configurations in the MuJoCo scene of `chain`'s joints.
+    """Collision checks of joint configurations in the MuJoCo scene of `robot`.
 
     Built once (model compile ~5 ms); each check sets qpos and runs mj_forward (~10 us). The
     checker owns one MjData that every call overwrites: not safe to share between threads.
 
-    chain: the controller's chain; the scene's joints must be its joints in its order, with its
-        limits (as `make_plant` checks).
+    robot: the robot (`load_robot(...)`); the scene is its URDF driving its chain's joints in its
+        order, with its limits (as `make_plant` checks). Contacts do not depend on the actuator
+        gains, so a robot that ships none is checked with zero gains.
     scene: the SceneConfig (floor, table, obstacles, self_collision) to check against.
     tolerance: [m] a configuration is in collision when either penetration depth exceeds it.
     """
 
-    def __init__(self, chain: KinematicChain, scene: SceneConfig | None = None, *,
-                 tolerance: float = DEFAULT_COLLISION_TOLERANCE, urdf_path=None):
-        if not isinstance(chain, KinematicChain):
-            raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
+    def __init__(self, robot: Robot, scene: SceneConfig | None = None, *,
+                 tolerance: float = DEFAULT_COLLISION_TOLERANCE):
+        if isinstance(robot, KinematicChain):
+            raise TypeError("ConfigurationChecker takes a Robot, not a bare KinematicChain: "
+                            "storm_jax.load_robot(name), or Robot.from_chain(chain, urdf_path)")
+        if not isinstance(robot, Robot):
+            raise TypeError(f"robot must be a storm_jax Robot (load_robot(...)), got {type(robot).__name__}")
+        chain = robot.chain
         scene = SceneConfig() if scene is None else scene
         if not isinstance(scene, SceneConfig):
             raise TypeError(f"scene must be a SceneConfig, got {type(scene).__name__}")
         if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not math.isfinite(tolerance) \
                 or tolerance < 0:
             raise ValueError(f"tolerance must be a finite number >= 0 (metres), got {tolerance!r}")
-        model = build_model(chain.joint_names, scene, urdf_path)
+        # The actuators play no part in mj_forward's contacts: zero gains stand in for missing ones.
+        gains = {name: (0.0,) * robot.dof for name in ("stiffness", "damping")
+                 if getattr(scene, name) is None and getattr(robot, name) is None}
+        model = build_model(robot, scene.replace(**gains) if gains else scene)
         names = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt))
         # qpos is set directly from q: the joint order must be the chain's.
         if names != tuple(chain.joint_names) or model.nq != chain.dof:
@@ -66,6 +75,7 @@ class ConfigurationChecker:
         limits = np.stack([np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)], -1)
         if not np.allclose(model.jnt_range, limits, atol=1e-5):
             raise ValueError("the scene's joint ranges differ from the chain's limits (different URDFs?)")
+        self.robot = robot
         self.chain = chain
         self.scene = scene
         self.tolerance = float(tolerance)

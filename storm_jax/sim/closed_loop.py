@@ -1,45 +1,45 @@
-"""The controller in the loop with a plant: a batch of worlds (MJX or the kinematic model), or one
-world in C MuJoCo.
+"""The controller in the loop with a plant: one jitted function for every plant and task.
 
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=100))
-    log = loop.run(start_positions, goals, keys)      # [worlds, steps, ...], one jitted call
-    log1 = loop.run_mujoco(start_position, goal, key)  # one world, plant in plain MuJoCo (C)
+    log = loop.run(start_positions, task_params, keys)      # [worlds, steps, ...], one jitted call
+    log = loop.run(starts, goals, keys, schedule=moving_goals)   # task parameters replaced every step
 
-`plant` is the MJX `Plant` (make_plant) or a `KinematicPlant` (make_kinematic_plant: the model
-itself, optionally with a velocity gain error). One control step k: the plant's state at t_k = k *
-control_dt is measured (q, qd from the plant, plus Gaussian velocity noise if configured; qdd as
-`LoopConfig.acceleration_estimate` says), `controller.mpc_step` returns a command for t_{k+1}, and
-the plant executes the command issued `LoopConfig.latency_steps` periods earlier (0: this one)
-for one control period. The log's row k is the state at the end of that period, t_{k+1}, next to
-the command the plant executed, so `commanded_positions[:, k] - joint_positions[:, k]` is the
-tracking error.
+`plant` is any of: the MJX `Plant` (make_plant: a batch of worlds in MJX), `MujocoPlant(plant)` (the
+same model in C MuJoCo through callbacks: one or a few worlds, the reference), or a `KinematicPlant`
+(make_kinematic_plant: the controller's own model, optionally with a velocity gain error). Each is a
+reset / step pair over a state pytree with `qpos` and `qvel` (see `plant_functions`).
 
-The batched loop is one `jax.jit`: `lax.scan` over control steps of `vmap` over worlds of
-(controller step, plant period). Each world has its own start configuration, goal and PRNG key.
+One control step k: the plant's state at t_k = k * control_dt is measured (q, qd from the plant,
+plus Gaussian velocity noise if configured; qdd as `LoopConfig.acceleration_estimate` says); the
+task parameters for step k are set (from `schedule`, then `task_update`, when given);
+`controller.mpc_step` returns a command for t_{k+1}; the plant executes the command issued
+`LoopConfig.latency_steps` periods earlier (0: this one) for one control period. The log's row k is
+the state at the end of that period, t_{k+1}, next to the command the plant executed, so
+`commanded_positions[:, k] - joint_positions[:, k]` is the tracking error; `task_log` holds what the
+task logs of the parameters used at step k (ReachTask: the goal pose).
+
+The loop is one `jax.jit`: `lax.scan` over control steps of `vmap` over worlds of (controller step,
+plant period). Each world has its own start configuration, task parameters, PRNG key and (through
+`initial_params(..., weights=...)`) its own cost weights, so a weight sweep is a batch of worlds.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from storm_jax.controller import Controller, Goal, JointCommand, MPCParams, RobotState, make_state, stack_problems
+from storm_jax.controller import Controller, MPCParams, make_state, stack_problems
 from storm_jax.robot.kinematics import link_pose
 from storm_jax.sim.kinematic import KinematicPlant, kinematic_advance, kinematic_reset
-from storm_jax.sim.plant import (
-    ContactSummary,
-    Plant,
-    advance_mujoco,
-    check_joint_array,
-    plant_advance,
-    plant_reset,
-    reset_mujoco,
-)
+from storm_jax.sim.mujoco_plant import MujocoPlant
+from storm_jax.sim.plant import ContactSummary, Plant, check_joint_array, plant_advance, plant_reset
+from storm_jax.types import Array, JointCommand, RobotState
+from storm_jax.validation import check_int
 
 ACCELERATION_ESTIMATES = ("command", "finite_difference", "zero")
 
@@ -56,7 +56,8 @@ class LoopConfig:
         the one just issued; before the first arrives it holds the start configuration).
     velocity_noise: standard deviation [rad/s] of Gaussian noise on the measured joint velocities
         (the controller sees it; the log records the true plant state).
-    log_top_paths: also log `info.top_ee_paths` ([worlds, steps, top, horizon, 3]: large).
+    log_top_paths: also log `info.top_ee_paths` ([worlds, steps, top, horizon, 3]: large) and the
+        mean's planned end-effector path (`mean_ee_paths`, [worlds, steps, horizon, 3]).
     """
 
     num_steps: int = 100
@@ -66,10 +67,8 @@ class LoopConfig:
     log_top_paths: bool = False
 
     def __post_init__(self):
-        for name, minimum in (("num_steps", 1), ("latency_steps", 0)):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
-                raise ValueError(f"LoopConfig.{name} must be an integer >= {minimum}, got {value!r}")
+        check_int("LoopConfig.num_steps", self.num_steps, 1)
+        check_int("LoopConfig.latency_steps", self.latency_steps, 0)
         if self.acceleration_estimate not in ACCELERATION_ESTIMATES:
             raise ValueError(f"LoopConfig.acceleration_estimate must be one of {ACCELERATION_ESTIMATES}, "
                              f"got {self.acceleration_estimate!r}")
@@ -81,25 +80,25 @@ class LoopConfig:
 class EpisodeLog:
     """What a closed-loop run records; row k is the plant at t = (k + 1) * control_dt.
 
-    Arrays carry a leading world axis (one world for `run_mujoco`).
+    Arrays carry a leading world axis.
     """
 
-    joint_positions: Any  # [worlds, steps, dof] plant qpos
-    joint_velocities: Any  # [worlds, steps, dof] plant qvel
-    commanded_positions: Any  # [worlds, steps, dof] the command executed in period k (target for row k)
-    commanded_velocities: Any  # [worlds, steps, dof]
-    commanded_accelerations: Any  # [worlds, steps, dof]
-    ee_positions: Any  # [worlds, steps, 3] chain FK of the plant qpos (end-effector link)
-    ee_rotations: Any  # [worlds, steps, 3, 3]
-    torques: Any  # [worlds, steps, dof] actuator torques of the period's last substep [Nm]
-    self_penetration: Any  # [worlds, steps] deepest robot-robot penetration in the period [m]
-    scene_penetration: Any  # [worlds, steps] deepest robot-floor/table penetration [m]
-    num_contacts: Any  # [worlds, steps] most penetrating contacts at one substep of the period
-    cost: Any  # [worlds, steps] the controller's discounted cost of its mean trajectory
-    start_positions: Any  # [worlds, dof]
-    goal_positions: Any  # [worlds, 3]
-    goal_quaternions: Any  # [worlds, 4] (w, x, y, z)
-    top_ee_paths: Any = None  # [worlds, steps, top, horizon, 3] when LoopConfig.log_top_paths
+    joint_positions: Array  # [worlds, steps, dof] plant qpos
+    joint_velocities: Array  # [worlds, steps, dof] plant qvel
+    commanded_positions: Array  # [worlds, steps, dof] the command executed in period k (target for row k)
+    commanded_velocities: Array  # [worlds, steps, dof]
+    commanded_accelerations: Array  # [worlds, steps, dof]
+    ee_positions: Array  # [worlds, steps, 3] chain FK of the plant qpos (end-effector link)
+    ee_rotations: Array  # [worlds, steps, 3, 3]
+    torques: Array  # [worlds, steps, dof] actuator torques of the period's last substep [Nm] (0: kinematic)
+    self_penetration: Array  # [worlds, steps] deepest robot-robot penetration in the period [m]
+    scene_penetration: Array  # [worlds, steps] deepest robot-floor/table penetration [m]
+    num_contacts: Array  # [worlds, steps] most penetrating contacts at one substep of the period
+    cost: Array  # [worlds, steps] the controller's discounted cost of its mean trajectory
+    start_positions: Array  # [worlds, dof]
+    task_log: dict  # {name: [worlds, steps, ...]} Task.log of the parameters used at step k
+    top_ee_paths: Array | None = None  # [worlds, steps, top, horizon, 3] when LoopConfig.log_top_paths
+    mean_ee_paths: Array | None = None  # [worlds, steps, horizon, 3] when LoopConfig.log_top_paths
     control_dt: float = struct.field(pytree_node=False, default=0.02)
 
     @property
@@ -115,6 +114,21 @@ class EpisodeLog:
         """[steps] the time of each row [s]."""
         return (np.arange(self.num_steps) + 1) * self.control_dt
 
+    def _logged(self, name: str):
+        if name not in self.task_log:
+            raise KeyError(f"this episode's task logs no {name!r} (it logs: {', '.join(sorted(self.task_log)) or 'nothing'})")
+        return self.task_log[name]
+
+    @property
+    def goal_positions(self):
+        """[worlds, steps, 3] the reaching target of each step (tasks that log "goal_position")."""
+        return self._logged("goal_position")
+
+    @property
+    def goal_quaternions(self):
+        """[worlds, steps, 4] (w, x, y, z) the target orientation of each step."""
+        return self._logged("goal_quaternion")
+
     def to_numpy(self) -> "EpisodeLog":
         return jax.tree.map(np.asarray, self)
 
@@ -122,27 +136,52 @@ class EpisodeLog:
 class ClosedLoop(NamedTuple):
     """A built closed loop (see the module docstring)."""
 
-    run: Any  # (start_positions [W, dof], goals, keys) -> EpisodeLog, MJX plant
-    run_mujoco: Any  # (start_position [dof], goal, key) -> EpisodeLog (1 world), C MuJoCo plant
-    simulate: Any  # the jitted MJX loop: (start_positions [W, dof], batched MPCParams) -> EpisodeLog
-    initial_params: Any  # (start_positions, goals, keys) -> batched MPCParams (checked)
+    run: Callable  # (start_positions [W, dof], task_params, keys, weights=None, schedule=None, temperature=None)
+    simulate: Callable  # the jitted loop: (start_positions [W, dof], batched MPCParams, schedule) -> EpisodeLog
+    initial_params: Callable  # (start_positions, task_params, keys, weights=None, temperature=None) -> MPCParams
     controller: Controller
-    plant: Plant
+    plant: Plant | MujocoPlant | KinematicPlant
     config: LoopConfig
 
 
-def _goal_list(goals, worlds: int) -> list:
-    """Goals as a list of `worlds` Goal objects, from a list or a batched Goal ([worlds, ...])."""
-    if isinstance(goals, Goal):
-        shape = np.shape(goals.position)
-        if len(shape) != 2 or shape[1] != 3:
-            raise ValueError(f"a batched Goal needs position [worlds, 3], got {shape}; pass a list of Goals or "
-                             "stack them")
-        goals = [jax.tree.map(lambda x, i=i: x[i], goals) for i in range(shape[0])]
-    goals = list(goals)
-    if len(goals) != worlds:
-        raise ValueError(f"{len(goals)} goals for {worlds} start configurations: give one goal per world")
-    return goals
+class PlantFunctions(NamedTuple):
+    """How the loop drives one world of a plant; every plant state has `qpos` and `qvel` [dof]."""
+
+    reset: Callable  # (q [dof]) -> plant state
+    step: Callable  # (state, previous JointCommand, command) -> (state, ContactSummary of the period)
+    torques: Callable  # (state) -> [dof] actuator torques (zeros where the plant has none)
+
+
+def plant_functions(plant) -> PlantFunctions:
+    """The reset / step / torques of the MJX `Plant`, a `MujocoPlant` or a `KinematicPlant`."""
+    if isinstance(plant, Plant):
+        return PlantFunctions(lambda q: plant_reset(plant, q), lambda d, p, c: plant_advance(plant, d, p, c),
+                              lambda d: d.actuator_force)
+    if isinstance(plant, MujocoPlant):
+        return PlantFunctions(plant.reset, plant.step, lambda state: state.torques)
+    if isinstance(plant, KinematicPlant):
+        def step(state, previous, command):
+            zero = jnp.zeros((), jnp.float32)
+            return kinematic_advance(plant, state, command), ContactSummary(zero, zero, jnp.zeros((), jnp.int32))
+
+        return PlantFunctions(lambda q: kinematic_reset(plant, q), step, lambda state: jnp.zeros_like(state.qpos))
+    raise TypeError(f"plant must be a Plant (make_plant), a MujocoPlant(plant) or a KinematicPlant "
+                    f"(make_kinematic_plant), got {type(plant).__name__}")
+
+
+def _task_param_list(task_params, worlds: int) -> list:
+    """One task-parameter pytree per world, from a list or a pytree batched in front ([worlds, ...])."""
+    if isinstance(task_params, (list, tuple)):
+        task_params = list(task_params)
+    else:
+        leaves = jax.tree.leaves(task_params)
+        if not leaves or any(np.ndim(x) == 0 or np.shape(x)[0] != worlds for x in leaves):
+            raise ValueError(f"task parameters must be a list of {worlds} pytrees (one per world) or one pytree whose "
+                             f"arrays all have a leading axis of {worlds}")
+        task_params = [jax.tree.map(lambda x, i=i: x[i], task_params) for i in range(worlds)]
+    if len(task_params) != worlds:
+        raise ValueError(f"{len(task_params)} task parameters for {worlds} start configurations: give one per world")
+    return task_params
 
 
 def _key_list(keys, worlds: int) -> list:
@@ -159,38 +198,23 @@ def _key_list(keys, worlds: int) -> list:
     return keys
 
 
-class _PlantFunctions(NamedTuple):
-    """How the loop drives one world of a plant: reset(q0), advance(state, previous, command)."""
+def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopConfig(),
+                     task_update: Callable | None = None) -> ClosedLoop:
+    """Builds the closed loop of a controller and a plant of the same robot.
 
-    reset: Any  # (q [dof]) -> plant state
-    advance: Any  # (state, previous JointCommand, command) -> (state, ContactSummary)
-    torques: Any  # (state) -> [dof]
-
-
-def _plant_functions(plant) -> _PlantFunctions:
-    if isinstance(plant, Plant):
-        return _PlantFunctions(lambda q: plant_reset(plant, q), lambda d, p, c: plant_advance(plant, d, p, c),
-                               lambda d: d.actuator_force)
-    if isinstance(plant, KinematicPlant):
-        def advance(state, previous, command):
-            zero = jnp.zeros((), jnp.float32)
-            return kinematic_advance(plant, state, command), ContactSummary(zero, zero, jnp.zeros((), jnp.int32))
-
-        return _PlantFunctions(lambda q: kinematic_reset(plant, q), advance, lambda state: jnp.zeros_like(state.qpos))
-    raise TypeError(f"plant must be a Plant (make_plant) or a KinematicPlant (make_kinematic_plant), "
-                    f"got {type(plant).__name__}")
-
-
-def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopConfig()) -> ClosedLoop:
-    """Builds the closed loop of a controller and a plant of the same robot: the MJX `Plant`
-    (`run` batched in MJX, `run_mujoco` one world in C MuJoCo) or a `KinematicPlant` (`run` only)."""
+    task_update: optional `(step, state, task_params) -> task_params`, traced into the loop and
+        applied before every controller call (step: [] int32 control step; state: the measured
+        RobotState of one world): task parameters that follow the plant, e.g. a perceived target.
+    """
     if not isinstance(controller, Controller):
         raise TypeError(f"controller must be a Controller (see make_mpc), got {type(controller).__name__}")
-    functions = _plant_functions(plant)
+    functions = plant_functions(plant)
     if not isinstance(config, LoopConfig):
         raise TypeError(f"config must be a LoopConfig, got {type(config).__name__}")
-    chain = controller.chain
-    if tuple(chain.joint_names) != plant.joint_names:
+    if task_update is not None and not callable(task_update):
+        raise TypeError("task_update must be a function (step, state, task_params) -> task_params")
+    chain, task = controller.chain, controller.task
+    if tuple(chain.joint_names) != tuple(plant.joint_names):
         raise ValueError(f"controller joints {chain.joint_names} differ from the plant's {plant.joint_names}")
     control_dt = controller.config.control_dt
     if abs(control_dt - plant.control_dt) > 1e-9:
@@ -209,22 +233,31 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
             qd = qd + config.velocity_noise * noise
         return RobotState(q, qd, qdd)
 
-    def simulate(start_positions, params: MPCParams) -> EpisodeLog:
+    def simulate(start_positions, params: MPCParams, schedule=None) -> EpisodeLog:
         plant_state = jax.vmap(functions.reset)(start_positions)
         zeros = jnp.zeros_like(start_positions)
         at_rest = JointCommand(start_positions, zeros, zeros)
         # commands issued but not yet executed, oldest first: [latency, worlds, dof] per field
         pending = jax.tree.map(lambda x: jnp.repeat(x[None], latency, axis=0), at_rest)
         noise_keys = jax.vmap(lambda key: jax.random.fold_in(key, 0x5EED))(params.key)
+        # the schedule's leaves are [worlds, steps, ...]: scan over steps
+        scheduled = None if schedule is None else jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), schedule)
 
-        def control_step(carry, _):
+        def control_step(carry, inputs):
             plant_state, params, executed, pending, last_velocity, noise_keys = carry
+            index, step_params = inputs
             noise = None
             if config.velocity_noise:  # static: a noise-free loop draws no random numbers
                 split = jax.vmap(jax.random.split)(noise_keys)
                 noise_keys, draw = split[:, 0], split[:, 1]
                 noise = jax.vmap(lambda key: jax.random.normal(key, (chain.dof,)))(draw)
             state = measured(plant_state.qpos, plant_state.qvel, executed, last_velocity, noise)
+            if step_params is not None:
+                params = params.replace(task_params=step_params)
+            if task_update is not None:
+                updated = jax.vmap(task_update, in_axes=(None, 0, 0))(index, state, params.task_params)
+                params = params.replace(task_params=updated)
+            used = params.task_params
             command, params, info = jax.vmap(controller.mpc_step)(state, params)
             if latency:
                 queue = jax.tree.map(lambda p, c: jnp.concatenate([p, c[None]], 0), pending, command)
@@ -232,7 +265,7 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
                 pending = jax.tree.map(lambda x: x[1:], queue)
             else:
                 current = command
-            plant_state, contacts = jax.vmap(functions.advance)(plant_state, executed, current)
+            plant_state, contacts = jax.vmap(functions.step)(plant_state, executed, current)
             ee_positions, ee_rotations = jax.vmap(lambda q: link_pose(chain, q))(plant_state.qpos)
             record = dict(
                 joint_positions=plant_state.qpos, joint_velocities=plant_state.qvel,
@@ -240,85 +273,73 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
                 commanded_accelerations=current.joint_accelerations,
                 ee_positions=ee_positions, ee_rotations=ee_rotations, torques=jax.vmap(functions.torques)(plant_state),
                 self_penetration=contacts.self_penetration, scene_penetration=contacts.scene_penetration,
-                num_contacts=contacts.num_contacts, cost=info.total_cost,
+                num_contacts=contacts.num_contacts, cost=info.total_cost, task_log=jax.vmap(task.log)(used),
             )
             if config.log_top_paths:
                 record["top_ee_paths"] = info.top_ee_paths
+                record["mean_ee_paths"] = info.mean_ee_path
             return (plant_state, params, current, pending, state.joint_velocities, noise_keys), record
 
         carry = (plant_state, params, at_rest, pending, zeros, noise_keys)
-        _, records = jax.lax.scan(control_step, carry, None, length=steps)
+        _, records = jax.lax.scan(control_step, carry, (jnp.arange(steps, dtype=jnp.int32), scheduled), length=steps)
         records = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), records)  # [steps, worlds] -> [worlds, steps]
-        return EpisodeLog(start_positions=start_positions, goal_positions=params.goal.position,
-                          goal_quaternions=params.goal.quaternion, control_dt=control_dt, **records)
+        return EpisodeLog(start_positions=start_positions, control_dt=control_dt, **records)
 
     jitted = jax.jit(simulate)
 
-    def initial_params(start_positions, goals, keys) -> MPCParams:
-        """Checked, stacked controller params, one world per row of `start_positions` [W, dof]."""
+    def initial_params(start_positions, task_params, keys, weights=None, temperature=None) -> MPCParams:
+        """Checked, stacked controller params, one world per row of `start_positions` [W, dof].
+
+        weights: None (the task's), one {name: {field: value}} for every world, or a list of W of
+        them; temperature: None (MPCConfig.beta), one value, or a list of W values (None: beta).
+        A weight sweep is a batch of worlds with different settings, all through one compiled loop.
+        """
         starts = check_joint_array(plant, start_positions, "start_positions", batched=True)
         worlds = starts.shape[0]
-        goals, keys = _goal_list(goals, worlds), _key_list(keys, worlds)
-        return stack_problems([controller.init(make_state(q), goal, key) for q, goal, key in zip(starts, goals, keys)])
+        task_params, keys = _task_param_list(task_params, worlds), _key_list(keys, worlds)
+        weights = list(weights) if isinstance(weights, (list, tuple)) else [weights] * worlds
+        temperature = list(temperature) if isinstance(temperature, (list, tuple)) else [temperature] * worlds
+        if len(weights) != worlds or len(temperature) != worlds:
+            raise ValueError(f"{len(weights)} weight settings and {len(temperature)} temperatures for {worlds} worlds: "
+                             "give one per world (or one for all)")
+        return stack_problems([controller.init(make_state(q), p, key, weights=w, temperature=t)
+                               for q, p, key, w, t in zip(starts, task_params, keys, weights, temperature)])
 
-    def run(start_positions, goals, keys) -> EpisodeLog:
-        """The closed loop over a batch of worlds (MJX, or the kinematic plant), one jitted call.
+    def check_schedule(schedule, worlds: int):
+        """A schedule: one task-parameter pytree per world with a [steps] axis after the world axis."""
+        if schedule is None:
+            return None
+        leaves = jax.tree.leaves(schedule)
+        if not leaves or any(np.ndim(x) < 2 or np.shape(x)[:2] != (worlds, steps) for x in leaves):
+            raise ValueError(f"schedule must be task parameters whose arrays are [worlds={worlds}, steps={steps}, ...]")
+        for world in range(worlds):  # the checks run on each world's first step (the shapes of all)
+            task.check_params(chain, jax.tree.map(lambda x, w=world: x[w, 0], schedule))
+        if not all(np.all(np.isfinite(np.asarray(x))) for x in leaves if jnp.issubdtype(np.asarray(x).dtype, jnp.floating)):
+            raise ValueError("schedule contains NaN or inf")
+        return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+                            else jnp.asarray(x), schedule)
 
-        start_positions: [W, dof]; goals: W Goals (a list, or a Goal with [W, ...] fields); keys:
-        an int seed, a PRNG key array [W], or a list of W keys. Returns an EpisodeLog of numpy.
+    def run(start_positions, task_params, keys, weights=None, schedule=None, temperature=None) -> EpisodeLog:
+        """The closed loop over a batch of worlds, one jitted call; returns an EpisodeLog of numpy.
+
+        start_positions: [W, dof]; task_params: W task parameter pytrees (a list, or one pytree with
+        [W, ...] arrays), the ones used before the schedule starts and, without a schedule, for the
+        whole episode; keys: an int seed, a PRNG key array [W], or a list of W keys; weights: see
+        `initial_params` (also for `temperature`); schedule: task parameters for every step ([W,
+        steps, ...] arrays), e.g. a moving target. A `MujocoPlant` drops its host data of the
+        previous run first.
         """
-        params = initial_params(start_positions, goals, keys)
+        params = initial_params(start_positions, task_params, keys, weights, temperature)
         starts = jnp.asarray(check_joint_array(plant, start_positions, "start_positions", batched=True))
-        return jitted(starts, params).to_numpy()
+        schedule = check_schedule(schedule, starts.shape[0])
+        if isinstance(plant, MujocoPlant):
+            plant.release()
+        return jitted(starts, params, schedule).to_numpy()
 
-    fk = jax.jit(jax.vmap(lambda q: link_pose(chain, q)))
-
-    def run_mujoco(start_position, goal, key) -> EpisodeLog:
-        """The same loop for one world with the plant in plain MuJoCo (float64, C); the controller is
-        still the jitted `controller.mpc_step`. Returns an EpisodeLog with one world."""
-        if not isinstance(plant, Plant):
-            raise TypeError("run_mujoco needs the MuJoCo Plant (make_plant), not a kinematic plant")
-        if latency or config.velocity_noise:
-            raise ValueError("run_mujoco runs without latency or measurement noise: use `run` (MJX) for those")
-        start = check_joint_array(plant, start_position, "start_position")
-        if not isinstance(goal, Goal):
-            raise TypeError(f"goal must be a single Goal (see make_goal), got {type(goal).__name__}")
-        if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
-            key = jax.random.key(int(key))
-        params = controller.init(make_state(start), goal, key)
-        data = reset_mujoco(plant, start)
-        zeros = np.zeros(plant.dof, np.float32)
-        previous = JointCommand(start, zeros, zeros)
-        last_velocity = zeros
-        rows = []
-        for _ in range(steps):
-            q, qd = data.qpos.astype(np.float32), data.qvel.astype(np.float32)
-            state = measured(q, qd, previous, last_velocity)
-            command, params, info = controller.mpc_step(RobotState(*(jnp.asarray(x) for x in state)), params)
-            command = JointCommand(*(np.asarray(x) for x in command))
-            contacts = advance_mujoco(plant, data, previous, command)
-            row = dict(
-                joint_positions=data.qpos.copy(), joint_velocities=data.qvel.copy(),
-                commanded_positions=command.joint_positions, commanded_velocities=command.joint_velocities,
-                commanded_accelerations=command.joint_accelerations, torques=data.actuator_force.copy(),
-                self_penetration=contacts.self_penetration, scene_penetration=contacts.scene_penetration,
-                num_contacts=contacts.num_contacts, cost=np.asarray(info.total_cost),
-            )
-            if config.log_top_paths:
-                row["top_ee_paths"] = np.asarray(info.top_ee_paths)
-            rows.append(row)
-            previous, last_velocity = command, qd
-        records = {name: np.stack([row[name] for row in rows])[None] for name in rows[0]}
-        ee_positions, ee_rotations = fk(jnp.asarray(records["joint_positions"][0], jnp.float32))
-        return EpisodeLog(
-            ee_positions=np.asarray(ee_positions)[None], ee_rotations=np.asarray(ee_rotations)[None],
-            start_positions=start[None], goal_positions=np.asarray(params.goal.position)[None],
-            goal_quaternions=np.asarray(params.goal.quaternion)[None], control_dt=control_dt, **records)
-
-    return ClosedLoop(run=run, run_mujoco=run_mujoco, simulate=jitted, initial_params=initial_params,
-                      controller=controller, plant=plant, config=config)
+    return ClosedLoop(run=run, simulate=jitted, initial_params=initial_params, controller=controller, plant=plant,
+                      config=config)
 
 
-def stack_goals(goals: Sequence[Goal]) -> Goal:
-    """A batched Goal ([worlds, ...] fields) from a list of Goals."""
+def stack_goals(goals: Sequence):
+    """One pytree with [worlds, ...] arrays from a list of task parameters (e.g. Goals)."""
     return stack_problems(list(goals))

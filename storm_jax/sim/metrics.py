@@ -139,12 +139,13 @@ def _rms(x, axes) -> np.ndarray:
 
 
 def pose_errors(log):
-    """(position error [W, T] in m, orientation error [W, T] in rad) of the logged end-effector."""
+    """(position error [W, T] in m, orientation error [W, T] in rad) of the logged end-effector
+    against the target of each step (`log.goal_positions` / `goal_quaternions`: [W, T, 3 / 4])."""
     ee_positions = np.asarray(log.ee_positions, np.float64)
     goal_positions = np.asarray(log.goal_positions, np.float64)
-    position = np.linalg.norm(ee_positions - goal_positions[:, None, :], axis=-1)
-    goal_rotation = np.asarray(quaternion_to_matrix(np.asarray(log.goal_quaternions, np.float32)))  # [W, 3, 3]
-    relative = np.einsum("wji,wtjk->wtik", goal_rotation, np.asarray(log.ee_rotations))  # R_g^T R
+    position = np.linalg.norm(ee_positions - goal_positions, axis=-1)
+    goal_rotation = np.asarray(quaternion_to_matrix(np.asarray(log.goal_quaternions, np.float32)))  # [W, T, 3, 3]
+    relative = np.einsum("wtji,wtjk->wtik", goal_rotation, np.asarray(log.ee_rotations))  # R_g^T R
     orientation = np.asarray(rotation_angle(relative.astype(np.float32)), np.float64)
     return position, orientation
 

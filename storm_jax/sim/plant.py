@@ -1,6 +1,6 @@
 """The physics plant: a MuJoCo model of the robot tracking the controller's joint commands.
 
-    plant = make_plant(chain, control_dt=0.02)
+    plant = make_plant(robot, control_dt=0.02)                      # robot = load_robot("franka_panda")
     data = plant_reset(plant, q0)                                   # mjx.Data, jit/vmap-able
     data, contacts = plant_advance(plant, data, previous, command)  # one control period (MJX)
     mj_data = reset_mujoco(plant, q0)                               # the same in plain MuJoCo (C)
@@ -37,8 +37,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from storm_jax.types import JointCommand
+from storm_jax.types import Array, JointCommand
 from storm_jax.robot.chain import KinematicChain
+from storm_jax.robot.robot import Robot
 from storm_jax.sim.scene import SceneConfig, build_model
 
 INTERPOLATIONS = ("linear", "hold")
@@ -79,9 +80,9 @@ class ContactSummary(NamedTuple):
     robot vs floor/table; num_contacts counts contacts with negative distance.
     """
 
-    self_penetration: Any
-    scene_penetration: Any
-    num_contacts: Any
+    self_penetration: Array
+    scene_penetration: Array
+    num_contacts: Array
 
 
 class Plant(NamedTuple):
@@ -108,14 +109,21 @@ class Plant(NamedTuple):
         return float(self.model.opt.timestep)
 
 
-def make_plant(chain: KinematicChain, control_dt: float, scene: SceneConfig = SceneConfig(),
-               tracking: TrackingConfig = TrackingConfig(), urdf_path=None) -> Plant:
-    """Builds the scene for `chain`'s joints and checks it matches the chain (same joints, order).
+def make_plant(robot: Robot, control_dt: float, scene: SceneConfig = SceneConfig(),
+               tracking: TrackingConfig = TrackingConfig()) -> Plant:
+    """Builds the scene of `robot` (its URDF, joints and gains, see `build_spec`) and checks it
+    matches `robot.chain` (same joints, order, limits).
 
     control_dt: the controller's period (MPCConfig.control_dt); a whole multiple of the timestep.
+    scene: floor, table, obstacles, solver; its stiffness / damping default to the robot's.
     """
-    if not isinstance(chain, KinematicChain):
-        raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
+    if isinstance(robot, KinematicChain):
+        raise TypeError("make_plant takes a Robot, not a bare KinematicChain: storm_jax.load_robot(name) "
+                        "(e.g. 'franka_panda'), or Robot.from_chain(chain, urdf_path) with SceneConfig gains")
+    if not isinstance(robot, Robot):
+        raise TypeError(f"robot must be a storm_jax Robot (load_robot(...)), got {type(robot).__name__}")
+    if not isinstance(scene, SceneConfig):
+        raise TypeError(f"scene must be a SceneConfig, got {type(scene).__name__}")
     if not isinstance(tracking, TrackingConfig):
         raise TypeError(f"tracking must be a TrackingConfig, got {type(tracking).__name__}")
     if jax.config.jax_enable_x64:
@@ -126,7 +134,8 @@ def make_plant(chain: KinematicChain, control_dt: float, scene: SceneConfig = Sc
     if substeps < 1 or abs(ratio - substeps) > 1e-6:
         raise ValueError(f"control_dt ({control_dt}) must be a whole multiple of the simulator timestep "
                          f"({scene.timestep})")
-    model = build_model(chain.joint_names, scene, urdf_path)
+    chain = robot.chain
+    model = build_model(robot, scene)
     names = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt))
     # The loops use qpos/qvel directly as the controller's q/qd: the order must be the chain's.
     if names != tuple(chain.joint_names) or model.nq != chain.dof or model.nv != chain.dof:

@@ -1,17 +1,20 @@
 """The MuJoCo scene the controller is judged on, built from the robot's own URDF.
 
-    model = build_model(("panda_joint1", ..., "panda_joint7"))   # a mujoco.MjModel, MJX-ready
-    xml = scene_xml(joint_names)                                  # the same scene as MJCF text
+    robot = load_robot("franka_panda")
+    model = build_model(robot, SceneConfig())   # a mujoco.MjModel of robot.urdf_path, MJX-ready
+    xml = scene_xml(robot)                      # the same scene as MJCF text
 
 The URDF stays the one source of truth for kinematics, inertias, joint limits and torque limits
 (MuJoCo reads URDF files directly). On top of it this module adds only what a URDF cannot say:
 
 - joints the controller does not drive (the Panda's fingers) are removed, which welds their
   bodies at a frozen position (0 clipped into the joint's range, as `load_chain` freezes them);
-- a floor plane (z = 0), an optional table box and static obstacles (boxes, spheres);
+- a floor plane (z = 0), an optional table box and static obstacles (a `storm_jax.world.World`:
+  boxes, spheres, capsules);
 - contact filtering: robot vs scene, and robot vs itself between links that are neither
-  parent/child (MuJoCo skips those itself) nor listed in `collision_spheres.json`'s "skip_pairs";
-- one joint-impedance actuator per driven joint (see `SceneConfig` for the control law and gains);
+  parent/child (MuJoCo skips those itself) nor listed in the robot's spheres file's "skip_pairs";
+- one joint-impedance actuator per driven joint (see `SceneConfig` for the control law; the gains
+  are the robot's, `Robot.stiffness` / `damping`, unless the SceneConfig sets its own);
 - solver options chosen for MJX on the CPU (implicitfast integrator, few solver iterations, a cap
   on the number of contacts MJX carries).
 
@@ -25,69 +28,18 @@ import json
 import math
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
-from typing import Sequence
 
 import mujoco
 import numpy as np
 
-from storm_jax.assets import PANDA_URDF, robot_file
-
-# Franka's joint impedance example gains (libfranka examples, joint_impedance_control): stiffness
-# [Nm/rad], damping [Nm s/rad]. Stiff shoulder/elbow joints, soft wrist joints.
-PANDA_STIFFNESS = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
-PANDA_DAMPING = (50.0, 50.0, 50.0, 20.0, 20.0, 20.0, 10.0)
+from storm_jax.robot.robot import Robot
+from storm_jax.world.shapes import Box, Sphere, World
 
 # contype / conaffinity bits: robot geoms collide with scene geoms, and with each other only when
 # self-collision is on. Scene geoms never collide with each other.
 _ROBOT_BIT, _SCENE_BIT = 1, 2
 
 _INTEGRATORS = {"implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST, "euler": mujoco.mjtIntegrator.mjINT_EULER}
-
-
-def _finite_tuple(owner: str, name: str, value, size: int) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{owner}.{name} must be {size} finite numbers, got {value!r}") from None
-    if len(values) != size or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{owner}.{name} must be {size} finite numbers, got {value!r}")
-    return values
-
-
-@dataclasses.dataclass(frozen=True)
-class Box:
-    """A box in the world (robot base) frame: centre [3], half sizes [3] (metres), and orientation
-    as a unit quaternion (w, x, y, z) from the box frame to the world (default: axis-aligned)."""
-
-    center: tuple[float, float, float]
-    half_size: tuple[float, float, float]
-    quaternion: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
-
-    def __post_init__(self):
-        object.__setattr__(self, "center", _finite_tuple("Box", "center", self.center, 3))
-        object.__setattr__(self, "half_size", _finite_tuple("Box", "half_size", self.half_size, 3))
-        quaternion = _finite_tuple("Box", "quaternion", self.quaternion, 4)
-        norm = math.sqrt(sum(v * v for v in quaternion))
-        if not all(v > 0 for v in self.half_size):
-            raise ValueError(f"Box.half_size must be positive, got {self.half_size}")
-        if abs(norm - 1.0) > 1e-3:
-            raise ValueError(f"Box.quaternion must be a unit quaternion (w, x, y, z), got {quaternion} (norm {norm:.4f})")
-        object.__setattr__(self, "quaternion", tuple(v / norm for v in quaternion))
-
-
-@dataclasses.dataclass(frozen=True)
-class Sphere:
-    """A sphere obstacle in the world (robot base) frame: centre [3] and radius, metres."""
-
-    center: tuple[float, float, float]
-    radius: float
-
-    def __post_init__(self):
-        object.__setattr__(self, "center", _finite_tuple("Sphere", "center", self.center, 3))
-        if isinstance(self.radius, bool) or not isinstance(self.radius, (int, float)) or not self.radius > 0 \
-                or not math.isfinite(self.radius):
-            raise ValueError(f"Sphere.radius must be a finite number > 0, got {self.radius!r}")
-        object.__setattr__(self, "radius", float(self.radius))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,20 +56,24 @@ class SceneConfig:
     real robot's motor torques. Keeping the velocity term in the actuator bias (rather than in
     ctrl) lets the implicitfast integrator treat the damping implicitly, so the light wrist joints
     stay stable at a 2 ms step.
+
+    stiffness / damping: None (the default) takes the robot's (`Robot.stiffness` / `damping`, from
+    its robot.json; the Panda's are Franka's joint impedance example gains); a robot that ships
+    none needs them set here.
     """
 
     timestep: float = 0.002  # simulator step [s]; control_dt must be a whole multiple of it
-    stiffness: tuple[float, ...] = PANDA_STIFFNESS  # [dof] Nm/rad
-    damping: tuple[float, ...] = PANDA_DAMPING  # [dof] Nm s/rad
+    stiffness: tuple[float, ...] | None = None  # [dof] Nm/rad; None: the robot's
+    damping: tuple[float, ...] | None = None  # [dof] Nm s/rad; None: the robot's
     torque_limits: tuple[float, ...] | None = None  # [dof] Nm; None: the URDF's joint efforts
     armature: float = 0.0  # reflected rotor inertia added to every driven joint [kg m^2] (URDF: none)
     joint_damping: float = 0.0  # passive viscous joint friction [Nm s/rad] (URDF: none)
     floor: bool = True  # a plane at z = 0 (the robot base stands on it)
     table: Box | None = None
-    # Static obstacles (robot vs obstacle contacts only; they never touch the floor or each other).
-    # `world()` turns table + obstacles into the controller's PrimitiveWorld: one description for
-    # the plant and the collision costs.
-    obstacles: tuple[Box | Sphere, ...] = ()
+    # Static obstacles, a storm_jax.world.World of boxes, spheres and capsules (robot vs obstacle
+    # contacts only; they never touch the floor or each other). `obstacle_world()` adds the table
+    # and the floor: one description for the plant and the collision costs.
+    obstacles: World = World()
     self_collision: bool = True
     # MJX tests every candidate geom pair and hands every contact to the solver, statically sized
     # (the Panda's 82 spheres give ~2,200 pairs). Per pair type (sphere-sphere, sphere-box; not
@@ -138,6 +94,8 @@ class SceneConfig:
         if not (isinstance(self.timestep, (int, float)) and self.timestep > 0):
             raise ValueError(f"SceneConfig.timestep must be > 0, got {self.timestep!r}")
         for name in ("stiffness", "damping"):
+            if getattr(self, name) is None:
+                continue
             values = tuple(float(v) for v in getattr(self, name))
             if not all(v >= 0 and math.isfinite(v) for v in values):
                 raise ValueError(f"SceneConfig.{name} must be finite and >= 0, got {values}")
@@ -160,46 +118,48 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.integrator must be one of {tuple(_INTEGRATORS)}, got {self.integrator!r}")
         if self.table is not None and not isinstance(self.table, Box):
             raise TypeError(f"SceneConfig.table must be a Box or None, got {type(self.table).__name__}")
-        if isinstance(self.obstacles, (Box, Sphere)):
-            raise TypeError("SceneConfig.obstacles must be a tuple of Box / Sphere, got a single obstacle: "
-                            "write obstacles=(obstacle,)")
-        obstacles = tuple(self.obstacles)
-        for index, obstacle in enumerate(obstacles):
-            if not isinstance(obstacle, (Box, Sphere)):
-                raise TypeError(f"SceneConfig.obstacles[{index}] must be a Box or a Sphere, "
-                                f"got {type(obstacle).__name__}")
-        object.__setattr__(self, "obstacles", obstacles)
+        if not isinstance(self.obstacles, World):
+            raise TypeError(f"SceneConfig.obstacles must be a storm_jax.world.World (e.g. World(boxes=(Box(...),))), "
+                            f"got {type(self.obstacles).__name__}")
+        if self.obstacles.table_height is not None:
+            raise ValueError("SceneConfig.obstacles.table_height must be None: the scene's ground is "
+                             "SceneConfig.floor (z = 0) and its table SceneConfig.table (a Box)")
         object.__setattr__(self, "frozen_joint_positions",
                            tuple((str(k), float(v)) for k, v in dict(self.frozen_joint_positions).items()))
 
     def replace(self, **changes) -> "SceneConfig":
         return dataclasses.replace(self, **changes)
 
+    def gains(self, robot: Robot) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(stiffness, damping), each [dof]: this config's where set, else the robot's."""
+        if not isinstance(robot, Robot):
+            raise TypeError(f"robot must be a storm_jax Robot (load_robot(...)), got {type(robot).__name__}")
+        gains = []
+        for name in ("stiffness", "damping"):
+            values = getattr(self, name)
+            if values is None:
+                values = getattr(robot, name)
+            if values is None:
+                raise ValueError(f"no {name} for robot {robot.name!r}: SceneConfig.{name} is None (use the "
+                                 f"robot's) and the robot ships none (robot.json \"{name}\"); set "
+                                 f"SceneConfig({name}=...) with {robot.dof} values")
+            if len(values) != robot.dof:
+                raise ValueError(f"SceneConfig.{name} has {len(values)} values; the scene drives {robot.dof} joints")
+            gains.append(tuple(values))
+        return gains[0], gains[1]
+
     @property
     def boxes(self) -> tuple[Box, ...]:
         """The table (if any) and the box obstacles, in that order."""
-        return ((self.table,) if self.table is not None else ()) + tuple(o for o in self.obstacles if isinstance(o, Box))
+        return ((self.table,) if self.table is not None else ()) + self.obstacles.boxes
 
-    @property
-    def spheres(self) -> tuple[Sphere, ...]:
-        return tuple(o for o in self.obstacles if isinstance(o, Sphere))
-
-    def world(self, *, floor: bool | None = None, max_spheres: int | None = None, max_boxes: int | None = None,
-              max_capsules: int = 0):
-        """The scene's obstacles as a `storm_jax.world.PrimitiveWorld` for the collision costs.
-
-        Table and box obstacles become (oriented) boxes, sphere obstacles spheres, and the floor
-        (when `floor`, default: the scene's) the half-space z < 0. max_*: padded counts (default:
-        exactly this scene's); keep them equal across the worlds one jitted controller sees.
-        """
-        from storm_jax.world import make_world
-
-        boxes = [dict(center=b.center, half_size=b.half_size, quaternion=b.quaternion) for b in self.boxes]
-        spheres = [s.center + (s.radius,) for s in self.spheres]
+    def obstacle_world(self, *, floor: bool | None = None) -> World:
+        """Everything the robot can hit as a `storm_jax.world.World` for the collision costs: the table
+        and the obstacles, and the floor (when `floor`, default: the scene's) as the half-space z < 0.
+        `.arrays()` of it is the PrimitiveWorld a task's parameters carry."""
         floor = self.floor if floor is None else bool(floor)
-        return make_world(spheres=spheres, boxes=boxes, table_height=0.0 if floor else None,
-                          max_spheres=len(spheres) if max_spheres is None else max_spheres,
-                          max_boxes=len(boxes) if max_boxes is None else max_boxes, max_capsules=max_capsules)
+        return World(boxes=self.boxes, spheres=self.obstacles.spheres, capsules=self.obstacles.capsules,
+                     table_height=0.0 if floor else None)
 
 
 def _urdf_efforts(urdf_path: Path) -> dict[str, float]:
@@ -212,12 +172,11 @@ def _urdf_efforts(urdf_path: Path) -> dict[str, float]:
     return efforts
 
 
-def _skip_pairs(urdf_path: Path) -> list[tuple[str, str]]:
-    """Link pairs excluded from self-collision: `collision_spheres.json` beside the URDF, if any."""
-    spheres = urdf_path.parent / "collision_spheres.json"
-    if not spheres.is_file():
+def _skip_pairs(spheres_file: str | None) -> list[tuple[str, str]]:
+    """Link pairs excluded from self-collision: the robot's spheres file's "skip_pairs", if any."""
+    if spheres_file is None:
         return []
-    return [tuple(pair) for pair in json.loads(spheres.read_text()).get("skip_pairs", [])]
+    return [tuple(pair) for pair in json.loads(Path(spheres_file).read_text()).get("skip_pairs", [])]
 
 
 def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -245,33 +204,38 @@ def _freeze_joint(joint, value: float) -> None:
         raise NotImplementedError(f"cannot freeze joint {joint.name!r} of type {joint.type}")
 
 
-def build_spec(joint_names: Sequence[str], config: SceneConfig = SceneConfig(),
-               urdf_path: str | Path | None = None) -> mujoco.MjSpec:
-    """The scene as an editable `mujoco.MjSpec` (see the module docstring for what it adds).
+def build_spec(robot: Robot, config: SceneConfig = SceneConfig()) -> mujoco.MjSpec:
+    """The scene of `robot` as an editable `mujoco.MjSpec` (see the module docstring for what it adds).
 
-    joint_names: the driven joints, in the controller's q order (e.g. `chain.joint_names`); every
-        other movable joint of the URDF is removed (welded at its frozen position).
-    urdf_path: default: the Panda's `robots/franka_panda/panda.urdf`.
+    The scene is `robot.urdf_path`; it drives `robot.joint_names`, in the controller's q order,
+    and removes every other movable joint of the URDF (welded at its frozen position). Gains:
+    `config.gains(robot)`; self-collision exclusions: `robot.spheres_file`'s "skip_pairs".
     """
+    if not isinstance(robot, Robot):
+        raise TypeError(f"robot must be a storm_jax Robot (load_robot(...) or Robot.from_chain(chain, urdf_path)), "
+                        f"got {type(robot).__name__}")
     if not isinstance(config, SceneConfig):
         raise TypeError(f"config must be a SceneConfig, got {type(config).__name__}")
-    path = Path(urdf_path) if urdf_path is not None else robot_file(*PANDA_URDF)
+    if robot.urdf_path is None:
+        raise ValueError(f"robot {robot.name!r} has no urdf_path: the MuJoCo scene is built from its URDF")
+    path = Path(robot.urdf_path)
     if not path.is_file():
         raise FileNotFoundError(f"URDF file not found: {path}")
-    joint_names = tuple(joint_names)
+    joint_names = tuple(robot.joint_names)
     dof = len(joint_names)
-    if dof == 0 or len(set(joint_names)) != dof:
-        raise ValueError(f"joint_names must be a non-empty list of distinct joints, got {joint_names}")
+    if dof == 0:
+        raise ValueError(f"robot {robot.name!r} drives no joints")
+    # (not `damping`: the joint loop below has its own damping polynomial)
+    actuator_stiffness, actuator_damping = config.gains(robot)
 
     spec = mujoco.MjSpec.from_file(str(path))
     available = [joint.name for joint in spec.joints]
     missing = [name for name in joint_names if name not in available]
     if missing:
         raise ValueError(f"joints {missing} not in {path}; joints: {', '.join(available)}")
-    for name, values in (("stiffness", config.stiffness), ("damping", config.damping),
-                         ("torque_limits", config.torque_limits)):
-        if values is not None and len(values) != dof:
-            raise ValueError(f"SceneConfig.{name} has {len(values)} values; the scene drives {dof} joints")
+    if config.torque_limits is not None and len(config.torque_limits) != dof:
+        raise ValueError(f"SceneConfig.torque_limits has {len(config.torque_limits)} values; "
+                         f"the scene drives {dof} joints")
     frozen = dict(config.frozen_joint_positions)
     unknown = sorted(set(frozen) - set(available))
     if unknown:
@@ -302,7 +266,7 @@ def build_spec(joint_names: Sequence[str], config: SceneConfig = SceneConfig(),
         damping[0] = config.joint_damping
         joint.damping = damping
 
-    # Contact bits: robot geoms are everything the URDF brought (all below panda_link0).
+    # Contact bits: robot geoms are everything the URDF brought (all on robot bodies).
     robot_affinity = _SCENE_BIT | (_ROBOT_BIT if config.self_collision else 0)
     for geom in spec.geoms:
         geom.contype, geom.conaffinity = _ROBOT_BIT, robot_affinity
@@ -311,23 +275,29 @@ def build_spec(joint_names: Sequence[str], config: SceneConfig = SceneConfig(),
         floor = spec.worldbody.add_geom()
         floor.name, floor.type, floor.size = "floor", mujoco.mjtGeom.mjGEOM_PLANE, [0.0, 0.0, 0.05]
         floor.contype, floor.conaffinity = _SCENE_BIT, _ROBOT_BIT
+    shapes = config.obstacles.boxes + config.obstacles.spheres + config.obstacles.capsules
     named = ([("table", config.table)] if config.table is not None else []) + \
-        [(f"obstacle_{i}", o) for i, o in enumerate(config.obstacles)]
+        [(f"obstacle_{i}", o) for i, o in enumerate(shapes)]
     for name, shape in named:
         geom = spec.worldbody.add_geom()
-        geom.name, geom.pos = name, list(shape.center)
+        geom.name = name
         if isinstance(shape, Box):
+            geom.pos = list(shape.center)
             geom.type, geom.size, geom.quat = mujoco.mjtGeom.mjGEOM_BOX, list(shape.half_size), list(shape.quaternion)
-        else:
+        elif isinstance(shape, Sphere):
+            geom.pos = list(shape.center)
             geom.type, geom.size = mujoco.mjtGeom.mjGEOM_SPHERE, [shape.radius, 0.0, 0.0]
+        else:
+            geom.type, geom.size = mujoco.mjtGeom.mjGEOM_CAPSULE, [shape.radius, 0.0, 0.0]
+            geom.fromto = list(shape.start) + list(shape.end)
         geom.contype, geom.conaffinity = _SCENE_BIT, _ROBOT_BIT
     body_names = {body.name for body in spec.bodies}
-    for first, second in _skip_pairs(path):
+    for first, second in _skip_pairs(robot.spheres_file):
         if first in body_names and second in body_names:
             exclude = spec.add_exclude()
             exclude.bodyname1, exclude.bodyname2 = first, second
 
-    for name, kp, kd, limit in zip(joint_names, config.stiffness, config.damping, limits):
+    for name, kp, kd, limit in zip(joint_names, actuator_stiffness, actuator_damping, limits):
         actuator = spec.add_actuator()
         actuator.name = f"{name}_impedance"
         actuator.trntype = mujoco.mjtTrn.mjTRN_JOINT
@@ -353,18 +323,16 @@ def build_spec(joint_names: Sequence[str], config: SceneConfig = SceneConfig(),
     return spec
 
 
-def build_model(joint_names: Sequence[str], config: SceneConfig = SceneConfig(),
-                urdf_path: str | Path | None = None) -> mujoco.MjModel:
+def build_model(robot: Robot, config: SceneConfig = SceneConfig()) -> mujoco.MjModel:
     """The compiled scene (see `build_spec`). Raises if it contains meshes (MJX cannot use them)."""
-    model = build_spec(joint_names, config, urdf_path).compile()
+    model = build_spec(robot, config).compile()
     if model.nmesh:
         raise ValueError(f"the scene has {model.nmesh} meshes; MJX needs primitive geometry only")
     return model
 
 
-def scene_xml(joint_names: Sequence[str], config: SceneConfig = SceneConfig(),
-              urdf_path: str | Path | None = None) -> str:
+def scene_xml(robot: Robot, config: SceneConfig = SceneConfig()) -> str:
     """The scene as MJCF text (for viewing or inspection; the URDF stays the source)."""
-    spec = build_spec(joint_names, config, urdf_path)
+    spec = build_spec(robot, config)
     spec.compile()
     return spec.to_xml()

@@ -1,30 +1,13 @@
-"""Ready-made tasks for ablations and notebooks: the planar reacher of the paper's Fig. 3, the Panda
-reaching benchmark on the MJX plant, and small table helpers.
+"""Tasks: cost terms + the per-call parameter pytree they read + its check + what is logged and measured.
 
-    from storm_jax.tasks import planar_reacher_config, run_planar
-    episodes = run_planar(planar_reacher_config("halton_bspline"), seeds=0)
+    from storm_jax.tasks import ReachTask, make_goal
+    controller = make_mpc(robot, MPCConfig(), task=ReachTask())
 
-Importing this package imports neither matplotlib nor `mujoco.mjx` (the plotting and Panda
-functions import what they need when called).
+`Task` (base.py) is the interface; `ReachTask` (reach.py) reaches a `Goal` pose, optionally among
+obstacles (its collision costs read `goal.world` / `goal.voxel_sdf`). A new task is a new module.
 """
 
-from storm_jax.tasks.planar import (
-    FIG3_TASK,
-    STRATEGY_LABELS,
-    PlanarEpisodes,
-    PlanarTask,
-    compare_planar_strategies,
-    planar_reacher_config,
-    plot_planar_episode,
-    planar_summary,
-    run_planar,
-    sample_start_goal_pairs,
-)
-from storm_jax.tasks.reaching import PandaReachingProblem, compare_panda_configs, panda_reaching_problem, without_cost
-from storm_jax.tasks.tables import markdown_table, save_table
+from storm_jax.tasks.base import Task
+from storm_jax.tasks.reach import Goal, ReachTask, check_goal, make_goal
 
-__all__ = [
-    "FIG3_TASK", "PandaReachingProblem", "PlanarEpisodes", "PlanarTask", "STRATEGY_LABELS", "compare_panda_configs",
-    "compare_planar_strategies", "markdown_table", "panda_reaching_problem", "planar_reacher_config",
-    "planar_summary", "plot_planar_episode", "run_planar", "sample_start_goal_pairs", "save_table", "without_cost",
-]
+__all__ = ["Goal", "ReachTask", "Task", "check_goal", "make_goal"]

@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from storm_jax.validation import check_int
+
 # Stand-in for "no obstacle": large but finite, so hinge costs and gradients stay NaN-free.
 FAR = 1.0e3
 
@@ -70,8 +72,7 @@ def make_world(spheres=(), boxes=(), capsules=(), table_height: float | None = N
     Keep max_* equal across the worlds one jitted function sees (they set the array shapes).
     """
     for name, value in (("max_spheres", max_spheres), ("max_boxes", max_boxes), ("max_capsules", max_capsules)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-            raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+        check_int(name, value, 0)
     sphere_rows = _rows("spheres", spheres, 4, max_spheres)
     capsule_rows = _rows("capsules", capsules, 7, max_capsules)
     boxes = list(boxes)
@@ -154,31 +155,6 @@ def _capsule_distances(x, y, z, starts, ends, radii):
         t = jnp.clip((dx * ax + dy * ay + dz * az) / jnp.maximum(ax * ax + ay * ay + az * az, 1e-12), 0.0, 1.0)
         out.append(jnp.sqrt((dx - t * ax) ** 2 + (dy - t * ay) ** 2 + (dz - t * az) ** 2 + 1e-12) - radii[k])
     return out
-
-
-def _stack(values, like):
-    return jnp.stack(values, -1) if values else jnp.zeros(like.shape + (0,), like.dtype)
-
-
-def sphere_signed_distance(points, centres, radii):
-    """[..., S] for points [..., 3], centres [S, 3], radii [S]: ||p - c|| - r."""
-    x, y, z = _planes(points)
-    return _stack(_sphere_distances(x, y, z, centres, radii), x)
-
-
-def box_signed_distance(points, centres, half_sizes, rotations):
-    """Exact signed distance [..., B] of points [..., 3] to oriented boxes.
-
-    In each box frame, q = |R^T (p - c)| - h: outside ||max(q, 0)||, inside max_axis(q) (<= 0).
-    """
-    x, y, z = _planes(points)
-    return _stack(_box_distances(x, y, z, centres, half_sizes, rotations), x)
-
-
-def capsule_signed_distance(points, starts, ends, radii):
-    """[..., C]: distance from points [..., 3] to the segments start-end [C, 3] minus the radii."""
-    x, y, z = _planes(points)
-    return _stack(_capsule_distances(x, y, z, starts, ends, radii), x)
 
 
 def world_signed_distance_xyz(world: PrimitiveWorld, x, y, z) -> jnp.ndarray:

@@ -1,13 +1,15 @@
 """The planar reacher of the paper's Fig. 3: a 2-D holonomic point robot among grey obstacles.
 
     config = planar_reacher_config("halton_bspline")           # an MPCConfig (the same make_mpc)
+    task = planar_reacher_task(FIG3_TASK)                       # a ReachTask with the obstacle cost
     episodes = run_planar(config, seeds=range(20))              # kinematic closed loop, batched
     print(planar_summary(episodes))                             # success, time, length, jerk
 
 The robot is `storm_jax.load_point_robot()`: two perpendicular slides x, y in [-1, 1] m, whose
 end-effector "point" is at (x, y, 0). It is acceleration controlled through the same `make_mpc` /
 `mpc_step` as the Panda, with the goal cost `GoalPoseCost(orientation_weight=0)` (goal position
-[x, y, 0]) and a `PlanarObstacleCost` on the exact 2-D signed distance to the obstacles.
+[x, y, 0]) and an `EndEffectorObstacleCost` on the exact signed distance to the obstacles (discs and
+rectangles in the plane z = 0, as spheres and boxes centred there: `PlanarTask.world()`).
 
 The plant is the controller's own kinematic model: for a point mass under acceleration control
 the double integrator is the exact dynamics, so the command (q + dt qd', qd' = qd + dt qdd, qdd)
@@ -17,6 +19,7 @@ the double integrator is the exact dynamics, so the command (q + dt qd', qd' = q
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple, Sequence
 
 import jax
@@ -24,14 +27,16 @@ import numpy as np
 
 from storm_jax.assets import load_point_robot
 from storm_jax.config import MPCConfig
-from storm_jax.controller import Controller, RobotState, make_goal, make_mpc, make_state, stack_problems
-from storm_jax.costs.obstacles import PlanarObstacleCost, planar_signed_distance
+from storm_jax.controller import make_mpc
+from storm_jax.costs.obstacles import EndEffectorObstacleCost
 from storm_jax.costs.terms import GoalPoseCost, JointBoundsCost, StopCost
 from storm_jax.sampling import SamplerConfig
+from storm_jax.tasks.reach import ReachTask, make_goal
+from storm_jax.world import Box, Sphere, World, world_signed_distance
 
 __all__ = [
     "FIG3_TASK", "STRATEGY_LABELS", "PlanarEpisodes", "PlanarTask", "compare_planar_strategies", "plot_planar_episode",
-    "planar_reacher_config", "planar_summary", "run_planar", "sample_start_goal_pairs",
+    "planar_loop", "planar_reacher_config", "planar_reacher_task", "planar_summary", "run_planar", "sample_start_goal_pairs",
 ]
 
 # The sampling strategies of Fig. 3 (plus plain Gaussian noise), with display names.
@@ -65,41 +70,58 @@ class PlanarTask:
     goal_tolerance: float = 0.02
     hold_time: float = 0.2
 
+    def world(self) -> World:
+        """The obstacles as a World: discs as spheres and rectangles as boxes centred in z = 0 (at
+        z = 0 their signed distance is exactly the 2-D one; the boxes reach 1 m above and below)."""
+        return World(spheres=tuple(Sphere((cx, cy, 0.0), r) for cx, cy, r in self.circles),
+                     boxes=tuple(Box((cx, cy, 0.0), (hw, hh, 1.0)) for cx, cy, hw, hh in self.boxes))
+
     def signed_distance(self, points) -> np.ndarray:
-        """Signed distance [m] of points [..., 2] to the obstacles (negative inside). numpy [...]"""
-        return np.asarray(planar_signed_distance(np.asarray(points, np.float32), self.circles, self.boxes))
+        """Signed distance [m] of points [..., 2] (in the plane z = 0) to the obstacles (negative
+        inside). numpy [...]"""
+        points = np.asarray(points, np.float32)
+        planar = np.concatenate([points, np.zeros(points.shape[:-1] + (1,), np.float32)], -1)
+        world = self.world()
+        if world.empty:
+            return np.full(points.shape[:-1], np.inf)
+        return np.asarray(world_signed_distance(world.arrays(), planar))
 
 
 FIG3_TASK = PlanarTask()
 
 
-def planar_reacher_config(strategy: str = "halton_bspline", task: PlanarTask = FIG3_TASK, *,
-                          obstacle_weight: float = 1000.0, obstacle_margin: float = 0.1, collision_weight: float = 1000.0,
-                          stop_acceleration: float = 1.0,
-                          sampler: SamplerConfig | None = None, **overrides) -> MPCConfig:
+def planar_reacher_config(strategy: str = "halton_bspline", *, sampler: SamplerConfig | None = None,
+                          **overrides) -> MPCConfig:
     """The MPCConfig of the planar reacher with one sampling `strategy` (see sampling.STRATEGIES).
 
-    Costs: goal position (weight 100 per metre, no orientation); stop (eq. 9) assuming the robot
-    brakes at `stop_acceleration` (1 m/s^2, half the 2 m/s^2 it can: pinned here so the Panda's
-    StopCost default does not move this task); joint bounds (keeps the point inside [-0.9, 0.9]^2
-    and below its speed limit); and the obstacles of `task`: obstacle_weight * max(0,
-    obstacle_margin - sd) + collision_weight * [sd < 0] (see PlanarObstacleCost). Controller:
-    200 particles, STORM's horizon of 30 steps (1.95 s), accelerations up to 2 m/s^2 with
-    variance 0.5. `overrides` are further MPCConfig fields; `sampler` replaces the sampler config
-    (its strategy is then `strategy`).
+    200 particles, STORM's horizon of 30 steps (1.95 s), accelerations up to 2 m/s^2 with variance
+    0.5. `overrides` are further MPCConfig fields; `sampler` replaces the sampler config (its
+    strategy is then `strategy`). The costs are the task's: `planar_reacher_task`.
     """
     sampler = dataclasses.replace(sampler or SamplerConfig(), strategy=strategy)
-    costs = (
+    fields = dict(num_particles=200, horizon=30, max_acceleration=2.0, initial_covariance=0.5, sampler=sampler)
+    fields.update(overrides)
+    return MPCConfig(**fields)
+
+
+def planar_reacher_task(scene: PlanarTask = FIG3_TASK, *, obstacle_weight: float = 1000.0,
+                        obstacle_margin: float = 0.1, collision_weight: float = 1000.0,
+                        stop_acceleration: float = 1.0) -> ReachTask:
+    """The reaching task of the planar scene: a ReachTask (goal [x, y, 0]) with these costs.
+
+    Goal position (weight 100 per metre, no orientation); stop (eq. 9) assuming the robot brakes at
+    `stop_acceleration` (1 m/s^2, half the 2 m/s^2 it can: pinned here so the Panda's StopCost
+    default does not move this task); joint bounds (keeps the point inside [-0.9, 0.9]^2 and below
+    its speed limit); and the obstacles of `scene`: obstacle_weight * max(0, obstacle_margin - sd) +
+    collision_weight * [sd < 0] (see EndEffectorObstacleCost).
+    """
+    return ReachTask(costs=(
         GoalPoseCost(orientation_weight=0.0),
         StopCost(max_acceleration=stop_acceleration),
         JointBoundsCost(),
-        PlanarObstacleCost(weight=obstacle_weight, circles=task.circles, boxes=task.boxes, margin=obstacle_margin,
-                           collision_weight=collision_weight),
-    )
-    fields = dict(num_particles=200, horizon=30, max_acceleration=2.0, initial_covariance=0.5, sampler=sampler,
-                  costs=costs)
-    fields.update(overrides)
-    return MPCConfig(**fields)
+        EndEffectorObstacleCost(weight=obstacle_weight, world=scene.world(), margin=obstacle_margin,
+                                collision_weight=collision_weight),
+    ))
 
 
 def sample_start_goal_pairs(task: PlanarTask, count: int, seed: int = 0, *, clearance: float = 0.1,
@@ -162,50 +184,33 @@ class PlanarEpisodes(NamedTuple):
         return int(self.positions.shape[0])
 
 
-_LOOPS: dict = {}
-_CHAIN: list = []
+@functools.lru_cache(maxsize=8)
+def planar_loop(config: MPCConfig, reach_task: ReachTask, num_steps: int, keep_paths: bool):
+    """The point robot's closed loop on its kinematic plant (exact for a double integrator), built
+    once per (config, task, length): running the same settings again (other starts, goals or seeds)
+    reuses the compiled loop."""
+    from storm_jax.sim import LoopConfig, make_closed_loop, make_kinematic_plant
 
-
-def _point_robot():
-    if not _CHAIN:
-        _CHAIN.append(load_point_robot())
-    return _CHAIN[0]
-
-
-def _loop(controller: Controller, num_steps: int, keep_paths: bool):
-    """The jitted batched kinematic closed loop, cached per (chain, config, length): running the
-    same config again (other starts, goals or seeds of the same count) does not recompile."""
-    cache_key = (id(controller.chain), controller.config, num_steps, keep_paths)
-    if cache_key not in _LOOPS:
-        def episode(state, params):
-            def step(carry, _):
-                state, params = carry
-                command, params, info = controller.mpc_step(state, params)
-                record = (command.joint_positions, command.joint_velocities, command.joint_accelerations)
-                if keep_paths:
-                    record += (info.top_ee_paths[..., :2], info.mean_ee_path[..., :2])
-                return (RobotState(*command), params), record
-
-            _, records = jax.lax.scan(step, (state, params), None, length=num_steps)
-            return records
-
-        _LOOPS[cache_key] = (jax.jit(jax.vmap(episode)), controller.chain)  # the chain keeps its id
-    return _LOOPS[cache_key][0]
+    chain = load_point_robot()
+    controller = make_mpc(chain, config, reach_task)
+    plant = make_kinematic_plant(chain, config.control_dt)
+    return make_closed_loop(controller, plant, LoopConfig(num_steps=num_steps, log_top_paths=keep_paths))
 
 
 def run_planar(config: MPCConfig | None = None, starts=None, goals=None, seeds: int | Sequence[int] = 0, *,
-               num_steps: int = 400, task: PlanarTask = FIG3_TASK, keep_paths: bool = True,
-               chain=None) -> PlanarEpisodes:
-    """Runs planar episodes in the kinematic closed loop, all at once (vmap over episodes).
+               num_steps: int = 400, task: PlanarTask = FIG3_TASK, reach_task: ReachTask | None = None,
+               keep_paths: bool = True) -> PlanarEpisodes:
+    """Runs planar episodes in the kinematic closed loop (storm_jax.sim), all at once (vmap over episodes).
 
-    config: an MPCConfig for the point robot (default `planar_reacher_config()`); starts, goals:
-    [E, 2] (default: the task's start and goal, repeated for every seed); seeds: an int or E ints,
-    the PRNG seed of each episode's controller (jax.random.key(seed)). num_steps control steps of
-    config.control_dt (400 x 0.02 s = 8 s). keep_paths: also return the top particles' and the
-    mean's rollouts at every step (for plots). The obstacles of the metrics are `task`'s.
+    config: an MPCConfig for the point robot (default `planar_reacher_config()`); reach_task: the
+    costs (default `planar_reacher_task(task)`); starts, goals: [E, 2] (default: the scene's start
+    and goal, repeated for every seed); seeds: an int or E ints, the PRNG seed of each episode's
+    controller (jax.random.key(seed)). num_steps control steps of config.control_dt (400 x 0.02 s =
+    8 s). keep_paths: also return the top particles' and the mean's rollouts at every step (for
+    plots). The obstacles of the metrics are `task`'s.
     """
-    config = planar_reacher_config(task=task) if config is None else config
-    chain = _point_robot() if chain is None else chain
+    config = planar_reacher_config() if config is None else config
+    reach_task = planar_reacher_task(task) if reach_task is None else reach_task
     seeds = [int(seeds)] if isinstance(seeds, (int, np.integer)) else [int(s) for s in seeds]
     if starts is None:
         starts = np.repeat(np.asarray(task.start, np.float32)[None], len(seeds), 0)
@@ -217,16 +222,14 @@ def run_planar(config: MPCConfig | None = None, starts=None, goals=None, seeds: 
     if starts.shape != goals.shape or starts.ndim != 2 or starts.shape[1] != 2 or len(seeds) != len(starts):
         raise ValueError(f"need starts and goals [E, 2] and E seeds, got {starts.shape}, {goals.shape}, "
                          f"{len(seeds)} seeds")
-    controller = make_mpc(chain, config)
-    states = [make_state(q) for q in starts]
-    params = [controller.init(s, make_goal(chain, [g[0], g[1], 0.0]), jax.random.key(seed))
-              for s, g, seed in zip(states, goals, seeds)]
-    records = _loop(controller, int(num_steps), keep_paths)(stack_problems(states), stack_problems(params))
-    records = [np.asarray(r) for r in records]
-    positions = np.concatenate([starts[:, None], records[0]], 1)
-    velocities = np.concatenate([np.zeros_like(starts)[:, None], records[1]], 1)
-    top_paths, mean_paths = (records[3], records[4]) if keep_paths else (None, None)
-    return _episodes(task, config.control_dt, positions, velocities, records[2], top_paths, mean_paths, starts, goals)
+    loop = planar_loop(config, reach_task, int(num_steps), bool(keep_paths))
+    chain = loop.controller.chain
+    log = loop.run(starts, [make_goal(chain, [g[0], g[1], 0.0]) for g in goals], [jax.random.key(s) for s in seeds])
+    positions = np.concatenate([starts[:, None], log.joint_positions], 1)
+    velocities = np.concatenate([np.zeros_like(starts)[:, None], log.joint_velocities], 1)
+    top_paths, mean_paths = ((log.top_ee_paths[..., :2], log.mean_ee_paths[..., :2]) if keep_paths else (None, None))
+    return _episodes(task, config.control_dt, positions, velocities, log.commanded_accelerations, top_paths,
+                     mean_paths, starts, goals)
 
 
 def _episodes(task, dt, positions, velocities, accelerations, top_paths, mean_paths, starts, goals):
@@ -281,7 +284,7 @@ def compare_planar_strategies(strategies: Sequence[str], num_pairs: int = 20, se
     starts, goals = sample_start_goal_pairs(task, num_pairs, seed)
     rows, runs = [], {}
     for strategy in strategies:
-        config = planar_reacher_config(strategy, task, **config_overrides)
+        config = planar_reacher_config(strategy, **config_overrides)
         runs[strategy] = run_planar(config, starts, goals, [seed + i for i in range(num_pairs)],
                                     num_steps=num_steps, task=task, keep_paths=keep_paths)
         rows.append({"strategy": STRATEGY_LABELS.get(strategy, strategy), **planar_summary(runs[strategy])})

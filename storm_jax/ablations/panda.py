@@ -1,32 +1,33 @@
 """The Panda reaching benchmark on the MJX plant (as experiments/reach.py), for comparing configs.
 
     problem = panda_reaching_problem(num_episodes=16, seed=0)
-    rows, metrics = compare_panda_configs({"default": MPCConfig(), "scalar": MPCConfig(covariance_type="scalar")},
+    rows, metrics = compare_panda_configs({"default": MPCConfig(), "scalar": MPCConfig(covariance_type="scalar"),
+                                           "no stop": (MPCConfig(), without_cost(ReachTask(), "stop"))},
                                           problem, duration=4.0)
 
-Every distinct MPCConfig compiles its own MJX closed loop (~20-25 s on a 2-core CPU, with
+Every distinct (MPCConfig, task) compiles its own MJX closed loop (~20-25 s on a 2-core CPU, with
 XLA_FLAGS=--xla_cpu_use_fusion_emitters=false set before JAX starts).
 """
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import time
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
-from storm_jax.assets import load_panda, robot_file
-from storm_jax.config import MPCConfig
+from storm_jax.robot.robot import Robot, load_robot
 from storm_jax.controller import make_mpc
+from storm_jax.tasks import ReachTask, Task
 
 __all__ = ["PandaReachingProblem", "compare_panda_configs", "panda_reaching_problem", "without_cost"]
 
 
 class PandaReachingProblem(NamedTuple):
-    """The same goals for every config: chain, start configuration [7], starts [E, 7], E goals."""
+    """The same goals for every config: the robot, start configuration [7], starts [E, 7], E goals."""
 
-    chain: Any
+    robot: Robot
     start: np.ndarray
     starts: np.ndarray
     goals: list
@@ -37,24 +38,24 @@ def panda_reaching_problem(num_episodes: int = 16, seed: int = 0, spread: float 
     """`num_episodes` reachable goals from the Panda's start configuration (storm_jax.goals)."""
     from storm_jax.goals import sample_reaching_goals
 
-    chain = load_panda()
-    robot = json.loads(robot_file("franka_panda", "robot.json").read_text())
-    start = np.asarray(robot["configurations"]["start"], np.float32)
-    goals, _ = sample_reaching_goals(chain, num_episodes, seed, start, spread=spread)
-    return PandaReachingProblem(chain, start, np.repeat(start[None], num_episodes, 0), goals, seed)
+    robot = load_robot("franka_panda")
+    start = robot.configuration("start")
+    goals, _ = sample_reaching_goals(robot.chain, num_episodes, seed, start, spread=spread)
+    return PandaReachingProblem(robot, start, np.repeat(start[None], num_episodes, 0), goals, seed)
 
 
-def without_cost(config: MPCConfig, name: str) -> MPCConfig:
-    """The config with the cost term called `name` removed (e.g. "stop", "manipulability")."""
-    names = [term.name for term in config.costs]
+def without_cost(task: Task, name: str) -> Task:
+    """The task with the cost term called `name` removed (e.g. "stop", "manipulability")."""
+    names = [term.name for term in task.costs]
     if name not in names:
-        raise ValueError(f"no cost term {name!r} in the config; terms: {', '.join(names)}")
-    return config.replace(costs=tuple(term for term in config.costs if term.name != name))
+        raise ValueError(f"no cost term {name!r} in the task; terms: {', '.join(names)}")
+    return dataclasses.replace(task, costs=tuple(term for term in task.costs if term.name != name))
 
 
 def compare_panda_configs(variants: dict, problem: PandaReachingProblem, duration: float = 4.0,
                           chunk_size: int | None = None) -> tuple[list[dict], dict]:
-    """Runs every {name: MPCConfig} on the problem's goals in the MJX closed loop (same PRNG seeds).
+    """Runs every {name: MPCConfig or (MPCConfig, Task)} on the problem's goals in the MJX closed loop
+    (same PRNG seeds; the task defaults to ReachTask()).
 
     Returns (rows, metrics): one row per variant (success rate, median time to reach of the
     episodes that reached, median RMS jerk [rad/s^3], the largest joint position / velocity limit
@@ -65,15 +66,16 @@ def compare_panda_configs(variants: dict, problem: PandaReachingProblem, duratio
     from storm_jax.sim.episodes import run_episodes
 
     plants, rows, all_metrics = {}, [], {}
-    for name, config in variants.items():
+    for name, variant in variants.items():
+        config, task = variant if isinstance(variant, tuple) else (variant, ReachTask())
         started = time.perf_counter()
         if config.control_dt not in plants:
-            plants[config.control_dt] = make_plant(problem.chain, config.control_dt)
+            plants[config.control_dt] = make_plant(problem.robot, config.control_dt)
         plant = plants[config.control_dt]
         steps = int(round(duration / config.control_dt))
-        loop = make_closed_loop(make_mpc(problem.chain, config), plant, LoopConfig(num_steps=steps))
+        loop = make_closed_loop(make_mpc(problem.robot, config, task), plant, LoopConfig(num_steps=steps))
         log = run_episodes(loop, problem.starts, problem.goals, problem.seed, chunk_size=chunk_size)
-        metrics = episode_metrics(log, problem.chain)
+        metrics = episode_metrics(log, problem.robot.chain)
         summary = summarize(metrics)
         all_metrics[name] = metrics
         rows.append(dict(
