@@ -84,6 +84,16 @@ def config_record(value):
     return value
 
 
+def panda_controller(args, task):
+    """(robot, chain, start configuration, config, controller) of the Panda for a script's
+    --particles / --horizon / --iterations and a task."""
+    import storm_jax as sj
+
+    robot = sj.load_robot("franka_panda")
+    config = sj.MPCConfig(**mpc_overrides(args))
+    return robot, robot.chain, robot.configuration("start"), config, sj.make_mpc(robot, config, task)
+
+
 def mpc_overrides(args) -> dict:
     """MPCConfig fields from a script's --particles / --horizon / --iterations (None: MPCConfig's default)."""
     pairs = (("num_particles", args.particles), ("horizon", args.horizon), ("iterations", args.iterations))

@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import config_record, mpc_overrides, set_xla_flags
+from common import config_record, panda_controller, set_xla_flags
 
 set_xla_flags()
 
@@ -89,10 +89,7 @@ def plot_errors(path: Path, metrics: dict, control_dt: float) -> None:
 def main(argv=None) -> int:
     args = parse_args(argv)
     started = time.perf_counter()
-    robot = sj.load_robot("franka_panda")
-    chain, start = robot.chain, robot.configuration("start")
-    config = sj.MPCConfig(**mpc_overrides(args))
-    controller = sj.make_mpc(chain, config, sj.ReachTask())
+    robot, chain, start, config, controller = panda_controller(args, sj.ReachTask())
     if args.min_manipulability is None:
         args.min_manipulability = default_min_manipulability(controller.task.costs)
     goal_set = sample_goal_set(robot, args.goal_set, args.episodes, args.seed, start,

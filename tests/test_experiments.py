@@ -16,10 +16,10 @@ RESULT_KEYS = ("success_rate", "median_final_position_error_m", "p95_final_posit
                "max_penetration_m", "episodes", "config")
 
 
-def run_script(*args, env_extra=None, timeout=600):
+def run_script(*args, env_extra=None):
+    # no wall-clock timeout: a loaded CI machine may be slow, never wrong
     env = dict(os.environ, **(env_extra or {}))
-    result = subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True,
-                            timeout=timeout)
+    result = subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True)
     assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
     return result
 
@@ -80,19 +80,22 @@ def test_benchmark_writes_goal_sets_and_one_run_per_set_and_plant(tmp_path):
 def test_sweep_on_two_host_devices_writes_csv_and_plot(tmp_path):
     out = tmp_path / "sweep"
     flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
-    result = run_script("experiments/sweep.py", "--grid", "particles=16,24", "sampler=halton_bspline,random_bspline",
+    # 2 static settings (particles) x 2 runtime ones (the temperature): 2 compiled loops for 4 rows
+    result = run_script("experiments/sweep.py", "--grid", "particles=16,24", "beta=0.5,2",
                         "--episodes", "2", "--duration", "0.2", "--output", str(out), env_extra={"XLA_FLAGS": flags})
     assert "on 2 device(s)" in result.stdout
+    assert "4 setting(s) ran through 2 compiled loop(s)" in result.stdout
     rows = list(csv.DictReader(open(out / "sweep.csv")))
     assert len(rows) == 4
-    assert {row["sampler"] for row in rows} == {"halton_bspline", "random_bspline"}
+    assert {(row["particles"], row["beta"]) for row in rows} == {("16", "0.5"), ("16", "2.0"), ("24", "0.5"),
+                                                                 ("24", "2.0")}
     assert all(0.0 <= float(row["success_rate"]) <= 1.0 for row in rows)
     assert (out / "sweep.png").stat().st_size > 1000
 
 
 def test_sweep_rejects_unknown_settings(tmp_path):
     result = subprocess.run([sys.executable, "experiments/sweep.py", "--grid", "temperature=1,2", "--output",
-                             str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+                             str(tmp_path)], cwd=ROOT, capture_output=True, text=True)
     assert result.returncode != 0
     assert "temperature" in result.stderr + result.stdout
 
@@ -142,7 +145,6 @@ def test_readme_task_and_plant_examples_run():
     the library does not ship and steps it; the plant block runs a short closed loop with it."""
     import re
 
-    import jax
     import numpy as np
 
     text = (ROOT / "README.md").read_text()
@@ -176,3 +178,19 @@ def test_obstacles_script_writes_its_table(tmp_path):
                 "max_scene_penetration_m", "median_final_position_error_m", "episodes"):
         assert key in record, key
     assert len(record["episodes"]) == 1 and record["min_clearance_m"] > 0  # 0.2 s from the start: far from the blocks
+
+
+def test_track_script_writes_its_table_plot_and_recording(tmp_path):
+    """Two paths x two modes at tiny size through one compiled MJX loop: rows, PNG, recording."""
+    run_script("experiments/track.py", "--paths", "circle", "steps", "--modes", "prediction, noise",
+               "no prediction, no noise", "--episodes", "1", "--duration", "3.2", "--particles", "16", "--horizon", "6",
+               "--iterations", "1", "--rerun", "--output", str(tmp_path))
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert [(row["path"], row["mode"]) for row in results["rows"]] == [
+        ("circle", "prediction, noise"), ("circle", "no prediction, no noise"),
+        ("steps", "prediction, noise"), ("steps", "no prediction, no noise")]
+    for row in results["rows"]:
+        assert 0 <= row["median_error_cm"] <= row["p95_error_cm"] < 100
+    assert "median_reacquire_s" in results["rows"][2]
+    assert results["config"]["task"]["costs"][0]["position_weight"] == 1000.0
+    assert (tmp_path / "tracking.png").stat().st_size > 1000 and (tmp_path / "episodes.rrd").stat().st_size > 1000

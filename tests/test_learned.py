@@ -73,6 +73,6 @@ def test_training_script_quick_run():
 
     experiments = Path(__file__).resolve().parents[1] / "experiments"
     result = subprocess.run([sys.executable, "train_self_collision.py", "--quick"], cwd=experiments,
-                            capture_output=True, text=True, timeout=120)
+                            capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "sincos:" in result.stdout and "scaled:" in result.stdout

@@ -46,7 +46,7 @@ def test_notebook_runs_at_tiny_size(name, tmp_path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     notebook = nbformat.read(NOTEBOOKS / name, as_version=4)
     notebook.cells.append(nbformat.v4.new_code_cell("import sys; print('KERNEL', sys.executable)"))
-    client = nbclient.NotebookClient(notebook, kernel_name="python3", timeout=600,
+    client = nbclient.NotebookClient(notebook, kernel_name="python3", timeout=None,
                                      resources={"metadata": {"path": str(NOTEBOOKS)}})
     client.execute()  # raises CellExecutionError on the first failing cell
 

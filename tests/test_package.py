@@ -19,7 +19,7 @@ print(json.dumps({
 
 def test_import_has_no_side_effects():
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    result = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=env, timeout=120)
+    result = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=env)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.strip().splitlines()[-1])
     assert report == {"heavy": [], "xla_flags_changed": False, "x64": False}

@@ -28,8 +28,10 @@ def _hinge_outside(values, lower, upper, margin_fraction):
 class GoalPoseCost(CostTerm):
     """End-effector position and orientation error in the goal frame (goal: position, quaternion).
 
-    position: || diag(axis_weights) R_g^T (p - p_g) ||; orientation: STORM's row-norm error of
-    (I - R_g^T R) or, with orientation_error="geodesic", the rotation angle in radians.
+    position: || diag(axis_weights) R_g^T (p - p_g(t_h)) ||; orientation: STORM's row-norm error of
+    (I - R_g^T R) or, with orientation_error="geodesic", the rotation angle in radians. A goal with a
+    `velocity` v [3] is a moving target predicted at constant velocity: row h (at time t_h, the end
+    of step h) is compared with p_g + v t_h; without one the target stands still.
     """
 
     name: ClassVar[str] = "goal_pose"
@@ -55,7 +57,11 @@ class GoalPoseCost(CostTerm):
         goal_rotation = quaternion_to_matrix(goal.quaternion)
         cost = 0.0
         if self.static.position_weight > 0:
-            offset = (rollout.ee_positions - goal.position) @ goal_rotation  # rows: R_g^T (p - p_g)
+            target = goal.position
+            velocity = getattr(goal, "velocity", None)
+            if velocity is not None:  # static: a goal without a velocity stands still
+                target = target + jnp.cumsum(rollout.dt)[:, None] * velocity  # [H, 3]
+            offset = (rollout.ee_positions - target) @ goal_rotation  # rows: R_g^T (p - p_g)
             offset = offset * jnp.asarray(self.position_axis_weights, jnp.float32)
             cost = cost + self.position_weight * jnp.sqrt((offset**2).sum(-1) + 1e-12)
         if self.static.orientation_weight > 0:

@@ -30,9 +30,11 @@ from storm_jax.world.voxel import VoxelSDF
 class Goal:
     """A reaching goal: end-effector position [3], orientation (w, x, y, z) [4], posture [dof].
 
-    `world` (a storm_jax.world.PrimitiveWorld) and `voxel_sdf` (a VoxelSDF) are optional data
-    that collision costs read; like the rest of the goal they can change every call without a
-    recompile (as long as their shapes stay the same).
+    `velocity` [3] (m/s, optional) makes it a moving target: GoalPoseCost predicts it at constant
+    velocity over the horizon. `world` (a storm_jax.world.PrimitiveWorld) and `voxel_sdf` (a
+    VoxelSDF) are optional data that collision costs read. Like the rest of the goal they can change
+    every call without a recompile (as long as their shapes stay the same; having a velocity or not
+    is part of the structure).
     """
 
     position: jnp.ndarray
@@ -40,17 +42,21 @@ class Goal:
     posture: jnp.ndarray
     world: PrimitiveWorld | None = None
     voxel_sdf: VoxelSDF | None = None
+    velocity: jnp.ndarray | None = None
 
 
-def make_goal(chain: KinematicChain, position, quaternion=None, posture=None, world=None, voxel_sdf=None) -> Goal:
-    """A checked Goal: finite position [3], unit quaternion (w, x, y, z) [4], posture [dof]."""
+def make_goal(chain: KinematicChain, position, quaternion=None, posture=None, world=None, voxel_sdf=None,
+              velocity=None) -> Goal:
+    """A checked Goal: finite position [3], unit quaternion (w, x, y, z) [4], posture [dof],
+    optionally a target velocity [3] (m/s)."""
     position = np.asarray(position, dtype=np.float64) if concrete(position) else position
     quaternion = np.array([1.0, 0.0, 0.0, 0.0]) if quaternion is None else quaternion
     quaternion = np.asarray(quaternion, dtype=np.float64) if concrete(quaternion) else quaternion
     if posture is None:
         lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
         posture = np.where(np.isfinite(lower) & np.isfinite(upper), 0.5 * (lower + upper), 0.0)
-    goal = Goal(position=position, quaternion=quaternion, posture=posture, world=world, voxel_sdf=voxel_sdf)
+    goal = Goal(position=position, quaternion=quaternion, posture=posture, world=world, voxel_sdf=voxel_sdf,
+                velocity=velocity)
     return check_goal(chain, goal)
 
 
@@ -59,7 +65,10 @@ def check_goal(chain: KinematicChain, goal) -> Goal:
     if not isinstance(goal, Goal):
         raise TypeError(f"the reaching task's parameters must be a storm_jax Goal (see make_goal), "
                         f"got {type(goal).__name__}")
-    for name, shape in (("position", (3,)), ("quaternion", (4,)), ("posture", (chain.dof,))):
+    checked = [("position", (3,)), ("quaternion", (4,)), ("posture", (chain.dof,))]
+    if goal.velocity is not None:
+        checked.append(("velocity", (3,)))
+    for name, shape in checked:
         value = getattr(goal, name)
         if tuple(np.shape(value)) != shape:
             raise ValueError(f"goal.{name} must have shape {shape}, got {tuple(np.shape(value))}")
@@ -73,7 +82,7 @@ def check_goal(chain: KinematicChain, goal) -> Goal:
         norm = float(np.linalg.norm(np.asarray(goal.quaternion)))
         if abs(norm - 1.0) > 1e-3:
             raise ValueError(f"goal.quaternion must be a unit quaternion (w, x, y, z), its norm is {norm:.6f}")
-    return goal.replace(**{n: jnp.asarray(getattr(goal, n), jnp.float32) for n in ("position", "quaternion", "posture")})
+    return goal.replace(**{n: jnp.asarray(getattr(goal, n), jnp.float32) for n, _ in checked})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,9 +98,9 @@ class ReachTask(Task):
         return check_goal(chain, params)
 
     def params(self, chain: KinematicChain, position, quaternion=None, posture=None, world=None,
-               voxel_sdf=None) -> Goal:
+               voxel_sdf=None, velocity=None) -> Goal:
         """The task parameters (a checked Goal), as `make_goal`."""
-        return make_goal(chain, position, quaternion, posture, world, voxel_sdf)
+        return make_goal(chain, position, quaternion, posture, world, voxel_sdf, velocity)
 
     def log(self, params: Goal) -> dict:
         return {"goal_position": params.position, "goal_quaternion": params.quaternion}

@@ -25,7 +25,9 @@ def record_episodes(path: str | Path, chain: KinematicChain, spheres: LinkSphere
     """Writes one recording holding every episode under `episode_<i>/`.
 
     Each episode dict holds `joint_positions` [steps, dof], `goal_position` [3],
-    `goal_quaternion` [4] (w, x, y, z) and optionally `top_ee_paths` [steps, k, horizon, 3].
+    `goal_quaternion` [4] (w, x, y, z) and optionally `top_ee_paths` [steps, k, horizon, 3],
+    `target_positions` [steps, 3] (a moving target: its true position at each step) and
+    `perceived_positions` [steps, 3] (where the controller believed it was).
     """
     import rerun as rr  # imported here: the library itself never imports rerun
 
@@ -49,10 +51,17 @@ def record_episodes(path: str | Path, chain: KinematicChain, spheres: LinkSphere
         recording.log(f"{root}/goal", rr.Arrows3D(origins=np.repeat(goal_position[None], 3, 0),
                                                    vectors=0.1 * goal_rotation.T, colors=_AXIS_COLOURS))
         top_paths = episode.get("top_ee_paths")
+        targets, perceived = episode.get("target_positions"), episode.get("perceived_positions")
         for step in range(len(joints)):
             recording.set_time("time", duration=step * control_dt)
             recording.log(f"{root}/robot", rr.Points3D(centres[step], radii=radii, colors=[200, 200, 210]))
             recording.log(f"{root}/ee_trace", rr.LineStrips3D([ee_path[: step + 1]], colors=[20, 20, 20]))
+            if targets is not None:
+                recording.log(f"{root}/target", rr.Points3D(np.asarray(targets[step])[None], radii=0.012,
+                                                            colors=[230, 60, 60]))
+            if perceived is not None:
+                recording.log(f"{root}/perceived_target", rr.Points3D(np.asarray(perceived[step])[None], radii=0.008,
+                                                                      colors=[240, 180, 40]))
             if top_paths is not None:
                 recording.log(f"{root}/top_rollouts", rr.LineStrips3D(np.asarray(top_paths[step]), colors=[40, 120, 255]))
     recording.flush()
