@@ -84,6 +84,31 @@ def config_record(value):
     return value
 
 
+def time_series_plot(path, curves: dict, dt: float, ylabel: str, *, scale: float = 1.0, title: str | None = None,
+                     line: tuple | None = None) -> None:
+    """PNG of {label: values [steps]} against time (row k at (k + 1) dt), values x scale; `line`:
+    (value, label) of a dashed horizontal reference."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    figure, axis = plt.subplots(figsize=(7, 3.5))
+    for label, values in curves.items():
+        axis.plot((np.arange(np.size(values)) + 1) * dt, scale * np.asarray(values), label=label, lw=1)
+    if line is not None:
+        axis.axhline(scale * line[0], color="0.5", ls="--", lw=0.8, label=line[1])
+    axis.set_xlabel("time [s]")
+    axis.set_ylabel(ylabel)
+    if title:
+        axis.set_title(title)
+    axis.legend(fontsize=7)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
 def panda_controller(args, task):
     """(robot, chain, start configuration, config, controller) of the Panda for a script's
     --particles / --horizon / --iterations and a task."""

@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import config_record, panda_controller, run_metadata, set_xla_flags
+from common import config_record, panda_controller, run_metadata, set_xla_flags, time_series_plot
 
 set_xla_flags()
 
@@ -139,7 +139,8 @@ def main(argv=None) -> int:
                                mpc=config_record(config), task=config_record(controller.task),
                                perception=config_record(Perception(position_noise=args.noise))))
     (args.output / "results.json").write_text(json.dumps(results, indent=1))
-    plot(args.output / "tracking.png", curves, dt, args.paths[0])
+    time_series_plot(args.output / "tracking.png", curves, dt, "distance to the true target [cm]", scale=100.0,
+                     title=f"tracking: {args.paths[0]} (episode 0)")
     if args.rerun:
         from storm_jax.robot.spheres import load_spheres
         from storm_jax.viz.rerun_log import record_episodes
@@ -148,24 +149,6 @@ def main(argv=None) -> int:
     print(f"wrote {args.output / 'results.json'}, {args.output / 'tracking.png'}"
           + (f", {args.output / 'episodes.rrd'}" if args.rerun else "") + f" ({results['wall_time_s']:.0f} s)")
     return 0
-
-
-def plot(path: Path, curves: dict, dt: float, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, axis = plt.subplots(figsize=(7, 3.5))
-    for mode, errors in curves.items():
-        axis.plot((np.arange(errors.size) + 1) * dt, 100 * errors, label=mode, lw=1)
-    axis.set_xlabel("time [s]")
-    axis.set_ylabel("distance to the true target [cm]")
-    axis.set_title(f"tracking: {title} (episode 0)")
-    axis.legend(fontsize=7)
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from storm_jax.costs import (
     Rollout,
     SmoothnessCost,
     StopCost,
+    ToolAxisCost,
     costs_from_dict,
     reacher_costs,
 )

@@ -59,3 +59,17 @@ def storm_orientation_error(relative: jnp.ndarray) -> jnp.ndarray:
     """STORM's orientation error: the norm of the row norms of (I - R_goal^T R), [...]."""
     difference = jnp.eye(3, dtype=relative.dtype) - relative
     return jnp.linalg.norm(jnp.linalg.norm(difference, axis=-1), axis=-1)
+
+
+def axis_angle_from(rotation: jnp.ndarray, axis, direction) -> jnp.ndarray:
+    """[...] angle [rad] between a body axis [3] (in the frame of `rotation` [..., 3, 3]) turned into
+    the world, R axis, and a world direction [3]; both unit vectors."""
+    world_axis = (rotation * jnp.asarray(axis, rotation.dtype)).sum(-1)  # R @ axis
+    cosine = (world_axis * jnp.asarray(direction, rotation.dtype)).sum(-1)
+    return jnp.arccos(jnp.clip(cosine, -1.0, 1.0))
+
+
+def quaternion_distance(first: jnp.ndarray, second: jnp.ndarray) -> jnp.ndarray:
+    """[...] min(||q1 - q2||, ||q1 + q2||) of unit quaternions [..., 4] (q and -q are one rotation):
+    ~ half the rotation angle between them for small angles; 1 = 100 % is a half turn."""
+    return jnp.minimum(jnp.linalg.norm(first - second, axis=-1), jnp.linalg.norm(first + second, axis=-1))

@@ -550,3 +550,15 @@ def test_user_defined_cost_in_controller(panda):
     total = sum(float(v) for v in info.term_costs.values())
     np.testing.assert_allclose(info.total_cost, total, rtol=1e-4)
     assert np.all(np.isfinite(np.asarray(command.joint_positions)))
+
+
+def test_tool_axis_cost_is_a_hinge_on_the_axis_angle(panda):
+    rotations = Rotation.from_rotvec(np.outer(np.deg2rad([0.0, 3.0, 5.0, 8.0, 30.0]), [1.0, 0.0, 0.0]))
+    rollout = make_rollout(5, ee_rotations=(Rotation.from_euler("x", 180, degrees=True) * rotations).as_matrix())
+    term = storm_jax.ToolAxisCost(weight=10.0, max_angle=np.deg2rad(5.0))  # tool z within 5 deg of down
+    expected = 10.0 * np.maximum(np.deg2rad([0.0, 3.0, 5.0, 8.0, 30.0]) - np.deg2rad(5.0), 0.0)
+    np.testing.assert_allclose(term(rollout, None, panda), expected, atol=2e-3)
+    assert term.direction == (0.0, 0.0, -1.0) and storm_jax.ToolAxisCost(axis=(0, 0, 2)).axis == (0.0, 0.0, 1.0)
+    for bad in (dict(axis=(0, 0, 0)), dict(direction=(1, np.nan, 0)), dict(max_angle=-0.1), dict(weight=-1.0)):
+        with pytest.raises(ValueError):
+            storm_jax.ToolAxisCost(**bad)

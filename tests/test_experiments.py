@@ -194,3 +194,16 @@ def test_track_script_writes_its_table_plot_and_recording(tmp_path):
     assert "median_reacquire_s" in results["rows"][2]
     assert results["config"]["task"]["costs"][0]["position_weight"] == 1000.0
     assert (tmp_path / "tracking.png").stat().st_size > 1000 and (tmp_path / "episodes.rrd").stat().st_size > 1000
+
+
+def test_orient_script_writes_its_table_and_plot(tmp_path):
+    run_script("experiments/orient.py", "--episodes", "1", "--dwell", "0.3", "--particles", "16", "--horizon", "6",
+               "--iterations", "1", "--rerun", "--output", str(tmp_path))
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert [row["costs"] for row in results["rows"]] == [
+        "goal orientation", "goal orientation + cone 300", "goal orientation + cone 3000", "position only",
+        "position only + cone 3000"]
+    for row in results["rows"]:
+        assert 0 <= row["median_quaternion_error_percent"] < 100 and row["waypoints_within_1cm"].endswith("/4")
+        assert row["max_cone_violation_deg"] >= 0
+    assert (tmp_path / "orientation.png").stat().st_size > 1000 and (tmp_path / "episodes.rrd").stat().st_size > 1000

@@ -14,6 +14,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from storm_jax.geometry import (
+    axis_angle_from,
+    quaternion_distance,
     matrix_to_quaternion,
     quaternion_to_matrix,
     relative_rotation,
@@ -145,3 +147,18 @@ def test_storm_orientation_error_matches_numpy():
     angles = Rotation.from_matrix(rotations).magnitude()
     np.testing.assert_allclose(ours, 2 * np.sqrt(2) * np.sin(angles / 2), atol=1e-5)
     assert storm_orientation_error(jnp.eye(3)) == 0.0
+
+
+def test_axis_angle_and_quaternion_distance_against_scipy():
+    rotations = Rotation.random(50, random_state=3)
+    axis, direction = np.array([0.0, 0.0, 1.0]), np.array([0.6, 0.0, -0.8])
+    expected = np.arccos(np.clip(rotations.apply(axis) @ direction, -1, 1))
+    np.testing.assert_allclose(axis_angle_from(jnp.asarray(rotations.as_matrix(), jnp.float32), axis, direction),
+                               expected, atol=2e-3)  # float32 arccos near 0 / pi
+    other = Rotation.random(50, random_state=4)
+    first = np.roll(rotations.as_quat(), 1, axis=-1)  # scipy (x, y, z, w) -> (w, x, y, z)
+    second = np.roll(other.as_quat(), 1, axis=-1)
+    distance = np.asarray(quaternion_distance(jnp.asarray(first, jnp.float32), jnp.asarray(second, jnp.float32)))
+    angle = (rotations.inv() * other).magnitude()  # the rotation angle between them
+    np.testing.assert_allclose(distance, 2 * np.sin(angle / 4), atol=1e-5)  # chord of half the angle
+    np.testing.assert_allclose(quaternion_distance(jnp.asarray(first), -jnp.asarray(first)), 0.0, atol=1e-6)

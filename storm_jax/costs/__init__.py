@@ -11,6 +11,7 @@ from storm_jax.costs.terms import (
     PostureCost,
     SmoothnessCost,
     StopCost,
+    ToolAxisCost,
     costs_from_dict,
     reacher_costs,
 )

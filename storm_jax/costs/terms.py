@@ -8,7 +8,13 @@ from typing import ClassVar
 import jax.numpy as jnp
 
 from storm_jax.costs.base import CostTerm, Rollout
-from storm_jax.geometry import quaternion_to_matrix, relative_rotation, rotation_angle, storm_orientation_error
+from storm_jax.geometry import (
+    axis_angle_from,
+    quaternion_to_matrix,
+    relative_rotation,
+    rotation_angle,
+    storm_orientation_error,
+)
 
 
 def _hinge_outside(values, lower, upper, margin_fraction):
@@ -226,8 +232,48 @@ class JointVelocityCost(CostTerm):
                                                   "JointVelocityCost")
 
 
+def _unit_vector(owner: str, name: str, value) -> tuple[float, float, float]:
+    values = tuple(float(v) for v in value)
+    norm = sum(v * v for v in values) ** 0.5
+    if len(values) != 3 or not all(v == v and abs(v) != float("inf") for v in values) or not norm > 0:
+        raise ValueError(f"{owner}.{name} must be 3 finite numbers, not all 0, got {value!r}")
+    return tuple(v / norm for v in values)
+
+
+@dataclasses.dataclass(frozen=True)
+class ToolAxisCost(CostTerm):
+    """An orientation constraint over the whole horizon: keep a tool axis within a cone.
+
+    `axis` [3] is in the end-effector frame (the Panda TCP's z points out of the gripper), `direction`
+    [3] in the world (default: down, the gripper of the start configuration); the cost is weight *
+    max(0, angle(R axis, direction) - max_angle) per step: free inside the cone, steep outside. It is
+    separate from the goal orientation: a cup held upright while the position target moves.
+    """
+
+    name: ClassVar[str] = "tool_axis"
+    # 3000: next to tracking_task's position weight 1000, 300 let the axis leave a 5 degree cone by
+    # up to 4.3 degrees (26 % of the steps); 3000 by 0.02 (experiments/orient.py, 2026-12-15)
+    weight: float = 3000.0
+    axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    direction: tuple[float, float, float] = (0.0, 0.0, -1.0)
+    max_angle: float = 0.0873  # 5 degrees [rad]
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "axis", _unit_vector("ToolAxisCost", "axis", self.axis))
+        object.__setattr__(self, "direction", _unit_vector("ToolAxisCost", "direction", self.direction))
+        if not (isinstance(self.max_angle, (int, float)) and 0 <= self.max_angle <= 3.1416):
+            raise ValueError(f"ToolAxisCost.max_angle must be in [0, pi] rad, got {self.max_angle!r}")
+        object.__setattr__(self, "max_angle", float(self.max_angle))
+
+    def __call__(self, rollout: Rollout, params, chain) -> jnp.ndarray:
+        angle = axis_angle_from(rollout.ee_rotations, self.axis, self.direction)
+        return self.weight * jnp.maximum(angle - self.max_angle, 0.0)
+
+
 BUILTIN_COSTS = {cls.name: cls for cls in (GoalPoseCost, StopCost, JointBoundsCost, ManipulabilityCost,
-                                           PostureCost, SmoothnessCost, EndEffectorVelocityCost, JointVelocityCost)}
+                                           PostureCost, SmoothnessCost, EndEffectorVelocityCost, JointVelocityCost,
+                                           ToolAxisCost)}
 
 
 def reacher_costs() -> tuple[CostTerm, ...]:
