@@ -300,9 +300,6 @@ def load_robot(name_or_path: str | Path, *, end_effector_link: str | None = None
     )
 
 
-__all__ = ["Robot", "SHIPPED_ROBOTS", "load_robot"]
-
-
 @functools.lru_cache(maxsize=8)
 def _shipped(name: str) -> Robot:
     return load_robot(name)
@@ -318,3 +315,6 @@ def shipped_robot_for(chain: KinematicChain) -> Robot | None:
         return None
     robot = _shipped(chain.name)
     return robot if set(chain.link_names) <= set(robot.chain.link_names) else None
+
+
+__all__ = ["Robot", "SHIPPED_ROBOTS", "load_robot", "shipped_robot_for"]
