@@ -117,7 +117,7 @@ def test_readme_loop_example_runs():
 
 
 def test_readme_collision_example_runs():
-    """The README's collision block (after the loop block's imports) builds a controller, a goal
+    """The README's collision block, run on its own, builds a controller, a goal
     carrying the scene's world and the MJX plant of the same scene, and the step runs."""
     import re
 
@@ -125,12 +125,11 @@ def test_readme_collision_example_runs():
     import numpy as np
 
     text = (ROOT / "README.md").read_text()
-    setup = re.search(r"## Use it from your own loop\n\n```python\n(.*?)\nfor _ in", text, re.S)
     block = re.search(r"## Collision avoidance\n\n```python\n(.*?)```", text, re.S)
-    assert setup is not None and block is not None, "README lost its loop or collision example"
+    assert block is not None, "README lost its collision example"
     namespace = {}
-    exec(compile(setup.group(1), "README.md", "exec"), namespace)
-    exec(compile(block.group(1), "README.md", "exec"), namespace)
+    exec(compile(block.group(1), "README.md", "exec"), namespace)  # on its own, as written
+    namespace["state"] = namespace["sj"].make_state(namespace["robot"].configuration("start"))
     controller, goal, plant = namespace["controller"], namespace["goal"], namespace["plant"]
     assert int(goal.world.box_mask.sum()) == 1 and int(goal.world.sphere_mask.sum()) == 1
     assert plant.model.ngeom == 82 + 1 + 2  # robot spheres, floor, the two obstacles
@@ -141,31 +140,25 @@ def test_readme_collision_example_runs():
 
 
 def test_readme_task_and_plant_examples_run():
-    """The README's new-task block (after the loop block's setup) builds a controller for a task
-    the library does not ship and steps it; the plant block runs a short closed loop with it."""
+    """The README's new-task block builds a controller for a task the library does not ship and
+    steps it; the plant block (after it) runs a closed loop with a schedule. Each runs as written."""
     import re
 
     import numpy as np
 
     text = (ROOT / "README.md").read_text()
-    setup = re.search(r"## Use it from your own loop\n\n```python\n(.*?)\nfor _ in", text, re.S)
     section = text[text.index("## Robots, tasks, plants"):text.index("## XLA flag on the CPU")]
     task_block, plant_block = re.findall(r"```python\n(.*?)```", section, re.S)
     namespace = {}
-    exec(compile(setup.group(1), "README.md", "exec"), namespace)
     exec(compile(task_block, "README.md", "exec"), namespace)
     controller, state, params = namespace["controller"], namespace["state"], namespace["params"]
     command, params, info = controller.step(state, params)
     assert set(info.term_costs) == {"height", "stop", "joint_bounds"}
-    sj = namespace["sj"]
-    namespace["controller"] = sj.make_mpc(namespace["robot"], sj.MPCConfig(num_particles=16, horizon=6, iterations=1),
-                                          namespace["HeightTask"]())
-    namespace.update(starts=np.asarray(state.joint_positions)[None], goals=[params.task_params], keys=0,
-                     moving=namespace["HeightParams"](np.full((1, 200), 0.45, np.float32)))
     exec(compile(plant_block, "README.md", "exec"), namespace)
     log = namespace["log"]
-    np.testing.assert_allclose(log.task_log["height"], 0.45)
+    np.testing.assert_allclose(log.task_log["height"][0], np.linspace(0.45, 0.35, 200), atol=1e-6)
     assert log.joint_positions.shape == (1, 200, 7) and np.all(np.isfinite(log.joint_positions))
+    assert abs(log.ee_positions[0, -1, 2] - 0.35) < 0.03  # the hand followed the lowered height
 
 
 def test_obstacles_script_writes_its_table(tmp_path):
