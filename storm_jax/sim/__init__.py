@@ -52,8 +52,18 @@ from storm_jax.sim.plant import (
     reset_mujoco,
     simulate_commands,
 )
+from storm_jax.sim.perception import (
+    camera_cloud,
+    compose_updates,
+    moving_obstacle_path,
+    perception_update,
+    plant_sensors,
+    ray_cast,
+    tracked_obstacle_update,
+)
 from storm_jax.sim.scene import (
     Box,
+    MovingObstacle,
     SceneConfig,
     Sphere,
     build_model,
@@ -62,7 +72,8 @@ from storm_jax.sim.scene import (
 )
 
 __all__ = [
-    "Box", "ClosedLoop", "MujocoPlant", "MujocoState", "PlantFunctions", "plant_functions", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "Plant",
+    "Box", "ClosedLoop", "MovingObstacle", "camera_cloud", "compose_updates", "moving_obstacle_path",
+    "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update", "MujocoPlant", "MujocoState", "PlantFunctions", "plant_functions", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "Plant",
     "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
     "finite_difference_jerk", "joint_reference", "kinematic_advance", "kinematic_reset", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant",
     "plant_advance", "plant_observation", "plant_reset", "pose_errors", "reach_metrics", "reset_mujoco", "scene_xml", "simulate_commands",

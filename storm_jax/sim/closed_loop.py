@@ -37,7 +37,7 @@ from storm_jax.controller import Controller, MPCParams, make_state, stack_proble
 from storm_jax.robot.kinematics import link_pose
 from storm_jax.sim.kinematic import KinematicPlant, kinematic_advance, kinematic_reset
 from storm_jax.sim.mujoco_plant import MujocoPlant
-from storm_jax.sim.plant import ContactSummary, Plant, check_joint_array, plant_advance, plant_observation, plant_reset
+from storm_jax.sim.plant import ContactSummary, Plant, check_joint_array, plant_advance, plant_reset
 from storm_jax.types import Array, JointCommand, RobotState
 from storm_jax.validation import check_int
 
@@ -151,7 +151,9 @@ class PlantFunctions(NamedTuple):
     step: Callable  # (state, previous JointCommand, command) -> (state, ContactSummary of the period)
     torques: Callable  # (state) -> [dof] actuator torques (zeros where the plant has none)
     joints: Callable  # (state) -> (q [dof], qd [dof]): what the robot's joint sensors read
-    observe: Callable | None = None  # (state) -> pytree of what else the plant measures (a tray's ball)
+    # (state, step, key) -> pytree of what else the plant measures (a tray's ball, a moving
+    # obstacle, camera clouds); step: [] int32, the same for every world; key: this world's sensor key
+    observe: Callable | None = None
 
 
 def _qpos_qvel(state):
@@ -164,8 +166,10 @@ def plant_functions(plant) -> PlantFunctions:
     if isinstance(plant, Plant):
         dof = plant.dof
         observe = None
-        if plant.ball_body >= 0:
-            observe = lambda d: plant_observation(plant, d.qpos, d.qvel)  # noqa: E731
+        if plant.ball_body >= 0 or plant.moving_mocap >= 0 or plant.scene.cameras:
+            from storm_jax.sim.perception import plant_sensors
+
+            observe = lambda d, step, key: plant_sensors(plant, d, step, key)  # noqa: E731
         return PlantFunctions(lambda q: plant_reset(plant, q), lambda d, p, c: plant_advance(plant, d, p, c),
                               lambda d: d.actuator_force, lambda d: (d.qpos[:dof], d.qvel[:dof]), observe)
     if isinstance(plant, MujocoPlant):
@@ -217,8 +221,9 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
     task_update: optional `(step, state, task_params) -> task_params`, traced into the loop and
         applied before every controller call (step: [] int32 control step; state: the measured
         RobotState of one world): task parameters that follow the plant, e.g. a perceived target.
-        A plant that measures more than the joints (a tray scene's ball: `plant_observation`)
-        calls it as `(step, state, task_params, observation)`.
+        A plant that measures more than the joints (a tray scene's ball, a moving obstacle, camera
+        clouds: `storm_jax.sim.perception.plant_sensors`) calls it as `(step, state, task_params,
+        observation)`; the cameras cast only then, and only on their frame steps.
     """
     if not isinstance(controller, Controller):
         raise TypeError(f"controller must be a Controller (see make_mpc), got {type(controller).__name__}")
@@ -254,6 +259,8 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         # commands issued but not yet executed, oldest first: [latency, worlds, dof] per field
         pending = jax.tree.map(lambda x: jnp.repeat(x[None], latency, axis=0), at_rest)
         noise_keys = jax.vmap(lambda key: jax.random.fold_in(key, 0x5EED))(params.key)
+        # the plant's sensors (camera noise, dropout): one key per world, folded with the step there
+        sensor_keys = jax.vmap(lambda key: jax.random.fold_in(key, 0x5E45))(params.key)
         # the schedule's leaves are [worlds, steps, ...]: scan over steps
         scheduled = None if schedule is None else jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), schedule)
 
@@ -273,7 +280,7 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
                 if functions.observe is None:
                     updated = jax.vmap(task_update, in_axes=(None, 0, 0))(index, state, params.task_params)
                 else:
-                    observation = jax.vmap(functions.observe)(plant_state)
+                    observation = jax.vmap(functions.observe, in_axes=(0, None, 0))(plant_state, index, sensor_keys)
                     updated = jax.vmap(task_update, in_axes=(None, 0, 0, 0))(index, state, params.task_params,
                                                                              observation)
                 params = params.replace(task_params=updated)

@@ -43,7 +43,7 @@ import numpy as np
 from storm_jax.types import Array, JointCommand
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.robot import Robot
-from storm_jax.sim.scene import BALL_BODY, TRAY_BODY, SceneConfig, build_model
+from storm_jax.sim.scene import BALL_BODY, MOVING_BODY, TRAY_BODY, SceneConfig, build_model
 
 INTERPOLATIONS = ("linear", "hold")
 
@@ -115,6 +115,7 @@ class Plant(NamedTuple):
     robot_geoms: np.ndarray  # [ngeom] bool: geoms on robot bodies (not the world, tray or ball)
     tray_body: int = -1  # body ids of the tray and the ball (SceneConfig.tray), -1 without one
     ball_body: int = -1
+    moving_mocap: int = -1  # mocap index of SceneConfig.moving_obstacle's body, -1 without one
 
     @property
     def dof(self) -> int:
@@ -167,7 +168,15 @@ def make_plant(robot: Robot, control_dt: float, scene: SceneConfig = SceneConfig
     if scene.tray is not None:
         tray_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, TRAY_BODY)
         ball_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BALL_BODY)
-    robot_geoms = (model.geom_bodyid != 0) & ~np.isin(model.geom_bodyid, [tray_body, ball_body])
+    moving_body = moving_mocap = -1
+    if scene.moving_obstacle is not None:
+        moving_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, MOVING_BODY)
+        moving_mocap = int(model.body_mocapid[moving_body])
+    robot_geoms = (model.geom_bodyid != 0) & ~np.isin(model.geom_bodyid, [tray_body, ball_body, moving_body])
+    if scene.cameras:
+        from storm_jax.sim.perception import check_ray_geoms  # (that module imports this one)
+
+        check_ray_geoms(model)
     mjx_model = _import_mjx().put_model(model)
     return Plant(
         model=model, mjx_model=mjx_model, scene=scene, tracking=tracking, joint_names=robot_names,
@@ -175,7 +184,7 @@ def make_plant(robot: Robot, control_dt: float, scene: SceneConfig = SceneConfig
         stiffness=(-model.actuator_biasprm[:, 1]).astype(np.float32),
         damping=(-model.actuator_biasprm[:, 2]).astype(np.float32),
         torque_limits=model.actuator_forcerange[:, 1].astype(np.float32),
-        robot_geoms=robot_geoms, tray_body=int(tray_body), ball_body=int(ball_body),
+        robot_geoms=robot_geoms, tray_body=int(tray_body), ball_body=int(ball_body), moving_mocap=moving_mocap,
     )
 
 
@@ -232,7 +241,19 @@ def plant_reset(plant: Plant, joint_positions, joint_velocities=None):
         data = mjx.kinematics(plant.mjx_model, data)
         ball = ball_start_position(plant, data.xpos[plant.tray_body], data.xmat[plant.tray_body])
         data = data.replace(qpos=data.qpos.at[-7:].set(jnp.concatenate([ball, jnp.array([1.0, 0, 0, 0])])))
-    return mjx.forward(plant.mjx_model, data)
+    return mjx.forward(plant.mjx_model, place_moving_obstacle(plant, data))
+
+
+def place_moving_obstacle(plant: Plant, data):
+    """`data` with the moving obstacle (if the scene has one) where its path has it at data.time:
+    MJX data (jnp, returns new data) or MuJoCo's MjData (numpy, in place, returned)."""
+    if plant.moving_mocap < 0:
+        return data
+    position = plant.scene.moving_obstacle.position(data.time)
+    if isinstance(data, mujoco.MjData):
+        data.mocap_pos[plant.moving_mocap] = np.asarray(position, np.float64)
+        return data
+    return data.replace(mocap_pos=data.mocap_pos.at[plant.moving_mocap].set(position))
 
 
 def ball_start_position(plant: Plant, tray_position, tray_rotation):
@@ -284,6 +305,7 @@ def plant_advance(plant: Plant, data, previous: JointCommand, command: JointComm
         if plant.tracking.feedforward:  # the robot's rows of M (q) [qdd_ref, 0 for a free ball]
             padded = jnp.concatenate([qdd_ref, jnp.zeros(feedforward.shape[0] - dof, qdd_ref.dtype)])
             feedforward = feedforward + mjx.mul_m(model, data, padded)
+        data = place_moving_obstacle(plant, data)  # where its path has it at the step's start
         data = mjx.step(model, data.replace(ctrl=stiffness * q_ref + damping * qd_ref + feedforward[:dof]))
         # contact distances of this step are those of the state it started from (mj_step order)
         return data, _contact_summary_mjx(plant, data)
@@ -304,7 +326,7 @@ def reset_mujoco(plant: Plant, joint_positions, joint_velocities=None) -> mujoco
         mujoco.mj_kinematics(plant.model, data)
         rotation = data.xmat[plant.tray_body].reshape(3, 3)
         data.qpos[-7:] = np.concatenate([ball_start_position(plant, data.xpos[plant.tray_body], rotation), [1, 0, 0, 0]])
-    mujoco.mj_forward(plant.model, data)
+    mujoco.mj_forward(plant.model, place_moving_obstacle(plant, data))
     return data
 
 
@@ -337,7 +359,7 @@ def advance_mujoco(plant: Plant, data: mujoco.MjData, previous: JointCommand, co
             mujoco.mj_mulM(model, data, inertial, padded)
             feedforward += inertial
         data.ctrl[:] = stiffness * q_ref + damping * qd_ref + feedforward[:dof]
-        mujoco.mj_step(model, data)
+        mujoco.mj_step(model, place_moving_obstacle(plant, data))
         summaries.append(_contact_summary_mujoco(plant, data))
     return ContactSummary(max(s.self_penetration for s in summaries), max(s.scene_penetration for s in summaries),
                           max(s.num_contacts for s in summaries))

@@ -10,7 +10,8 @@ The URDF stays the one source of truth for kinematics, inertias, joint limits an
 - joints the controller does not drive (the Panda's fingers) are removed, which welds their
   bodies at a frozen position (0 clipped into the joint's range, as `load_chain` freezes them);
 - a floor plane (z = 0), an optional table box and static obstacles (a `storm_jax.world.World`:
-  boxes, spheres, capsules);
+  boxes, spheres, capsules), and optionally one obstacle that moves on a scripted path
+  (`MovingObstacle`: a mocap body the plant moves every simulator step);
 - contact filtering: robot vs scene, and robot vs itself between links that are neither
   parent/child (MuJoCo skips those itself) nor listed in the robot's spheres file's "skip_pairs";
 - one joint-impedance actuator per driven joint (see `SceneConfig` for the control law; the gains
@@ -42,7 +43,61 @@ _ROBOT_BIT, _SCENE_BIT = 1, 2
 _BALL_BIT = 4
 TRAY_BODY, BALL_BODY = "tray", "ball"
 
+MOVING_BODY = "moving_obstacle"
+
 _INTEGRATORS = {"implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST, "euler": mujoco.mjtIntegrator.mjINT_EULER}
+
+
+@dataclasses.dataclass(frozen=True)
+class MovingObstacle:
+    """An obstacle that moves on a scripted straight path (a MuJoCo mocap body: it pushes the robot
+    but nothing pushes it).
+
+    shape: a Sphere or Box (storm_jax.world) at the path's start (its center). end [3]: where the
+    path ends [m]; speed [m/s]; start_time [s]: it waits at the start until then; back_and_forth:
+    after reaching the end it returns and repeats, else it stays at the end.
+    """
+
+    shape: Box | Sphere
+    end: tuple[float, float, float]
+    speed: float = 0.3
+    start_time: float = 0.0
+    back_and_forth: bool = False
+
+    def __post_init__(self):
+        if not isinstance(self.shape, (Box, Sphere)):
+            raise TypeError(f"MovingObstacle.shape must be a storm_jax.world Box or Sphere, got "
+                            f"{type(self.shape).__name__}")
+        end = tuple(float(v) for v in self.end)
+        if len(end) != 3 or not all(math.isfinite(v) for v in end):
+            raise ValueError(f"MovingObstacle.end must be 3 finite numbers, got {self.end!r}")
+        if np.allclose(end, self.shape.center):
+            raise ValueError("MovingObstacle.end must differ from its shape's center (the path's start)")
+        object.__setattr__(self, "end", end)
+        for name, minimum, strict in (("speed", 0.0, True), ("start_time", 0.0, False)):
+            value = getattr(self, name)
+            number = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+            if not number or (value <= minimum if strict else value < minimum):
+                raise ValueError(f"MovingObstacle.{name} must be a finite number {'>' if strict else '>='} "
+                                 f"{minimum:g}, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        object.__setattr__(self, "back_and_forth", bool(self.back_and_forth))
+
+    @property
+    def start(self) -> tuple[float, float, float]:
+        return self.shape.center
+
+    def position(self, time):
+        """The obstacle's centre [..., 3] at times [...] s (jnp; numpy in works too)."""
+        import jax.numpy as jnp
+
+        start, end = jnp.asarray(self.start, jnp.float32), jnp.asarray(self.end, jnp.float32)
+        length = float(np.linalg.norm(np.subtract(self.end, self.start)))
+        travelled = jnp.maximum(self.speed * (jnp.asarray(time, jnp.float32) - self.start_time), 0.0)
+        if self.back_and_forth:  # a triangle wave between 0 and the length
+            travelled = length - jnp.abs(jnp.mod(travelled, 2 * length) - length)
+        fraction = jnp.minimum(travelled / length, 1.0)
+        return start + fraction[..., None] * (end - start)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +151,12 @@ class SceneConfig:
     # ball touches only the tray and the floor; the tray touches only the ball. The ball's free
     # joint comes after the robot's joints in qpos / qvel.
     tray: object | None = None
+    # One obstacle on a scripted path (MovingObstacle), or None. Not in `obstacle_world()` (its
+    # start pose is in `obstacle_world(moving=True)`); the plant's observation reports its position.
+    moving_obstacle: MovingObstacle | None = None
+    # Depth cameras (storm_jax.perception.DepthCamera) that the MJX plant ray-casts at their rate:
+    # its observation then carries their joined point cloud (storm_jax.sim.perception).
+    cameras: tuple = ()
 
     def __post_init__(self):
         if not (isinstance(self.timestep, (int, float)) and self.timestep > 0):
@@ -139,6 +200,19 @@ class SceneConfig:
                                 f"{type(self.tray).__name__}")
         object.__setattr__(self, "frozen_joint_positions",
                            tuple((str(k), float(v)) for k, v in dict(self.frozen_joint_positions).items()))
+        if self.moving_obstacle is not None and not isinstance(self.moving_obstacle, MovingObstacle):
+            raise TypeError(f"SceneConfig.moving_obstacle must be a MovingObstacle or None, got "
+                            f"{type(self.moving_obstacle).__name__}")
+        from storm_jax.perception import DepthCamera
+
+        cameras = (self.cameras,) if isinstance(self.cameras, DepthCamera) else tuple(self.cameras)
+        for index, camera in enumerate(cameras):
+            if not isinstance(camera, DepthCamera):
+                raise TypeError(f"SceneConfig.cameras[{index}] must be a storm_jax.perception.DepthCamera, got "
+                                f"{type(camera).__name__}")
+        if len({camera.rate_hz for camera in cameras}) > 1:
+            raise ValueError("SceneConfig.cameras must share one rate_hz (the plant delivers their clouds together)")
+        object.__setattr__(self, "cameras", cameras)
 
     def replace(self, **changes) -> "SceneConfig":
         return dataclasses.replace(self, **changes)
@@ -166,12 +240,18 @@ class SceneConfig:
         """The table (if any) and the box obstacles, in that order."""
         return ((self.table,) if self.table is not None else ()) + self.obstacles.boxes
 
-    def obstacle_world(self, *, floor: bool | None = None) -> World:
+    def obstacle_world(self, *, floor: bool | None = None, moving: bool = False) -> World:
         """Everything the robot can hit as a `storm_jax.world.World` for the collision costs: the table
         and the obstacles, and the floor (when `floor`, default: the scene's) as the half-space z < 0.
-        `.arrays()` of it is the PrimitiveWorld a task's parameters carry."""
+        `.arrays()` of it is the PrimitiveWorld a task's parameters carry. moving: also the moving
+        obstacle at its start, last of its kind (`storm_jax.sim.perception.tracked_obstacle_update`
+        moves it in the arrays)."""
         floor = self.floor if floor is None else bool(floor)
-        return World(boxes=self.boxes, spheres=self.obstacles.spheres, capsules=self.obstacles.capsules,
+        boxes, spheres = self.boxes, self.obstacles.spheres
+        if moving and self.moving_obstacle is not None:
+            shape = self.moving_obstacle.shape
+            boxes, spheres = (boxes + (shape,), spheres) if isinstance(shape, Box) else (boxes, spheres + (shape,))
+        return World(boxes=boxes, spheres=spheres, capsules=self.obstacles.capsules,
                      table_height=0.0 if floor else None)
 
 
@@ -304,6 +384,8 @@ def build_spec(robot: Robot, config: SceneConfig = SceneConfig()) -> mujoco.MjSp
             geom.type, geom.size = mujoco.mjtGeom.mjGEOM_CAPSULE, [shape.radius, 0.0, 0.0]
             geom.fromto = list(shape.start) + list(shape.end)
         geom.contype, geom.conaffinity = _SCENE_BIT, _ROBOT_BIT
+    if config.moving_obstacle is not None:
+        _add_moving_obstacle(spec, config.moving_obstacle)
     body_names = {body.name for body in spec.bodies}
     for first, second in _skip_pairs(robot.spheres_file):
         if first in body_names and second in body_names:
@@ -333,10 +415,25 @@ def build_spec(robot: Robot, config: SceneConfig = SceneConfig()) -> mujoco.MjSp
     pairs = config.max_contact_pairs
     if pairs is None:
         # A box's bounding sphere is loose: keep every robot-geom / box pair (spheres are exact).
-        pairs = max(config.max_contacts, robot_geom_count * len(config.boxes))
+        moving_box = isinstance(getattr(config.moving_obstacle, "shape", None), Box)
+        pairs = max(config.max_contacts, robot_geom_count * (len(config.boxes) + moving_box))
     spec.add_numeric(name="max_geom_pairs", data=[pairs])
     spec.add_numeric(name="max_contact_points", data=[config.max_contacts])
     return spec
+
+
+def _add_moving_obstacle(spec: mujoco.MjSpec, obstacle: MovingObstacle) -> None:
+    """The moving obstacle as a mocap body (the plant sets its position every simulator step)."""
+    body = spec.worldbody.add_body()
+    body.name, body.mocap, body.pos = MOVING_BODY, True, list(obstacle.start)
+    geom = body.add_geom()
+    geom.name = MOVING_BODY
+    shape = obstacle.shape
+    if isinstance(shape, Box):
+        geom.type, geom.size, geom.quat = mujoco.mjtGeom.mjGEOM_BOX, list(shape.half_size), list(shape.quaternion)
+    else:
+        geom.type, geom.size = mujoco.mjtGeom.mjGEOM_SPHERE, [shape.radius, 0.0, 0.0]
+    geom.contype, geom.conaffinity = _SCENE_BIT, _ROBOT_BIT
 
 
 def _add_tray(spec: mujoco.MjSpec, robot: Robot, config: SceneConfig) -> None:

@@ -29,8 +29,10 @@ def record_episodes(path: str | Path, chain: KinematicChain, spheres: LinkSphere
     `target_positions` [steps, 3] (a moving target: its true position at each step),
     `perceived_positions` [steps, 3] (where the controller believed it was), `ball_positions`
     [steps, 3] with `ball_radius` (a ball on a tray), `tray_outlines` [steps, 5, 3] (the tray's
-    closed outline) and `boxes` [n, 2, 3] (axis-aligned obstacles: centre and half size per box,
-    metres).
+    closed outline), `boxes` [n, 2, 3] (axis-aligned obstacles: centre and half size per box,
+    metres), `spheres` [n, 4] (sphere obstacles: centre and radius), `moving_positions` [steps, 3]
+    with `moving_radius` (a moving ball obstacle) and `cloud_points` [steps, P, 3] with
+    `cloud_valid` [steps, P] (a perceived point cloud: its valid points are logged).
     """
     try:
         import rerun as rr  # imported here: the library itself never imports rerun
@@ -61,6 +63,12 @@ def record_episodes(path: str | Path, chain: KinematicChain, spheres: LinkSphere
             boxes = np.asarray(boxes, np.float32)
             recording.log(f"{root}/obstacles", rr.Boxes3D(centers=boxes[:, 0], half_sizes=boxes[:, 1],
                                                           colors=[200, 120, 60]))
+        spheres_ = episode.get("spheres")
+        if spheres_ is not None and len(spheres_):
+            spheres_ = np.asarray(spheres_, np.float32)
+            recording.log(f"{root}/obstacle_spheres", rr.Points3D(spheres_[:, :3], radii=spheres_[:, 3],
+                                                                  colors=[200, 120, 60]))
+        moving, clouds, cloud_valid = (episode.get(k) for k in ("moving_positions", "cloud_points", "cloud_valid"))
         top_paths = episode.get("top_ee_paths")
         targets, perceived = episode.get("target_positions"), episode.get("perceived_positions")
         balls, outlines = episode.get("ball_positions"), episode.get("tray_outlines")
@@ -80,6 +88,13 @@ def record_episodes(path: str | Path, chain: KinematicChain, spheres: LinkSphere
                                                           colors=[240, 120, 20]))
             if outlines is not None:
                 recording.log(f"{root}/tray", rr.LineStrips3D([np.asarray(outlines[step])], colors=[90, 160, 90]))
+            if moving is not None:
+                recording.log(f"{root}/moving_obstacle", rr.Points3D(np.asarray(moving[step])[None],
+                                                                     radii=float(episode.get("moving_radius", 0.05)),
+                                                                     colors=[200, 60, 160]))
+            if clouds is not None:
+                points = np.asarray(clouds[step])[np.asarray(cloud_valid[step], bool)]
+                recording.log(f"{root}/point_cloud", rr.Points3D(points, radii=0.004, colors=[30, 170, 170]))
             if top_paths is not None:
                 recording.log(f"{root}/top_rollouts", rr.LineStrips3D(np.asarray(top_paths[step]), colors=[40, 120, 255]))
     recording.flush()

@@ -1,6 +1,6 @@
 """Obstacle worlds: `World` of frozen primitives (the description users write, shared by the collision
 costs and the simulated scene), its padded array form `PrimitiveWorld` with exact signed distances,
-and voxel SDFs of point clouds."""
+and voxel SDFs of point clouds (scipy on the host, or jitted on a fixed grid)."""
 
 from storm_jax.world.primitives import (
     FAR,
@@ -10,9 +10,17 @@ from storm_jax.world.primitives import (
     world_signed_distance_xyz,
 )
 from storm_jax.world.shapes import Box, Capsule, Sphere, World
-from storm_jax.world.voxel import VoxelSDF, query_sdf, voxel_sdf_from_points
+from storm_jax.world.voxel import (
+    VoxelGrid,
+    VoxelSDF,
+    occupancy_from_cloud,
+    query_sdf,
+    squared_distance_transform,
+    voxel_sdf_from_cloud,
+    voxel_sdf_from_points,
+)
 
 __all__ = [
-    "FAR", "Box", "Capsule", "PrimitiveWorld", "Sphere", "VoxelSDF", "World", "make_world", "query_sdf",
-    "voxel_sdf_from_points", "world_signed_distance", "world_signed_distance_xyz",
+    "FAR", "Box", "Capsule", "PrimitiveWorld", "Sphere", "VoxelGrid", "VoxelSDF", "World", "make_world",
+    "occupancy_from_cloud", "query_sdf", "squared_distance_transform", "voxel_sdf_from_cloud", "voxel_sdf_from_points", "world_signed_distance", "world_signed_distance_xyz",
 ]

@@ -1,10 +1,15 @@
 """A voxel signed distance field from a point cloud, queried with trilinear interpolation in JAX.
 
     sdf = voxel_sdf_from_points(points [N, 3], origin=(x0, y0, z0), shape=(nx, ny, nz), voxel_size=0.02)
+    grid = VoxelGrid(origin=(x0, y0, z0), shape=(nx, ny, nz), voxel_size=0.02)
+    sdf = voxel_sdf_from_cloud(points [N, 3], valid [N], grid)    # the same field, jittable
     d = query_sdf(sdf, query_points [..., 3])      # [...] metres, < 0 inside occupied space
 
-Build (host, numpy/scipy, once per cloud): voxels holding a point are occupied; optionally the
-enclosed cavities are filled (a surface scan of a closed object becomes solid). The Euclidean
+Two builders of the same field. `voxel_sdf_from_points` (host, numpy/scipy, once per cloud):
+voxels holding a point are occupied; optionally the enclosed cavities are filled (a surface scan
+of a closed object becomes solid). `voxel_sdf_from_cloud` (JAX, jit/vmap-able): the same occupancy
+from a fixed-size masked cloud, so a new cloud every perception update is new data, never a
+recompile; it does not fill cavities (a flood fill has no fixed-cost form). Both: the Euclidean
 distance transform of the free space (distance to the nearest occupied voxel centre) and of the
 occupied space give the signed field, shifted by half a voxel so that its zero level lies on the
 occupied voxels' boundary. Query (JAX): trilinear interpolation of the grid; outside the grid,
@@ -14,9 +19,15 @@ points far).
 
 from __future__ import annotations
 
-import numpy as np
+import dataclasses
+import math
+
+import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
+
+from storm_jax.validation import check_int
 
 
 @struct.dataclass
@@ -79,3 +90,149 @@ def query_sdf(sdf: VoxelSDF, points: jnp.ndarray) -> jnp.ndarray:
         weight = jnp.prod(jnp.where(bits == 1, frac, 1.0 - frac), -1)
         value = value + weight * sdf.values[idx[..., 0], idx[..., 1], idx[..., 2]]
     return value + beyond
+
+
+@dataclasses.dataclass(frozen=True)
+class VoxelGrid:
+    """A fixed voxel grid (static: its shape sets the array shapes of every SDF built on it).
+
+    origin [3]: the centre of voxel (0, 0, 0) in the robot base frame [m]; shape (nx, ny, nz), each
+    >= 2; voxel_size [m].
+    """
+
+    origin: tuple[float, float, float]
+    shape: tuple[int, int, int]
+    voxel_size: float
+
+    def __post_init__(self):
+        try:
+            origin = tuple(float(v) for v in self.origin)
+        except (TypeError, ValueError):
+            raise ValueError(f"VoxelGrid.origin must be 3 finite numbers, got {self.origin!r}") from None
+        if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
+            raise ValueError(f"VoxelGrid.origin must be 3 finite numbers, got {self.origin!r}")
+        shape = tuple(self.shape) if isinstance(self.shape, (tuple, list)) else ()
+        if len(shape) != 3:
+            raise ValueError(f"VoxelGrid.shape must be 3 integers >= 2, got {self.shape!r}")
+        shape = tuple(check_int("VoxelGrid.shape entries", n, 2) for n in shape)
+        size = self.voxel_size
+        if isinstance(size, bool) or not isinstance(size, (int, float)) or not (math.isfinite(size) and size > 0):
+            raise ValueError(f"VoxelGrid.voxel_size must be a finite number > 0, got {size!r}")
+        object.__setattr__(self, "origin", origin)
+        object.__setattr__(self, "shape", shape)
+        object.__setattr__(self, "voxel_size", float(size))
+
+    @property
+    def upper(self) -> tuple[float, float, float]:
+        """The centre of the last voxel [3] (the grid spans origin..upper, plus half a voxel around)."""
+        return tuple(o + (n - 1) * self.voxel_size for o, n in zip(self.origin, self.shape))
+
+    def empty_sdf(self) -> VoxelSDF:
+        """The SDF of a grid with nothing in it (every value `voxel_sdf_from_cloud` gives an empty
+        cloud): the placeholder a task's parameters start with before the first perception update."""
+        return VoxelSDF(values=jnp.full(self.shape, _empty_distance(self), jnp.float32),
+                        origin=jnp.asarray(self.origin, jnp.float32),
+                        voxel_size=jnp.asarray(self.voxel_size, jnp.float32))
+
+
+def _empty_distance(grid: VoxelGrid) -> float:
+    # "nothing occupied": the grid's diagonal, finite (no inf reaches a cost or a gradient) and
+    # farther than any voxel of a non-empty grid is from its nearest occupied voxel
+    return float(np.linalg.norm(grid.shape) * grid.voxel_size)
+
+
+# Squared distance [voxels^2] that stands for "no voxel of the set in this row": larger than any
+# real squared distance on a grid of up to 10^4 voxels a side, exact in float32 sums.
+_NONE = 1.0e9
+
+
+def _row_distance_squared(members: jnp.ndarray, axis: int) -> jnp.ndarray:
+    """Squared distance [voxels^2] along `axis` from each voxel to the nearest member of its row.
+
+    O(n) per row: the index of the nearest member on either side comes from a running max / min.
+    """
+    members = jnp.moveaxis(members, axis, 0)
+    n = members.shape[0]
+    index = jnp.arange(n, dtype=jnp.float32).reshape((n,) + (1,) * (members.ndim - 1))
+    left = jax.lax.cummax(jnp.where(members, index, -_NONE), axis=0)
+    right = jax.lax.cummin(jnp.where(members, index, _NONE), axis=0, reverse=True)
+    gap = jnp.minimum(index - left, right - index)
+    return jnp.moveaxis(jnp.minimum(gap * gap, _NONE), 0, axis)
+
+
+def _lower_envelope(squared: jnp.ndarray, axis: int) -> jnp.ndarray:
+    """d(x) = min_i squared(i) + (x - i)^2 along `axis`: one separable pass of the exact EDT.
+
+    Brute force over the row's n sources, unrolled: n element-wise min-adds over the whole grid
+    (n^4 work for an n^3 grid), which XLA fuses into one loop. Measured on the 2-core CPU (64^3,
+    both transforms): 29 ms unrolled, 60 ms as a fori_loop, 190 ms as a [.., n, n] broadcast-and-reduce.
+    """
+    squared = jnp.moveaxis(squared, axis, 0)
+    n = squared.shape[0]
+    x = jnp.arange(n, dtype=jnp.float32).reshape((n,) + (1,) * (squared.ndim - 1))
+    best = None
+    for source in range(n):  # static
+        candidate = squared[source][None] + (x - source) ** 2
+        best = candidate if best is None else jnp.minimum(best, candidate)
+    return jnp.moveaxis(best, 0, axis)
+
+
+def squared_distance_transform(members: jnp.ndarray) -> jnp.ndarray:
+    """Exact squared Euclidean distance [voxels^2] of every voxel to the nearest True voxel of
+    `members` [..., nx, ny, nz] bool (0 on members; >= 1e9 where there is none); jittable.
+
+    Separable (Saito-Toriwaki): the 1-D distance along x, then the lower envelope of parabolas
+    along y and along z. The last three axes are the grid; leading axes are batched.
+    """
+    squared = _row_distance_squared(members, -3)
+    return _lower_envelope(_lower_envelope(squared, -2), -1)
+
+
+def occupancy_from_cloud(points: jnp.ndarray, valid: jnp.ndarray, grid: VoxelGrid) -> jnp.ndarray:
+    """[nx, ny, nz] bool: the voxels holding at least one valid point of `points` [N, 3] (the
+    nearest voxel centre, as `voxel_sdf_from_points` rounds); points outside the grid are dropped."""
+    index = jnp.round((points - jnp.asarray(grid.origin, jnp.float32)) / grid.voxel_size).astype(jnp.int32)
+    shape = jnp.asarray(grid.shape, jnp.int32)
+    inside = valid & jnp.all((index >= 0) & (index < shape), axis=-1)
+    flat = (index[:, 0] * grid.shape[1] + index[:, 1]) * grid.shape[2] + index[:, 2]
+    count = grid.shape[0] * grid.shape[1] * grid.shape[2]
+    flat = jnp.where(inside, flat, count)  # out of range: dropped by the scatter
+    occupied = jnp.zeros(count, bool).at[flat].set(True, mode="drop")
+    return occupied.reshape(grid.shape)
+
+
+def check_cloud(points, valid) -> None:
+    """Shapes and dtypes of a masked cloud: points [N, 3] floating point, valid [N] bool. Checks
+    shapes only (they are static), so it raises before tracing and inside a trace alike."""
+    if jnp.ndim(points) != 2 or jnp.shape(points)[1] != 3:
+        raise ValueError(f"points must be [N, 3], got shape {tuple(jnp.shape(points))}")
+    if not jnp.issubdtype(jnp.result_type(points), jnp.floating):
+        raise TypeError(f"points must be floating point, got dtype {jnp.result_type(points)}")
+    if tuple(jnp.shape(valid)) != (jnp.shape(points)[0],):
+        raise ValueError(f"valid must be [N] = [{jnp.shape(points)[0]}] (one flag per point), got shape "
+                         f"{tuple(jnp.shape(valid))}")
+    if jnp.result_type(valid) != jnp.bool_:
+        raise TypeError(f"valid must be bool, got dtype {jnp.result_type(valid)}")
+
+
+def voxel_sdf_from_cloud(points: jnp.ndarray, valid: jnp.ndarray, grid: VoxelGrid) -> VoxelSDF:
+    """The VoxelSDF [grid.shape] of the valid points of a fixed-size cloud, jittable (see the
+    module docstring): equal to `voxel_sdf_from_points(points[valid], ..., fill_interior=False)`
+    to float32 rounding. An empty cloud (no valid point in the grid) gives `grid.empty_sdf()`.
+
+    points: [N, 3] in the grid's frame (the robot base frame); valid: [N] bool (misses, dropout,
+    the robot's own points are False). N, like the grid, is static: a new cloud of the same size
+    is new data for a jitted caller, not a recompile.
+    """
+    if not isinstance(grid, VoxelGrid):
+        raise TypeError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
+    check_cloud(points, valid)
+    occupied = occupancy_from_cloud(jnp.asarray(points, jnp.float32), valid, grid)
+    squared = squared_distance_transform(jnp.stack([occupied, ~occupied]))  # one batched pass for both
+    outside, depth = jnp.sqrt(squared[0]), jnp.sqrt(squared[1])
+    # the half-voxel shift of voxel_sdf_from_points: its zero level on the occupied voxels' faces
+    signed = jnp.where(occupied, -(depth - 0.5), outside - 0.5) * grid.voxel_size
+    empty = _empty_distance(grid)
+    signed = jnp.where(occupied.any(), jnp.clip(signed, -empty, empty), empty)  # (all occupied: -empty)
+    return VoxelSDF(values=signed.astype(jnp.float32), origin=jnp.asarray(grid.origin, jnp.float32),
+                    voxel_size=jnp.asarray(grid.voxel_size, jnp.float32))

@@ -1,0 +1,200 @@
+"""Simulated depth cameras in the MJX plant, and the closed-loop updates that turn what the plant
+observes into the controller's world (perception in the loop).
+
+    scene = SceneConfig(cameras=(DepthCamera.looking_at(...),), moving_obstacle=MovingObstacle(...))
+    plant = make_plant(robot, control_dt, scene)        # observes: "points", "point_valid", "obstacle_position"
+    cloud = camera_cloud(plant, data, key)              # PointCloud [cameras x P] of one world, jittable
+    update = perception_update(robot.chain, grid, plant)   # the loop's task_update: cloud -> goal.voxel_sdf
+    loop = make_closed_loop(controller, plant, config, task_update=update)
+
+Ray casting is `mujoco.mjx.ray`, vmapped over the pixels (and, in the loop, over the worlds). In
+mujoco-mjx 3.17 it intersects planes, spheres, capsules, ellipsoids, boxes and meshes; cylinders
+and height fields are not supported, so a scene with them would be missing from the cloud (the
+scenes here hold planes, spheres and boxes only; `ray_cast` refuses a model with unsupported
+visible geoms). Like MuJoCo's C `mj_ray` (the tests' reference), it skips geoms whose colour is
+fully transparent. The cast reads the geom poses of the data the plant returns, which MuJoCo
+computed at the start of the period's last simulator step (one 2 ms step old).
+
+The plant casts only at the cameras' rate (`storm_jax.perception.is_frame_step`: 30 Hz in a 50 Hz
+loop is 3 frames every 5 steps) under a `lax.cond` on the step index, which is the same for every
+world, so steps without a frame skip the cast rather than compute and discard it; on those steps
+the observation's cloud is empty and `perception_update` keeps the last world model.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from storm_jax.perception import DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points, is_frame_step, join_clouds
+from storm_jax.sim.plant import Plant, _import_mjx, plant_observation
+from storm_jax.sim.scene import SceneConfig
+from storm_jax.world.shapes import Box
+from storm_jax.world.voxel import VoxelGrid, voxel_sdf_from_cloud
+
+# the geom types mjx.ray intersects (mujoco-mjx 3.17: mujoco/mjx/_src/ray.py)
+RAY_GEOM_TYPES = (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
+                  mujoco.mjtGeom.mjGEOM_ELLIPSOID, mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_MESH)
+
+
+def check_ray_geoms(model: mujoco.MjModel) -> None:
+    """Raises if a visible geom of `model` has a type mjx.ray cannot intersect (it would be
+    invisible to the simulated cameras)."""
+    visible = model.geom_rgba[:, 3] != 0
+    unsupported = sorted({mujoco.mjtGeom(int(t)).name for t in model.geom_type[visible]
+                          if int(t) not in [int(k) for k in RAY_GEOM_TYPES]})
+    if unsupported:
+        from importlib import metadata
+
+        raise ValueError(f"the scene has visible geoms of types {unsupported}, which mjx.ray (mujoco-mjx "
+                         f"{metadata.version('mujoco-mjx')}) cannot intersect: the cameras would not see them")
+
+
+def ray_cast(plant: Plant, data, camera: DepthCamera) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(ranges [P], geom_ids [P]): the distance [m] along each of the camera's unit rays to the
+    first visible geom of one world's MJX data (-1 and geom -1 where the ray hits nothing); jittable."""
+    if not isinstance(camera, DepthCamera):
+        raise TypeError(f"camera must be a DepthCamera, got {type(camera).__name__}")
+    mjx = _import_mjx()
+    model = plant.mjx_model
+    if model.mat_rgba.shape[0] == 0:
+        # mjx.ray (3.17) reads mat_rgba[geom_matid] for every geom, which fails on a model without
+        # materials (ours: the URDF brings none); one opaque row is never selected (geom_matid -1
+        # takes the "no material" branch of its test) and makes the gather valid
+        model = model.replace(mat_rgba=jnp.ones((1, 4), jnp.float32))
+    origin, directions = camera.rays()
+    origin = jnp.asarray(origin)
+    return jax.vmap(lambda direction: mjx.ray(model, data, origin, direction))(jnp.asarray(directions))
+
+
+def camera_cloud(plant: Plant, data, key) -> PointCloud:
+    """The joined cloud [sum of the cameras' pixels] of the scene's cameras (SceneConfig.cameras)
+    for one world's MJX data, with each camera's noise and dropout (keys folded from `key`)."""
+    cameras = plant.scene.cameras
+    if not cameras:
+        raise ValueError("the plant's scene has no cameras: SceneConfig(cameras=(DepthCamera(...),))")
+    clouds = []
+    for index, camera in enumerate(cameras):
+        ranges, _ = ray_cast(plant, data, camera)
+        clouds.append(cloud_from_ranges(camera, jnp.where(ranges < 0, jnp.inf, ranges), jax.random.fold_in(key, index)))
+    return join_clouds(clouds)
+
+
+def cloud_size(scene: SceneConfig) -> int:
+    """Points per cloud of the scene's cameras (the static size of every observation)."""
+    return sum(camera.num_pixels for camera in scene.cameras)
+
+
+def plant_sensors(plant: Plant, data, step, key) -> dict | None:
+    """Everything one world of the MJX plant measures beyond the joints, at control step `step`
+    (a traced int32, the same for every world) with sensor noise from `key`:
+
+    - "ball_position", "ball_velocity" [3] (a tray scene: `plant_observation`);
+    - "obstacle_position" [3]: the moving obstacle's centre now (SceneConfig.moving_obstacle);
+    - "points" [P, 3], "point_valid" [P]: the cameras' cloud on a frame step, else all invalid.
+
+    None when the plant measures nothing more.
+    """
+    observation = dict(plant_observation(plant, data.qpos, data.qvel) or {})
+    if plant.moving_mocap >= 0:
+        observation["obstacle_position"] = plant.scene.moving_obstacle.position(data.time)
+    cameras = plant.scene.cameras
+    if cameras:
+        size = cloud_size(plant.scene)
+
+        def capture(_):
+            cloud = camera_cloud(plant, data, jax.random.fold_in(key, step))
+            return cloud.points, cloud.valid
+
+        def no_frame(_):
+            return jnp.zeros((size, 3), jnp.float32), jnp.zeros(size, bool)
+
+        frame = is_frame_step(step, cameras[0].rate_hz, plant.control_dt)
+        observation["points"], observation["point_valid"] = jax.lax.cond(frame, capture, no_frame, None)
+    return observation or None
+
+
+def perception_update(chain, grid: VoxelGrid, plant: Plant, margin: float = 0.02, spheres_file=None):
+    """The closed loop's task_update for perception: on every camera frame, the observed cloud
+    minus the robot's own points (`filter_robot_points` at the measured joints, spheres inflated by
+    `margin` m) becomes the goal's `voxel_sdf` (`voxel_sdf_from_cloud` on `grid`); between frames
+    the last one stays. The goal must start with a `voxel_sdf` of that grid (`grid.empty_sdf()`).
+    Same shapes every step: the loop compiles once."""
+    if not isinstance(grid, VoxelGrid):
+        raise TypeError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
+    if not isinstance(plant, Plant) or not plant.scene.cameras:
+        raise ValueError("perception_update needs the MJX plant of a scene with cameras (SceneConfig(cameras=...))")
+    if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
+        raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
+    rate, control_dt = plant.scene.cameras[0].rate_hz, plant.control_dt
+
+    def update(step, state, params, observation):
+        if observation is None or "points" not in observation:
+            raise ValueError("perception_update needs a plant whose observation carries a cloud (SceneConfig.cameras)")
+        if getattr(params, "voxel_sdf", None) is None or params.voxel_sdf.values.shape != grid.shape:
+            raise ValueError(f"the task parameters need a voxel_sdf of the grid's shape {grid.shape} to replace "
+                             "(make_goal(..., voxel_sdf=grid.empty_sdf()))")
+
+        def rebuild(params):
+            cloud = PointCloud(observation["points"], observation["point_valid"])
+            cloud = filter_robot_points(chain, state.joint_positions, cloud, margin, spheres_file)
+            return params.replace(voxel_sdf=voxel_sdf_from_cloud(cloud.points, cloud.valid, grid))
+
+        return jax.lax.cond(is_frame_step(step, rate, control_dt), rebuild, lambda params: params, params)
+
+    return update
+
+
+def tracked_obstacle_update(scene: SceneConfig):
+    """The ground-truth task_update of a scene with a moving obstacle: every control step the
+    goal's `world` (the arrays of `scene.obstacle_world(moving=True)`) gets the obstacle where the
+    plant observes it, with no delay and no noise (the reference perception is compared with)."""
+    obstacle = scene.moving_obstacle
+    if obstacle is None:
+        raise ValueError("tracked_obstacle_update needs a scene with a moving_obstacle")
+    world = scene.obstacle_world(moving=True)
+    is_box = isinstance(obstacle.shape, Box)
+    index = (len(world.boxes) if is_box else len(world.spheres)) - 1  # last of its kind
+
+    def update(step, state, params, observation):
+        if observation is None or "obstacle_position" not in observation:
+            raise ValueError("tracked_obstacle_update needs the plant of the scene with the moving obstacle")
+        if getattr(params, "world", None) is None:
+            raise ValueError("the task parameters need a world to update: "
+                             "make_goal(..., world=scene.obstacle_world(moving=True).arrays())")
+        position, current = observation["obstacle_position"], params.world
+        if is_box:
+            current = current.replace(box_centres=current.box_centres.at[index].set(position))
+        else:
+            current = current.replace(sphere_centres=current.sphere_centres.at[index].set(position))
+        return params.replace(world=current)
+
+    return update
+
+
+def compose_updates(*updates):
+    """One task_update (step, state, params, observation) -> params that applies `updates` in order."""
+    if not updates or not all(callable(u) for u in updates):
+        raise TypeError("compose_updates takes one or more task_update functions")
+
+    def update(step, state, params, observation):
+        for each in updates:
+            params = each(step, state, params, observation)
+        return params
+
+    return update
+
+
+def moving_obstacle_path(scene: SceneConfig, times) -> np.ndarray:
+    """[..., 3] numpy: the moving obstacle's centre at times [...] s (for metrics and plots)."""
+    if scene.moving_obstacle is None:
+        raise ValueError("the scene has no moving_obstacle")
+    return np.asarray(scene.moving_obstacle.position(np.asarray(times, np.float32)), np.float64)
+
+
+__all__ = ["RAY_GEOM_TYPES", "camera_cloud", "check_ray_geoms", "cloud_size", "compose_updates", "moving_obstacle_path",
+           "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update"]
