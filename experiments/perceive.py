@@ -1,0 +1,416 @@
+"""Perception in the loop: the controller's world from the true primitives vs from a voxel SDF
+rebuilt from two simulated depth cameras, in the same closed-loop MJX scenes.
+
+Scenes (robot base frame; the floor z = 0 is in every world model):
+  static:   a block and a ball between the start pose and goals beyond them (y < -0.3);
+  crossing: a 6 cm ball on a scripted path (0.3 m/s, from 0.5 s) straight through the hand while
+            the arm holds its start pose; the controller sees it only through the cameras.
+
+World models, both in one compiled loop per scene (switched per world by runtime weights):
+  primitives: `WorldCollisionCost` on the exact shapes, the moving ball moved every control step
+              to where it is (no delay, no noise: the reference);
+  voxel:      `VoxelCollisionCost` on the SDF that `voxel_sdf_from_cloud` rebuilds at the cameras'
+              30 Hz from their cloud (5 mm depth noise, 2 % dropout) minus the robot's own points.
+Both add the learned self-collision term to the reacher's. Per scene and model: success (reached
+and held to the end), min clearance of the link spheres to the obstacles (true geometry, floor
+excluded; < 0: penetration), steps with MJX contact (floor included), and the controller's step
+time and the perception update's time measured on their own (jitted, one world).
+
+Writes DIR/results.json, DIR/cloud_sdf.png (the static scene's cloud and an SDF slice next to the
+true distances) and, with --rerun, DIR/episodes.rrd (episode 0 of each scene and model: the cloud
+re-rendered from the logged joints with the same cameras, the robot spheres, the top rollouts).
+
+    python experiments/perceive.py                                     # 2 scenes x 2 models x 3 episodes
+    python experiments/perceive.py --scenes crossing --episodes 1 --duration 1 --particles 32 --horizon 8
+    python experiments/perceive.py --sdf                               # SDF rebuild / ray-cast bench only
+
+Run time of the default run, 2-core CPU shared with other jobs (2026-12-15): 803 s, of which each
+scene's loop (compile + 6 worlds x 250 steps) took ~280 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common import add_episode_arguments, set_xla_flags
+
+SCENE_NAMES = ("static", "crossing")
+MODELS = ("primitives", "voxel")
+GOAL_CENTRE = np.array([0.45, -0.4, 0.25])
+GOAL_SPREAD = np.array([0.08, 0.06, 0.06])
+GRID = dict(origin=(-0.3, -0.8, 0.0), shape=(64, 72, 40), voxel_size=0.025)
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", nargs="+", default=list(SCENE_NAMES), choices=SCENE_NAMES)
+    parser.add_argument("--episodes", type=int, default=3, help="episodes per scene and world model")
+    parser.add_argument("--duration", type=float, default=5.0, help="simulated seconds per episode")
+    parser.add_argument("--width", type=int, default=48, help="pixels per camera row")
+    parser.add_argument("--height", type=int, default=36, help="pixel rows per camera")
+    parser.add_argument("--sdf", action="store_true",
+                        help="only the bench: jitted SDF rebuild (64^3 grid, 10k / 50k points) against scipy, "
+                             "and the ray cast at a few resolutions; writes DIR/sdf_bench.json")
+    parser.add_argument("--bench-calls", type=int, default=20, help="timed calls per bench row")
+    parser.add_argument("--no-progress", action="store_true")
+    add_episode_arguments(parser, "perceive")
+    parser.set_defaults(particles=200, horizon=20, iterations=2)
+    args = parser.parse_args(argv)
+    if min(args.episodes, args.width, args.height, args.particles, args.horizon, args.iterations,
+           args.bench_calls) < 1 or not args.duration > 0:
+        parser.error("--episodes, --width, --height, --particles, --horizon, --iterations, --bench-calls and "
+                     "--duration must be positive")
+    return args
+
+
+if __name__ == "__main__":
+    parse_args()  # --help and bad arguments answer at once, before the slow imports below
+
+set_xla_flags()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import storm_jax as sj  # noqa: E402
+from storm_jax.costs import VoxelCollisionCost, WorldCollisionCost  # noqa: E402
+from storm_jax.costs.collision import world_clearance  # noqa: E402
+from storm_jax.learned import LearnedSelfCollisionCost  # noqa: E402
+
+
+def cameras(args, noisy: bool = True):
+    """Two cameras 90 degrees apart looking at the workspace (30 Hz)."""
+    noise = dict(depth_noise_std=0.005, dropout=0.02) if noisy else {}
+    target = (0.4, 0.2, 0.3)
+    return (sj.DepthCamera.looking_at((1.5, -0.3, 1.0), target, width=args.width, height=args.height, **noise),
+            sj.DepthCamera.looking_at((0.3, 1.5, 1.0), target, width=args.width, height=args.height, **noise))
+
+
+def scene_config(name: str, robot, args, noisy: bool = True):
+    from storm_jax.sim import MovingObstacle, SceneConfig
+    from storm_jax.world import Box, Sphere, World
+
+    if name == "static":
+        world = World(boxes=(Box(center=(0.45, 0.05, 0.2), half_size=(0.07, 0.07, 0.2)),),
+                      spheres=(Sphere(center=(0.35, -0.15, 0.55), radius=0.07),))
+        return SceneConfig(obstacles=world, cameras=cameras(args, noisy))
+    # crossing: through the start pose's hand, perpendicular to the forearm, at hand height
+    hand = np.asarray(sj.link_pose(robot.chain, robot.configuration("start"))[0], np.float64)
+    direction = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2.0)
+    start, end = hand - 0.56 * direction, hand + 0.56 * direction
+    start[2] = end[2] = hand[2] + 0.03
+    ball = MovingObstacle(shape=Sphere(center=tuple(start), radius=0.06), end=tuple(end), speed=0.3, start_time=0.5)
+    return SceneConfig(moving_obstacle=ball, cameras=cameras(args, noisy))
+
+
+def goals_for(name: str, robot, count: int, seed: int, grid, scene):
+    chain, start = robot.chain, robot.configuration("start")
+    position, rotation = sj.link_pose(chain, start)
+    quaternion = np.asarray(sj.matrix_to_quaternion(rotation), np.float64)
+    quaternion /= np.linalg.norm(quaternion)
+    world = scene.obstacle_world(moving=True).arrays()
+    if name == "crossing":  # hold the start pose
+        return [sj.make_goal(chain, np.asarray(position), quaternion, posture=start, world=world,
+                             voxel_sdf=grid.empty_sdf()) for _ in range(count)]
+    rng = np.random.default_rng(seed)
+    return [sj.make_goal(chain, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion, world=world,
+                         voxel_sdf=grid.empty_sdf(), posture_near=start) for _ in range(count)]
+
+
+def true_clearance(chain, scene, joint_positions, times):
+    """[W, T] closest approach of the link spheres to the obstacles (floor excluded), the moving
+    one where its path has it at each time [T]."""
+    from storm_jax.sim import moving_obstacle_path
+
+    base = scene.obstacle_world(floor=False, moving=True).arrays()
+    if scene.moving_obstacle is None:
+        return np.asarray(jax.jit(lambda q: world_clearance(chain, base, q))(joint_positions))
+    centres = jnp.asarray(moving_obstacle_path(scene, times), jnp.float32)
+
+    def one(q, centre):
+        return world_clearance(chain, base.replace(sphere_centres=base.sphere_centres.at[-1].set(centre)), q)
+
+    return np.asarray(jax.jit(jax.vmap(jax.vmap(one), in_axes=(0, None)))(joint_positions, centres))
+
+
+def perceive_function(robot, plant, grid):
+    """jit: (MJX data, joints, key) -> (filtered cloud, SDF): one perception update of one world."""
+    from storm_jax.sim import camera_cloud
+
+    @jax.jit
+    def perceive(data, q, key):
+        raw = camera_cloud(plant, data, key)
+        cloud = sj.filter_robot_points(robot.chain, q, raw)
+        return raw, cloud, sj.voxel_sdf_from_cloud(cloud.points, cloud.valid, grid)
+
+    return perceive
+
+
+def mjx_data_at(plant, q, time_s=0.0):
+    """MJX data of the scene at joints q and time (the moving obstacle on its path), from C MuJoCo."""
+    import mujoco
+
+    from storm_jax.sim.plant import _import_mjx, place_moving_obstacle
+    from storm_jax.sim import reset_mujoco
+
+    data = reset_mujoco(plant, q)
+    data.time = float(time_s)
+    mujoco.mj_forward(plant.model, place_moving_obstacle(plant, data))
+    return _import_mjx().put_data(plant.model, data)
+
+
+def step_times(robot, config, costs, goal, calls: int):
+    """time_calls of the jitted controller step (one world) with `costs` added to the reacher's."""
+    from common import time_calls
+
+    controller = sj.make_mpc(robot, config, sj.ReachTask(costs=sj.reach_costs() + costs))
+    state = sj.make_state(robot.configuration("start"))
+    params = controller.init(state, goal, jax.random.key(0))
+    return time_calls(controller.mpc_step, [(state, params)], calls, warmup=2)
+
+
+def sdf_bench(args, robot) -> dict:
+    """The SDF rebuild (jitted, 64^3 at 2 cm) at 10k / 50k points vs scipy, and the ray cast."""
+    from common import run_metadata, time_calls, write_json
+    from storm_jax.sim import make_plant, ray_cast
+    from storm_jax.world import VoxelGrid, voxel_sdf_from_points
+
+    grid = VoxelGrid(origin=(-0.3, -0.64, 0.0), shape=(64, 64, 64), voxel_size=0.02)
+    build = jax.jit(lambda p, v: sj.voxel_sdf_from_cloud(p, v, grid))
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    for count in (10_000, 20_000, 50_000):
+        # points on a few spheres' surfaces inside the grid (a scan-like cloud), 10 % invalid
+        centres = rng.uniform(np.asarray(grid.origin) + 0.2, np.asarray(grid.upper) - 0.2, (8, 3))
+        normals = rng.normal(size=(count, 3))
+        points = (centres[rng.integers(0, 8, count)] + 0.12 * normals / np.linalg.norm(normals, axis=1, keepdims=True))
+        points = points.astype(np.float32)
+        valid = rng.random(count) >= 0.1
+        arg_sets = [(jnp.asarray(points), jnp.asarray(valid))]
+        timing = time_calls(build, arg_sets, args.bench_calls, warmup=2)
+        begin = time.perf_counter()
+        reference = voxel_sdf_from_points(points[valid], grid.origin, grid.shape, grid.voxel_size, fill_interior=False)
+        scipy_s = time.perf_counter() - begin
+        error = float(np.abs(np.asarray(build(*arg_sets[0]).values) - np.asarray(reference.values)).max())
+        rows.append(dict(what="sdf", grid="64^3", points=count, jax_median_ms=timing["median_ms"],
+                         jax_p90_ms=timing["p90_ms"], compile_s=timing["compile_s"], scipy_ms=1e3 * scipy_s,
+                         max_abs_difference_m=error))
+        print(f"SDF 64^3 from {count:>6} points: jitted {timing['median_ms']:.1f} ms median (p90 {timing['p90_ms']:.1f}), "
+              f"scipy {1e3 * scipy_s:.1f} ms, max |difference| {error:.1e} m", flush=True)
+    scene = scene_config("crossing", robot, args)
+    plant = make_plant(robot, 0.02, scene)
+    data = mjx_data_at(plant, robot.configuration("start"), 1.5)
+    for width, height in ((48, 36), (96, 72), (160, 120)):
+        camera = sj.DepthCamera.looking_at((1.5, -0.3, 1.0), (0.4, 0.2, 0.3), width=width, height=height)
+        cast = jax.jit(lambda d, camera=camera: ray_cast(plant, d, camera))
+        timing = time_calls(cast, [(data,)], args.bench_calls, warmup=2)
+        rows.append(dict(what="ray_cast", pixels=width * height, resolution=f"{width}x{height}",
+                         geoms=int(plant.model.ngeom), jax_median_ms=timing["median_ms"], jax_p90_ms=timing["p90_ms"],
+                         compile_s=timing["compile_s"]))
+        print(f"ray cast {width}x{height} ({width * height} rays, {plant.model.ngeom} geoms): "
+              f"{timing['median_ms']:.2f} ms median (p90 {timing['p90_ms']:.2f})", flush=True)
+    result = {"metadata": run_metadata(), "rows": rows}
+    args.output.mkdir(parents=True, exist_ok=True)
+    write_json(args.output / "sdf_bench.json", result)
+    print(f"wrote {args.output / 'sdf_bench.json'}")
+    return result
+
+
+def cloud_figure(path, robot, args, grid) -> dict:
+    """PNG of the static scene's cloud (start pose) and an SDF slice next to the true distances;
+    returns the SDF's error against the true signed distance (floor included) in the free space
+    whose nearest surface is an obstacle within 0.2 m."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from storm_jax.sim import make_plant
+    from storm_jax.world import world_signed_distance
+
+    scene = scene_config("static", robot, args)
+    plant = make_plant(robot, 0.02, scene)
+    q = robot.configuration("start")
+    raw, cloud, sdf = perceive_function(robot, plant, grid)(mjx_data_at(plant, q), jnp.asarray(q), jax.random.key(args.seed))
+    points, valid, raw_valid = np.asarray(cloud.points), np.asarray(cloud.valid), np.asarray(raw.valid)
+    axes = [np.asarray(grid.origin[i]) + grid.voxel_size * np.arange(grid.shape[i]) for i in range(3)]
+    centres = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+    truth = np.asarray(world_signed_distance(scene.obstacle_world(floor=True).arrays(), jnp.asarray(centres, jnp.float32)))
+    to_obstacles = np.asarray(world_signed_distance(scene.obstacle_world(floor=False).arrays(),
+                                                    jnp.asarray(centres, jnp.float32)))
+    values = np.asarray(sdf.values)
+    # the free space whose nearest surface is an obstacle within 0.2 m (the well-seen floor left out)
+    near = (to_obstacles > 0) & (to_obstacles < 0.2) & (to_obstacles < centres[..., 2])
+    error = np.abs(values - truth)[near]
+    figure = plt.figure(figsize=(13, 4.6))
+    cloud_axis = figure.add_subplot(1, 3, 1, projection="3d")
+    in_grid = np.all((points >= np.asarray(grid.origin) - 0.5 * grid.voxel_size)
+                     & (points <= np.asarray(grid.upper) + 0.5 * grid.voxel_size), axis=-1)
+    shown = points[valid & in_grid]
+    cloud_axis.scatter(*shown.T, c=shown[:, 2], s=1, cmap="viridis")
+    robot_points = np.asarray(raw.points)[raw_valid & ~valid]
+    cloud_axis.scatter(*robot_points.T, c="0.6", s=1)
+    cloud_axis.set_title(f"cloud in the grid: {len(shown)} points,\n{len(robot_points)} on the robot removed (grey)",
+                         fontsize=9)
+    cloud_axis.set_xlabel("x [m]")
+    cloud_axis.set_ylabel("y [m]")
+    cloud_axis.view_init(elev=35, azim=-30)
+    level = int(round((0.3 - grid.origin[2]) / grid.voxel_size))  # through the block
+    extent = (axes[1][0], axes[1][-1], axes[0][0], axes[0][-1])
+    for column, (field, title) in enumerate(((values, "voxel SDF from the cloud"), (truth, "true signed distance"))):
+        axis = figure.add_subplot(1, 3, 2 + column)
+        image = axis.imshow(field[:, :, level], origin="lower", extent=extent, cmap="RdBu", vmin=-0.1, vmax=0.3)
+        axis.contour(axes[1], axes[0], field[:, :, level], levels=[0.0], colors="k", linewidths=1)
+        axis.set_title(f"{title}, z = {axes[2][level]:.2f} m", fontsize=9)
+        axis.set_xlabel("y [m]")
+        axis.set_ylabel("x [m]")
+        figure.colorbar(image, ax=axis, fraction=0.046, label="m")
+    figure.suptitle(f"static scene, start pose, 2 cameras {args.width}x{args.height}; SDF error in the free space within "
+                    f"0.2 m of an obstacle: median {100 * np.median(error):.1f} cm, p95 {100 * np.percentile(error, 95):.1f} cm",
+                    fontsize=9)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return {"sdf_error_median_m": float(np.median(error)), "sdf_error_p95_m": float(np.percentile(error, 95)),
+            "sdf_error_max_m": float(error.max()), "points_kept": int(valid.sum()),
+            "robot_points_removed": int(len(robot_points)), "cloud_size": int(valid.size)}
+
+
+def rerun_episode(robot, plant, grid, scene, log, world: int, goal, seed: int) -> dict:
+    """One logged episode for the recording, the cloud re-rendered at every step from its joints."""
+    from storm_jax.sim import moving_obstacle_path
+
+    perceive = perceive_function(robot, plant, grid)
+    joints = log.joint_positions[world]
+    clouds, valids = [], []
+    for step, q in enumerate(joints):
+        _, cloud, _ = perceive(mjx_data_at(plant, q, (step + 1) * log.control_dt), jnp.asarray(q),
+                               jax.random.fold_in(jax.random.key(seed), step))
+        clouds.append(np.asarray(cloud.points))
+        valids.append(np.asarray(cloud.valid))
+    episode = dict(joint_positions=joints, goal_position=goal.position, goal_quaternion=goal.quaternion,
+                   top_ee_paths=log.top_ee_paths[world], cloud_points=np.stack(clouds), cloud_valid=np.stack(valids),
+                   boxes=np.asarray([(b.center, b.half_size) for b in scene.obstacles.boxes], np.float32).reshape(-1, 2, 3),
+                   spheres=np.asarray([s.center + (s.radius,) for s in scene.obstacles.spheres], np.float32).reshape(-1, 4))
+    if scene.moving_obstacle is not None:
+        episode.update(moving_positions=moving_obstacle_path(scene, log.time), moving_radius=scene.moving_obstacle.shape.radius)
+    return episode
+
+
+def run_scene(name, robot, args, grid, recorded) -> dict:
+    from common import run_reporting
+    from storm_jax.sim import LoopConfig, compose_updates, episode_metrics, make_closed_loop, make_plant, \
+        perception_update, tracked_obstacle_update
+
+    chain = robot.chain
+    scene = scene_config(name, robot, args)
+    config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, iterations=args.iterations)
+    costs = (LearnedSelfCollisionCost(), WorldCollisionCost(), VoxelCollisionCost())
+    controller = sj.make_mpc(robot, config, sj.ReachTask(costs=sj.reach_costs() + costs))
+    plant = make_plant(robot, config.control_dt, scene)
+    updates = [perception_update(chain, grid, plant)]
+    if scene.moving_obstacle is not None:
+        updates.insert(0, tracked_obstacle_update(scene))
+    steps = int(round(args.duration / config.control_dt))
+    loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps, log_top_paths=args.rerun),
+                            task_update=compose_updates(*updates))
+    goals = goals_for(name, robot, args.episodes, args.seed, grid, scene)
+    episodes = args.episodes
+    # worlds: the episodes with the primitives, then the same episodes with the voxel SDF
+    weights = ([{"voxel_collision": {"weight": 0.0}}] * episodes + [{"world_collision": {"weight": 0.0}}] * episodes)
+    starts = np.repeat(robot.configuration("start")[None], 2 * episodes, 0)
+    keys = list(jax.random.split(jax.random.key(args.seed), episodes)) * 2  # paired: the same key per episode
+    began = time.perf_counter()
+    log = run_reporting(loop, f"{name}: {2 * episodes} worlds x {steps} steps", starts, goals * 2, keys, weights=weights)
+    loop_s = time.perf_counter() - began
+    metrics = episode_metrics(log, chain)
+    clearance = true_clearance(chain, scene, log.joint_positions, log.time)
+    timing_goal = goals[0]
+    timings = {
+        "primitives": step_times(robot, config, (LearnedSelfCollisionCost(), WorldCollisionCost()), timing_goal,
+                                 args.bench_calls),
+        "voxel": step_times(robot, config, (LearnedSelfCollisionCost(), VoxelCollisionCost()), timing_goal,
+                            args.bench_calls),
+    }
+    from common import time_calls
+
+    perceive = perceive_function(robot, plant, grid)
+    data = mjx_data_at(plant, robot.configuration("start"), 1.0)
+    perception_timing = time_calls(lambda d, q, k: perceive(d, q, k)[2], [(data, jnp.asarray(robot.configuration("start")),
+                                                                            jax.random.key(0))], args.bench_calls, 2)
+    record = {"loop_wall_s": round(loop_s, 1), "steps": steps, "perception_update_ms": perception_timing["median_ms"],
+              "models": {}}
+    for index, model in enumerate(MODELS):
+        rows = slice(index * episodes, (index + 1) * episodes)
+        closest = clearance[rows].min(-1)
+        reached = metrics["reached"][rows]
+        record["models"][model] = {
+            "success_rate": float(metrics["success"][rows].mean()),
+            "min_clearance_m": float(closest.min()),
+            "median_min_clearance_m": float(np.median(closest)),
+            "scene_contact_steps_mean": float(metrics["scene_contact_steps"][rows].mean()),
+            "self_contact_steps_mean": float(metrics["self_contact_steps"][rows].mean()),
+            "median_time_to_reach_s": (float(np.median(metrics["time_to_reach"][rows][reached])) if reached.any() else None),
+            "median_final_position_error_m": float(np.median(metrics["final_position_error"][rows])),
+            "controller_step_ms": timings[model]["median_ms"],
+            "controller_step_p90_ms": timings[model]["p90_ms"],
+            "episodes": [{"success": bool(s), "min_clearance_m": float(c), "scene_contact_steps": int(k),
+                          "final_position_error_m": float(e)}
+                         for s, c, k, e in zip(metrics["success"][rows], closest, metrics["scene_contact_steps"][rows],
+                                               metrics["final_position_error"][rows])],
+        }
+        if args.rerun:
+            recorded.append(rerun_episode(robot, plant, grid, scene, log, index * episodes, goals[0], args.seed))
+    return record
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from common import format_table, record_rerun, run_metadata, write_json
+    from storm_jax.world import VoxelGrid
+
+    robot = sj.load_robot("franka_panda")
+    if args.sdf:
+        sdf_bench(args, robot)
+        return 0
+    grid = VoxelGrid(**GRID)
+    began = time.perf_counter()
+    results = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, "grid": GRID,
+               "metadata": run_metadata(), "scenes": {}}
+    print(f"{len(args.scenes)} scene(s) x {len(MODELS)} world models x {args.episodes} episode(s) of {args.duration:g} s, "
+          f"{args.particles} particles x {args.horizon} steps x {args.iterations} iterations, 2 cameras "
+          f"{args.width}x{args.height} at 30 Hz, SDF grid {GRID['shape']} x {GRID['voxel_size']} m", flush=True)
+    recorded, rows = [], []
+    for name in args.scenes:
+        record = run_scene(name, robot, args, grid, recorded)
+        results["scenes"][name] = record
+        for model, values in record["models"].items():
+            rows.append({"scene": name, "model": model, **values, "perception_ms": record["perception_update_ms"]
+                         if model == "voxel" else None})
+    args.output.mkdir(parents=True, exist_ok=True)
+    results["cloud_sdf"] = cloud_figure(args.output / "cloud_sdf.png", robot, args, grid)
+    results["wall_time_s"] = round(time.perf_counter() - began, 1)
+    write_json(args.output / "results.json", results)
+    for row in rows:
+        row["min_clearance_cm"] = 100 * row["min_clearance_m"]
+        row["success_percent"] = 100 * row["success_rate"]
+    print(format_table(rows, [("scene", "scene", ""), ("model", "world model", ""), ("success_percent", "success %", ".0f"),
+                              ("min_clearance_cm", "min clearance cm", "+.1f"),
+                              ("scene_contact_steps_mean", "contact steps", ".1f"),
+                              ("controller_step_ms", "step ms", ".1f"), ("perception_ms", "perception ms", ".1f")]))
+    cloud = results["cloud_sdf"]
+    print(f"static scene SDF vs true distances (free space within 0.2 m of an obstacle): median "
+          f"{100 * cloud['sdf_error_median_m']:.1f} cm, p95 {100 * cloud['sdf_error_p95_m']:.1f} cm")
+    written = [args.output / "results.json", args.output / "cloud_sdf.png"]
+    if args.rerun:
+        written.append(record_rerun(args.output / "episodes.rrd", robot, recorded, 0.02))
+    print(f"wrote {', '.join(str(p) for p in written)} ({results['wall_time_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
