@@ -61,9 +61,6 @@ class MPCConfig:
     num_null_particles: int = 5  # zero-acceleration particles
     # One particle per time T [s]: decelerate from the measured velocity to rest in T, then stay.
     brake_times: tuple[float, ...] = (0.1, 0.3)
-    # One particle per time T [s]: from the measured state to the task's target configuration
-    # (Task.target_configuration, e.g. the goal's IK posture) at rest in T, then stay; () = none.
-    seek_times: tuple[float, ...] = ()
     include_mean_particle: bool = True  # the current mean as one particle
     max_acceleration: float | None = 5.0  # clamp on sampled accelerations (and the chain's limits)
     shift_steps: int = 1
@@ -97,17 +94,13 @@ class MPCConfig:
         object.__setattr__(self, "brake_times", tuple(float(t) for t in self.brake_times))
         if not all(t > 0 and t == t for t in self.brake_times):
             raise ValueError(f"MPCConfig.brake_times must be durations > 0 [s], got {self.brake_times!r}")
-        object.__setattr__(self, "seek_times", tuple(float(t) for t in self.seek_times))
-        if not all(t > 0 and t == t for t in self.seek_times):
-            raise ValueError(f"MPCConfig.seek_times must be durations > 0 [s], got {self.seek_times!r}")
-        reserved = self.num_particles - self.num_sampled_particles
+        reserved = self.num_null_particles + int(self.include_mean_particle) + len(self.brake_times)
         try:  # the real minimum: the reserved particles plus one sampled one
             check_int("MPCConfig.num_particles", self.num_particles, reserved + 1)
         except ValueError as error:
-            raise ValueError(f"{error}: {reserved} are null, mean, brake and seek particles (num_null_particles "
+            raise ValueError(f"{error}: {reserved} are null, mean and brake particles (num_null_particles "
                              f"{self.num_null_particles}, include_mean_particle {self.include_mean_particle}, "
-                             f"brake_times {self.brake_times}, seek_times {self.seek_times}) and at least one "
-                             "must be sampled") from None
+                             f"brake_times {self.brake_times}) and at least one must be sampled") from None
         if self.num_top_paths > self.num_particles:
             raise ValueError("num_top_paths cannot exceed num_particles")
         if self.shift_steps >= self.horizon:
@@ -147,8 +140,7 @@ class MPCConfig:
 
     @property
     def num_sampled_particles(self) -> int:
-        return (self.num_particles - self.num_null_particles - int(self.include_mean_particle) - len(self.brake_times)
-                - len(self.seek_times))
+        return self.num_particles - self.num_null_particles - int(self.include_mean_particle) - len(self.brake_times)
 
     def replace(self, **changes) -> "MPCConfig":
         return dataclasses.replace(self, **changes)

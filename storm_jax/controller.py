@@ -13,7 +13,7 @@ sweep through one compiled step (`controller.with_weights`).
 `make_mpc` composes the pipeline's stages, each exposed on the returned `Controller` (the latency
 benchmark times these same functions): `rollout` (integration + kinematics of one particle),
 `trajectory_costs` (the task's terms, with the terminal ones), `discounted_costs` (all particles),
-`particle_controls` (sampled, mean, null, brake and seek particles), `update` (the MPPI update) and
+`particle_controls` (sampled, mean, null and brake particles), `update` (the MPPI update) and
 `shift` (the warm start), and `step_outputs` (command, carried params and diagnostics).
 """
 
@@ -161,36 +161,6 @@ def brake_profile(dt, brake_times) -> np.ndarray:
     return np.asarray(profiles, np.float32).reshape(len(profiles), dt.shape[0])
 
 
-def seek_profile(dt, seek_times) -> np.ndarray:
-    """[len(seek_times), 2, horizon]: per seek particle, the accelerations per unit start velocity
-    (row 0) and per unit displacement to the target (row 1).
-
-    A seek particle goes from the start state (q0, qd0) to rest at q0 + displacement by the end of
-    the step nearest T (at least the second step; at most the last), then stays: step h gets
-    acceleration profile[0, h] * qd0 + profile[1, h] * displacement. The shape is a minimum-jerk
-    acceleration plus a linearly fading one (to absorb qd0), both taken at the step midpoints, with
-    their two amplitudes solved so that the controller's integrator (semi-implicit Euler over the
-    variable dt, storm_jax.integrate) lands exactly on the end state. Clipped to the acceleration
-    limit like every particle, so a far target is reached later than T.
-    """
-    dt = np.asarray(dt, np.float64)
-    ends = np.cumsum(dt)
-    profiles = []
-    for duration in seek_times:
-        last = int(np.clip(np.argmin(np.abs(ends - float(duration))), min(1, len(dt) - 1), len(dt) - 1))
-        inside = np.arange(len(dt)) <= last
-        tau = np.where(inside, (ends - dt / 2) / ends[last], 0.0)
-        shapes = np.stack([60 * tau - 180 * tau**2 + 120 * tau**3, 1.0 - tau]) * inside  # [2, H]
-        velocity_gain = (shapes * dt).sum(-1)  # velocity change at `last` per unit amplitude [2]
-        position_gain = (np.cumsum(np.cumsum(shapes * dt, -1) * inside * dt, -1))[:, last]  # [2]
-        # [amplitudes] = inverse([[velocity_gain], [position_gain]]) @ [-qd0, displacement - qd0 t]
-        inverse = np.linalg.inv(np.stack([velocity_gain, position_gain]))
-        per_velocity = inverse @ np.array([-1.0, -ends[last]])
-        per_displacement = inverse @ np.array([0.0, 1.0])
-        profiles.append(np.stack([per_velocity @ shapes, per_displacement @ shapes]))
-    return np.asarray(profiles, np.float32).reshape(len(profiles), 2, dt.shape[0])
-
-
 # A measured velocity this many times the joint's limit is not noise: the wrong unit (deg/s is 57x),
 # the wrong joint order, or a robot out of control. The plan would start from it and keep it.
 VELOCITY_LIMIT_FACTOR = 1.5
@@ -240,8 +210,7 @@ class Controller(NamedTuple):
     rollout: Callable  # (state, controls [H, dof]) -> Rollout
     trajectory_costs: Callable  # (rollout, task_params, weights) -> ({name: [H]}, total [H])
     discounted_costs: Callable  # (state, task_params, weights, controls [P, H, dof]) -> (rollouts, [P])
-    particle_controls: Callable  # (policy, noise [sampled, H, dof], start velocities [dof], displacement [dof]) -> [P, H, dof]
-    seek_displacement: Callable  # (start state, task params) -> [dof] toward Task.target_configuration
+    particle_controls: Callable  # (policy, noise [sampled, H, dof], start velocities [dof]) -> [P, H, dof]
     update: Callable  # (policy, controls [P, H, dof], costs [P], temperature) -> policy (the MPPI update)
     shift: Callable  # (policy) -> policy shifted one control period (the warm start)
     step_outputs: Callable  # (state, policy, key, controls, totals, params) -> mpc_step's outputs
@@ -314,7 +283,6 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
                   if config.shift_mode == "time" else None)
     noise_scale = jnp.asarray(config.particle_noise_scales()[:, None, None], jnp.float32)  # [sampled, 1, 1]
     brake_profiles = jnp.asarray(brake_profile(dt, config.brake_times))  # [brakes, H]
-    seek_profiles = jnp.asarray(seek_profile(dt, config.seek_times))  # [seekers, 2, H]
     terminal_names = {term.name: TERMINAL_PREFIX + term.name for term in task.terminal_costs}
     reach_centre, reach_radius = reach_sphere(chain)
 
@@ -371,20 +339,10 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
         _, per_step = jax.vmap(trajectory_costs, in_axes=(0, None, None))(rollouts, task_params, weights)
         return rollouts, discounted(per_step)
 
-    def seek_displacement(state: RobotState, task_params) -> jnp.ndarray:
-        """[dof] from the start state to the task's target configuration (0: none, or inactive)."""
-        target = task.target_configuration(task_params) if config.seek_times else None
-        if target is None:
-            return jnp.zeros(dof, jnp.float32)
-        configuration, active = target
-        return jnp.where(active, jnp.asarray(configuration, jnp.float32) - state.joint_positions, 0.0)
+    def particle_controls(policy: GaussianPolicy, noise: jnp.ndarray, start_velocities: jnp.ndarray) -> jnp.ndarray:
+        """Sampled, mean, null and brake particles, clipped: [particles, H, dof].
 
-    def particle_controls(policy: GaussianPolicy, noise: jnp.ndarray, start_velocities: jnp.ndarray,
-                          displacement: jnp.ndarray | None = None) -> jnp.ndarray:
-        """Sampled, mean, null, brake and seek particles, clipped: [particles, H, dof].
-
-        noise [sampled, H, dof]; start_velocities [dof]: the brake and seek particles decelerate
-        from them; displacement [dof]: where the seek particles go (seek_displacement; None: 0).
+        noise [sampled, H, dof]; start_velocities [dof]: the brake particles decelerate from them.
         """
         sampled = policy.mean + jnp.sqrt(policy.covariance) * noise_scale * noise  # [sampled, H, dof]
         parts = [sampled]
@@ -394,9 +352,6 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
             parts.append(jnp.zeros((config.num_null_particles, horizon, dof), jnp.float32))
         if config.brake_times:
             parts.append(-brake_profiles[:, :, None] * start_velocities)
-        if config.seek_times:
-            displacement = jnp.zeros(dof, jnp.float32) if displacement is None else displacement
-            parts.append(seek_profiles[:, 0, :, None] * start_velocities + seek_profiles[:, 1, :, None] * displacement)
         controls = jnp.concatenate(parts, axis=0)
         return jnp.clip(controls, -acceleration_limit, acceleration_limit)
 
@@ -415,13 +370,11 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
         return shift_policy(policy, config.shift_steps, config.shift_fill)
 
     def optimise(state, params: MPCParams):
-        displacement = seek_displacement(state, params.task_params)
-
         def iteration(_, carry):
             policy, key, _, _ = carry
             key, noise_key = jax.random.split(key)
             noise = bank if bank is not None else sample_noise(config.sampler, noise_key, num_sampled, horizon, dof)
-            controls = particle_controls(policy, noise, state.joint_velocities, displacement)
+            controls = particle_controls(policy, noise, state.joint_velocities)
             _, totals = discounted_costs(state, params.task_params, params.weights, controls)
             return update(policy, controls, totals, params.temperature), key, controls, totals
 
@@ -556,6 +509,5 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
 
     return Controller(init=init, step=step, mpc_step=jitted_step, step_batch=step_batch, with_weights=with_weights,
                       default_weights=default_weights, rollout=rollout, trajectory_costs=trajectory_costs,
-                      discounted_costs=discounted_costs, particle_controls=particle_controls,
-                      seek_displacement=seek_displacement, update=update,
+                      discounted_costs=discounted_costs, particle_controls=particle_controls, update=update,
                       shift=shift, step_outputs=step_outputs, config=config, task=task, chain=chain, dt=dt)

@@ -252,50 +252,6 @@ def test_brake_particles_come_to_rest_at_their_time(panda):
     np.testing.assert_allclose(controls[-2:], np.clip(-profiles[:2, :, None] * velocity, -5.0, 5.0), atol=1e-6)
 
 
-def test_seek_particles_land_at_rest_on_the_target_configuration(panda):
-    """seek_profile: from (q0, qd0) to rest at q0 + displacement at the step nearest T, then at rest
-    (oracle: a plain numpy loop of semi-implicit Euler over the variable dt)."""
-    from storm_jax.controller import seek_profile
-
-    dt = sj.dt_schedule(30, 0.02, 0.2).astype(np.float64)
-    ends = np.cumsum(dt)
-    rng = np.random.default_rng(3)
-    profiles = seek_profile(dt, (0.3, 1.0, 50.0)).astype(np.float64)
-    assert profiles.shape == (3, 2, 30)
-    for profile, duration in zip(profiles, (0.3, 1.0, 50.0)):
-        last = int(np.argmin(np.abs(ends - min(duration, ends[-1]))))
-        start, velocity, displacement = rng.normal(size=(3, 7))
-        accelerations = profile[0][:, None] * velocity + profile[1][:, None] * displacement
-        q, qd, rows = start.copy(), velocity.copy(), []
-        for h in range(30):
-            qd = qd + dt[h] * accelerations[h]
-            q = q + dt[h] * qd
-            rows.append((q.copy(), qd.copy()))
-        for q, qd in rows[last:]:
-            np.testing.assert_allclose(q, start + displacement, atol=1e-5)
-            np.testing.assert_allclose(qd, 0.0, atol=1e-5)
-        assert np.abs(rows[last - 1][1]).max() > 1e-3  # still moving one step before
-
-    config = sj.MPCConfig(num_particles=40, horizon=30, seek_times=(1.0, 2.0))
-    assert config.num_sampled_particles == 40 - 5 - 1 - 2 - 2
-    controller = sj.make_mpc(panda, config)
-    state = sj.make_state(START)
-    posture = np.asarray(START, np.float32) + 0.3
-    goal = sj.make_goal(panda, reachable_goals(panda, 1, seed=2)[0].position, posture=posture)
-    displacement = controller.seek_displacement(state, goal)
-    np.testing.assert_allclose(displacement, 0.3, atol=1e-6)
-    policy = sj.GaussianPolicy(jnp.zeros((30, 7)), jnp.full(7, 0.1))
-    controls = np.asarray(controller.particle_controls(policy, jnp.zeros((config.num_sampled_particles, 30, 7)),
-                                                       jnp.zeros(7), displacement))
-    expected = seek_profile(sj.dt_schedule(30, 0.02, 0.2), (1.0, 2.0))[:, 1, :, None] * 0.3
-    np.testing.assert_allclose(controls[-2:], np.broadcast_to(expected, (2, 30, 7)), atol=1e-6)  # the last two
-    # a goal without a posture (make_goal's joint-range filler, posture_weight 0): no target
-    filler = sj.make_goal(panda, goal.position)
-    np.testing.assert_allclose(controller.seek_displacement(state, filler), 0.0)
-    with pytest.raises(ValueError, match="seek_times"):
-        sj.MPCConfig(seek_times=(1.0, -1.0))
-
-
 def test_noise_scales_split_the_sampled_particles(panda):
     config = sj.MPCConfig(num_particles=106, horizon=6, brake_times=(), noise_scales=((1.0, 0.7), (0.1, 0.3)))
     scales = config.particle_noise_scales()

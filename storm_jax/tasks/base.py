@@ -79,12 +79,6 @@ class Task:
         lies beyond the arm's reach: StepInfo.goal_beyond_reach), or None (the base: no such point)."""
         return None
 
-    def target_configuration(self, params):
-        """(joint positions [dof], active [] bool) the seek particles (MPCConfig.seek_times) head
-        for, or None (the base: no such configuration; seek particles then come to rest where they
-        start). `active` False (e.g. a goal without a posture) does the same for one call."""
-        return None
-
     def log(self, params) -> dict:
         """{name: array} recorded by the closed loop at every step (e.g. the current target)."""
         return {}

@@ -181,10 +181,6 @@ class ReachTask(Task):
     def target_position(self, params: Goal):
         return params.position
 
-    def target_configuration(self, params: Goal):
-        # the posture PostureCost pulls toward; make_goal's joint-range filler (weight 0) is none
-        return params.posture, jnp.asarray(params.posture_weight) > 0
-
     def log(self, params: Goal) -> dict:
         return {"goal_position": params.position, "goal_quaternion": params.quaternion}
 
