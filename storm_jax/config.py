@@ -8,6 +8,9 @@ from storm_jax.sampling import SamplerConfig
 from storm_jax.validation import check_int
 
 COVARIANCE_TYPES = ("scalar", "per_joint")
+# What `StepInfo` holds (MPCConfig.info): "full" everything; "costs" the costs (mean, best, per
+# term), the covariance and the reach check; "none" nothing (the command and the params only).
+INFO_LEVELS = ("none", "costs", "full")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +74,11 @@ class MPCConfig:
     shift_mode: str = "index"
     command_from: str = "mean"  # or "best": the first action of the lowest-cost particle
     num_top_paths: int = 5  # end-effector paths of the best particles in `info`
+    # How much of StepInfo a step computes (static): "full" (every field), "costs" (total, best and
+    # per-term costs, covariance, goal_beyond_reach: one extra rollout, of the mean) or "none" (no
+    # diagnostics: every StepInfo field is None, nothing is re-rolled). The command and the new
+    # params do not depend on it.
+    info: str = "full"
 
     sampler: SamplerConfig = SamplerConfig()
     state_limit_tolerance: float = 0.02  # how far [rad or m] a measured state may lie past its limits
@@ -120,6 +128,9 @@ class MPCConfig:
             raise ValueError(f"shift_fill must be 'repeat' or 'zero', got {self.shift_fill!r}")
         if self.shift_mode not in ("index", "time"):
             raise ValueError(f"shift_mode must be 'index' or 'time', got {self.shift_mode!r}")
+        if self.info not in INFO_LEVELS:
+            raise ValueError(f"MPCConfig.info must be one of {INFO_LEVELS} (how much of StepInfo a step computes), "
+                             f"got {self.info!r}")
         if self.command_from not in ("mean", "best"):
             raise ValueError(f"command_from must be 'mean' or 'best', got {self.command_from!r}")
         if self.max_acceleration is not None and not self.max_acceleration > 0:

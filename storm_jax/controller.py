@@ -10,6 +10,21 @@ MPPI temperature are all part of `params`: changing any of them every call does 
 `jax.vmap(controller.mpc_step)` over params that differ only in their weights runs a whole weight
 sweep through one compiled step (`controller.with_weights`).
 
+A loop that only needs the command: `MPCConfig(info="none")` (no diagnostics are computed;
+`StepInfo`'s fields are None) or "costs" (the costs only). The command and the params are the
+same at every level.
+
+Compiling before the loop (so its first call does not pay seconds of compile):
+
+    compiled = controller.compile(state, params)        # checks the inputs, lowers, compiles
+    command, params, info = compiled(state, params)     # no checks; the same shapes and dtypes only
+
+`compile(..., batch=True)` does the same for `jax.vmap(mpc_step)` over stacked problems, and
+`donate_params=True` lets the step reuse the params' buffers (read its caveat). To keep compiled
+executables across processes, turn on JAX's persistent compilation cache yourself before the
+first compile, e.g. `jax.config.update("jax_compilation_cache_dir", "/tmp/jax-cache")`: storm_jax
+sets no JAX option.
+
 `make_mpc` composes the pipeline's stages, each exposed on the returned `Controller` (the latency
 benchmark times these same functions): `rollout` (integration + kinematics of one particle),
 `trajectory_costs` (the task's terms, with the terminal ones), `discounted_costs` (all particles),
@@ -61,19 +76,27 @@ class MPCParams:
 
 @struct.dataclass
 class StepInfo:
-    """Diagnostics of one step (all for the updated mean unless named otherwise)."""
+    """Diagnostics of one step (all for the updated mean unless named otherwise).
 
-    total_cost: jnp.ndarray  # [] discounted cost of the mean trajectory
-    best_cost: jnp.ndarray  # [] lowest discounted cost among the sampled particles
-    term_costs: dict  # {name: [] discounted cost of the mean trajectory}
-    mean_trajectory: JointTrajectory  # [horizon, dof] each
-    best_trajectory: JointTrajectory
-    mean_ee_path: jnp.ndarray  # [horizon, 3]
-    top_ee_paths: jnp.ndarray  # [num_top_paths, horizon, 3]
-    covariance: jnp.ndarray  # [dof]
+    How much is computed is static (`MPCConfig.info`, recorded here as `level`): "full" fills
+    every field; "costs" the costs, the covariance and goal_beyond_reach (the trajectories and
+    paths are None); "none" nothing (every field None: no rollout is re-run for it). A field that
+    is None is absent, not zero: the structure is fixed per level, so jit and vmap see the same
+    pytree every call.
+    """
+
+    total_cost: jnp.ndarray | None = None  # [] discounted cost of the mean trajectory
+    best_cost: jnp.ndarray | None = None  # [] lowest discounted cost among the sampled particles
+    term_costs: dict | None = None  # {name: [] discounted cost of the mean trajectory}
+    mean_trajectory: JointTrajectory | None = None  # [horizon, dof] each
+    best_trajectory: JointTrajectory | None = None
+    mean_ee_path: jnp.ndarray | None = None  # [horizon, 3]
+    top_ee_paths: jnp.ndarray | None = None  # [num_top_paths, horizon, 3]
+    covariance: jnp.ndarray | None = None  # [dof]
     # [] m: how far the task's target lies outside the sphere the end-effector can reach
     # (kinematics.reach_sphere; 0 inside it, and for tasks without a target position)
-    goal_beyond_reach: jnp.ndarray
+    goal_beyond_reach: jnp.ndarray | None = None
+    level: str = struct.field(pytree_node=False, default="full")  # MPCConfig.info of the step
 
 
 def make_state(joint_positions, joint_velocities=None, joint_accelerations=None, robot=None) -> RobotState:
@@ -205,6 +228,9 @@ class Controller(NamedTuple):
     step: Callable  # (state, params) -> (JointCommand, MPCParams, StepInfo): checks inputs, then mpc_step
     mpc_step: Callable  # the same, jitted, no checks
     step_batch: Callable  # (states, params) stacked [B, ...]: checks the batch, then jax.vmap(mpc_step), jitted
+    # (state, params, batch=False, donate_params=False) -> the step compiled ahead of time for these
+    # example inputs (checked as step / step_batch check them): see `compile_step` below
+    compile: Callable
     with_weights: Callable  # (params, weights={name: {field: value}}, temperature=None) -> MPCParams (checked)
     default_weights: Callable  # () -> {name: {field: value}} the task's configured weights
     rollout: Callable  # (state, controls [H, dof]) -> Rollout
@@ -369,50 +395,75 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
             return policy.replace(mean=time_shift @ policy.mean)
         return shift_policy(policy, config.shift_steps, config.shift_fill)
 
+    # The last iteration's particles (controls [P, H, dof], costs [P]) leave the loop only when the
+    # epilogue reads them: for diagnostics (info "costs" / "full") or the best particle's command.
+    keep_particles = config.info != "none" or config.command_from == "best"
+
     def optimise(state, params: MPCParams):
         def iteration(_, carry):
-            policy, key, _, _ = carry
+            policy, key = carry[0], carry[1]
             key, noise_key = jax.random.split(key)
             noise = bank if bank is not None else sample_noise(config.sampler, noise_key, num_sampled, horizon, dof)
             controls = particle_controls(policy, noise, state.joint_velocities)
             _, totals = discounted_costs(state, params.task_params, params.weights, controls)
-            return update(policy, controls, totals, params.temperature), key, controls, totals
+            policy = update(policy, controls, totals, params.temperature)
+            return (policy, key, controls, totals) if keep_particles else (policy, key)
 
+        start = (shift(params.policy), params.key)
+        if not keep_particles:
+            return jax.lax.fori_loop(0, config.iterations, iteration, start) + (None, None)
         empty = (jnp.zeros((config.num_particles, horizon, dof), jnp.float32), jnp.zeros(config.num_particles, jnp.float32))
-        return jax.lax.fori_loop(0, config.iterations, iteration, (shift(params.policy), params.key) + empty)
+        return jax.lax.fori_loop(0, config.iterations, iteration, start + empty)
 
     def step_outputs(state: RobotState, policy: GaussianPolicy, key, controls, totals, params: MPCParams):
-        """The end of a step: the command, the carried params and the diagnostics, from the last
-        iteration's policy, particle controls [particles, H, dof] and discounted costs [particles]."""
-        _, top = jax.lax.top_k(-totals, max(config.num_top_paths, 1))
-        best_controls = controls[top[0]]
+        """The end of a step: the command, the carried params and the diagnostics (as much as
+        MPCConfig.info asks for), from the last iteration's policy, particle controls [particles,
+        H, dof] and discounted costs [particles] (both may be None with info "none" and
+        command_from "mean": nothing reads them then)."""
         mean = jnp.clip(policy.mean, -acceleration_limit, acceleration_limit)
-        # Mean, best and the top paths re-run as one batch rather than three rollouts: the same
-        # time on the CPU (measured); on a GPU, where this epilogue is latency-bound (0.29 ms of a
-        # 0.50 ms step on an H100), fewer separate kernel strings (not measured yet).
-        shown = jnp.concatenate([mean[None], best_controls[None], controls[top[: config.num_top_paths]]], 0)
-        shown_rollouts = jax.vmap(rollout, in_axes=(None, 0))(state, shown)
-        mean_rollout = jax.tree_util.tree_map(lambda x: x[0], shown_rollouts)
-        best_rollout = jax.tree_util.tree_map(lambda x: x[1], shown_rollouts)
-        terms, total = trajectory_costs(mean_rollout, params.task_params, params.weights)
-
-        first = (mean if config.command_from == "mean" else best_controls)[0]
+        best = None if totals is None else jnp.argmin(totals)  # the first of equal minima, as top_k's
+        if config.command_from == "mean":
+            first = mean[0]
+        else:
+            first = controls[best, 0]
         velocity = state.joint_velocities + config.control_dt * first
         command = JointCommand(state.joint_positions + config.control_dt * velocity, velocity, first)
+        carried = params.replace(policy=policy, key=key, command=command)
+        if config.info == "none":
+            return command, carried, StepInfo(level="none")
+        if config.info == "costs":
+            mean_rollout = rollout(state, mean)
+            shown_rollouts = None
+        else:
+            # Mean, best and the top paths re-run as one batch rather than three rollouts: the same
+            # time on the CPU (measured); on a GPU, where this epilogue is latency-bound (0.29 ms of
+            # a 0.50 ms step on an H100), fewer separate kernel strings (not measured yet).
+            shown = [mean[None], controls[best][None]]
+            if config.num_top_paths:
+                _, top = jax.lax.top_k(-totals, config.num_top_paths)
+                shown.append(controls[top])
+            shown_rollouts = jax.vmap(rollout, in_axes=(None, 0))(state, jnp.concatenate(shown, 0))
+            mean_rollout = jax.tree_util.tree_map(lambda x: x[0], shown_rollouts)
+        terms, total = trajectory_costs(mean_rollout, params.task_params, params.weights)
         info = StepInfo(
             total_cost=discounted(total),
-            best_cost=totals[top[0]],
+            best_cost=totals[best],
             term_costs={name: discounted(value) for name, value in terms.items()},
-            mean_trajectory=JointTrajectory(mean_rollout.joint_positions, mean_rollout.joint_velocities,
-                                            mean_rollout.joint_accelerations),
-            best_trajectory=JointTrajectory(best_rollout.joint_positions, best_rollout.joint_velocities,
-                                            best_rollout.joint_accelerations),
-            mean_ee_path=mean_rollout.ee_positions,
-            top_ee_paths=shown_rollouts.ee_positions[2:],
             covariance=policy.covariance,
             goal_beyond_reach=beyond_reach(params.task_params),
+            level=config.info,
         )
-        return command, params.replace(policy=policy, key=key, command=command), info
+        if shown_rollouts is not None:
+            best_rollout = jax.tree_util.tree_map(lambda x: x[1], shown_rollouts)
+            info = info.replace(
+                mean_trajectory=JointTrajectory(mean_rollout.joint_positions, mean_rollout.joint_velocities,
+                                                mean_rollout.joint_accelerations),
+                best_trajectory=JointTrajectory(best_rollout.joint_positions, best_rollout.joint_velocities,
+                                                best_rollout.joint_accelerations),
+                mean_ee_path=mean_rollout.ee_positions,
+                top_ee_paths=shown_rollouts.ee_positions[2:],
+            )
+        return command, carried, info
 
     def start_state(measured: RobotState, last: JointCommand) -> RobotState:
         """The state the step plans from: the last command corrected toward the measurement."""
@@ -462,13 +513,14 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
             raise TypeError("key must be a JAX PRNG key, e.g. jax.random.key(0)")
         policy = GaussianPolicy(mean=jnp.zeros((horizon, dof), jnp.float32),
                                 covariance=jnp.full((dof,), config.initial_covariance, jnp.float32))
-        params = MPCParams(policy=policy, task_params=task_params, key=key, command=JointCommand(*state),
+        # the command is a copy: params sharing a buffer with the state could not be donated with it
+        command = JointCommand(*(jnp.array(x, copy=True) for x in state))
+        params = MPCParams(policy=policy, task_params=task_params, key=key, command=command,
                            weights=default_weights(), temperature=jnp.asarray(config.beta, jnp.float32))
         return with_weights(params, weights, temperature)
 
-    def step(state, params: MPCParams):
-        """Checks the state, the task parameters and the weights (clear errors before tracing), then
-        runs the jitted step."""
+    def checked_inputs(state, params: MPCParams):
+        """`step`'s checks: the state, the task parameters and the weights (clear errors before tracing)."""
         state = check_state(chain, state, config.state_limit_tolerance)
         if not isinstance(params, MPCParams):
             raise TypeError(f"params must be the MPCParams returned by init, got {type(params).__name__}")
@@ -489,13 +541,16 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
                 warnings.warn(f"the goal lies {beyond:.3f} m beyond the reach of {chain.name}'s "
                               f"{chain.end_effector_link} (a sphere of {reach_radius:.3f} m about "
                               f"{np.round(reach_centre, 3).tolist()}): the arm stretches toward it and stops short; "
-                              "info.goal_beyond_reach has the distance every step", stacklevel=2)
-        return jitted_step(state, params)
+                              "info.goal_beyond_reach has the distance every step", stacklevel=3)
+        return state, params
 
-    def step_batch(states, params: MPCParams):
-        """B problems in one call: states and params stacked by stack_problems ([B, ...] leaves).
-        Checks that every leaf has the batch axis, each problem's state (as `step`) and the
-        params' structure, then runs the jitted `jax.vmap(mpc_step)`."""
+    def step(state, params: MPCParams):
+        """Checks the state, the task parameters and the weights (clear errors before tracing), then
+        runs the jitted step."""
+        return jitted_step(*checked_inputs(state, params))
+
+    def checked_batch(states, params: MPCParams):
+        """`step_batch`'s checks: the batch axis of every leaf, each problem's state, the params' structure."""
         if not (isinstance(states, tuple) and len(states) == 3):
             raise TypeError(f"states must be RobotStates stacked with stack_problems, got {type(states).__name__}")
         if not isinstance(params, MPCParams):
@@ -505,9 +560,45 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
             check_state(chain, RobotState(*(x[index] for x in states)), config.state_limit_tolerance)
         if params.policy.mean.shape[1:] != (horizon, dof):
             raise ValueError(f"params.policy.mean must have shape [B, {horizon}, {dof}], got {params.policy.mean.shape}")
-        return jitted_batch(RobotState(*states), params)
+        return RobotState(*states), params
 
-    return Controller(init=init, step=step, mpc_step=jitted_step, step_batch=step_batch, with_weights=with_weights,
+    def step_batch(states, params: MPCParams):
+        """B problems in one call: states and params stacked by stack_problems ([B, ...] leaves).
+        Checks that every leaf has the batch axis, each problem's state (as `step`) and the
+        params' structure, then runs the jitted `jax.vmap(mpc_step)`."""
+        return jitted_batch(*checked_batch(states, params))
+
+    donating = {}  # the donating variants, built on first use
+
+    def compile_step(state, params: MPCParams, batch: bool = False, donate_params: bool = False):
+        """The step compiled ahead of time (`jax.jit(...).lower(state, params).compile()`), so the
+        first call of a control loop does not pay the compile.
+
+        state, params: example inputs, checked as `step` (or, batch=True, `step_batch`) checks them;
+        the compiled step accepts exactly their shapes, dtypes and pytree structure (anything else
+        is an error, never a recompile) and checks no values: (state, params) -> (command, params,
+        info) like `mpc_step` (`jax.vmap(mpc_step)` with batch). Without donation, compiling also
+        fills `mpc_step`'s (or `step_batch`'s) own cache, so they do not compile again either.
+
+        donate_params: the compiled step may reuse the buffers of the `params` it is given for the
+        params it returns (jit's donate_argnums). Every array in those params, the task
+        parameters and weights included, is deleted by the call: pass each params object once
+        and carry on with the returned one; an array you still hold (a goal used again later)
+        must be copied into the params, not shared. Saves an allocation per carried array; the
+        controller's carried arrays are small (the policy mean is horizon x dof), so measure
+        before relying on it.
+        """
+        state, params = checked_batch(state, params) if batch else checked_inputs(state, params)
+        if donate_params:
+            if batch not in donating:
+                donating[batch] = jax.jit(jax.vmap(mpc_step) if batch else mpc_step, donate_argnums=1)
+            function = donating[batch]
+        else:
+            function = jitted_batch if batch else jitted_step
+        return function.lower(state, params).compile()
+
+    return Controller(init=init, step=step, mpc_step=jitted_step, step_batch=step_batch, compile=compile_step,
+                      with_weights=with_weights,
                       default_weights=default_weights, rollout=rollout, trajectory_costs=trajectory_costs,
                       discounted_costs=discounted_costs, particle_controls=particle_controls, update=update,
                       shift=shift, step_outputs=step_outputs, config=config, task=task, chain=chain, dt=dt)

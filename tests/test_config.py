@@ -57,6 +57,7 @@ def test_num_sampled_particles():
     (dict(covariance_type="full"), ValueError, "covariance_type"),
     (dict(shift_fill="mean"), ValueError, "shift_fill"),
     (dict(command_from="sample"), ValueError, "command_from"),
+    (dict(info="all"), ValueError, "info"),
     (dict(max_acceleration=0.0), ValueError, "max_acceleration"),
     (dict(num_particles=6), ValueError, "num_particles"),  # 5 null + 1 mean particles leave none
     (dict(num_particles=3, num_null_particles=3, include_mean_particle=False), ValueError, "num_particles"),

@@ -282,3 +282,73 @@ def test_start_state_blends_the_last_command_and_the_measurement(panda):
     dt = config.control_dt
     np.testing.assert_allclose(command2.joint_velocities, start_qd + dt * first, atol=1e-6)
     np.testing.assert_allclose(command2.joint_positions, start_q + dt * (start_qd + dt * first), atol=1e-6)
+
+
+def hlo_counts(compiled) -> dict:
+    """Instructions, fusions and while loops in a compiled step's optimized HLO (all computations)."""
+    lines = [line.strip() for line in compiled.as_text().splitlines()]
+    ops = [line for line in lines if " = " in line and not line.startswith(("HloModule", "ENTRY", "%fused", "}"))]
+    return {"instructions": len(ops), "fusions": sum(" fusion(" in line for line in ops),
+            "whiles": sum(" while(" in line for line in ops)}
+
+
+def test_info_levels_change_the_diagnostics_not_the_command(panda):
+    """MPCConfig.info "none" / "costs" / "full": the same command and carried params for the same
+    key (compared to float32 rounding: the optimisation is the same code at every level, but XLA
+    may fuse a loop differently once the diagnostics no longer read its last particles), fields
+    that are not computed are None, and the none step compiles to fewer HLO instructions."""
+    state = sj.make_state(START, np.full(7, 0.05))
+    goal = reachable_goals(panda, 1, seed=4)[0]
+    runs, counts = {}, {}
+    task = sj.ReachTask(costs=(sj.GoalPoseCost(), sj.StopCost()))  # small: three compiles
+    for level in ("none", "costs", "full"):
+        controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=24, horizon=6, iterations=2, info=level), task)
+        params = controller.init(state, goal, jax.random.key(3))
+        compiled = controller.compile(state, params)  # also fills mpc_step's cache
+        counts[level] = hlo_counts(compiled)
+        outputs = []
+        s, p = state, params
+        for _ in range(2):  # the second step starts from a shifted, nonzero mean
+            command, p, info = compiled(s, p)
+            outputs.append((command, p))
+            s = sj.RobotState(*command)
+        command, p, info = controller.mpc_step(s, p)
+        assert controller.mpc_step._cache_size() == 1  # compile() was the only compile
+        runs[level] = (outputs, info)
+    print("optimized HLO per info level:", counts)
+    for level in ("none", "costs"):
+        raw = [[jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+                for x in jax.tree.leaves(runs[name][0])] for name in (level, "full")]
+        pairs = list(zip(*raw))
+        bitwise = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in pairs)
+        print(f"{level} vs full: command and params bitwise equal: {bitwise}")
+        for a, b in pairs:
+            if not jnp.issubdtype(a.dtype, jnp.floating):
+                np.testing.assert_array_equal(a, b)  # the PRNG keys
+            else:
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    none_info, costs_info, full_info = (runs[level][1] for level in ("none", "costs", "full"))
+    assert none_info.level == "none" and jax.tree.leaves(none_info) == []
+    assert all(getattr(none_info, name) is None for name in ("total_cost", "term_costs", "top_ee_paths", "covariance"))
+    assert costs_info.mean_trajectory is None and costs_info.top_ee_paths is None
+    assert set(costs_info.term_costs) == set(full_info.term_costs)
+    for name in ("total_cost", "best_cost", "goal_beyond_reach", "covariance"):
+        np.testing.assert_allclose(getattr(costs_info, name), getattr(full_info, name), rtol=1e-5, atol=1e-6)
+    assert full_info.top_ee_paths.shape == (5, 6, 3)
+    assert counts["none"]["instructions"] < counts["costs"]["instructions"] < counts["full"]["instructions"]
+
+
+def test_compiled_step_rejects_other_shapes_and_donation_consumes_params(panda):
+    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=16, horizon=5, iterations=1, info="none"),
+                             sj.ReachTask(costs=(sj.GoalPoseCost(),)))
+    state = sj.make_state(START)
+    params = controller.init(state, reachable_goals(panda, 1, seed=2)[0], jax.random.key(0))
+    with pytest.raises(ValueError, match="policy.mean"):  # checked like step(), before anything is traced
+        controller.compile(state, params.replace(policy=params.policy.replace(mean=jnp.zeros((4, 7)))))
+    donating = controller.compile(state, params, donate_params=True)
+    command, new_params, _ = donating(state, params)
+    assert params.policy.mean.is_deleted() and params.task_params.position.is_deleted()
+    command, _, _ = donating(sj.RobotState(*command), new_params)  # carry on with the returned params
+    assert np.all(np.isfinite(np.asarray(command.joint_positions)))
+    with pytest.raises(Exception):  # the compiled step takes only the shapes it was compiled for
+        donating(sj.RobotState(*(x[None] for x in state)), new_params)

@@ -57,7 +57,8 @@ class LoopConfig:
     velocity_noise: standard deviation [rad/s] of Gaussian noise on the measured joint velocities
         (the controller sees it; the log records the true plant state).
     log_top_paths: also log `info.top_ee_paths` ([worlds, steps, top, horizon, 3]: large) and the
-        mean's planned end-effector path (`mean_ee_paths`, [worlds, steps, horizon, 3]).
+        mean's planned end-effector path (`mean_ee_paths`, [worlds, steps, horizon, 3]); needs
+        MPCConfig.info "full". (With info "none" the log's `cost` is None.)
     """
 
     num_steps: int = 100
@@ -94,7 +95,7 @@ class EpisodeLog:
     self_penetration: Array  # [worlds, steps] deepest robot-robot penetration in the period [m]
     scene_penetration: Array  # [worlds, steps] deepest robot-floor/table penetration [m]
     num_contacts: Array  # [worlds, steps] most penetrating contacts at one substep of the period
-    cost: Array  # [worlds, steps] the controller's discounted cost of its mean trajectory
+    cost: Array | None  # [worlds, steps] the controller's discounted cost of its mean trajectory (None: MPCConfig.info "none")
     start_positions: Array  # [worlds, dof]
     task_log: dict  # {name: [worlds, steps, ...]} Task.log of the parameters used at step k
     top_ee_paths: Array | None = None  # [worlds, steps, top, horizon, 3] when LoopConfig.log_top_paths
@@ -234,6 +235,9 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
     if abs(control_dt - plant.control_dt) > 1e-9:
         raise ValueError(f"the plant was built for control_dt {plant.control_dt}, the controller runs at {control_dt}")
     steps, latency = config.num_steps, config.latency_steps
+    if config.log_top_paths and controller.config.info != "full":
+        raise ValueError(f"LoopConfig.log_top_paths needs the controller's paths: MPCConfig.info='full' "
+                         f"(this controller computes {controller.config.info!r})")
 
     def measured(q, qd, executed: JointCommand, last_velocity, noise=None):
         """What the controller sees of the plant (q, qd [+ noise]) after it executed `executed`."""
