@@ -421,7 +421,12 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
         H, dof] and discounted costs [particles] (both may be None with info "none" and
         command_from "mean": nothing reads them then)."""
         mean = jnp.clip(policy.mean, -acceleration_limit, acceleration_limit)
-        best = None if totals is None else jnp.argmin(totals)  # the first of equal minima, as top_k's
+        top = None
+        if config.info == "full" and config.num_top_paths:
+            _, top = jax.lax.top_k(-totals, config.num_top_paths)
+        # the lowest cost: top_k's first where the full diagnostics sort anyway, else argmin (both
+        # give the first of equal minima)
+        best = top[0] if top is not None else (None if totals is None else jnp.argmin(totals))
         if config.command_from == "mean":
             first = mean[0]
         else:
@@ -439,8 +444,7 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
             # time on the CPU (measured); on a GPU, where this epilogue is latency-bound (0.29 ms of
             # a 0.50 ms step on an H100), fewer separate kernel strings (not measured yet).
             shown = [mean[None], controls[best][None]]
-            if config.num_top_paths:
-                _, top = jax.lax.top_k(-totals, config.num_top_paths)
+            if top is not None:
                 shown.append(controls[top])
             shown_rollouts = jax.vmap(rollout, in_axes=(None, 0))(state, jnp.concatenate(shown, 0))
             mean_rollout = jax.tree_util.tree_map(lambda x: x[0], shown_rollouts)

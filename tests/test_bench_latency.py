@@ -3,6 +3,8 @@
 No timing thresholds: only that the timings exist, are finite and positive.
 """
 
+import ast
+import gzip
 import json
 import math
 import os
@@ -32,8 +34,9 @@ def positive_finite(value):
 
 def test_tiny_grid_writes_rows_with_timings(tmp_path):
     output = tmp_path / "latency.json"
-    result = run_script("--tiny", "--calls", "4", "--output", str(output))
+    result = run_script("--tiny", "--calls", "4", "--output", str(output), "--plot")
     assert result.returncode == 0, result.stdout + result.stderr
+    assert (tmp_path / "latency.png").stat().st_size > 1000
     rows = json.loads(output.read_text())
     assert {(r["particles"], r["horizon"], r["iterations"], r["cost_stack"], r["batch"]) for r in rows} == TINY_ROWS
     assert len(rows) == len(TINY_ROWS)
@@ -42,8 +45,12 @@ def test_tiny_grid_writes_rows_with_timings(tmp_path):
         assert row["status"] == "ok", row
         assert row["calls"] == 4
         assert row["cache_size"] == 1  # no recompilation in the loop
-        for key in ("median_ms", "p10_ms", "p90_ms", "compile_s", "per_problem_us"):
+        for key in ("median_ms", "p10_ms", "p90_ms", "compile_s", "per_problem_us", "trace_s", "lower_s",
+                    "xla_compile_s", "first_run_s", "flops", "bytes_accessed", "hlo_fusions", "hlo_instructions"):
             assert positive_finite(row[key]), (key, row[key])
+        assert row["compile_s"] == pytest.approx(row["trace_s"] + row["lower_s"] + row["xla_compile_s"]
+                                                 + row["first_run_s"], rel=1e-6)
+        assert row["info"] == "full" and row["temp_bytes"] >= 0
         assert row["p10_ms"] <= row["median_ms"] <= row["p90_ms"]
         assert row["per_problem_us"] == pytest.approx(1e3 * row["median_ms"] / row["batch"])
         assert row["peak_memory_bytes"] is None or row["peak_memory_bytes"] > 0
@@ -69,3 +76,96 @@ def test_common_is_importable_without_side_effects():
             "assert common.set_xla_flags() == '--foo=1 ' + common.CPU_FLAG")
     result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
+
+
+def test_profile_mode_writes_a_kernel_table_and_hlo_counts(tmp_path):
+    folder = tmp_path / "profile"
+    result = run_script("--tiny", "--profile", str(folder), "--info", "none", "--calls", "2",
+                        "--output", str(tmp_path / "profile.json"))
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads((folder / "kernels.json").read_text())
+    assert report["hlo"]["entry"]["fusions"] > 0 and report["hlo"]["module"]["instructions"] > 0
+    assert "error" not in report["summary"], report["summary"]
+    kernels = report["kernels"]
+    assert kernels and all(k["count"] >= 1 and k["total_us"] >= 0 for k in kernels)
+    assert report["summary"]["kernels_per_step"] == pytest.approx(sum(k["count"] for k in kernels) / 2)
+    assert any(k["source"] for k in kernels)  # fusions traced back to source lines
+    assert (folder / "kernels.md").read_text().count("\n|") == len(kernels) + 2
+    assert "HloModule" in (folder / "step_hlo.txt").read_text()
+    row = json.loads((tmp_path / "profile.json").read_text())[0]
+    assert row["info"] == "none" and row["status"] == "ok" and positive_finite(row["xla_compile_s"])
+
+
+def test_info_choices_are_the_config_levels():
+    # the script offers them before importing jax (instant --help): its copy must be the library's
+    def constant(path, name):
+        values = [node.value for node in ast.parse(path.read_text()).body if isinstance(node, ast.Assign)
+                  and getattr(node.targets[0], "id", None) == name]
+        assert len(values) == 1, (path, name)
+        return ast.literal_eval(values[0])
+
+    assert constant(SCRIPT, "INFO_CHOICES") == constant(ROOT / "storm_jax" / "config.py", "INFO_LEVELS")
+
+
+def test_profiling_parses_nested_cpu_events_and_gpu_device_streams(tmp_path):
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import profiling
+
+    def write(name, events):
+        run = tmp_path / name / "plugins" / "profile" / "run"
+        run.mkdir(parents=True)
+        with gzip.open(run / "host.trace.json.gz", "wt") as handle:
+            json.dump({"traceEvents": events}, handle)
+        return tmp_path / name
+
+    # CPU: a while loop's event contains its body's op; ops of another module are filtered out
+    cpu = write("cpu", [
+        {"ph": "X", "pid": 1, "tid": 1, "ts": 0, "dur": 10, "name": "while.1", "args": {"hlo_op": "while.1", "hlo_module": "jit_mpc_step"}},
+        {"ph": "X", "pid": 1, "tid": 1, "ts": 2, "dur": 6, "name": "fusion.3", "args": {"hlo_op": "fusion.3", "hlo_module": "jit_mpc_step"}},
+        {"ph": "X", "pid": 1, "tid": 1, "ts": 20, "dur": 5, "name": "add", "args": {"hlo_op": "add", "hlo_module": "jit_other"}},
+        {"ph": "X", "pid": 1, "tid": 2, "ts": 0, "dur": 3, "name": "PjitFunction(step)"},
+    ])
+    rows, summary = profiling.kernel_table(cpu, steps=1, module="mpc_step")
+    own = {row["name"]: row["total_us"] for row in rows}
+    assert own == {"while.1": 4.0, "fusion.3": 6.0} and summary["kernels_per_step"] == 2
+    # GPU: kernels on the device process, names need not be HLO names; no hlo_op on some
+    gpu = write("gpu", [
+        {"ph": "M", "pid": 7, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+        {"ph": "M", "pid": 8, "name": "process_name", "args": {"name": "/host:CPU"}},
+        {"ph": "X", "pid": 7, "tid": 3, "ts": 0, "dur": 2.5, "name": "loop_add_fusion_2", "args": {"hlo_op": "add_fusion.2"}},
+        {"ph": "X", "pid": 7, "tid": 3, "ts": 5, "dur": 1.5, "name": "void cub::DeviceRadixSort<...>", "args": {}},
+        {"ph": "X", "pid": 8, "tid": 1, "ts": 0, "dur": 50, "name": "ExecuteHelper", "args": {"hlo_op": "x"}},
+    ])
+    rows, summary = profiling.kernel_table(gpu, steps=2)
+    assert sorted(row["name"] for row in rows) == ["loop_add_fusion_2", "void cub::DeviceRadixSort<...>"]
+    assert summary["us_per_step"] == pytest.approx(2.0)
+    # no trace, or a file that is not a trace: reported, not raised
+    assert "error" in profiling.kernel_table(tmp_path / "nothing")[1]
+    broken = tmp_path / "broken" / "x.trace.json.gz"
+    broken.parent.mkdir()
+    broken.write_bytes(b"not gzip")
+    assert "could not parse" in profiling.kernel_table(broken.parent)[1]["error"]
+
+
+def test_hlo_summary_counts_entry_and_module_ops():
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import profiling
+
+    text = "\n".join([
+        "HloModule jit_f, entry_computation_layout={(f32[4]{0})->f32[4]{0}}",
+        "%fused_computation (p: f32[4]) -> f32[4] {",
+        "  %p = f32[4]{0} parameter(0)",
+        "  ROOT %add = f32[4]{0} add(f32[4]{0} %p, f32[4]{0} %p)",
+        "}",
+        "ENTRY %main.3 (x: f32[4]) -> (f32[4], s32[]) {",
+        "  %x = f32[4]{0} parameter(0)",
+        "  %add_fusion = f32[4]{0} fusion(%x), kind=kLoop, calls=%fused_computation",
+        "  %w = (s32[], f32[4]{0}, /*index=2*/f32[4]{0}) while(%t), condition=%c, body=%b",
+        "  %copy.1 = f32[4]{0} copy(%add_fusion)",
+        "  ROOT %tuple = (f32[4]{0}, s32[]) tuple(%copy.1, %i)",
+        "}",
+    ])
+    counts = profiling.hlo_summary(text)
+    assert counts["entry"]["fusions"] == 1 and counts["entry"]["whiles"] == 1 and counts["entry"]["copies"] == 1
+    assert counts["entry"]["instructions"] == 5 and counts["module"]["instructions"] == 7
+    assert counts["computations"] == 2

@@ -302,7 +302,8 @@ def test_info_levels_change_the_diagnostics_not_the_command(panda):
     runs, counts = {}, {}
     task = sj.ReachTask(costs=(sj.GoalPoseCost(), sj.StopCost()))  # small: three compiles
     for level in ("none", "costs", "full"):
-        controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=24, horizon=6, iterations=2, info=level), task)
+        controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=16, horizon=4, iterations=2, num_top_paths=3,
+                                                     info=level), task)
         params = controller.init(state, goal, jax.random.key(3))
         compiled = controller.compile(state, params)  # also fills mpc_step's cache
         counts[level] = hlo_counts(compiled)
@@ -334,7 +335,7 @@ def test_info_levels_change_the_diagnostics_not_the_command(panda):
     assert set(costs_info.term_costs) == set(full_info.term_costs)
     for name in ("total_cost", "best_cost", "goal_beyond_reach", "covariance"):
         np.testing.assert_allclose(getattr(costs_info, name), getattr(full_info, name), rtol=1e-5, atol=1e-6)
-    assert full_info.top_ee_paths.shape == (5, 6, 3)
+    assert full_info.top_ee_paths.shape == (3, 4, 3)
     assert counts["none"]["instructions"] < counts["costs"]["instructions"] < counts["full"]["instructions"]
 
 

@@ -63,9 +63,31 @@ def _joint_values(chain: KinematicChain, q: jnp.ndarray) -> list:
     ]
 
 
+def _trivial_origins(chain: KinematicChain) -> tuple[tuple[bool, ...], tuple[bool, ...]]:
+    """Per link: (fixed joint whose origin rotation is exactly the identity, origin translation
+    exactly zero), read from the chain's arrays when they are concrete (all False when the chain
+    itself is traced, e.g. passed into a jitted function as an argument)."""
+    try:
+        rotation = np.asarray(chain.origin_rotation)
+        translation = np.asarray(chain.origin_translation)
+    except Exception:  # a traced chain: its values are not known while tracing
+        return (False,) * chain.num_links, (False,) * chain.num_links
+    identity = tuple(bool(chain.joint_kinds[i] == FIXED and np.array_equal(rotation[i], np.eye(3)))
+                     for i in range(chain.num_links))
+    no_offset = tuple(bool(not np.any(translation[i])) for i in range(chain.num_links))
+    return identity, no_offset
+
+
 def frames(chain: KinematicChain, q: jnp.ndarray) -> tuple[list, list]:
-    """Per-link world rotations and positions, as Python lists (unrolled over the static tree)."""
+    """Per-link world rotations and positions, as Python lists (unrolled over the static tree).
+
+    A fixed joint with the identity origin rotation passes its parent's rotation on, and a joint
+    origin at zero offset (revolute or fixed) its parent's position: the products with I and 0 are
+    not formed (exact: they would reproduce the parent's values; XLA does not fold products with
+    constant matrices). The Panda has 4 such rotations and 3 such offsets of 12 joints.
+    """
     values = _joint_values(chain, q)
+    identity, no_offset = _trivial_origins(chain)
     rotations = [jnp.eye(3, dtype=jnp.float32)]
     positions = [jnp.zeros(3, dtype=jnp.float32)]
     for i in range(1, chain.num_links):
@@ -78,8 +100,11 @@ def frames(chain: KinematicChain, q: jnp.ndarray) -> tuple[list, list]:
                               + (1.0 - jnp.cos(angle)) * chain.origin_rotation_k2[i])
         elif kind == PRISMATIC:
             local_translation = local_translation + chain.axis_in_parent[i] * values[i]
-        rotations.append(matmul3(rotations[parent], local_rotation))
-        positions.append(positions[parent] + matvec3(rotations[parent], local_translation))
+        rotations.append(rotations[parent] if identity[i] else matmul3(rotations[parent], local_rotation))
+        if no_offset[i] and kind != PRISMATIC:
+            positions.append(positions[parent])
+        else:
+            positions.append(positions[parent] + matvec3(rotations[parent], local_translation))
     return rotations, positions
 
 
@@ -107,9 +132,8 @@ def jacobian_from_frames(chain: KinematicChain, rotations, positions, index: int
             continue
         parent = chain.parents[i]
         axis = matvec3(rotations[parent], chain.axis_in_parent[i]) * chain.joint_multiplier[i]
-        if kind == REVOLUTE:
-            joint_point = positions[parent] + matvec3(rotations[parent], chain.origin_translation[i])
-            column = jnp.concatenate([jnp.cross(axis, target - joint_point), axis])
+        if kind == REVOLUTE:  # the joint turns about its origin: the child link's position
+            column = jnp.concatenate([jnp.cross(axis, target - positions[i]), axis])
         else:
             column = jnp.concatenate([axis, jnp.zeros(3, dtype=jnp.float32)])
         columns[chain.dof_indices[i]] = columns[chain.dof_indices[i]] + column
