@@ -50,7 +50,8 @@ how much of StepInfo each step computes. Every grid row also reports the first c
 one call of the compiled step; the jitted function reuses that executable, so the timed loop does
 not compile again and `compile_s` is their sum), the compiled module's `temp_bytes` (XLA's
 memory_analysis: scratch memory of one call), `flops` / `bytes_accessed` (XLA's cost_analysis)
-and its op counts (`hlo_entry_fusions`, `hlo_fusions`, `hlo_whiles`, `hlo_instructions`).
+and its op counts (`hlo_entry_fusions`, `hlo_fusions`, `hlo_whiles`, `hlo_instructions`,
+`hlo_entry_copies`: among them the copies of params that pass through a step unchanged).
 `--persistent-cache DIR` turns on JAX's persistent compilation cache in DIR for this run (a second
 run then loads the executables: compare its xla_compile_s). `--plot` writes a log-log plot of the
 latency per problem against particles (one line per horizon and setting, a panel per batch) next
@@ -359,7 +360,8 @@ def compiled_facts(compiled) -> dict:
     try:
         counts = hlo_summary(compiled.as_text())
         facts.update(hlo_entry_fusions=counts["entry"]["fusions"], hlo_fusions=counts["module"]["fusions"],
-                     hlo_whiles=counts["module"]["whiles"], hlo_instructions=counts["module"]["instructions"])
+                     hlo_whiles=counts["module"]["whiles"], hlo_instructions=counts["module"]["instructions"],
+                     hlo_entry_copies=counts["entry"]["copies"])
     except Exception:
         pass
     return facts

@@ -80,7 +80,7 @@ def test_common_is_importable_without_side_effects():
 
 def test_profile_mode_writes_a_kernel_table_and_hlo_counts(tmp_path):
     folder = tmp_path / "profile"
-    result = run_script("--tiny", "--profile", str(folder), "--info", "none", "--calls", "2",
+    result = run_script("--tiny", "--profile", str(folder), "--info", "none", "--cost-stack", "pose", "--calls", "2",
                         "--output", str(tmp_path / "profile.json"))
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads((folder / "kernels.json").read_text())

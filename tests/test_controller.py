@@ -300,7 +300,7 @@ def test_info_levels_change_the_diagnostics_not_the_command(panda):
     state = sj.make_state(START, np.full(7, 0.05))
     goal = reachable_goals(panda, 1, seed=4)[0]
     runs, counts = {}, {}
-    task = sj.ReachTask(costs=(sj.GoalPoseCost(), sj.StopCost()))  # small: three compiles
+    task = sj.ReachTask(costs=(sj.GoalPoseCost(),))  # small: three compiles
     for level in ("none", "costs", "full"):
         controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=16, horizon=4, iterations=2, num_top_paths=3,
                                                      info=level), task)
@@ -353,3 +353,10 @@ def test_compiled_step_rejects_other_shapes_and_donation_consumes_params(panda):
     assert np.all(np.isfinite(np.asarray(command.joint_positions)))
     with pytest.raises(Exception):  # the compiled step takes only the shapes it was compiled for
         donating(sj.RobotState(*(x[None] for x in state)), new_params)
+
+
+def test_closed_loop_refuses_to_log_paths_the_controller_does_not_compute(panda):
+    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=12, horizon=3, iterations=1, info="costs"))
+    plant = sim.make_kinematic_plant(panda, controller.config.control_dt)
+    with pytest.raises(ValueError, match="info='full'"):  # before anything is traced
+        sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=2, log_top_paths=True))
