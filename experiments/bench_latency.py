@@ -783,7 +783,7 @@ def run_profile(args, chain, start, meta):
         loop.call(k)
     times, error = [], None
     try:
-        with jax.profiler.trace(os.path.join(folder, "trace")):
+        with jax.profiler.trace(os.path.join(folder, "trace"), create_perfetto_trace=True):
             for k in range(1 + warmup, 1 + warmup + calls):
                 times.append(loop.call(k))
     except Exception as failure:  # no profiler backend (e.g. CUPTI missing): the HLO counts still stand

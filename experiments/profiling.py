@@ -9,7 +9,9 @@
 
 `jax.profiler.trace(folder)` (jax 0.9) writes `plugins/profile/<run>/<host>.trace.json.gz` (Chrome
 trace events, gzipped JSON: readable with the standard library, no TensorBoard) next to
-`<host>.xplane.pb` (a protobuf this module does not read). On the CPU each executed HLO op (a
+`<host>.xplane.pb` (a protobuf this module does not read); with create_perfetto_trace=True also
+`perfetto_trace.json.gz` (the same events), the fallback where a jax version writes no
+.trace.json.gz. On the CPU each executed HLO op (a
 thunk: a fusion, a dot, a while loop's body op ...) is an event with `args.hlo_op` and
 `args.hlo_module`; on a GPU the kernels are events on the device's stream threads (names are
 kernel names, usually with `hlo_op` too). What cannot be parsed is reported, not raised: a GPU
@@ -26,10 +28,14 @@ import re
 
 
 def find_traces(folder) -> list[str]:
-    """The `*.trace.json.gz` files below `folder` (newest run last)."""
+    """The Chrome-trace files below `folder`, newest last: `<host>.trace.json.gz`, or where a run
+    has none, its `perfetto_trace.json.gz` (jax.profiler.trace(..., create_perfetto_trace=True):
+    the same events)."""
     found = []
     for root, _, files in os.walk(os.fspath(folder)):
-        found.extend(os.path.join(root, name) for name in files if name.endswith(".trace.json.gz"))
+        names = [name for name in files if name.endswith("trace.json.gz")]
+        preferred = [name for name in names if name.endswith(".trace.json.gz")] or names
+        found.extend(os.path.join(root, name) for name in preferred)
     return sorted(found, key=os.path.getmtime)
 
 
@@ -46,13 +52,21 @@ def kernel_events(events, module: str | None = None) -> tuple[list[dict], str]:
     HLO modules whose name contains it (events without a module name are kept).
     """
     processes = _process_names(events)
+    threads = {(e.get("pid"), e.get("tid")): (e.get("args") or {}).get("name", "") for e in events
+               if e.get("ph") == "M" and e.get("name") == "thread_name"}
     complete = [e for e in events if e.get("ph") == "X" and isinstance(e.get("dur"), (int, float))
                 and not str(e.get("name", "")).startswith("end: ")]
     with_op = [e for e in complete if "hlo_op" in (e.get("args") or {})]
     device_pids = {pid for pid, name in processes.items() if name.startswith("/device:") and "CPU" not in name}
     on_device = [e for e in complete if e.get("pid") in device_pids]
     if on_device:  # a GPU trace: the device timeline is the truth, with or without hlo_op
-        chosen, how = on_device, f"events on device processes {sorted(processes[p] for p in device_pids)}"
+        # A device process may also carry derived lines ("XLA Modules", "XLA Ops": the same work
+        # again as module / op spans): count the stream lines (the kernels) where there are any.
+        names = sorted({threads.get((e.get("pid"), e.get("tid")), "") for e in on_device})
+        streams = [e for e in on_device if threads.get((e.get("pid"), e.get("tid")), "").lower().startswith("stream")]
+        chosen = streams or on_device
+        how = (f"events on device processes {sorted(processes[p] for p in device_pids)}, "
+               f"{'stream lines only' if streams else 'all lines'} (lines there: {names[:12]})")
     else:
         chosen, how = with_op, "events with args.hlo_op (host-executed HLO ops)"
     if module:

@@ -132,6 +132,9 @@ def test_profiling_parses_nested_cpu_events_and_gpu_device_streams(tmp_path):
     gpu = write("gpu", [
         {"ph": "M", "pid": 7, "name": "process_name", "args": {"name": "/device:GPU:0"}},
         {"ph": "M", "pid": 8, "name": "process_name", "args": {"name": "/host:CPU"}},
+        {"ph": "M", "pid": 7, "tid": 3, "name": "thread_name", "args": {"name": "Stream #13(Compute)"}},
+        {"ph": "M", "pid": 7, "tid": 4, "name": "thread_name", "args": {"name": "XLA Ops"}},
+        {"ph": "X", "pid": 7, "tid": 4, "ts": 0, "dur": 2.5, "name": "add_fusion.2", "args": {"hlo_op": "add_fusion.2"}},
         {"ph": "X", "pid": 7, "tid": 3, "ts": 0, "dur": 2.5, "name": "loop_add_fusion_2", "args": {"hlo_op": "add_fusion.2"}},
         {"ph": "X", "pid": 7, "tid": 3, "ts": 5, "dur": 1.5, "name": "void cub::DeviceRadixSort<...>", "args": {}},
         {"ph": "X", "pid": 8, "tid": 1, "ts": 0, "dur": 50, "name": "ExecuteHelper", "args": {"hlo_op": "x"}},
