@@ -14,11 +14,21 @@ contact, and time to reach. Writes DIR/results.json, DIR/clearance.png (the clos
 every step, per scene and cost set) and, with --rerun, DIR/episodes.rrd (open it with `rerun FILE`).
 
     python experiments/obstacles.py                          # 2 scenes x 2 cost sets x 4 goals
+    python experiments/obstacles.py --moving-target          # the target moves into a block and out again
     python experiments/obstacles.py --episodes 2 --duration 2 --particles 200 --horizon 20   # quick
 
 Run time of the default run, 2-core CPU: 2 min 8 s measured 2026-12-13 on an idle machine, when the
 controller ran 1 MPPI iteration per step; 14.6 min measured 2026-12-15 with 3 iterations (today's
 default) while other jobs shared the machine. Each scene and cost set compiles its own loop first.
+
+--moving-target (an unreachable region, paper §4's reactive reaching): in the blocks scene the
+target starts 20 cm in front of the first block, moves into the block's centre (where no pose of
+the hand is free of contact), stays there, and comes back out (MOVING_TARGET's timeline; a few cm
+of random offset per episode). The controller gets the true target and its velocity every step (a
+schedule of goals). Reported per cost set: contact steps and min clearance over the episode, the
+hand's closest approach to the hidden target (against the best any collision-free hand could do:
+the target's depth inside the block), and whether the hand is back within 1 cm / 0.05 rad of the
+target once it is reachable again (time to re-acquire from the moment it left the block).
 
 One description per scene: a `storm_jax.world.World` of boxes, the `obstacles` of the
 `storm_jax.sim.SceneConfig` that builds the MJX plant; the scene's `obstacle_world()` (the boxes +
@@ -52,6 +62,10 @@ def scene_config(name: str):
 
 
 COST_SETS = ("reacher", "reacher+collision")
+# --moving-target timeline [s]: at A until `leave`, A -> C (inside the first block) by `inside`, at C
+# until `back`, C -> A by `out`; A and C (metres, base frame) get U[-1, 1] x MOVING_SPREAD offsets.
+MOVING_TARGET = dict(A=(0.45, 0.34, 0.25), C=(0.45, 0.05, 0.25), leave=1.5, inside=2.5, back=4.5, out=5.5)
+MOVING_SPREAD = np.array([0.03, 0.0, 0.03])
 GOAL_CENTRE = np.array([0.45, -0.4, 0.25])
 GOAL_SPREAD = np.array([0.08, 0.06, 0.06])
 
@@ -72,7 +86,15 @@ def parse_args(argv=None):
     parser.add_argument("--rerun", action="store_true",
                         help="also write DIR/episodes.rrd: episode 0 of every scene and cost set (open: rerun FILE)")
     parser.add_argument("--no-progress", action="store_true", help="no compile report and progress bar")
+    parser.add_argument("--moving-target", action="store_true",
+                        help="the blocks scene with a target that moves into a block and out again (see above); "
+                             "--duration defaults to 8 s")
     args = parser.parse_args(argv)
+    if args.moving_target and "--duration" not in (argv if argv is not None else sys.argv[1:]):
+        args.duration = 8.0
+    if args.moving_target and args.duration < MOVING_TARGET["out"] + 0.5:
+        parser.error(f"--moving-target needs --duration >= {MOVING_TARGET['out'] + 0.5} s (the target is back at "
+                     f"{MOVING_TARGET['out']} s)")
     if args.episodes < 1 or args.particles < 1 or args.horizon < 1 or not args.duration > 0:
         parser.error("--episodes, --particles, --horizon and --duration must be positive")
     return args
@@ -90,6 +112,7 @@ import storm_jax as sj  # noqa: E402
 from storm_jax.costs.collision import SelfCollisionCost, WorldCollisionCost, world_clearance  # noqa: E402
 from storm_jax.learned import LearnedSelfCollisionCost  # noqa: E402
 from storm_jax.robot.kinematics import frames  # noqa: E402
+from storm_jax.world import world_signed_distance  # noqa: E402
 
 
 def scene_goals(robot, count: int, seed: int):
@@ -103,12 +126,120 @@ def scene_goals(robot, count: int, seed: int):
     return start, goals
 
 
+def moving_target_path(count: int, seed: int, duration: float, control_dt: float):
+    """[count, steps + 1, 3] target positions at t_k = k control_dt (MOVING_TARGET's timeline) and
+    the block-hidden stretch as a boolean [steps + 1]."""
+    steps = int(round(duration / control_dt))
+    times = np.arange(steps + 1) * control_dt
+    m = MOVING_TARGET
+    # share of the way from A to C at each time: 0, ramp up, 1, ramp down, 0
+    share = np.interp(times, [0.0, m["leave"], m["inside"], m["back"], m["out"], max(duration, m["out"]) + 1.0],
+                      [0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
+    rng = np.random.default_rng(seed)
+    paths = []
+    for _ in range(count):
+        a = np.asarray(m["A"]) + rng.uniform(-1, 1, 3) * MOVING_SPREAD
+        c = np.asarray(m["C"]) + rng.uniform(-1, 1, 3) * MOVING_SPREAD
+        paths.append(a + share[:, None] * (c - a))
+    return np.asarray(paths), (times >= m["inside"]) & (times <= m["back"])
+
+
+def run_moving_target(args, robot) -> int:
+    """--moving-target: the blocks scene, the target into the first block and out (module docstring)."""
+    from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant
+    from storm_jax.sim.metrics import pose_errors, reach_metrics
+    from storm_jax.tasks.track import tracking_schedule
+    chain, start = robot.chain, robot.configuration("start")
+    scene = scene_config("blocks")
+    obstacle_world = scene.obstacle_world()
+    world = obstacle_world.arrays()
+    rotations, _ = frames(chain, jnp.asarray(start))
+    quaternion = np.asarray(sj.matrix_to_quaternion(rotations[chain.end_effector]), np.float64)
+    quaternion /= np.linalg.norm(quaternion)
+    config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon)
+    dt = config.control_dt
+    paths, hidden = moving_target_path(args.episodes, args.seed, args.duration, dt)
+    steps = paths.shape[1] - 1
+    velocities = np.gradient(paths, dt, axis=1)
+    schedules = [tracking_schedule(chain, path[:steps], quaternion, vel[:steps]) for path, vel in zip(paths, velocities)]
+    schedule = jax.tree.map(lambda *xs: np.stack(xs), *schedules)
+    first = [jax.tree.map(lambda x: x[0], goal) for goal in schedules]
+    # how deep each hidden target lies inside the block: no collision-free hand gets closer than this
+    depth = -np.asarray(world_signed_distance(world, jnp.asarray(paths[:, hidden].mean(1), jnp.float32)))
+    starts = np.repeat(start[None], args.episodes, axis=0)
+    results = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+               "timeline_s": MOVING_TARGET, "cost_sets": {}}
+    print(f"moving target into a block: {len(args.cost_sets)} cost set(s), {args.episodes} episode(s) of "
+          f"{args.duration:g} s, {args.particles} particles x {args.horizon} steps on the MJX plant", flush=True)
+    curves, recorded = {}, []
+    returned = int(round(MOVING_TARGET["out"] / dt))  # log row of the target's return to A (row k is t_{k+1})
+    for cost_name in args.cost_sets:
+        began = time.perf_counter()
+        self_collision = SelfCollisionCost() if args.self_collision == "exact" else LearnedSelfCollisionCost()
+        costs = sj.reacher_costs() + ((self_collision, WorldCollisionCost(world=obstacle_world))
+                                      if cost_name == "reacher+collision" else ())
+        controller = sj.make_mpc(chain, config, sj.ReachTask(costs=costs))
+        loop = make_closed_loop(controller, make_plant(robot, dt, scene), LoopConfig(num_steps=steps,
+                                                                                   log_top_paths=args.rerun))
+        log = loop.run(starts, first, args.seed, schedule=schedule)
+        metrics = episode_metrics(log, chain)
+        clearance = np.asarray(jax.jit(lambda q: world_clearance(chain, world, q))(log.joint_positions))  # [W, T]
+        distance = np.linalg.norm(np.asarray(log.ee_positions) - paths[:, 1:steps + 1], axis=-1)  # [W, T]
+        approach = distance[:, hidden[1:steps + 1]].min(-1)
+        # after the target is back at A: the errors against the schedule's (current) goal
+        position_error, orientation_error = pose_errors(log)
+        after = reach_metrics(np.asarray(position_error)[:, returned:], np.asarray(orientation_error)[:, returned:], dt)
+        curves[cost_name] = distance.mean(0)
+        if args.rerun:
+            recorded.append(dict(joint_positions=log.joint_positions[0], goal_position=paths[0, -1],
+                                 goal_quaternion=quaternion, top_ee_paths=log.top_ee_paths[0],
+                                 boxes=np.asarray(SCENES["blocks"], np.float32)))
+        record = {
+            "scene_contact_steps_mean": float(metrics["scene_contact_steps"].mean()),
+            "episodes_with_contact": int((metrics["scene_contact_steps"] > 0).sum()),
+            "min_clearance_m": float(clearance.min()),
+            "median_closest_approach_m": float(np.median(approach)),
+            "median_target_depth_m": float(np.median(depth)),
+            "held_after_return": int(after["held_to_end"].sum()),
+            "median_reacquire_s": (float(np.median(after["time_to_reach"][after["reached"]]))
+                                   if after["reached"].any() else None),
+            "wall_time_s": round(time.perf_counter() - began, 1),
+            "episodes": [{"scene_contact_steps": int(k), "min_clearance_m": float(c), "closest_approach_m": float(a),
+                          "target_depth_m": float(d), "held_after_return": bool(h)}
+                         for k, c, a, d, h in zip(metrics["scene_contact_steps"], clearance.min(-1), approach, depth,
+                                                  after["held_to_end"])],
+        }
+        results["cost_sets"][cost_name] = record
+        print(f"{cost_name:>18}: contact steps {record['scene_contact_steps_mean']:.1f} (episodes with contact "
+              f"{record['episodes_with_contact']}/{args.episodes}), min clearance {100 * record['min_clearance_m']:+.1f} cm, "
+              f"closest approach to the hidden target {100 * record['median_closest_approach_m']:.1f} cm (it lies "
+              f"{100 * record['median_target_depth_m']:.1f} cm deep), held after its return "
+              f"{record['held_after_return']}/{args.episodes} (re-acquired in {record['median_reacquire_s']} s) "
+              f"({record['wall_time_s']} s)", flush=True)
+    args.output.mkdir(parents=True, exist_ok=True)
+    (args.output / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    time_series_plot(args.output / "target_distance.png", curves, dt, "hand to target [cm]", scale=100.0,
+                     title="target inside the block from %.1f to %.1f s (mean over episodes)"
+                     % (MOVING_TARGET["inside"], MOVING_TARGET["back"]))
+    written = [args.output / "results.json", args.output / "target_distance.png"]
+    if args.rerun:
+        from storm_jax.robot.spheres import load_spheres
+        from storm_jax.viz.rerun_log import record_episodes
+
+        record_episodes(args.output / "episodes.rrd", chain, load_spheres(chain, robot.spheres_file), recorded, dt)
+        written.append(args.output / "episodes.rrd")
+    print(f"wrote {', '.join(str(p) for p in written)}")
+    return 0
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant
     from storm_jax.sim.episodes import run_episodes
 
     robot = sj.load_robot("franka_panda")
+    if args.moving_target:
+        return run_moving_target(args, robot)
     chain = robot.chain
     start, goals = scene_goals(robot, args.episodes, args.seed)
     starts = np.repeat(start[None], args.episodes, axis=0)

@@ -292,6 +292,33 @@ def test_obstacles_script_writes_its_table_plot_and_recording(tmp_path):
     assert printed.index("1 scene(s) x 1 cost set(s)") < printed.index("compiling the closed loop")  # says first
 
 
+def test_obstacles_moving_target_goes_into_a_block_and_out():
+    """--moving-target's path: from A into the first block (no contact-free hand reaches it) and back to A."""
+    import importlib.util
+
+    import numpy as np
+
+    path = ROOT / "experiments" / "obstacles.py"
+    sys.path.insert(0, str(path.parent))
+    try:
+        spec = importlib.util.spec_from_file_location("experiment_obstacles_path", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(path.parent))
+    paths, hidden = module.moving_target_path(3, 0, 8.0, 0.02)
+    assert paths.shape == (3, 401, 3) and hidden.shape == (401,)
+    times = np.arange(401) * 0.02
+    timeline = module.MOVING_TARGET
+    np.testing.assert_array_equal(hidden, (times >= timeline["inside"]) & (times <= timeline["back"]))
+    world = module.scene_config("blocks").obstacle_world().arrays()
+    distance = np.asarray(module.world_signed_distance(world, paths.reshape(-1, 3).astype(np.float32))).reshape(3, 401)
+    assert (distance[:, hidden] < -0.03).all()  # deep inside the block while hidden
+    assert (distance[:, times <= timeline["leave"]] > 0.15).all() and (distance[:, -1] > 0.15).all()  # out at A
+    np.testing.assert_allclose(paths[:, 0], paths[:, -1])  # back where it started
+    assert len({tuple(np.round(p[0], 4)) for p in paths}) == 3  # a different offset per episode
+
+
 def test_track_script_writes_its_table_plot_and_recording(tmp_path):
     """Two paths x two modes at tiny size through one compiled MJX loop: rows, PNG, recording."""
     printed = run_in_process("track.py", "--paths", "circle", "steps", "--modes", "prediction, noise",
