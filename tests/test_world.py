@@ -13,6 +13,7 @@ from storm_jax.world import (
     Box,
     Capsule,
     Sphere,
+    VoxelSDF,
     World,
     make_world,
     query_sdf,
@@ -152,6 +153,37 @@ def test_voxel_sdf_of_a_sphere_cloud():
     assert beyond[0] > 1.5  # outside the grid: far stays far
     with pytest.raises(ValueError, match="inside the grid"):
         voxel_sdf_from_points(cloud + 10, origin, (5, 5, 5), voxel)
+
+
+def test_query_sdf_is_trilinear_interpolation_with_or_without_the_corner_table():
+    """query_sdf (8 gathers) and query_sdf with cell_corners (1 gather) against scipy's order-1
+    map_coordinates on a random non-cubic grid, inside it and on its faces and corners; outside,
+    the clamped value plus the distance to the grid box."""
+    from scipy import ndimage
+
+    from storm_jax.world import cell_corners
+
+    rng = np.random.default_rng(3)
+    values = rng.normal(size=(7, 5, 4)).astype(np.float32)
+    sdf = VoxelSDF(values=jnp.asarray(values), origin=jnp.asarray([0.1, -0.2, 0.3], jnp.float32),
+                   voxel_size=jnp.asarray(0.05, jnp.float32))
+    index = rng.uniform(0, np.array(values.shape) - 1, (400, 3))
+    index[:8] = np.array([[a, b, c] for a in (0, 6) for b in (0, 4) for c in (0, 3)])  # the grid's corners
+    index[8:20, 1] = 4.0  # on the last face (the clamped cell's far side)
+    points = np.asarray(sdf.origin) + 0.05 * index
+    expected = ndimage.map_coordinates(values.astype(np.float64), index.T, order=1)
+    plain = np.asarray(jax.jit(query_sdf)(sdf, jnp.asarray(points, jnp.float32)))
+    corners = cell_corners(sdf)
+    assert corners.shape == (6 * 4 * 3, 8)
+    tabled = np.asarray(jax.jit(query_sdf)(sdf, jnp.asarray(points, jnp.float32), corners))
+    np.testing.assert_allclose(plain, expected, atol=1e-5)
+    np.testing.assert_allclose(tabled, expected, atol=1e-5)
+    outside = np.asarray(sdf.origin) + 0.05 * np.array([[-2.0, 1.0, 1.0], [3.0, 1.0, 7.0]])
+    clamped_index = np.array([[0.0, 1.0, 1.0], [3.0, 1.0, 3.0]])
+    expected_outside = ndimage.map_coordinates(values.astype(np.float64), clamped_index.T, order=1) + 0.05 * np.array([2.0, 4.0])
+    np.testing.assert_allclose(np.asarray(query_sdf(sdf, outside, corners)), expected_outside, atol=1e-5)
+    with pytest.raises(ValueError, match="cell_corners"):
+        query_sdf(sdf, points, corners[:-1])
 
 
 def test_voxel_cost(panda_rollout):

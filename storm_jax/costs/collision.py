@@ -364,12 +364,15 @@ class VoxelCollisionCost(LinkSphereCost):
             object.__setattr__(self, "sdf", StaticData(self.sdf))
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
-        from storm_jax.world import query_sdf
+        from storm_jax.world import cell_corners, query_sdf
 
         sdf = getattr(goal, "voxel_sdf", None)
         if sdf is None and self.sdf is not None:
             sdf = self.sdf.value
         if sdf is None:
             return jnp.zeros(rollout.link_positions.shape[0], jnp.float32)
+        # one gather of 8 floats per sphere and step instead of 8 (the table is built once per
+        # call: under the particles' vmap it does not depend on the particle, so it is not batched)
+        corners = cell_corners(sdf)
         return self.sphere_cost(rollout, chain,
-                                lambda x, y, z, radii: radii - query_sdf(sdf, jnp.stack([x, y, z], -1)))
+                                lambda x, y, z, radii: radii - query_sdf(sdf, jnp.stack([x, y, z], -1), corners))

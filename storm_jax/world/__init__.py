@@ -13,6 +13,7 @@ from storm_jax.world.shapes import Box, Capsule, Sphere, World
 from storm_jax.world.voxel import (
     VoxelGrid,
     VoxelSDF,
+    cell_corners,
     occupancy_from_cloud,
     query_sdf,
     squared_distance_transform,
@@ -22,5 +23,5 @@ from storm_jax.world.voxel import (
 
 __all__ = [
     "FAR", "Box", "Capsule", "PrimitiveWorld", "Sphere", "VoxelGrid", "VoxelSDF", "World", "make_world",
-    "occupancy_from_cloud", "query_sdf", "squared_distance_transform", "voxel_sdf_from_cloud", "voxel_sdf_from_points", "world_signed_distance", "world_signed_distance_xyz",
+    "cell_corners", "occupancy_from_cloud", "query_sdf", "squared_distance_transform", "voxel_sdf_from_cloud", "voxel_sdf_from_points", "world_signed_distance", "world_signed_distance_xyz",
 ]

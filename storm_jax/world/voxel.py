@@ -4,6 +4,7 @@
     grid = VoxelGrid(origin=(x0, y0, z0), shape=(nx, ny, nz), voxel_size=0.02)
     sdf = voxel_sdf_from_cloud(points [N, 3], valid [N], grid)    # the same field, jittable
     d = query_sdf(sdf, query_points [..., 3])      # [...] metres, < 0 inside occupied space
+    d = query_sdf(sdf, query_points, cell_corners(sdf))   # the same, one gather per point (many queries)
 
 Two builders of the same field. `voxel_sdf_from_points` (host, numpy/scipy, once per cloud):
 voxels holding a point are occupied; optionally the enclosed cavities are filled (a surface scan
@@ -73,23 +74,49 @@ def voxel_sdf_from_points(points, origin, shape, voxel_size: float, *, fill_inte
                     voxel_size=jnp.asarray(voxel_size, jnp.float32))
 
 
-def query_sdf(sdf: VoxelSDF, points: jnp.ndarray) -> jnp.ndarray:
-    """Trilinearly interpolated signed distance [...] at points [..., 3]."""
+def cell_corners(sdf: VoxelSDF) -> jnp.ndarray:
+    """[(nx-1)(ny-1)(nz-1), 8]: for every grid cell (flat index (i * (ny-1) + j) * (nz-1) + k) the
+    values at its 8 corners, corner c at offset ((c >> 2) & 1, (c >> 1) & 1, c & 1). Lets
+    `query_sdf` read a cell with one gather of 8 adjacent floats instead of 8 scattered ones;
+    build it once per SDF (it is 8x the grid) and pass it to every query of that SDF."""
+    v = sdf.values
+    nx, ny, nz = v.shape
+    corners = [v[a:a + nx - 1, b:b + ny - 1, c:c + nz - 1] for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+    return jnp.stack(corners, -1).reshape(-1, 8)
+
+
+def query_sdf(sdf: VoxelSDF, points: jnp.ndarray, corners: jnp.ndarray | None = None) -> jnp.ndarray:
+    """Trilinearly interpolated signed distance [...] at points [..., 3].
+
+    corners: `cell_corners(sdf)`, or None to read the 8 corners from the grid (8 gathers per
+    point, each from a flat index). With the table, one gather per point: on the 2-core CPU the
+    controller's voxel cost (74 spheres x 200 particles x 20 steps) is ~2x faster with it.
+    """
     points = jnp.asarray(points, jnp.float32)
+    nx, ny, nz = sdf.values.shape
     shape = jnp.asarray(sdf.values.shape, jnp.float32)
     grid = (points - sdf.origin) / sdf.voxel_size
     clamped = jnp.clip(grid, 0.0, shape - 1.0)
     beyond = jnp.sqrt((((grid - clamped) * sdf.voxel_size) ** 2).sum(-1) + 1e-12) * jnp.any(grid != clamped, -1)
     low = jnp.clip(jnp.floor(clamped), 0.0, shape - 2.0)
     frac = clamped - low
-    i0 = low.astype(jnp.int32)
-    value = 0.0
-    for corner in range(8):  # static: the 8 corners of the cell
-        bits = jnp.asarray([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1], jnp.int32)
-        idx = i0 + bits
-        weight = jnp.prod(jnp.where(bits == 1, frac, 1.0 - frac), -1)
-        value = value + weight * sdf.values[idx[..., 0], idx[..., 1], idx[..., 2]]
-    return value + beyond
+    i = low.astype(jnp.int32)
+    if corners is None:
+        base = (i[..., 0] * ny + i[..., 1]) * nz + i[..., 2]
+        flat = sdf.values.reshape(-1)
+        offsets = [a * ny * nz + b * nz + c for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+        value = [jnp.take(flat, base + o, mode="clip") for o in offsets]
+    else:
+        if tuple(jnp.shape(corners)) != ((nx - 1) * (ny - 1) * (nz - 1), 8):
+            raise ValueError(f"corners must be cell_corners(sdf) [{(nx - 1) * (ny - 1) * (nz - 1)}, 8], got shape "
+                             f"{tuple(jnp.shape(corners))}")
+        cell = (i[..., 0] * (ny - 1) + i[..., 1]) * (nz - 1) + i[..., 2]
+        table = jnp.take(corners, cell, axis=0, mode="clip")  # [..., 8]
+        value = [table[..., c] for c in range(8)]
+    fx, fy, fz = frac[..., 0], frac[..., 1], frac[..., 2]
+    along_z = [value[2 * k] + fz * (value[2 * k + 1] - value[2 * k]) for k in range(4)]  # (x, y) = 00, 01, 10, 11
+    along_y = [along_z[0] + fy * (along_z[1] - along_z[0]), along_z[2] + fy * (along_z[3] - along_z[2])]
+    return along_y[0] + fx * (along_y[1] - along_y[0]) + beyond
 
 
 @dataclasses.dataclass(frozen=True)
