@@ -1,6 +1,7 @@
 """Perception in the loop: simulated depth cameras (mjx.ray against MuJoCo's C mj_ray), noise and
 dropout, robot self-filtering, the jitted voxel SDF against the scipy builder, the moving
-obstacle, and one tiny closed loop whose world model is rebuilt from the camera at its rate.
+obstacle, the MJX plant's camera observation, and one tiny closed loop (a kinematic plant with a
+scripted camera: no MJX step to compile) whose world model is rebuilt from the cloud at its rate.
 
 Tiny sizes throughout (16 x 12 pixels, a 16^3 grid, 16 particles x 5 steps): the file's budget is
 ~30 s on the 2-core CPU.
@@ -17,10 +18,11 @@ import pytest
 import storm_jax as sj
 from storm_jax import sim
 from storm_jax.costs.collision import robot_collision_model
+from storm_jax.robot.kinematics import frames as frames_of
 from storm_jax.robot.spheres import posed_spheres
 from storm_jax.sim.plant import _import_mjx
 from storm_jax.perception import DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points, is_frame_step, robot_point_mask
-from storm_jax.world import Box, Sphere, VoxelGrid, World, query_sdf, voxel_sdf_from_cloud, voxel_sdf_from_points
+from storm_jax.world import Box, Sphere, VoxelGrid, VoxelSDF, World, query_sdf, voxel_sdf_from_cloud, voxel_sdf_from_points
 
 BALL = Sphere(center=(0.55, 0.45, 0.45), radius=0.07)
 MOVING = sim.MovingObstacle(shape=BALL, end=(0.55, -0.45, 0.45), speed=1.5)
@@ -53,6 +55,18 @@ def data(plant, pose):
     return _import_mjx().put_data(plant.model, sim.reset_mujoco(plant, pose))
 
 
+@pytest.fixture(scope="module")
+def cast(plant, data):
+    """(ranges [P], geoms [P]) of CAMERA on `data`: one jitted cast shared by the tests."""
+    return jax.jit(lambda d: sim.ray_cast(plant, d, CAMERA))(data)
+
+
+@pytest.fixture(scope="module")
+def cloud(plant, data):
+    """The noise-free camera_cloud of `data` (jitted once for the tests)."""
+    return jax.jit(lambda d: sim.camera_cloud(plant, d, jax.random.key(0)))(data)
+
+
 def mujoco_data(plant, mjx_data):
     """C MuJoCo data with the same joints and mocap pose as one world of MJX data."""
     data = mujoco.MjData(plant.model)
@@ -62,10 +76,10 @@ def mujoco_data(plant, mjx_data):
     return data
 
 
-def test_ray_cast_matches_mujocos_mj_ray(plant, data):
+def test_ray_cast_matches_mujocos_mj_ray(plant, data, cast):
     """mjx.ray over the 192 pixels against C mj_ray (float64) on the same pose: the same geom
     hit in every pixel and ranges within 1e-4 m (measured: 3e-6 m, float32 vs float64)."""
-    ranges, geoms = jax.jit(lambda d: sim.ray_cast(plant, d, CAMERA))(data)
+    ranges, geoms = cast
     reference = mujoco_data(plant, data)
     origin, directions = CAMERA.rays()
     expected_ranges, expected_geoms = [], []
@@ -84,12 +98,10 @@ def test_ray_cast_matches_mujocos_mj_ray(plant, data):
     assert np.asarray(plant.robot_geoms)[np.asarray(geoms)[hit]].any()
 
 
-def test_cloud_points_lie_on_the_surfaces_they_hit(plant, data):
+def test_cloud_points_lie_on_the_surfaces_they_hit(plant, data, cast, cloud):
     """Noise-free cloud: points on the floor have z = 0, points on the ball lie on its sphere."""
-    cloud = jax.jit(lambda d: sim.camera_cloud(plant, d, jax.random.key(0)))(data)
-    _, geoms = jax.jit(lambda d: sim.ray_cast(plant, d, CAMERA))(data)
-    points, valid, geoms = np.asarray(cloud.points), np.asarray(cloud.valid), np.asarray(geoms)
-    ranges = np.asarray(jax.jit(lambda d: sim.ray_cast(plant, d, CAMERA))(data)[0])
+    points, valid, geoms = np.asarray(cloud.points), np.asarray(cloud.valid), np.asarray(cast[1])
+    ranges = np.asarray(cast[0])
     within = (geoms >= 0) & (ranges >= CAMERA.min_range) & (ranges <= CAMERA.max_range)
     assert within.sum() < (geoms >= 0).sum()  # the far floor lies beyond max_range
     np.testing.assert_array_equal(valid, within)  # every hit within range is valid, nothing else
@@ -123,13 +135,11 @@ def test_noise_and_dropout_follow_the_camera_config():
     assert not np.asarray(exact.valid)[:4].any() and np.asarray(exact.valid)[4:].all()
 
 
-def test_self_filter_removes_the_robot_and_keeps_the_rest(robot, plant, data, pose):
-    cloud = jax.jit(lambda d: sim.camera_cloud(plant, d, jax.random.key(0)))(data)
-    _, geoms = jax.jit(lambda d: sim.ray_cast(plant, d, CAMERA))(data)
-    geoms = np.asarray(geoms)
+def test_self_filter_removes_the_robot_and_keeps_the_rest(robot, plant, pose, cast, cloud):
+    geoms = np.asarray(cast[1])
     on_robot = (geoms >= 0) & np.asarray(plant.robot_geoms)[np.maximum(geoms, 0)]
     margin = 0.02
-    filtered = filter_robot_points(robot.chain, pose, cloud, margin=margin)
+    filtered = jax.jit(lambda q, c: filter_robot_points(robot.chain, q, c, margin=margin))(pose, cloud)
     valid = np.asarray(filtered.valid)
     assert on_robot.sum() >= 5 and not valid[on_robot].any()  # every point on the arm is gone
     # everything else farther than the margin from every sphere stays
@@ -265,49 +275,147 @@ def test_bad_input_raises_clear_errors_before_tracing(robot, plant):
         sim.MovingObstacle(shape=BALL, end=(0, 0, 0), speed=0)
     with pytest.raises(ValueError, match="cameras"):
         sim.perception_update(robot.chain, GRID, sim.make_kinematic_plant(robot.chain, 0.02))
+    scripted = sim.make_kinematic_plant(robot.chain, 0.02, sensors=lambda q, step, key: {})
+    with pytest.raises(ValueError, match="rate_hz"):
+        sim.perception_update(robot.chain, GRID, scripted)
+    with pytest.raises(ValueError, match="faster than the control loop"):
+        sim.perception_update(robot.chain, GRID, scripted, rate_hz=100.0)
+    with pytest.raises(ValueError, match="differs"):
+        sim.perception_update(robot.chain, GRID, plant, rate_hz=15.0)
+    with pytest.raises(TypeError, match="sensors"):
+        sim.make_kinematic_plant(robot.chain, 0.02, sensors="camera")
+
+
+def test_plant_sensors_cast_on_frame_steps_only(plant, data):
+    """The MJX plant's observation in the loop: on a frame step (30 Hz in the 50 Hz loop) the
+    cameras' cloud with the step's noise key, on other steps an all-invalid cloud of the same size;
+    the moving obstacle's position every step (its path at the data's time)."""
+    observe = jax.jit(lambda d, step, key: sim.plant_sensors(plant, d, step, key))
+    cast = jax.jit(lambda d, key: sim.camera_cloud(plant, d, key))
+    key = jax.random.key(5)
+    frames = [bool(is_frame_step(k, CAMERA.rate_hz, 0.02)) for k in range(5)]
+    assert frames == [True, False, True, False, True]
+    for step, frame in enumerate(frames):
+        seen = observe(data, jnp.int32(step), key)
+        assert seen["points"].shape == (CAMERA.num_pixels, 3)
+        if frame:
+            expected = cast(data, jax.random.fold_in(key, step))
+            np.testing.assert_array_equal(np.asarray(seen["point_valid"]), np.asarray(expected.valid))
+            np.testing.assert_allclose(np.asarray(seen["points"]), np.asarray(expected.points), atol=1e-5)
+            assert np.asarray(seen["point_valid"]).sum() > 50
+        else:
+            assert not np.asarray(seen["point_valid"]).any()
+        np.testing.assert_allclose(np.asarray(seen["obstacle_position"]),
+                                   np.asarray(MOVING.position(data.time)), atol=1e-6)
+    assert observe._cache_size() == 1
+
+
+def sphere_hits(origin, directions, centres, radii):
+    """[P] distance along unit rays [P, 3] from `origin` [3] to the first of the spheres
+    (centres [S, 3], radii [S]) or the floor z = 0; inf where a ray hits nothing."""
+    offset = origin - centres  # [S, 3]
+    b = directions @ offset.T  # [P, S]
+    c = (offset ** 2).sum(-1) - radii ** 2
+    root = b * b - c
+    near = -b - jnp.sqrt(jnp.maximum(root, 0.0))
+    sphere = jnp.where((root >= 0) & (near > 0), near, jnp.inf).min(-1)
+    floor = jnp.where(directions[:, 2] < 0, -origin[2] / jnp.minimum(directions[:, 2], -1e-9), jnp.inf)
+    return jnp.minimum(sphere, floor)
+
+
+def scripted_camera(chain, camera, ball: Sphere, path: sim.MovingObstacle, control_dt: float):
+    """A kinematic plant's sensors: the camera's noisy cloud of the floor, the moving ball (on
+    `path` at step x control_dt) and the robot (its collision spheres at the joints), cast
+    analytically on frame steps (all invalid between frames), and the ball's position."""
+    model = robot_collision_model(chain)
+    origin, directions = (jnp.asarray(a) for a in camera.rays())
+
+    def sensors(q, step, key):
+        centre = path.position(step * control_dt)
+
+        def capture(_):
+            rotations, positions = frames_of(chain, q)
+            arm = posed_spheres(model.spheres, jnp.stack(positions), jnp.stack(rotations))
+            centres = jnp.concatenate([arm, centre[None]], 0)
+            radii = jnp.concatenate([jnp.asarray(model.spheres.radii, jnp.float32), jnp.full(1, ball.radius)])
+            cloud = cloud_from_ranges(camera, sphere_hits(origin, directions, centres, radii),
+                                      jax.random.fold_in(key, step))
+            return cloud.points, cloud.valid
+
+        def no_frame(_):
+            return jnp.zeros((camera.num_pixels, 3), jnp.float32), jnp.zeros(camera.num_pixels, bool)
+
+        points, valid = jax.lax.cond(is_frame_step(step, camera.rate_hz, control_dt), capture, no_frame, None)
+        return {"points": points, "point_valid": valid, "obstacle_position": centre}
+
+    return sensors
 
 
 @dataclasses.dataclass(frozen=True)
 class LoggedReach(sj.ReachTask):
-    """ReachTask that also logs a fingerprint of the world model the controller used at each step."""
+    """ReachTask that also logs the world model the controller used at each step."""
 
     def log(self, params):
-        ball = params.world.sphere_centres[-1]
-        near_side = ball + jnp.array([BALL.radius, 0.0, 0.0])  # the side the camera (at x = 1.5) sees
-        return {**super().log(params), "sdf_sum": params.voxel_sdf.values.sum(),
-                "sdf_min": params.voxel_sdf.values.min(), "ball": ball,
-                "sdf_at_ball": query_sdf(params.voxel_sdf, near_side)}
+        return {**super().log(params), "sdf": params.voxel_sdf.values, "ball": params.world.sphere_centres[-1]}
 
 
-def test_closed_loop_rebuilds_the_world_model_at_the_camera_rate(robot, plant):
-    """MJX plant + moving ball + camera -> cloud -> self-filter -> SDF -> VoxelCollisionCost, one
-    compiled loop: the SDF the controller uses changes on frame steps only (30 Hz: 6 of 10 steps)
-    and changes it on every one of them (a noisy camera: every frame is a new cloud)."""
+def test_closed_loop_rebuilds_the_world_model_at_the_camera_rate(robot):
+    """Cloud -> self-filter -> SDF -> VoxelCollisionCost in one compiled closed loop (a kinematic
+    plant whose sensors cast a noisy camera analytically at the moving ball, the floor and the
+    arm's own spheres): the SDF the controller uses changes on frame steps only (30 Hz: 6 of 10
+    steps) and on every one of them; it is the SDF of that frame's filtered cloud, so the arm is
+    never an obstacle in it and the ball is, where its path has it; one compile across runs."""
     from storm_jax.costs import VoxelCollisionCost
 
-    camera = dataclasses.replace(CAMERA, depth_noise_std=0.01, dropout=0.1)
-    # without robot self-contacts the MJX step compiles faster; this test is about the world model
-    plant = sim.make_plant(robot, 0.02, dataclasses.replace(plant.scene, cameras=(camera,), self_collision=False))
-
-    task = LoggedReach(costs=sj.reach_costs() + (VoxelCollisionCost(),))
+    chain, dt, steps = robot.chain, 0.02, 10
+    # finer than CAMERA (whose 16 x 12 pixels put 1-2 on the ball): the cast is analytic, cheap
+    camera = dataclasses.replace(CAMERA, width=48, height=36, depth_noise_std=0.004, dropout=0.1)
+    scene = sim.SceneConfig(obstacles=STATIC, moving_obstacle=MOVING)
+    sensors = scripted_camera(chain, camera, BALL, MOVING, dt)
+    plant = sim.make_kinematic_plant(chain, dt, sensors=sensors)
+    task = LoggedReach(costs=(VoxelCollisionCost(),))  # the world term alone: a smaller step to compile
     controller = sj.make_mpc(robot, sj.MPCConfig(num_particles=16, horizon=5, iterations=1), task)
-    update = sim.compose_updates(sim.tracked_obstacle_update(plant.scene), sim.perception_update(robot.chain, GRID, plant))
-    steps = 10
+    update = sim.compose_updates(sim.tracked_obstacle_update(scene),
+                                 sim.perception_update(chain, GRID, plant, rate_hz=camera.rate_hz))
     loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps), task_update=update)
     start = np.asarray(robot.configuration("start"), np.float32)
-    position, rotation = sj.link_pose(robot.chain, start)
-    goal = sj.make_goal(robot.chain, np.asarray(position), np.asarray(sj.matrix_to_quaternion(rotation)),
-                        voxel_sdf=GRID.empty_sdf(), world=plant.scene.obstacle_world(moving=True).arrays())
-    log = loop.run(start[None], [goal], 0)
+    position, rotation = sj.link_pose(chain, start)
+    goal = sj.make_goal(chain, np.asarray(position) + [0.0, -0.1, 0.0], np.asarray(sj.matrix_to_quaternion(rotation)),
+                        voxel_sdf=GRID.empty_sdf(), world=scene.obstacle_world(moving=True).arrays())
+    loop.run(start[None], [goal], 0)
     log = loop.run(start[None] + 0.01, [goal], 1)  # other data: the same compiled loop
     assert loop.simulate._cache_size() == 1
-    fingerprint = log.task_log["sdf_sum"][0]
-    frames = np.asarray(jax.vmap(lambda k: is_frame_step(k, CAMERA.rate_hz, 0.02))(jnp.arange(steps)))
-    changed = np.r_[True, fingerprint[1:] != fingerprint[:-1]]
+    sdf = log.task_log["sdf"][0]  # [steps, 16, 16, 16]
+    frames = np.asarray(jax.vmap(lambda k: is_frame_step(k, camera.rate_hz, dt))(jnp.arange(steps)))
+    changed = np.r_[True, [not np.array_equal(sdf[k], sdf[k - 1]) for k in range(1, steps)]]
     np.testing.assert_array_equal(changed, frames)
-    # something was seen (floor, box, ball): the world model is not the empty placeholder
-    assert np.all(log.task_log["sdf_min"][0] < 0) and np.all(np.isfinite(log.joint_positions))
-    # the plant observes the ball where its path has it at the step's time, and the camera sees it there
-    times = np.arange(steps) * 0.02
-    np.testing.assert_allclose(log.task_log["ball"][0], sim.moving_obstacle_path(plant.scene, times), atol=1e-5)
-    assert np.all(np.abs(log.task_log["sdf_at_ball"][0][frames]) < GRID.voxel_size)
+    # the joints each step measured: the previous step's result (the start at step 0)
+    measured = np.concatenate([start[None] + 0.01, log.joint_positions[0][:-1]], 0)
+    ball = sim.moving_obstacle_path(scene, np.arange(steps) * dt)
+    np.testing.assert_allclose(log.task_log["ball"][0], ball, atol=1e-5)
+    model = robot_collision_model(chain)
+
+    @jax.jit
+    def arm_spheres(q):  # [S, 3] sphere centres at joints q
+        rotations, positions = frames_of(chain, q)
+        return posed_spheres(model.spheres, jnp.stack(positions), jnp.stack(rotations))
+
+    query = jax.jit(query_sdf)
+    # the camera sees the arm: without the filter its points would be obstacles
+    raw = jax.jit(sensors)(jnp.asarray(measured[0]), jnp.int32(0), jax.random.key(0))
+    on_arm = jax.jit(lambda q, p: robot_point_mask(chain, q, p))(jnp.asarray(measured[0]), raw["points"])
+    assert np.asarray(on_arm & raw["point_valid"]).sum() >= 5
+    for step in np.flatnonzero(frames):
+        grid_sdf = VoxelSDF(values=jnp.asarray(sdf[step]), origin=jnp.asarray(GRID.origin, jnp.float32),
+                            voxel_size=jnp.asarray(GRID.voxel_size, jnp.float32))
+        field = lambda p: np.asarray(query(grid_sdf, jnp.asarray(p, jnp.float32)))  # noqa: E731
+        # the ball's camera side is on the zero level (within a voxel); the arm's sphere centres
+        # are free space although the camera saw the arm (its points were filtered)
+        near_side = ball[step] + [BALL.radius, 0.0, 0.0]
+        assert abs(field(near_side)) < GRID.voxel_size
+        arm = np.asarray(arm_spheres(jnp.asarray(measured[step])))
+        # away from the ball and from the floor (both seen: their own distances are small there)
+        clear = (np.linalg.norm(arm - ball[step], axis=-1) > BALL.radius + 3 * GRID.voxel_size) & \
+            (arm[:, 2] > 3 * GRID.voxel_size)
+        assert clear.sum() > 10 and np.all(field(arm[clear]) > GRID.voxel_size)
+    assert np.all(np.isfinite(log.joint_positions))

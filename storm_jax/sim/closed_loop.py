@@ -179,8 +179,11 @@ def plant_functions(plant) -> PlantFunctions:
             zero = jnp.zeros((), jnp.float32)
             return kinematic_advance(plant, state, command), ContactSummary(zero, zero, jnp.zeros((), jnp.int32))
 
+        observe = None
+        if plant.sensors is not None:
+            observe = lambda state, step, key: plant.sensors(state.qpos, step, key)  # noqa: E731
         return PlantFunctions(lambda q: kinematic_reset(plant, q), step, lambda state: jnp.zeros_like(state.qpos),
-                              _qpos_qvel)
+                              _qpos_qvel, observe)
     raise TypeError(f"plant must be a Plant (make_plant), a MujocoPlant(plant) or a KinematicPlant "
                     f"(make_kinematic_plant), got {type(plant).__name__}")
 

@@ -3,6 +3,7 @@
     plant = make_kinematic_plant(chain, control_dt=0.02)                     # perfect execution
     plant = make_kinematic_plant(chain, 0.02, velocity_gain=1.05)            # actuators 5 % fast
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=150))    # the same loop as MJX
+    plant = make_kinematic_plant(chain, 0.02, sensors=my_sensors)           # + an observation source
 
 The plant integrates the commanded velocity over the period, scaled by `velocity_gain` g:
 qd' = g qd_cmd, q' = q + g control_dt qd_cmd (a velocity-driven joint: the commanded position is not
@@ -12,11 +13,17 @@ command becomes the next state (no dynamics, no tracking error): the loop then t
 alone. A gain error is the simplest model error a real arm has (actuator gains, a timing error of
 the control period); together with the loop's latency and measurement noise (`LoopConfig`) it is
 the robustness matrix of the benchmark. No contacts and no torques are simulated (both log as 0).
+
+`sensors` (optional): what else the plant measures, a jittable (joint_positions [dof], step [] int32,
+key) -> dict of arrays, e.g. a point cloud from a camera model ("points" [P, 3], "point_valid" [P])
+or an obstacle's position ("obstacle_position" [3]): the loop's task_update reads it as the
+observation, as it reads the MJX plant's (`storm_jax.sim.perception.plant_sensors`). A scripted
+source without physics: it tests the perception side of the loop with no MJX step to compile.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -37,21 +44,26 @@ class KinematicPlant(NamedTuple):
     joint_names: tuple[str, ...]
     control_dt: float
     velocity_gain: float
+    sensors: Callable | None = None  # (q [dof], step, key) -> dict of observed arrays, or None
 
     @property
     def dof(self) -> int:
         return len(self.joint_names)
 
 
-def make_kinematic_plant(chain: KinematicChain, control_dt: float, velocity_gain: float = 1.0) -> KinematicPlant:
-    """The kinematic plant of `chain`'s joints; velocity_gain > 0 scales the executed motion."""
+def make_kinematic_plant(chain: KinematicChain, control_dt: float, velocity_gain: float = 1.0,
+                         sensors: Callable | None = None) -> KinematicPlant:
+    """The kinematic plant of `chain`'s joints; velocity_gain > 0 scales the executed motion;
+    sensors: an observation source (module docstring) or None."""
     if not isinstance(chain, KinematicChain):
         raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
     if not control_dt > 0:
         raise ValueError(f"control_dt must be > 0, got {control_dt!r}")
     if not (np.isfinite(velocity_gain) and velocity_gain > 0):
         raise ValueError(f"velocity_gain must be a finite number > 0, got {velocity_gain!r}")
-    return KinematicPlant(tuple(chain.joint_names), float(control_dt), float(velocity_gain))
+    if sensors is not None and not callable(sensors):
+        raise TypeError(f"sensors must be a function (q, step, key) -> dict or None, got {type(sensors).__name__}")
+    return KinematicPlant(tuple(chain.joint_names), float(control_dt), float(velocity_gain), sensors)
 
 
 def kinematic_reset(plant: KinematicPlant, joint_positions, joint_velocities=None) -> KinematicState:

@@ -30,7 +30,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from storm_jax.perception import DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points, is_frame_step, join_clouds
+from storm_jax.perception import (DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points, frame_ratio,
+                                  is_frame_step, join_clouds)
 from storm_jax.sim.plant import Plant, _import_mjx, plant_observation
 from storm_jax.sim.scene import SceneConfig
 from storm_jax.world.shapes import Box
@@ -118,19 +119,36 @@ def plant_sensors(plant: Plant, data, step, key) -> dict | None:
     return observation or None
 
 
-def perception_update(chain, grid: VoxelGrid, plant: Plant, margin: float = 0.02, spheres_file=None):
+def perception_update(chain, grid: VoxelGrid, plant, margin: float = 0.02, spheres_file=None, *,
+                      rate_hz: float | None = None):
     """The closed loop's task_update for perception: on every camera frame, the observed cloud
     minus the robot's own points (`filter_robot_points` at the measured joints, spheres inflated by
     `margin` m) becomes the goal's `voxel_sdf` (`voxel_sdf_from_cloud` on `grid`); between frames
     the last one stays. The goal must start with a `voxel_sdf` of that grid (`grid.empty_sdf()`).
-    Same shapes every step: the loop compiles once."""
+    Same shapes every step: the loop compiles once.
+
+    plant: the MJX plant of a scene with cameras (the frame rate is theirs), or a `KinematicPlant`
+    with `sensors` that deliver a cloud at `rate_hz` (needed then: the plant cannot know it)."""
+    from storm_jax.sim.kinematic import KinematicPlant
+
     if not isinstance(grid, VoxelGrid):
         raise TypeError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
-    if not isinstance(plant, Plant) or not plant.scene.cameras:
-        raise ValueError("perception_update needs the MJX plant of a scene with cameras (SceneConfig(cameras=...))")
+    if isinstance(plant, KinematicPlant) and plant.sensors is not None:
+        if rate_hz is None:
+            raise ValueError("perception_update with a KinematicPlant needs rate_hz: the rate its sensors deliver "
+                             "frames at")
+        rate = float(rate_hz)
+        frame_ratio(rate, plant.control_dt)  # raises for a rate faster than the loop
+    elif isinstance(plant, Plant) and plant.scene.cameras:
+        rate = plant.scene.cameras[0].rate_hz
+        if rate_hz is not None and float(rate_hz) != rate:
+            raise ValueError(f"rate_hz {rate_hz!r} differs from the plant's cameras' {rate} Hz (leave it None)")
+    else:
+        raise ValueError("perception_update needs the MJX plant of a scene with cameras (SceneConfig(cameras=...)) "
+                         "or a KinematicPlant with sensors (make_kinematic_plant(..., sensors=...))")
     if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
         raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
-    rate, control_dt = plant.scene.cameras[0].rate_hz, plant.control_dt
+    control_dt = plant.control_dt
 
     def update(step, state, params, observation):
         if observation is None or "points" not in observation:
