@@ -2,18 +2,25 @@
 rebuilt from two simulated depth cameras, in the same closed-loop MJX scenes.
 
 Scenes (robot base frame; the floor z = 0 is in every world model):
-  static:   a block and a ball between the start pose and goals beyond them (y < -0.3);
-  crossing: a 6 cm ball on a scripted path (0.3 m/s, from 0.5 s) straight through the hand while
-            the arm holds its start pose; the controller sees it only through the cameras.
+  static:   a 20 cm block under the hand's way from the start pose to goals at y < -0.3 and a
+            ball beside it: a way over and past them exists within the horizon (the block is
+            below the hand's height, the ball off the straight line);
+  crossing: a 5 cm ball on a scripted path (0.15 m/s, from 0.5 s) straight through the held
+            hand while the arm holds a target a few cm from its start pose (one per episode);
+            the controller sees it only through the cameras. The way out: the arm can step
+            aside (the ball is slow next to the arm's speed and acceleration limits); the world
+            terms' margin is 6 cm in this scene (2 cm in static) so that the arm starts moving
+            while the ball is still ~0.4 s away (the rollouts assume the world stands still).
 
 World models, both in one compiled loop per scene (switched per world by runtime weights):
   primitives: `WorldCollisionCost` on the exact shapes, the moving ball moved every control step
               to where it is (no delay, no noise: the reference);
   voxel:      `VoxelCollisionCost` on the SDF that `voxel_sdf_from_cloud` rebuilds at the cameras'
               30 Hz from their cloud (5 mm depth noise, 2 % dropout) minus the robot's own points.
-Both add the learned self-collision term to the reacher's. Per scene and model: success (reached
-and held to the end), min clearance of the link spheres to the obstacles (true geometry, floor
-excluded; < 0: penetration), steps with MJX contact (floor included), and the controller's step
+Both add the learned self-collision term to the reacher's. Per scene and model: success (static:
+reached and held to the end; crossing: no MJX scene contact (the ball or the floor) in the whole
+episode and back within 1 cm of the target at the end, after the ball has passed), min clearance
+of the link spheres to the obstacles (true geometry, floor excluded; < 0: penetration), steps with MJX contact (floor included), and the controller's step
 time and the perception update's time measured on their own (jitted, one world).
 
 Writes DIR/results.json, DIR/cloud_sdf.png (the static scene's cloud and an SDF slice next to the
@@ -24,8 +31,9 @@ re-rendered from the logged joints with the same cameras, the robot spheres, the
     python experiments/perceive.py --scenes crossing --episodes 1 --duration 1 --particles 32 --horizon 8
     python experiments/perceive.py --sdf                               # SDF rebuild / ray-cast bench only
 
-Run time of the default run, 2-core CPU shared with other jobs (2026-12-15): 803 s, of which each
-scene's loop (compile + 6 worlds x 250 steps) took ~280 s.
+Run time on the shared 2-core CPU (2026-12-15, load ~9 from other jobs): `--scenes crossing
+--episodes 20` 1082 s (the loop of 40 worlds x 250 steps with its compile: 1016 s); `--scenes
+static --episodes 3` 490 s.
 """
 
 from __future__ import annotations
@@ -40,6 +48,9 @@ import numpy as np
 from common import add_episode_arguments, set_xla_flags
 
 SCENE_NAMES = ("static", "crossing")
+# world-term margin per scene [m] (both world models): a moving obstacle needs the larger one
+MARGINS = {"static": 0.02, "crossing": 0.06}
+HOLD_SPREAD = np.array([0.03, 0.03, 0.03])  # crossing: held targets within +-3 cm of the start hand
 MODELS = ("primitives", "voxel")
 GOAL_CENTRE = np.array([0.45, -0.4, 0.25])
 GOAL_SPREAD = np.array([0.08, 0.06, 0.06])
@@ -95,15 +106,15 @@ def scene_config(name: str, robot, args, noisy: bool = True):
     from storm_jax.world import Box, Sphere, World
 
     if name == "static":
-        world = World(boxes=(Box(center=(0.45, 0.05, 0.2), half_size=(0.07, 0.07, 0.2)),),
-                      spheres=(Sphere(center=(0.35, -0.15, 0.55), radius=0.07),))
+        world = World(boxes=(Box(center=(0.5, 0.05, 0.1), half_size=(0.08, 0.08, 0.1)),),
+                      spheres=(Sphere(center=(0.3, -0.1, 0.45), radius=0.06),))
         return SceneConfig(obstacles=world, cameras=cameras(args, noisy))
     # crossing: through the start pose's hand, perpendicular to the forearm, at hand height
     hand = np.asarray(sj.link_pose(robot.chain, robot.configuration("start"))[0], np.float64)
     direction = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2.0)
-    start, end = hand - 0.56 * direction, hand + 0.56 * direction
+    start, end = hand - 0.35 * direction, hand + 0.35 * direction
     start[2] = end[2] = hand[2] + 0.03
-    ball = MovingObstacle(shape=Sphere(center=tuple(start), radius=0.06), end=tuple(end), speed=0.3, start_time=0.5)
+    ball = MovingObstacle(shape=Sphere(center=tuple(start), radius=0.05), end=tuple(end), speed=0.15, start_time=0.5)
     return SceneConfig(moving_obstacle=ball, cameras=cameras(args, noisy))
 
 
@@ -113,10 +124,10 @@ def goals_for(name: str, robot, count: int, seed: int, grid, scene):
     quaternion = np.asarray(sj.matrix_to_quaternion(rotation), np.float64)
     quaternion /= np.linalg.norm(quaternion)
     world = scene.obstacle_world(moving=True).arrays()
-    if name == "crossing":  # hold the start pose
-        return [sj.make_goal(chain, np.asarray(position), quaternion, posture=start, world=world,
-                             voxel_sdf=grid.empty_sdf()) for _ in range(count)]
     rng = np.random.default_rng(seed)
+    if name == "crossing":  # hold a target near the start hand (the ball's path runs through the start hand)
+        return [sj.make_goal(chain, np.asarray(position) + rng.uniform(-1, 1, 3) * HOLD_SPREAD, quaternion,
+                             world=world, voxel_sdf=grid.empty_sdf(), posture_near=start) for _ in range(count)]
     return [sj.make_goal(chain, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion, world=world,
                          voxel_sdf=grid.empty_sdf(), posture_near=start) for _ in range(count)]
 
@@ -259,7 +270,7 @@ def cloud_figure(path, robot, args, grid) -> dict:
     cloud_axis.set_xlabel("x [m]")
     cloud_axis.set_ylabel("y [m]")
     cloud_axis.view_init(elev=35, azim=-30)
-    level = int(round((0.3 - grid.origin[2]) / grid.voxel_size))  # through the block
+    level = int(round((0.15 - grid.origin[2]) / grid.voxel_size))  # through the block (20 cm tall)
     extent = (axes[1][0], axes[1][-1], axes[0][0], axes[0][-1])
     for column, (field, title) in enumerate(((values, "voxel SDF from the cloud"), (truth, "true signed distance"))):
         axis = figure.add_subplot(1, 3, 2 + column)
@@ -309,7 +320,8 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
     chain = robot.chain
     scene = scene_config(name, robot, args)
     config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, iterations=args.iterations)
-    costs = (LearnedSelfCollisionCost(), WorldCollisionCost(), VoxelCollisionCost())
+    margin = MARGINS[name]
+    costs = (LearnedSelfCollisionCost(), WorldCollisionCost(margin=margin), VoxelCollisionCost(margin=margin))
     controller = sj.make_mpc(robot, config, sj.ReachTask(costs=sj.reach_costs() + costs))
     plant = make_plant(robot, config.control_dt, scene)
     updates = [perception_update(chain, grid, plant)]
@@ -331,10 +343,10 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
     clearance = true_clearance(chain, scene, log.joint_positions, log.time)
     timing_goal = goals[0]
     timings = {
-        "primitives": step_times(robot, config, (LearnedSelfCollisionCost(), WorldCollisionCost()), timing_goal,
-                                 args.bench_calls),
-        "voxel": step_times(robot, config, (LearnedSelfCollisionCost(), VoxelCollisionCost()), timing_goal,
-                            args.bench_calls),
+        "primitives": step_times(robot, config, (LearnedSelfCollisionCost(), WorldCollisionCost(margin=margin)),
+                                 timing_goal, args.bench_calls),
+        "voxel": step_times(robot, config, (LearnedSelfCollisionCost(), VoxelCollisionCost(margin=margin)),
+                            timing_goal, args.bench_calls),
     }
     from common import time_calls
 
@@ -342,14 +354,21 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
     data = mjx_data_at(plant, robot.configuration("start"), 1.0)
     perception_timing = time_calls(lambda d, q, k: perceive(d, q, k)[2], [(data, jnp.asarray(robot.configuration("start")),
                                                                             jax.random.key(0))], args.bench_calls, 2)
-    record = {"loop_wall_s": round(loop_s, 1), "steps": steps, "perception_update_ms": perception_timing["median_ms"],
+    if name == "crossing":  # dodged: no scene contact (ball or floor), and back at the target at the end
+        from storm_jax.sim.metrics import POSITION_TOLERANCE
+
+        success = (metrics["scene_contact_steps"] == 0) & (metrics["final_position_error"] <= POSITION_TOLERANCE)
+    else:
+        success = metrics["success"]
+    record = {"loop_wall_s": round(loop_s, 1), "steps": steps, "margin_m": margin, "perception_update_ms": perception_timing["median_ms"],
               "models": {}}
     for index, model in enumerate(MODELS):
         rows = slice(index * episodes, (index + 1) * episodes)
         closest = clearance[rows].min(-1)
         reached = metrics["reached"][rows]
         record["models"][model] = {
-            "success_rate": float(metrics["success"][rows].mean()),
+            "success_rate": float(success[rows].mean()),
+            "contact_episodes": int((metrics["scene_contact_steps"][rows] > 0).sum()),
             "min_clearance_m": float(closest.min()),
             "median_min_clearance_m": float(np.median(closest)),
             "scene_contact_steps_mean": float(metrics["scene_contact_steps"][rows].mean()),
@@ -360,7 +379,7 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
             "controller_step_p90_ms": timings[model]["p90_ms"],
             "episodes": [{"success": bool(s), "min_clearance_m": float(c), "scene_contact_steps": int(k),
                           "final_position_error_m": float(e)}
-                         for s, c, k, e in zip(metrics["success"][rows], closest, metrics["scene_contact_steps"][rows],
+                         for s, c, k, e in zip(success[rows], closest, metrics["scene_contact_steps"][rows],
                                                metrics["final_position_error"][rows])],
         }
         if args.rerun:
@@ -400,6 +419,7 @@ def main(argv=None) -> int:
         row["success_percent"] = 100 * row["success_rate"]
     print(format_table(rows, [("scene", "scene", ""), ("model", "world model", ""), ("success_percent", "success %", ".0f"),
                               ("min_clearance_cm", "min clearance cm", "+.1f"),
+                              ("contact_episodes", "episodes with contact", "d"),
                               ("scene_contact_steps_mean", "contact steps", ".1f"),
                               ("controller_step_ms", "step ms", ".1f"), ("perception_ms", "perception ms", ".1f")]))
     cloud = results["cloud_sdf"]
