@@ -10,7 +10,9 @@ World models, both in one compiled loop per scene (switched per world by runtime
   primitives: `WorldCollisionCost` on the exact shapes, the moving ball moved every control step
               to where it is (no delay, no noise: the reference);
   voxel:      `VoxelCollisionCost` on the SDF that `voxel_sdf_from_cloud` rebuilds at the cameras'
-              30 Hz from their cloud (5 mm depth noise, 2 % dropout) minus the robot's own points.
+              30 Hz from their cloud (5 mm depth noise, 2 % dropout) minus the robot's own points;
+  learned:    `LearnedSceneCollisionCost` on the scene code that the learned scene-collision net
+              (storm_jax.learned, experiments/train_scene_collision.py) encodes from the same cloud.
 Both add the learned self-collision term to the reacher's. Per scene and model: success (reached
 and held to the end), min clearance of the link spheres to the obstacles (true geometry, floor
 excluded; < 0: penetration), steps with MJX contact (floor included), and the controller's step
@@ -40,7 +42,8 @@ import numpy as np
 from common import add_episode_arguments, set_xla_flags
 
 SCENE_NAMES = ("static", "crossing")
-MODELS = ("primitives", "voxel")
+MODELS = ("primitives", "voxel", "learned")
+COST_NAMES = {"primitives": "world_collision", "voxel": "voxel_collision", "learned": "learned_scene_collision"}
 GOAL_CENTRE = np.array([0.45, -0.4, 0.25])
 GOAL_SPREAD = np.array([0.08, 0.06, 0.06])
 GRID = dict(origin=(-0.3, -0.8, 0.0), shape=(64, 72, 40), voxel_size=0.025)
@@ -49,6 +52,7 @@ GRID = dict(origin=(-0.3, -0.8, 0.0), shape=(64, 72, 40), voxel_size=0.025)
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", nargs="+", default=list(SCENE_NAMES), choices=SCENE_NAMES)
+    parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS, help="world models to compare")
     parser.add_argument("--episodes", type=int, default=3, help="episodes per scene and world model")
     parser.add_argument("--duration", type=float, default=5.0, help="simulated seconds per episode")
     parser.add_argument("--width", type=int, default=48, help="pixels per camera row")
@@ -79,7 +83,7 @@ import jax.numpy as jnp  # noqa: E402
 import storm_jax as sj  # noqa: E402
 from storm_jax.costs import VoxelCollisionCost, WorldCollisionCost  # noqa: E402
 from storm_jax.costs.collision import world_clearance  # noqa: E402
-from storm_jax.learned import LearnedSelfCollisionCost  # noqa: E402
+from storm_jax.learned import LearnedSceneCollisionCost, LearnedSelfCollisionCost  # noqa: E402
 
 
 def cameras(args, noisy: bool = True):
@@ -107,7 +111,7 @@ def scene_config(name: str, robot, args, noisy: bool = True):
     return SceneConfig(moving_obstacle=ball, cameras=cameras(args, noisy))
 
 
-def goals_for(name: str, robot, count: int, seed: int, grid, scene):
+def goals_for(name: str, robot, count: int, seed: int, grid, scene, scene_code=None):
     chain, start = robot.chain, robot.configuration("start")
     position, rotation = sj.link_pose(chain, start)
     quaternion = np.asarray(sj.matrix_to_quaternion(rotation), np.float64)
@@ -115,10 +119,10 @@ def goals_for(name: str, robot, count: int, seed: int, grid, scene):
     world = scene.obstacle_world(moving=True).arrays()
     if name == "crossing":  # hold the start pose
         return [sj.make_goal(chain, np.asarray(position), quaternion, posture=start, world=world,
-                             voxel_sdf=grid.empty_sdf()) for _ in range(count)]
+                             voxel_sdf=grid.empty_sdf(), scene_code=scene_code) for _ in range(count)]
     rng = np.random.default_rng(seed)
     return [sj.make_goal(chain, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion, world=world,
-                         voxel_sdf=grid.empty_sdf(), posture_near=start) for _ in range(count)]
+                         voxel_sdf=grid.empty_sdf(), scene_code=scene_code, posture_near=start) for _ in range(count)]
 
 
 def true_clearance(chain, scene, joint_positions, times):
@@ -303,48 +307,56 @@ def rerun_episode(robot, plant, grid, scene, log, world: int, goal, seed: int) -
 
 def run_scene(name, robot, args, grid, recorded) -> dict:
     from common import run_reporting
-    from storm_jax.sim import LoopConfig, compose_updates, episode_metrics, make_closed_loop, make_plant, \
-        perception_update, tracked_obstacle_update
+    from storm_jax.sim import LoopConfig, compose_updates, episode_metrics, learned_perception_update, make_closed_loop, \
+        make_plant, perception_update, tracked_obstacle_update
 
     chain = robot.chain
     scene = scene_config(name, robot, args)
     config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, iterations=args.iterations)
-    costs = (LearnedSelfCollisionCost(), WorldCollisionCost(), VoxelCollisionCost())
+    models, net = args.models, sj.load_scene_collision_net()
+    model_costs = {"primitives": WorldCollisionCost(), "voxel": VoxelCollisionCost(), "learned": LearnedSceneCollisionCost()}
+    costs = (LearnedSelfCollisionCost(),) + tuple(model_costs[m] for m in models)
     controller = sj.make_mpc(robot, config, sj.ReachTask(costs=sj.reach_costs() + costs))
     plant = make_plant(robot, config.control_dt, scene)
-    updates = [perception_update(chain, grid, plant)]
+    updates = ([perception_update(chain, grid, plant)] if "voxel" in models else []) + \
+        ([learned_perception_update(chain, net, plant)] if "learned" in models else [])
     if scene.moving_obstacle is not None:
         updates.insert(0, tracked_obstacle_update(scene))
     steps = int(round(args.duration / config.control_dt))
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps, log_top_paths=args.rerun),
                             task_update=compose_updates(*updates))
-    goals = goals_for(name, robot, args.episodes, args.seed, grid, scene)
-    episodes = args.episodes
-    # worlds: the episodes with the primitives, then the same episodes with the voxel SDF
-    weights = ([{"voxel_collision": {"weight": 0.0}}] * episodes + [{"world_collision": {"weight": 0.0}}] * episodes)
-    starts = np.repeat(robot.configuration("start")[None], 2 * episodes, 0)
-    keys = list(jax.random.split(jax.random.key(args.seed), episodes)) * 2  # paired: the same key per episode
+    goals = goals_for(name, robot, args.episodes, args.seed, grid, scene, net.empty_code())
+    episodes, count = args.episodes, len(models)
+    # worlds: the episodes with each world model in turn (the other models' terms weighted 0)
+    weights = [{COST_NAMES[other]: {"weight": 0.0} for other in models if other != model}
+               for model in models for _ in range(episodes)]
+    starts = np.repeat(robot.configuration("start")[None], count * episodes, 0)
+    keys = list(jax.random.split(jax.random.key(args.seed), episodes)) * count  # paired: the same key per episode
     began = time.perf_counter()
-    log = run_reporting(loop, f"{name}: {2 * episodes} worlds x {steps} steps", starts, goals * 2, keys, weights=weights)
+    log = run_reporting(loop, f"{name}: {count * episodes} worlds x {steps} steps", starts, goals * count, keys,
+                        weights=weights)
     loop_s = time.perf_counter() - began
     metrics = episode_metrics(log, chain)
     clearance = true_clearance(chain, scene, log.joint_positions, log.time)
     timing_goal = goals[0]
-    timings = {
-        "primitives": step_times(robot, config, (LearnedSelfCollisionCost(), WorldCollisionCost()), timing_goal,
-                                 args.bench_calls),
-        "voxel": step_times(robot, config, (LearnedSelfCollisionCost(), VoxelCollisionCost()), timing_goal,
-                            args.bench_calls),
-    }
+    timings = {model: step_times(robot, config, (LearnedSelfCollisionCost(), model_costs[model]), timing_goal,
+                                 args.bench_calls) for model in models}
     from common import time_calls
 
     perceive = perceive_function(robot, plant, grid)
     data = mjx_data_at(plant, robot.configuration("start"), 1.0)
     perception_timing = time_calls(lambda d, q, k: perceive(d, q, k)[2], [(data, jnp.asarray(robot.configuration("start")),
                                                                             jax.random.key(0))], args.bench_calls, 2)
+    def encode(d, q, k):  # cast + self-filter + encode (the SDF left unused: XLA drops it)
+        cloud = perceive(d, q, k)[1]
+        return net.encode(cloud.points, cloud.valid)
+
+    encode = jax.jit(encode)
+    learned_timing = time_calls(encode, [(data, jnp.asarray(robot.configuration("start")), jax.random.key(0))],
+                                args.bench_calls, 2) if "learned" in models else {"median_ms": None}
     record = {"loop_wall_s": round(loop_s, 1), "steps": steps, "perception_update_ms": perception_timing["median_ms"],
-              "models": {}}
-    for index, model in enumerate(MODELS):
+              "learned_perception_update_ms": learned_timing["median_ms"], "models": {}}
+    for index, model in enumerate(models):
         rows = slice(index * episodes, (index + 1) * episodes)
         closest = clearance[rows].min(-1)
         reached = metrics["reached"][rows]
@@ -381,7 +393,7 @@ def main(argv=None) -> int:
     began = time.perf_counter()
     results = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, "grid": GRID,
                "metadata": run_metadata(), "scenes": {}}
-    print(f"{len(args.scenes)} scene(s) x {len(MODELS)} world models x {args.episodes} episode(s) of {args.duration:g} s, "
+    print(f"{len(args.scenes)} scene(s) x {len(args.models)} world models x {args.episodes} episode(s) of {args.duration:g} s, "
           f"{args.particles} particles x {args.horizon} steps x {args.iterations} iterations, 2 cameras "
           f"{args.width}x{args.height} at 30 Hz, SDF grid {GRID['shape']} x {GRID['voxel_size']} m", flush=True)
     recorded, rows = [], []
@@ -389,8 +401,8 @@ def main(argv=None) -> int:
         record = run_scene(name, robot, args, grid, recorded)
         results["scenes"][name] = record
         for model, values in record["models"].items():
-            rows.append({"scene": name, "model": model, **values, "perception_ms": record["perception_update_ms"]
-                         if model == "voxel" else None})
+            perception = {"voxel": record["perception_update_ms"], "learned": record["learned_perception_update_ms"]}
+            rows.append({"scene": name, "model": model, **values, "perception_ms": perception.get(model)})
     args.output.mkdir(parents=True, exist_ok=True)
     results["cloud_sdf"] = cloud_figure(args.output / "cloud_sdf.png", robot, args, grid)
     results["wall_time_s"] = round(time.perf_counter() - began, 1)

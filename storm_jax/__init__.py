@@ -41,6 +41,8 @@ from storm_jax.robot.kinematics import (
 )
 from storm_jax.sampling import SamplerConfig, bspline_basis, halton, make_noise_bank, sample_noise
 from storm_jax.ik import IKConfig, IKSolution, solve_ik
+from storm_jax.learned.scene_collision import (LearnedSceneCollisionCost, SceneCode, SceneCollisionConfig,
+                                               SceneCollisionNet, load_scene_collision_net)
 from storm_jax.perception import DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points
 from storm_jax.tasks import Goal, ReachTask, Task, check_goal, ik_posture, ik_postures, make_goal, reach_costs
 from storm_jax.types import JointCommand, JointState, JointTrajectory, RobotState

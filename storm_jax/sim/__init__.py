@@ -55,6 +55,7 @@ from storm_jax.sim.plant import (
 from storm_jax.sim.perception import (
     camera_cloud,
     compose_updates,
+    learned_perception_update,
     moving_obstacle_path,
     perception_update,
     plant_sensors,
@@ -73,7 +74,7 @@ from storm_jax.sim.scene import (
 
 __all__ = [
     "Box", "ClosedLoop", "MovingObstacle", "camera_cloud", "compose_updates", "moving_obstacle_path",
-    "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update", "MujocoPlant", "MujocoState", "PlantFunctions", "plant_functions", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "Plant",
+    "learned_perception_update", "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update", "MujocoPlant", "MujocoState", "PlantFunctions", "plant_functions", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "Plant",
     "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
     "finite_difference_jerk", "joint_reference", "kinematic_advance", "kinematic_reset", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant",
     "plant_advance", "plant_observation", "plant_reset", "pose_errors", "reach_metrics", "reset_mujoco", "scene_xml", "simulate_commands",

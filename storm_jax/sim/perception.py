@@ -5,6 +5,7 @@ observes into the controller's world (perception in the loop).
     plant = make_plant(robot, control_dt, scene)        # observes: "points", "point_valid", "obstacle_position"
     cloud = camera_cloud(plant, data, key)              # PointCloud [cameras x P] of one world, jittable
     update = perception_update(robot.chain, grid, plant)   # the loop's task_update: cloud -> goal.voxel_sdf
+    update = learned_perception_update(robot.chain, net, plant)   # cloud -> goal.scene_code (learned net)
     loop = make_closed_loop(controller, plant, config, task_update=update)
 
 Ray casting is `mujoco.mjx.ray`, vmapped over the pixels (and, in the loop, over the worlds). In
@@ -118,6 +119,30 @@ def plant_sensors(plant: Plant, data, step, key) -> dict | None:
     return observation or None
 
 
+def _cloud_update(owner: str, chain, plant: Plant, margin, spheres_file, check_params, rebuild):
+    """A task_update that, on camera frames, calls rebuild(params, filtered cloud) -> params (the
+    observed cloud minus the robot's points at the measured joints) and keeps params otherwise;
+    check_params(params) raises when the parameters lack what rebuild replaces."""
+    if not isinstance(plant, Plant) or not plant.scene.cameras:
+        raise ValueError(f"{owner} needs the MJX plant of a scene with cameras (SceneConfig(cameras=...))")
+    if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
+        raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
+    rate, control_dt = plant.scene.cameras[0].rate_hz, plant.control_dt
+
+    def update(step, state, params, observation):
+        if observation is None or "points" not in observation:
+            raise ValueError(f"{owner} needs a plant whose observation carries a cloud (SceneConfig.cameras)")
+        check_params(params)
+
+        def on_frame(params):
+            cloud = PointCloud(observation["points"], observation["point_valid"])
+            return rebuild(params, filter_robot_points(chain, state.joint_positions, cloud, margin, spheres_file))
+
+        return jax.lax.cond(is_frame_step(step, rate, control_dt), on_frame, lambda params: params, params)
+
+    return update
+
+
 def perception_update(chain, grid: VoxelGrid, plant: Plant, margin: float = 0.02, spheres_file=None):
     """The closed loop's task_update for perception: on every camera frame, the observed cloud
     minus the robot's own points (`filter_robot_points` at the measured joints, spheres inflated by
@@ -126,27 +151,37 @@ def perception_update(chain, grid: VoxelGrid, plant: Plant, margin: float = 0.02
     Same shapes every step: the loop compiles once."""
     if not isinstance(grid, VoxelGrid):
         raise TypeError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
-    if not isinstance(plant, Plant) or not plant.scene.cameras:
-        raise ValueError("perception_update needs the MJX plant of a scene with cameras (SceneConfig(cameras=...))")
-    if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
-        raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
-    rate, control_dt = plant.scene.cameras[0].rate_hz, plant.control_dt
 
-    def update(step, state, params, observation):
-        if observation is None or "points" not in observation:
-            raise ValueError("perception_update needs a plant whose observation carries a cloud (SceneConfig.cameras)")
+    def check(params):
         if getattr(params, "voxel_sdf", None) is None or params.voxel_sdf.values.shape != grid.shape:
             raise ValueError(f"the task parameters need a voxel_sdf of the grid's shape {grid.shape} to replace "
                              "(make_goal(..., voxel_sdf=grid.empty_sdf()))")
 
-        def rebuild(params):
-            cloud = PointCloud(observation["points"], observation["point_valid"])
-            cloud = filter_robot_points(chain, state.joint_positions, cloud, margin, spheres_file)
-            return params.replace(voxel_sdf=voxel_sdf_from_cloud(cloud.points, cloud.valid, grid))
+    return _cloud_update("perception_update", chain, plant, margin, spheres_file, check,
+                         lambda params, cloud: params.replace(voxel_sdf=voxel_sdf_from_cloud(cloud.points, cloud.valid,
+                                                                                             grid)))
 
-        return jax.lax.cond(is_frame_step(step, rate, control_dt), rebuild, lambda params: params, params)
 
-    return update
+def learned_perception_update(chain, net, plant: Plant, margin: float = 0.02, spheres_file=None):
+    """The closed loop's task_update for the learned scene-collision checker: on every camera frame
+    the observed cloud minus the robot's own points (as `perception_update`) is encoded by `net`
+    (a storm_jax.learned.SceneCollisionNet) into the goal's `scene_code`; between frames the last
+    one stays. The goal must start with a scene code of that net (`make_goal(...,
+    scene_code=net.empty_code())`). Same shapes every step: the loop compiles once."""
+    from storm_jax.learned.scene_collision import SceneCollisionNet
+
+    if not isinstance(net, SceneCollisionNet):
+        raise TypeError(f"net must be a SceneCollisionNet (load_scene_collision_net()), got {type(net).__name__}")
+    expected = (net.config.query_layers, net.config.query_width)
+
+    def check(params):
+        code = getattr(params, "scene_code", None)
+        if code is None or tuple(code.scale.shape) != expected:
+            raise ValueError(f"the task parameters need a scene_code of this net ({expected}) to replace "
+                             "(make_goal(..., scene_code=net.empty_code()))")
+
+    return _cloud_update("learned_perception_update", chain, plant, margin, spheres_file, check,
+                         lambda params, cloud: params.replace(scene_code=net.encode(cloud.points, cloud.valid)))
 
 
 def tracked_obstacle_update(scene: SceneConfig):
@@ -196,5 +231,5 @@ def moving_obstacle_path(scene: SceneConfig, times) -> np.ndarray:
     return np.asarray(scene.moving_obstacle.position(np.asarray(times, np.float32)), np.float64)
 
 
-__all__ = ["RAY_GEOM_TYPES", "camera_cloud", "check_ray_geoms", "cloud_size", "compose_updates", "moving_obstacle_path",
-           "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update"]
+__all__ = ["RAY_GEOM_TYPES", "camera_cloud", "check_ray_geoms", "cloud_size", "compose_updates",
+           "learned_perception_update", "moving_obstacle_path", "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update"]

@@ -35,7 +35,9 @@ class Goal:
     because none was given (that filler is no target to pull toward).
     `velocity` [3] (m/s, optional) makes it a moving target: GoalPoseCost predicts it at constant
     velocity over the horizon. `world` (a storm_jax.world.PrimitiveWorld) and `voxel_sdf` (a
-    VoxelSDF) are optional data that collision costs read. Like the rest of the goal they can change
+    VoxelSDF) are optional data that collision costs read, and so is `scene_code` (a
+    storm_jax.learned.SceneCode: a point cloud encoded by the learned scene-collision net, which
+    `LearnedSceneCollisionCost` reads). Like the rest of the goal they can change
     every call without a recompile (as long as their shapes stay the same; having a velocity or not
     is part of the structure).
     """
@@ -47,12 +49,14 @@ class Goal:
     voxel_sdf: VoxelSDF | None = None
     velocity: jnp.ndarray | None = None
     posture_weight: jnp.ndarray | float = 1.0
+    scene_code: object = None  # a storm_jax.learned.SceneCode (LearnedSceneCollisionCost) or None
 
 
 def make_goal(chain: KinematicChain, position, quaternion=None, posture=None, world=None, voxel_sdf=None,
-              velocity=None, *, posture_near=None, ik_key=None, ik_config=None) -> Goal:
+              velocity=None, *, scene_code=None, posture_near=None, ik_key=None, ik_config=None) -> Goal:
     """A checked Goal: finite position [3], unit quaternion (w, x, y, z) [4], posture [dof],
-    optionally a target velocity [3] (m/s).
+    optionally a target velocity [3] (m/s) and a `scene_code` (storm_jax.learned.SceneCode, e.g.
+    `net.encode(cloud.points, cloud.valid)` or `net.empty_code()` to be filled in by the loop).
 
     posture_near [dof] (e.g. the robot's current joint positions): the posture becomes the inverse
     kinematics solution of the pose nearest to it (storm_jax.ik.solve_ik, with `ik_key` (default
@@ -72,7 +76,8 @@ def make_goal(chain: KinematicChain, position, quaternion=None, posture=None, wo
         posture = np.where(np.isfinite(lower) & np.isfinite(upper), 0.5 * (lower + upper), 0.0)
         posture_weight = 0.0
     goal = check_goal(chain, Goal(position=position, quaternion=quaternion, posture=posture, world=world,
-                                  voxel_sdf=voxel_sdf, velocity=velocity, posture_weight=posture_weight))
+                                  voxel_sdf=voxel_sdf, velocity=velocity, posture_weight=posture_weight,
+                                  scene_code=scene_code))
     if posture_near is not None:
         goal = ik_posture(chain, goal, posture_near, ik_key, ik_config)
     return goal
@@ -174,9 +179,9 @@ class ReachTask(Task):
         return check_goal(chain, params)
 
     def params(self, chain: KinematicChain, position, quaternion=None, posture=None, world=None,
-               voxel_sdf=None, velocity=None) -> Goal:
+               voxel_sdf=None, velocity=None, scene_code=None) -> Goal:
         """The task parameters (a checked Goal), as `make_goal`."""
-        return make_goal(chain, position, quaternion, posture, world, voxel_sdf, velocity)
+        return make_goal(chain, position, quaternion, posture, world, voxel_sdf, velocity, scene_code=scene_code)
 
     def target_position(self, params: Goal):
         return params.position
