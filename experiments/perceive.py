@@ -26,7 +26,7 @@ re-rendered from the logged joints with the same cameras, the robot spheres, the
     python experiments/perceive.py --scenes crossing --episodes 1 --duration 1 --particles 32 --horizon 8
     python experiments/perceive.py --sdf                               # SDF rebuild / ray-cast bench only
 
-Run time of the default run, 2-core CPU shared with other jobs (2026-12-15): 803 s, of which each
+Run time of the default run with the first two models, 2-core CPU shared with other jobs (2026-12-15): 803 s, of which each
 scene's loop (compile + 6 worlds x 250 steps) took ~280 s.
 """
 
