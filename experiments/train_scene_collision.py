@@ -10,7 +10,7 @@ decimetres with extra weight near contact. The report is measured on fixed test 
 seed, and on clouds from the MJX camera pipeline (`storm_jax.sim.perception`: two noisy cameras
 ray-casting the same kind of scenes) to show the domain gap.
 
-    python experiments/train_scene_collision.py                  # --time-budget 540 s of training (the shipped net)
+    python experiments/train_scene_collision.py                  # 6000 steps (the shipped net: 762 s here)
     python experiments/train_scene_collision.py --quick          # smoke run (seconds), no files written
 
 Writes robots/franka_panda/scene_collision_net.npz (--weights) and the report
@@ -36,8 +36,9 @@ def parse_args(argv=None):
     parser.add_argument("--scenes-per-step", type=int, default=16)
     parser.add_argument("--cloud", type=int, default=1024, help="cloud points per training scene")
     parser.add_argument("--queries", type=int, default=512, help="queries per training scene")
-    parser.add_argument("--steps", type=int, default=20_000, help="maximum training steps")
-    parser.add_argument("--time-budget", type=float, default=540.0, help="seconds of training at most")
+    parser.add_argument("--steps", type=int, default=6000,
+                        help="training steps (the cosine learning-rate schedule spans them)")
+    parser.add_argument("--time-budget", type=float, default=840.0, help="seconds of training at most")
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--near-weight", type=float, default=4.0,
                         help="loss weight of the queries within 5 cm of a surface (the others: 1)")
