@@ -66,7 +66,7 @@ def test_gradients_are_finite(tiny_net, cloud):
         return (net.distance(net.encode(*cloud), points) ** 2).sum()
 
     queries = jnp.asarray(np.random.default_rng(2).uniform(0, 0.8, (32, 3)), jnp.float32)
-    grads = jax.grad(loss, argnums=(0, 1))(tiny_net.params, queries)
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(tiny_net.params, queries)
     leaves = jax.tree.leaves(grads)
     assert all(np.all(np.isfinite(np.asarray(g))) for g in leaves)
     assert any(np.any(np.asarray(g) != 0) for g in jax.tree.leaves(grads[0]["encoder"]))  # the code is trained too
@@ -158,10 +158,11 @@ def test_committed_weights_beat_the_mean_on_fresh_scenes():
     net = load_scene_collision_net()
     low, high = net.config.clearance_range
     rng = np.random.default_rng(12345)
+    predict = jax.jit(lambda points, valid, queries: net.distance(net.encode(points, valid), queries))
     predicted, truth = [], []
     for _ in range(4):
         points, valid, queries, distances = fixed_scene(rng)
-        predicted.append(np.asarray(net.distance(net.encode(jnp.asarray(points), jnp.asarray(valid)), queries)))
+        predicted.append(np.asarray(predict(points, valid, queries)))
         truth.append(np.clip(distances, low, high))
     predicted, truth = np.concatenate(predicted), np.concatenate(truth)
     assert np.abs(predicted - truth).mean() < 0.6 * np.abs(truth - truth.mean()).mean()
