@@ -111,19 +111,44 @@ import jax.numpy as jnp  # noqa: E402
 import storm_jax as sj  # noqa: E402
 from storm_jax.costs.collision import SelfCollisionCost, WorldCollisionCost, world_clearance  # noqa: E402
 from storm_jax.learned import LearnedSelfCollisionCost  # noqa: E402
-from storm_jax.robot.kinematics import frames  # noqa: E402
 from storm_jax.world import world_signed_distance  # noqa: E402
+
+
+def start_quaternion(robot) -> np.ndarray:
+    """The end-effector's orientation (w, x, y, z) at robot.json's "start", normalised (float64)."""
+    _, rotation = sj.link_pose(robot.chain, robot.configuration("start"))
+    quaternion = np.asarray(sj.matrix_to_quaternion(rotation), np.float64)
+    return quaternion / np.linalg.norm(quaternion)
+
+
+def scene_costs(cost_name: str, obstacle_world, self_collision: str):
+    """The cost terms of one of COST_SETS for a scene's World (floor included)."""
+    if cost_name == "reacher":
+        return sj.reacher_costs()
+    self_term = SelfCollisionCost() if self_collision == "exact" else LearnedSelfCollisionCost()
+    return sj.reacher_costs() + (self_term, WorldCollisionCost(world=obstacle_world))
+
+
+def write_outputs(args, robot, recorded: list, control_dt: float, written: list) -> None:
+    """With --rerun, DIR/episodes.rrd of the recorded episodes; then the list of what was written."""
+    if args.rerun:
+        from storm_jax.robot.spheres import load_spheres
+        from storm_jax.viz.rerun_log import record_episodes
+
+        record_episodes(args.output / "episodes.rrd", robot.chain, load_spheres(robot.chain, robot.spheres_file),
+                        recorded, control_dt)
+        written.append(args.output / "episodes.rrd")
+    print(f"wrote {', '.join(str(p) for p in written)}" + (f" (open the recording with: rerun {written[-1]})"
+                                                           if args.rerun else ""))
 
 
 def scene_goals(robot, count: int, seed: int):
     """Goals beyond the obstacles: GOAL_CENTRE + U[-spread, spread], the start's orientation."""
-    chain, start = robot.chain, robot.configuration("start")
-    rotations, _ = frames(chain, jnp.asarray(start))
-    quaternion = np.asarray(sj.matrix_to_quaternion(rotations[chain.end_effector]), np.float64)
+    quaternion = start_quaternion(robot)
     rng = np.random.default_rng(seed)
-    goals = [sj.make_goal(chain, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion / np.linalg.norm(quaternion))
+    goals = [sj.make_goal(robot.chain, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion)
              for _ in range(count)]
-    return start, goals
+    return robot.configuration("start"), goals
 
 
 def moving_target_path(count: int, seed: int, duration: float, control_dt: float):
@@ -153,9 +178,7 @@ def run_moving_target(args, robot) -> int:
     scene = scene_config("blocks")
     obstacle_world = scene.obstacle_world()
     world = obstacle_world.arrays()
-    rotations, _ = frames(chain, jnp.asarray(start))
-    quaternion = np.asarray(sj.matrix_to_quaternion(rotations[chain.end_effector]), np.float64)
-    quaternion /= np.linalg.norm(quaternion)
+    quaternion = start_quaternion(robot)
     config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon)
     dt = config.control_dt
     paths, hidden = moving_target_path(args.episodes, args.seed, args.duration, dt)
@@ -175,9 +198,7 @@ def run_moving_target(args, robot) -> int:
     returned = int(round(MOVING_TARGET["out"] / dt))  # log row of the target's return to A (row k is t_{k+1})
     for cost_name in args.cost_sets:
         began = time.perf_counter()
-        self_collision = SelfCollisionCost() if args.self_collision == "exact" else LearnedSelfCollisionCost()
-        costs = sj.reacher_costs() + ((self_collision, WorldCollisionCost(world=obstacle_world))
-                                      if cost_name == "reacher+collision" else ())
+        costs = scene_costs(cost_name, obstacle_world, args.self_collision)
         controller = sj.make_mpc(chain, config, sj.ReachTask(costs=costs))
         loop = make_closed_loop(controller, make_plant(robot, dt, scene), LoopConfig(num_steps=steps,
                                                                                    log_top_paths=args.rerun))
@@ -221,14 +242,7 @@ def run_moving_target(args, robot) -> int:
     time_series_plot(args.output / "target_distance.png", curves, dt, "hand to target [cm]", scale=100.0,
                      title="target inside the block from %.1f to %.1f s (mean over episodes)"
                      % (MOVING_TARGET["inside"], MOVING_TARGET["back"]))
-    written = [args.output / "results.json", args.output / "target_distance.png"]
-    if args.rerun:
-        from storm_jax.robot.spheres import load_spheres
-        from storm_jax.viz.rerun_log import record_episodes
-
-        record_episodes(args.output / "episodes.rrd", chain, load_spheres(chain, robot.spheres_file), recorded, dt)
-        written.append(args.output / "episodes.rrd")
-    print(f"wrote {', '.join(str(p) for p in written)}")
+    write_outputs(args, robot, recorded, dt, [args.output / "results.json", args.output / "target_distance.png"])
     return 0
 
 
@@ -254,15 +268,9 @@ def main(argv=None) -> int:
         world = obstacle_world.arrays()
         # The cost gets the same World as static config (baked into the compiled step); a
         # controller whose goals carry `world` (its arrays) would take a new scene without recompiling.
-        self_collision = SelfCollisionCost() if args.self_collision == "exact" else LearnedSelfCollisionCost()
-        cost_sets = {
-            "reacher": sj.reacher_costs(),
-            "reacher+collision": sj.reacher_costs() + (self_collision,
-                                                       WorldCollisionCost(world=obstacle_world)),
-        }
         results["scenes"][scene_name] = {}
         for cost_name in args.cost_sets:
-            costs = cost_sets[cost_name]
+            costs = scene_costs(cost_name, obstacle_world, args.self_collision)
             began = time.perf_counter()
             config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon)
             control_dt = config.control_dt
@@ -305,16 +313,7 @@ def main(argv=None) -> int:
     time_series_plot(args.output / "clearance.png", clearance_curves, control_dt,
                      "clearance to the obstacles and floor [cm]", scale=100.0, line=(0.0, "contact"),
                      title="closest approach over the episodes (below 0: penetration)")
-    written = [args.output / "results.json", args.output / "clearance.png"]
-    if args.rerun:
-        from storm_jax.robot.spheres import load_spheres
-        from storm_jax.viz.rerun_log import record_episodes
-
-        record_episodes(args.output / "episodes.rrd", chain, load_spheres(chain, robot.spheres_file), recorded,
-                        control_dt)
-        written.append(args.output / "episodes.rrd")
-    print(f"wrote {', '.join(str(p) for p in written)}" + (f" (open the recording with: rerun {written[-1]})"
-                                                           if args.rerun else ""))
+    write_outputs(args, robot, recorded, control_dt, [args.output / "results.json", args.output / "clearance.png"])
     return 0
 
 
