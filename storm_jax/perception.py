@@ -26,18 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from storm_jax.validation import check_int
-
-
-def _finite(owner: str, name: str, value, size: int | None = None):
-    try:
-        values = tuple(float(v) for v in value) if size is not None else float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{owner}.{name} must be {size or 1} finite number(s), got {value!r}") from None
-    if isinstance(value, bool) or (size is not None and len(values) != size) or \
-            not all(math.isfinite(v) for v in (values if size is not None else (values,))):
-        raise ValueError(f"{owner}.{name} must be {size or 1} finite number(s), got {value!r}")
-    return values
+from storm_jax.validation import check_finite, check_int
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,32 +61,32 @@ class DepthCamera:
         owner = "DepthCamera"
         check_int(f"{owner}.width", self.width, 1)
         check_int(f"{owner}.height", self.height, 1)
-        object.__setattr__(self, "position", _finite(owner, "position", self.position, 3))
-        quaternion = _finite(owner, "quaternion", self.quaternion, 4)
+        object.__setattr__(self, "position", check_finite(f"{owner}.position", self.position, 3))
+        quaternion = check_finite(f"{owner}.quaternion", self.quaternion, 4)
         norm = math.sqrt(sum(v * v for v in quaternion))
         if abs(norm - 1.0) > 1e-3:
             raise ValueError(f"{owner}.quaternion must be a unit quaternion (w, x, y, z), got {quaternion} "
                              f"(norm {norm:.4f})")
         object.__setattr__(self, "quaternion", tuple(v / norm for v in quaternion))
-        fov = _finite(owner, "fov_y_deg", self.fov_y_deg)
+        fov = check_finite(f"{owner}.fov_y_deg", self.fov_y_deg)
         if not 0 < fov < 180:
             raise ValueError(f"{owner}.fov_y_deg must be in (0, 180) degrees, got {self.fov_y_deg!r}")
         for name in ("fx", "fy"):
             value = getattr(self, name)
-            if value is not None and not _finite(owner, name, value) > 0:
+            if value is not None and not check_finite(f"{owner}.{name}", value) > 0:
                 raise ValueError(f"{owner}.{name} must be > 0 pixels or None, got {value!r}")
         for name in ("cx", "cy"):
             if getattr(self, name) is not None:
-                _finite(owner, name, getattr(self, name))
+                check_finite(f"{owner}.{name}", getattr(self, name))
         for name in ("max_range", "rate_hz"):
-            if not _finite(owner, name, getattr(self, name)) > 0:
+            if not check_finite(f"{owner}.{name}", getattr(self, name)) > 0:
                 raise ValueError(f"{owner}.{name} must be > 0, got {getattr(self, name)!r}")
-        if not 0 <= _finite(owner, "min_range", self.min_range) < self.max_range:
+        if not 0 <= check_finite(f"{owner}.min_range", self.min_range) < self.max_range:
             raise ValueError(f"{owner}.min_range must be >= 0 and below max_range {self.max_range}, "
                              f"got {self.min_range!r}")
-        if not _finite(owner, "depth_noise_std", self.depth_noise_std) >= 0:
+        if not check_finite(f"{owner}.depth_noise_std", self.depth_noise_std) >= 0:
             raise ValueError(f"{owner}.depth_noise_std must be >= 0, got {self.depth_noise_std!r}")
-        if not 0 <= _finite(owner, "dropout", self.dropout) < 1:
+        if not 0 <= check_finite(f"{owner}.dropout", self.dropout) < 1:
             raise ValueError(f"{owner}.dropout must be a probability in [0, 1), got {self.dropout!r}")
         for name in ("fov_y_deg", "max_range", "min_range", "depth_noise_std", "dropout", "rate_hz"):
             object.__setattr__(self, name, float(getattr(self, name)))
@@ -106,9 +95,9 @@ class DepthCamera:
     def looking_at(cls, position, target, up=(0.0, 0.0, 1.0), **fields) -> "DepthCamera":
         """A camera at `position` [3] whose optical axis points at `target` [3], image rows
         running down along -`up` (the base frame's z by default); other fields as the constructor."""
-        position = np.asarray(_finite("DepthCamera.looking_at", "position", position, 3))
-        forward = np.asarray(_finite("DepthCamera.looking_at", "target", target, 3)) - position
-        up = np.asarray(_finite("DepthCamera.looking_at", "up", up, 3))
+        position = np.asarray(check_finite("DepthCamera.looking_at.position", position, 3))
+        forward = np.asarray(check_finite("DepthCamera.looking_at.target", target, 3)) - position
+        up = np.asarray(check_finite("DepthCamera.looking_at.up", up, 3))
         right = np.cross(forward, up)
         if np.linalg.norm(forward) < 1e-9 or np.linalg.norm(right) < 1e-9 * np.linalg.norm(forward):
             raise ValueError("DepthCamera.looking_at needs a target away from the position and an `up` that "

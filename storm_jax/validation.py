@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import numbers
 
 
@@ -10,3 +11,17 @@ def check_int(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or int(value) < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
+
+
+def check_finite(name: str, value, size: int | None = None):
+    """`value` as a finite Python float (size None) or a tuple of `size` finite floats, or a
+    ValueError naming it (bool is never a number)."""
+    what = "a finite number" if size is None else f"{size} finite numbers"
+    try:
+        values = tuple(float(v) for v in value) if size is not None else (float(value),)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {what}, got {value!r}") from None
+    if isinstance(value, bool) or (size is not None and len(values) != size) or \
+            not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    return values if size is not None else values[0]

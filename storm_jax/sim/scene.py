@@ -34,6 +34,7 @@ import mujoco
 import numpy as np
 
 from storm_jax.robot.robot import Robot
+from storm_jax.validation import check_finite
 from storm_jax.world.shapes import Box, Sphere, World
 
 # contype / conaffinity bits: robot geoms collide with scene geoms, and with each other only when
@@ -68,9 +69,7 @@ class MovingObstacle:
         if not isinstance(self.shape, (Box, Sphere)):
             raise TypeError(f"MovingObstacle.shape must be a storm_jax.world Box or Sphere, got "
                             f"{type(self.shape).__name__}")
-        end = tuple(float(v) for v in self.end)
-        if len(end) != 3 or not all(math.isfinite(v) for v in end):
-            raise ValueError(f"MovingObstacle.end must be 3 finite numbers, got {self.end!r}")
+        end = check_finite("MovingObstacle.end", self.end, 3)
         if np.allclose(end, self.shape.center):
             raise ValueError("MovingObstacle.end must differ from its shape's center (the path's start)")
         object.__setattr__(self, "end", end)

@@ -16,15 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-
-def _finite_tuple(owner: str, name: str, value, size: int) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{owner}.{name} must be {size} finite numbers, got {value!r}") from None
-    if len(values) != size or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{owner}.{name} must be {size} finite numbers, got {value!r}")
-    return values
+from storm_jax.validation import check_finite
 
 
 def _positive(owner: str, name: str, value) -> float:
@@ -43,9 +35,9 @@ class Box:
     quaternion: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self):
-        object.__setattr__(self, "center", _finite_tuple("Box", "center", self.center, 3))
-        object.__setattr__(self, "half_size", _finite_tuple("Box", "half_size", self.half_size, 3))
-        quaternion = _finite_tuple("Box", "quaternion", self.quaternion, 4)
+        object.__setattr__(self, "center", check_finite("Box.center", self.center, 3))
+        object.__setattr__(self, "half_size", check_finite("Box.half_size", self.half_size, 3))
+        quaternion = check_finite("Box.quaternion", self.quaternion, 4)
         norm = math.sqrt(sum(v * v for v in quaternion))
         if not all(v > 0 for v in self.half_size):
             raise ValueError(f"Box.half_size must be positive, got {self.half_size}")
@@ -62,7 +54,7 @@ class Sphere:
     radius: float
 
     def __post_init__(self):
-        object.__setattr__(self, "center", _finite_tuple("Sphere", "center", self.center, 3))
+        object.__setattr__(self, "center", check_finite("Sphere.center", self.center, 3))
         object.__setattr__(self, "radius", _positive("Sphere", "radius", self.radius))
 
 
@@ -75,8 +67,8 @@ class Capsule:
     radius: float
 
     def __post_init__(self):
-        object.__setattr__(self, "start", _finite_tuple("Capsule", "start", self.start, 3))
-        object.__setattr__(self, "end", _finite_tuple("Capsule", "end", self.end, 3))
+        object.__setattr__(self, "start", check_finite("Capsule.start", self.start, 3))
+        object.__setattr__(self, "end", check_finite("Capsule.end", self.end, 3))
         object.__setattr__(self, "radius", _positive("Capsule", "radius", self.radius))
 
 

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from storm_jax.validation import check_int
+from storm_jax.validation import check_finite, check_int
 
 
 @struct.dataclass
@@ -132,12 +132,7 @@ class VoxelGrid:
     voxel_size: float
 
     def __post_init__(self):
-        try:
-            origin = tuple(float(v) for v in self.origin)
-        except (TypeError, ValueError):
-            raise ValueError(f"VoxelGrid.origin must be 3 finite numbers, got {self.origin!r}") from None
-        if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
-            raise ValueError(f"VoxelGrid.origin must be 3 finite numbers, got {self.origin!r}")
+        origin = check_finite("VoxelGrid.origin", self.origin, 3)
         shape = tuple(self.shape) if isinstance(self.shape, (tuple, list)) else ()
         if len(shape) != 3:
             raise ValueError(f"VoxelGrid.shape must be 3 integers >= 2, got {self.shape!r}")
