@@ -113,6 +113,11 @@ def parse_args(argv=None):
     parser.add_argument("--cost-stack", dest="cost_stack", nargs="+", choices=("pose", "full", "reacher", "collision", "collision_exact", "all"))
     parser.add_argument("--batch", type=int, nargs="+")
     parser.add_argument("--info", nargs="+", choices=INFO_CHOICES, help="MPCConfig.info (default full)")
+    parser.add_argument("--refine-steps", dest="refine_steps", type=int, nargs="+",
+                        help="MPCConfig.refine: optimiser steps on the sampled plan per step (default: "
+                             "RefineConfig's, 10; 0: sampling only)")
+    parser.add_argument("--refine-method", dest="refine_method", default="lbfgs", choices=("adam", "lbfgs"),
+                        help="MPCConfig.refine's optimiser (default lbfgs, RefineConfig's)")
     parser.add_argument("--calls", type=int, help="timed calls per row (default 200; --tiny 5; --stages 100; "
                                                   "--closed-loop: timed runs, default 3)")
     parser.add_argument("--warmup", type=int, help="untimed calls after the first (default 5; --tiny 1; at least 1)")
@@ -167,9 +172,10 @@ from storm_jax.sampling import sample_noise  # noqa: E402
 from storm_jax.sim.kinematic import kinematic_advance, kinematic_reset, make_kinematic_plant  # noqa: E402
 
 GRID = dict(particles=(100, 500, 1000, 4000), horizon=(15, 30, 60), iterations=(1, 3),
-            cost_stack=("pose", "full"), batch=(1, 64, 1024), info=("full",))
-AXES = ("batch", "cost_stack", "particles", "horizon", "iterations", "info")  # row order: first axis outermost
-ROW_FIELDS = ("particles", "horizon", "iterations", "cost_stack", "batch", "info")  # a row's tuple
+            cost_stack=("pose", "full"), batch=(1, 64, 1024), info=("full",), refine_steps=(sj.RefineConfig().steps,))
+# row order: first axis outermost
+AXES = ("batch", "cost_stack", "particles", "horizon", "iterations", "info", "refine_steps")
+ROW_FIELDS = ("particles", "horizon", "iterations", "cost_stack", "batch", "info", "refine_steps")  # a row's tuple
 QUICK_ROWS = (  # (particles, horizon, iterations, cost_stack, batch); info from --info (default full)
     (500, 30, 1, "pose", 1),
     (500, 30, 1, "full", 1),
@@ -293,8 +299,10 @@ class FeedbackLoop:
     waits for every output, lets the kinematic plant execute the command and returns the next
     measurement."""
 
-    def __init__(self, chain, start, particles, horizon, iterations, stack, batch, info, num_goals, seed, goal_seed):
-        self.config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info)
+    def __init__(self, chain, start, particles, horizon, iterations, stack, batch, info, num_goals, seed, goal_seed,
+                 refine=sj.RefineConfig()):
+        self.config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info,
+                                   refine=refine)
         self.controller = sj.make_mpc(chain, self.config, sj.ReachTask(costs=cost_stack(stack)))
         self.step = self.controller.mpc_step if batch == 1 else jax.jit(jax.vmap(self.controller.mpc_step))
         self.goals = goal_sequence(chain, start, batch, num_goals, goal_seed)
@@ -367,14 +375,14 @@ def compiled_facts(compiled) -> dict:
     return facts
 
 
-def measure_row(chain, start, particles, horizon, iterations, stack, batch, info, calls, warmup, seed, goal_seed,
-                deadline):
+def measure_row(chain, start, particles, horizon, iterations, stack, batch, info, refine, calls, warmup, seed,
+                goal_seed, deadline):
     """Times one grid row; returns the row's measurements (status "ok" or "skipped").
 
     seed: the PRNG keys of the controller; goal_seed: the goals (the same in every row of a batch size).
     """
     loop = FeedbackLoop(chain, start, particles, horizon, iterations, stack, batch, info, 1 + warmup + calls, seed,
-                        goal_seed)
+                        goal_seed, refine)
     split, compiled = loop.compile_split()
     facts = compiled_facts(compiled)
     del compiled
@@ -398,11 +406,12 @@ def measure_row(chain, start, particles, horizon, iterations, stack, batch, info
 
 
 def grid_rows(args):
-    """The rows to run: (particles, horizon, iterations, cost_stack, batch, info) tuples, in order."""
+    """The rows to run: (particles, horizon, iterations, cost_stack, batch, info, refine_steps) tuples, in order."""
     chosen = {axis: getattr(args, axis) for axis in AXES}
     if args.tiny or args.quick:
         preset = TINY_ROWS if args.tiny else QUICK_ROWS
-        rows = [row + (info,) for row in preset for info in (chosen["info"] or GRID["info"])
+        rows = [row + (info, refine) for row in preset for info in (chosen["info"] or GRID["info"])
+                for refine in (chosen["refine_steps"] or GRID["refine_steps"])
                 if all(chosen[name] is None or value in chosen[name] for name, value in zip(ROW_FIELDS, row))]
         if not rows:
             raise SystemExit("the axis flags filter out every row of the preset")
@@ -423,7 +432,8 @@ def classify_error(error: BaseException) -> str:
 
 
 TABLE = [("particles", "particles", ""), ("horizon", "H", ""), ("iterations", "it", ""),
-         ("cost_stack", "costs", ""), ("batch", "batch", ""), ("info", "info", ""), ("status", "status", ""),
+         ("cost_stack", "costs", ""), ("batch", "batch", ""), ("info", "info", ""),
+         ("refine_steps", "refine", ""), ("status", "status", ""),
          ("median_ms", "median ms", ".3f"), ("p10_ms", "p10 ms", ".3f"), ("p90_ms", "p90 ms", ".3f"),
          ("per_problem_us", "us/problem", ".1f"), ("compile_s", "compile s", ".2f"),
          ("xla_compile_s", "xla s", ".2f"), ("hlo_fusions", "fusions", ""), ("peak_memory_bytes", "peak bytes", ",")]
@@ -438,17 +448,19 @@ def run_grid(args, chain, start, meta, t0):
     print(f"{len(plan)} rows, {calls} timed calls each after {warmup} warm-up calls"
           + (f", budget {args.max_seconds:.0f} s" if deadline else ""), flush=True)
     out_of_time = False
-    for index, (particles, horizon, iterations, stack, batch, info) in enumerate(plan):
+    for index, (particles, horizon, iterations, stack, batch, info, refine_steps) in enumerate(plan):
         row = dict(particles=particles, horizon=horizon, iterations=iterations, cost_stack=stack, batch=batch,
-                   info=info)
+                   info=info, refine_steps=refine_steps)
         if not out_of_time and deadline is not None and time.monotonic() >= deadline:
             out_of_time = True
         if out_of_time:
             row.update(status="skipped", reason="--max-seconds budget spent", calls=0)
         else:
             try:
-                row.update(measure_row(chain, start, particles, horizon, iterations, stack, batch, info, calls,
-                                       warmup, args.seed + index, args.seed, deadline))
+                refine = sj.RefineConfig(steps=refine_steps, method=args.refine_method)
+                row.update(refine_method=args.refine_method if refine_steps else None)
+                row.update(measure_row(chain, start, particles, horizon, iterations, stack, batch, info, refine,
+                                       calls, warmup, args.seed + index, args.seed, deadline))
                 if row["status"] == "skipped":
                     out_of_time = True
                 elif row.get("cache_size") not in (1, None):
@@ -583,8 +595,8 @@ def run_stages(args, chain, start, meta):
     times = []
     for k, g in enumerate(step_goals):
         begin = time.perf_counter()
-        command, loop_params, info = controller.mpc_step(loop_state, loop_params.replace(task_params=g))
-        jax.block_until_ready((command, loop_params, info))
+        command, loop_params, step_info = controller.mpc_step(loop_state, loop_params.replace(task_params=g))
+        jax.block_until_ready((command, loop_params, step_info))
         if k > warmup:
             times.append(time.perf_counter() - begin)
         loop_state = sj.RobotState(*command)
@@ -772,7 +784,7 @@ def run_profile(args, chain, start, meta):
              f"info {info}, {calls} steps on {meta['device']} ({meta['platform']}), jax {meta['jax_version']}")
     print(f"profile: {title}", flush=True)
     loop = FeedbackLoop(chain, start, particles, horizon, iterations, stack, batch, info, 1 + warmup + calls, args.seed,
-                        args.seed)
+                        args.seed, sj.RefineConfig(steps=(args.refine_steps or [0])[0], method=args.refine_method))
     split, compiled = loop.compile_split()
     text = compiled.as_text()
     os.makedirs(folder, exist_ok=True)

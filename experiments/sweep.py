@@ -12,7 +12,8 @@ summary metrics) and DIR/sweep.png. Episodes are sharded over `jax.devices()`.
 Static settings (each distinct combination compiles its own loop): particles, horizon, iterations,
 gamma, step_size_mean, step_size_covariance, initial_covariance, covariance_floor, covariance_type
 (scalar, per_joint), adapt_covariance, null_particles, sampler (halton_bspline, random_bspline,
-halton_comb, random_comb, halton, random), fixed_bank, num_knots.
+halton_comb, random_comb, halton, random), fixed_bank, num_knots, refine_steps, refine_method (adam,
+lbfgs), refine_learning_rate (MPCConfig.refine: gradient steps on the sampled plan).
 
 Runtime settings (data in the controller's params: all the settings that share their static part
 run as one batch of worlds through ONE compiled loop): beta (the MPPI temperature) and any cost
@@ -95,6 +96,10 @@ SETTINGS = {
     "fixed_bank": (lambda s: str(s).lower() in ("1", "true", "yes", "on"),
                    lambda c, v: c.replace(sampler=sj.SamplerConfig(**{**vars(c.sampler), "fixed_bank": v}))),
     "num_knots": (int, lambda c, v: c.replace(sampler=sj.SamplerConfig(**{**vars(c.sampler), "num_knots": v}))),
+    "refine_steps": (int, lambda c, v: c.replace(refine=sj.RefineConfig(**{**vars(c.refine), "steps": v}))),
+    "refine_method": (str, lambda c, v: c.replace(refine=sj.RefineConfig(**{**vars(c.refine), "method": v}))),
+    "refine_learning_rate": (float, lambda c, v: c.replace(refine=sj.RefineConfig(**{**vars(c.refine),
+                                                                                       "learning_rate": v}))),
 }
 # summary key -> CSV column, the unit in its name (rates are fractions of the episodes; "self" is
 # robot into robot, "floor" robot into the floor: the sweep's scene has no obstacles)

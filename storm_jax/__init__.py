@@ -39,6 +39,7 @@ from storm_jax.robot.kinematics import (
     pose_and_jacobian,
     reach_sphere,
 )
+from storm_jax.refine import RefineConfig, Refined, refine_plan
 from storm_jax.sampling import SamplerConfig, bspline_basis, halton, make_noise_bank, sample_noise
 from storm_jax.ik import IKConfig, IKSolution, solve_ik
 from storm_jax.learned.scene_collision import (LearnedSceneCollisionCost, SceneCode, SceneCollisionConfig,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from storm_jax.refine import RefineConfig
 from storm_jax.sampling import SamplerConfig
 from storm_jax.validation import check_int
 
@@ -34,16 +35,22 @@ class MPCConfig:
     - brake_times (0.1, 0.3) s: after reaching, the zero-acceleration particles won and let the arm
       coast away at ~0.03 rad/s (4-10 of 32 goals left tolerance again); with brake particles no
       goal that was reached was left again;
-    - 3 iterations (1: 24-28 of 32 held; 3: 30-32; it multiplies the step time by ~2.3: 5.7 ->
-      13.2 ms on 2 CPU cores with the reacher costs, still within the 20 ms period), covariance floor 0.02 with 30 % of the particles
-      at a tenth of the noise (noise_scales): the large noise moves the arm, the small noise finds
-      the last millimetres (floor 0.005 alone: median final error ~5 mm);
+    - covariance floor 0.02 with 30 % of the particles at a tenth of the noise (noise_scales): the
+      large noise moves the arm, the small noise finds the last millimetres (floor 0.005 alone:
+      median final error ~5 mm);
+    - 1 iteration + `refine` (10 L-BFGS steps on the sampled mean, storm_jax.refine) instead of 3
+      sampling iterations (later on 2026-12-15; global goal set, seed 0, kinematic plant, posture
+      weight 300): 3 iterations alone 32/32 held, median time to reach 1.61 s; 1 iteration + 10
+      L-BFGS steps 32/32, 1.18 s, median final error < 0.01 mm (5 steps: 1.52 s; 3 iterations + 5
+      steps: 1.34 s; Adam, 10 steps: 1.31 s but jerkier). The sampled plans approach the goal
+      slowly (near one-hot weights over a few hundred particles); the gradient brakes late and
+      hard. Step time, 500 x 30, 2-core CPU: 10.6 ms (3 sampling iterations: 13.2 ms);
     - StopCost max_acceleration 2 rad/s^2 (1: median time to reach 1.78 s; 2: 1.63 s).
     """
 
     num_particles: int = 500
     horizon: int = 30
-    iterations: int = 3
+    iterations: int = 1
     dt: float = 0.02  # first rollout step [s]
     max_dt: float = 0.2  # last rollout step [s]
     fixed_dt_steps: int | None = None  # steps at `dt` before the ramp; None: horizon // 2
@@ -81,6 +88,8 @@ class MPCConfig:
     info: str = "full"
 
     sampler: SamplerConfig = SamplerConfig()
+    # gradient steps on the sampled mean after the MPPI iterations (storm_jax.refine); steps 0: off
+    refine: RefineConfig = RefineConfig()
     state_limit_tolerance: float = 0.02  # how far [rad or m] a measured state may lie past its limits
     # Particles split between noise scales: ((scale, fraction), ...) multiplies the policy's standard
     # deviation for that fraction of the sampled particles; () = all at scale 1.
@@ -135,6 +144,8 @@ class MPCConfig:
             raise ValueError(f"command_from must be 'mean' or 'best', got {self.command_from!r}")
         if self.max_acceleration is not None and not self.max_acceleration > 0:
             raise ValueError(f"max_acceleration must be > 0 or None, got {self.max_acceleration!r}")
+        if not isinstance(self.refine, RefineConfig):
+            raise TypeError(f"MPCConfig.refine must be a RefineConfig, got {type(self.refine).__name__}")
         if not isinstance(self.sampler, SamplerConfig):
             raise TypeError(f"MPCConfig.sampler must be a SamplerConfig, got {type(self.sampler).__name__}")
 

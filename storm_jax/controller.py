@@ -46,6 +46,7 @@ from storm_jax.config import MPCConfig
 from storm_jax.costs.base import Rollout, evaluate_terms
 from storm_jax.integrate import dt_schedule, integrate
 from storm_jax.policy import GaussianPolicy, shift_policy, time_shift_matrix, update_policy
+from storm_jax.refine import refine_plan
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.kinematics import check_joint_vector, frames, jacobian_from_frames, reach_sphere
 from storm_jax.sampling import make_noise_bank, sample_noise
@@ -342,14 +343,17 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
             start_accelerations=state.joint_accelerations,
         )
 
-    def trajectory_costs(traj: Rollout, task_params, weights: dict):
-        """({name: [H]} weighted cost per term, total [H]) of one rollout; terminal terms at H-1."""
-        terms = evaluate_terms(task.costs, traj, task_params, chain, weights)
+    def trajectory_costs(traj: Rollout, task_params, weights: dict, costs=task.costs, terminal_costs=task.terminal_costs):
+        """({name: [H]} weighted cost per term, total [H]) of one rollout; terminal terms at H-1.
+
+        costs / terminal_costs: the terms to evaluate (default: the task's; the refinement passes
+        the differentiable ones)."""
+        terms = evaluate_terms(costs, traj, task_params, chain, weights)
         total = sum(terms.values()) if terms else jnp.zeros(horizon, jnp.float32)
-        if task.terminal_costs:
+        if terminal_costs:
             last = jax.tree_util.tree_map(lambda x: x[-1:] if x.ndim and x.shape[0] == horizon else x, traj)
             terminal_weights = {term: weights[name] for term, name in terminal_names.items() if name in weights}
-            terminal = evaluate_terms(task.terminal_costs, last, task_params, chain, terminal_weights)
+            terminal = evaluate_terms(terminal_costs, last, task_params, chain, terminal_weights)
             for name, value in terminal.items():
                 step_cost = jnp.zeros(horizon, jnp.float32).at[-1].set(value[0])
                 terms[TERMINAL_PREFIX + name] = step_cost
@@ -469,6 +473,18 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
             )
         return command, carried, info
 
+    refined_costs = tuple(term for term in task.costs if term.differentiable)
+    refined_terminal_costs = tuple(term for term in task.terminal_costs if term.differentiable)
+
+    def refine(state: RobotState, policy: GaussianPolicy, params: MPCParams) -> GaussianPolicy:
+        """The sampled mean after MPCConfig.refine's gradient steps (storm_jax.refine)."""
+        def objective(controls):
+            _, per_step = trajectory_costs(rollout(state, controls), params.task_params, params.weights,
+                                           refined_costs, refined_terminal_costs)
+            return discounted(per_step)
+
+        return policy.replace(mean=refine_plan(objective, policy.mean, acceleration_limit, config.refine).controls)
+
     def start_state(measured: RobotState, last: JointCommand) -> RobotState:
         """The state the step plans from: the last command corrected toward the measurement."""
         q = last.joint_positions + config.feedback_position * (measured.joint_positions - last.joint_positions)
@@ -485,6 +501,8 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
         state = RobotState(*(jnp.asarray(x, jnp.float32) for x in state))
         state = start_state(state, params.command)
         policy, key, controls, totals = optimise(state, params)
+        if config.refine.enabled:
+            policy = refine(state, policy, params)
         return step_outputs(state, policy, key, controls, totals, params)
 
     jitted_step = jax.jit(mpc_step)

@@ -172,3 +172,13 @@ def test_hlo_summary_counts_entry_and_module_ops():
     assert counts["entry"]["fusions"] == 1 and counts["entry"]["whiles"] == 1 and counts["entry"]["copies"] == 1
     assert counts["entry"]["instructions"] == 5 and counts["module"]["instructions"] == 7
     assert counts["computations"] == 2
+
+
+def test_stages_mode_writes_its_rows(tmp_path):
+    output = tmp_path / "stages.json"
+    result = run_script("--tiny", "--stages", "--calls", "2", "--output", str(output))
+    assert result.returncode == 0, result.stdout + result.stderr
+    rows = json.loads(output.read_text())
+    names = [r["stage"] for r in rows]
+    assert "full mpc_step (feedback loop)" in names and any(n.startswith("cost: ") for n in names)
+    assert all(r["info"] == "full" and positive_finite(r["median_ms"]) for r in rows)

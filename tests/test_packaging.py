@@ -96,7 +96,7 @@ def pip_install(python: Path, *args) -> None:
 
 
 # The packages of the extras (pyproject.toml): the core controller must run without any of them.
-EXTRA_MODULES = ("mujoco", "rerun", "matplotlib", "tqdm", "optax", "scipy")
+EXTRA_MODULES = ("mujoco", "rerun", "matplotlib", "tqdm", "scipy")
 
 # The controller use is kept minimal on purpose: this checks the installation, not the controller.
 # The extras' modules are blocked, so the step also shows the core dependencies suffice.
@@ -161,7 +161,7 @@ def test_core_dependencies_are_minimal_and_dev_holds_every_extra():
 
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     names = [requirement.split(">")[0].split("<")[0].split("=")[0] for requirement in project["dependencies"]]
-    assert names == ["numpy", "jax", "jaxlib", "flax", "yourdfpy"]
+    assert names == ["numpy", "jax", "jaxlib", "flax", "yourdfpy", "optax"]
     extras = project["optional-dependencies"]
     for extra in ("sim", "experiments"):
         missing = [requirement for requirement in extras[extra] if requirement not in extras["dev"]]

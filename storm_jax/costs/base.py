@@ -46,6 +46,9 @@ class CostTerm:
     """Base of all cost terms: `weight` scales the term; a term whose weight is 0 is not computed."""
 
     name: ClassVar[str] = "cost"
+    # whether MPCConfig.refine's gradient steps may differentiate the term (storm_jax.refine): False
+    # for a term that is a step function of the state, whose gradient says nothing
+    differentiable: ClassVar[bool] = True
     weight: float = 1.0
 
     def __post_init__(self):

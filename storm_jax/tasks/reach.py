@@ -104,14 +104,16 @@ def ik_posture(chain: KinematicChain, goal: Goal, near, key=None, config=None) -
 
 
 def reach_costs() -> tuple[CostTerm, ...]:
-    """ReachTask's default terms: `reacher_costs()` and PostureCost(weight=30).
+    """ReachTask's default terms: `reacher_costs()` and PostureCost(weight=300).
 
     The posture term pulls toward the goal's IK posture (make_goal(..., posture_near=q)). On the
-    global goal set (seed 0, 32 goals, kinematic plant, 2026-12-15) it took the goals held to the
-    end from 25 to 31; weight 10 held fewer of the hard cases, 100 the same as 30 (README,
+    global goal set (seed 0, 32 goals, kinematic plant, 2026-12-15, 3 sampling iterations) weight
+    30 took the goals held to the end from 25 to 30-31; 100 / 300 / 1000 held 32/32 with median
+    times to reach 1.64 / 1.61 / 1.57 s (30: 1.76 s): a strong pull to one IK branch keeps the arm
+    out of the local minima where the position is reached with the wrist on the wrong side (README,
     "Control quality"). Goals without a posture (posture_weight 0) are unaffected.
     """
-    return reacher_costs() + (PostureCost(weight=30.0),)
+    return reacher_costs() + (PostureCost(weight=300.0),)
 
 
 def ik_postures(chain: KinematicChain, goals, near, seed: int = 0, config=None) -> list[Goal]:
@@ -169,7 +171,7 @@ class ReachTask(Task):
     """Reach a `Goal` pose; success is judged by storm_jax.sim.episode_metrics (held to the end).
 
     costs: default `reach_costs()`: STORM's reacher set (pose 100 / 25, stop, joint bounds,
-    manipulability) and a posture term (weight 30) that acts only on goals with an IK posture
+    manipulability) and a posture term (weight 300) that acts only on goals with an IK posture
     (make_goal's `posture_near`; posture_weight 0 otherwise).
     """
 

@@ -1,0 +1,119 @@
+"""Gradient refinement of the sampled plan: K optimiser steps on the MPPI mean, inside the step.
+
+Sampling finds the basin, gradients finish: after the MPPI iterations the mean acceleration
+sequence [horizon, dof] goes through `RefineConfig.steps` steps of Adam or L-BFGS (optax) on the
+same discounted cost the particles were ranked by, differentiated through the rollout (the
+cumulative-sum integrator, the FK and the cost terms). Each step is projected back onto the
+acceleration limits (a clip). The plan returned is the one of lowest cost seen, the sampled mean
+included, so refinement never makes the plan worse by the measure it optimises.
+
+What is differentiated: every active cost term whose class says `differentiable = True` (the
+default). Hinges (joint bounds, the stop cost) have a gradient almost everywhere, which is what a
+projected first-order step needs; a term that is a step function of the state (a classifier's
+verdict) says `differentiable = False` and is left out of the refined objective. The sampled
+update still ranks the particles by every term.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from storm_jax.validation import check_int
+
+METHODS = ("adam", "lbfgs")
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    """Static settings of the gradient refinement (MPCConfig.refine). steps = 0: off (no cost).
+
+    Default: 10 L-BFGS steps (MPCConfig's docstring has the measurements behind it).
+
+    learning_rate is Adam's step [rad/s^2 per step and entry: Adam normalises the gradient's
+    scale]; L-BFGS takes its own step from a zoom line search (optax.lbfgs), `learning_rate`
+    unused.
+    """
+
+    steps: int = 10
+    method: str = "lbfgs"
+    learning_rate: float = 0.3
+
+    def __post_init__(self):
+        check_int("RefineConfig.steps", self.steps, 0)
+        if self.method not in METHODS:
+            raise ValueError(f"RefineConfig.method must be one of {METHODS}, got {self.method!r}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"RefineConfig.learning_rate must be > 0, got {self.learning_rate!r}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.steps > 0
+
+
+class Refined(NamedTuple):
+    """What `refine_plan` returns."""
+
+    controls: jnp.ndarray  # [horizon, dof] the lowest-cost plan seen (the input included)
+    initial_cost: jnp.ndarray  # [] the objective of the input plan
+    cost: jnp.ndarray  # [] the objective of `controls`
+
+
+def _finite(tree):
+    """Replaces non-finite gradient entries by 0: a term's gradient can be NaN where its value is
+    not differentiable (sqrt at 0); such an entry must not poison the step."""
+    return jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), tree)
+
+
+def refine_plan(objective: Callable[[jnp.ndarray], jnp.ndarray], controls: jnp.ndarray, limit: jnp.ndarray,
+                config: RefineConfig) -> Refined:
+    """`config.steps` projected optimiser steps on objective(controls [H, dof]) -> [] from `controls`.
+
+    limit [dof]: the acceleration bound; every iterate is clipped to [-limit, limit]. Returns the
+    best iterate (a non-finite cost never counts as better).
+    """
+    import optax  # only a controller that refines needs it
+
+    controls = jnp.clip(controls, -limit, limit)
+    if not config.enabled:
+        initial = objective(controls)
+        return Refined(controls, initial, initial)
+    if config.method == "adam":
+        optimiser = optax.adam(config.learning_rate)
+        value_and_grad = jax.value_and_grad(objective)
+
+        def update(x, opt_state):
+            value, grad = value_and_grad(x)
+            updates, opt_state = optimiser.update(_finite(grad), opt_state, x)
+            return optax.apply_updates(x, updates), opt_state, value
+    else:
+        optimiser = optax.lbfgs()
+        # not optax.value_and_grad_from_state: the line search's stored value is of the point before
+        # the projection, and a clipped iterate must be scored where it is
+        value_and_grad = jax.value_and_grad(objective)
+
+        def update(x, opt_state):
+            value, grad = value_and_grad(x)
+            grad = _finite(grad)
+            updates, opt_state = optimiser.update(grad, opt_state, x, value=value, grad=grad, value_fn=objective)
+            return optax.apply_updates(x, updates), opt_state, value
+
+    def keep_better(best, best_cost, x, cost):
+        better = jnp.isfinite(cost) & (cost < best_cost)
+        return jnp.where(better, x, best), jnp.where(better, cost, best_cost)
+
+    def body(i, carry):
+        # the value at x comes with its gradient: each iterate is scored once, the last one after the loop
+        x, opt_state, best, best_cost, initial = carry
+        new_x, opt_state, value = update(x, opt_state)
+        best, best_cost = keep_better(best, best_cost, x, value)
+        return jnp.clip(new_x, -limit, limit), opt_state, best, best_cost, jnp.where(i == 0, value, initial)
+
+    inf = jnp.asarray(jnp.inf, controls.dtype)
+    start = (controls, optimiser.init(controls), controls, inf, inf)
+    last, _, best, best_cost, initial = jax.lax.fori_loop(0, config.steps, body, start)
+    best, best_cost = keep_better(best, best_cost, last, objective(last))
+    return Refined(best, initial, best_cost)
