@@ -12,6 +12,11 @@ default). Hinges (joint bounds, the stop cost) have a gradient almost everywhere
 projected first-order step needs; a term that is a step function of the state (a classifier's
 verdict) says `differentiable = False` and is left out of the refined objective. The sampled
 update still ranks the particles by every term.
+
+Batched problems (a vmapped step) agree with one-at-a-time steps in cost, not bitwise: L-BFGS's
+curvature pairs and line search amplify the batched reductions' round-off in the cost's flat
+directions (seen: plans up to 0.12 rad/s^2 apart with costs within 5e-4; tests/test_controller.py),
+where the sampling alone agrees to 1e-4.
 """
 
 from __future__ import annotations

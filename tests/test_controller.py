@@ -87,8 +87,15 @@ def test_no_recompilation_over_100_calls_with_changing_goal(panda):
     assert controller.mpc_step._cache_size() == 1
 
 
-def test_vmap_over_problems_equals_one_at_a_time(panda):
-    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=48, horizon=10, iterations=2))
+# Sampling alone must match one problem at a time to float32 round-off. With the default L-BFGS
+# refinement it cannot: the batched reductions' different summation order is amplified by the
+# curvature pairs and line-search decisions in the cost's flat directions (seen: plans differing by
+# up to 0.12 rad/s^2 whose costs agree to 5e-4). There the costs must agree; the three problems'
+# costs differ by 10-50 %, so a mix-up between them would show.
+@pytest.mark.parametrize("refined", [False, True])
+def test_vmap_over_problems_equals_one_at_a_time(panda, refined):
+    refine = sj.RefineConfig() if refined else sj.RefineConfig(steps=0)
+    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=48, horizon=10, iterations=2, refine=refine))
     goals = reachable_goals(panda, 3, seed=5, min_manipulability=0.0)
     rng = np.random.default_rng(0)
     starts = [np.clip(START + rng.uniform(-0.3, 0.3, 7), np.asarray(panda.lower_limits),
@@ -98,6 +105,9 @@ def test_vmap_over_problems_equals_one_at_a_time(panda):
     batched_command, batched_params, batched_info = jax.vmap(controller.mpc_step)(sj.stack_problems(states), sj.stack_problems(params))
     for i, (state, param) in enumerate(zip(states, params)):
         command, new_params, info = controller.mpc_step(state, param)
+        if refined:
+            np.testing.assert_allclose(batched_info.total_cost[i], info.total_cost, rtol=2e-3)
+            continue
         np.testing.assert_allclose(batched_command.joint_positions[i], command.joint_positions, atol=1e-5)
         np.testing.assert_allclose(batched_command.joint_accelerations[i], command.joint_accelerations, atol=1e-4)
         np.testing.assert_allclose(batched_params.policy.mean[i], new_params.policy.mean, atol=1e-4)
