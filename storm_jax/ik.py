@@ -42,6 +42,10 @@ class IKConfig:
     min_manipulability: converged solutions whose manipulability sqrt(det(J J^T)) is below this come
     after those above it (the reaching task passes its ManipulabilityCost threshold: a posture
     below it would pull the arm into the region that cost pushes it out of).
+    path_samples: > 0 checks the straight joint-space path from the reference to each converged
+    solution at this many points against self-collision (the robot's collision spheres:
+    `spheres_file`, default the shipped robot's); solutions whose path penetrates the arm itself
+    come after those whose path is free (a posture term pulls the arm along that line). 0: off.
     """
 
     num_seeds: int = 64
@@ -53,8 +57,15 @@ class IKConfig:
     position_tolerance: float = 1e-3
     orientation_tolerance: float = 1e-2
     min_manipulability: float = 0.0
+    path_samples: int = 0
+    spheres_file: str | None = None
 
     def __post_init__(self):
+        if isinstance(self.path_samples, bool) or not isinstance(self.path_samples, (int, np.integer)) \
+                or self.path_samples < 0:
+            raise ValueError(f"IKConfig.path_samples must be an integer >= 0, got {self.path_samples!r}")
+        if self.spheres_file is not None:
+            object.__setattr__(self, "spheres_file", str(self.spheres_file))
         for name in ("num_seeds", "iterations"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -73,7 +84,9 @@ class IKConfig:
 class IKSolution:
     """joint_positions [dof]: the solution kept; position_error [m] / orientation_error [rad] of it;
     manipulability: sqrt(det(J J^T)) there; converged: whether it is within the tolerances;
-    num_converged: how many seeds converged."""
+    num_converged: how many seeds converged; path_self_distance [m]: with IKConfig.path_samples,
+    the largest self-distance (> 0: penetration) on the straight path from the reference to the
+    solution, else -inf."""
 
     joint_positions: jnp.ndarray
     position_error: jnp.ndarray
@@ -81,6 +94,18 @@ class IKSolution:
     manipulability: jnp.ndarray
     converged: jnp.ndarray
     num_converged: jnp.ndarray
+    path_self_distance: jnp.ndarray
+
+
+def _path_self_distance(chain: KinematicChain, config: IKConfig, reference, solutions) -> jnp.ndarray:
+    """[seeds] the largest self-distance on the straight joint path reference -> each solution
+    (config.path_samples points, the reference itself excluded: where the arm is now is no
+    property of the solution)."""
+    from storm_jax.costs.collision import configuration_self_distance  # it imports this module's neighbours
+
+    fractions = jnp.linspace(0.0, 1.0, config.path_samples + 1, dtype=jnp.float32)[1:]
+    paths = reference + fractions[None, :, None] * (solutions - reference)[:, None, :]  # [seeds, samples, dof]
+    return configuration_self_distance(chain, paths, config.spheres_file).max(-1)
 
 
 def _shrunk_limits(chain: KinematicChain, margin_fraction: float) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -129,13 +154,21 @@ def _solve(chain: KinematicChain, config: IKConfig, goal_position, goal_quaterni
         lambda seed: _refine(chain, config, goal_position, goal_rotation, lower, upper, seed))(seeds)
     converged = (position_errors < config.position_tolerance) & (angles < config.orientation_tolerance)
     distance = jnp.abs(solutions - reference).max(-1)  # the largest joint motion to get there
-    # converged seeds above the manipulability floor first, then the other converged ones, each
-    # nearest to the reference first (distances < 100 rad); if none converged, the smallest pose error
-    score = jnp.where(converged, distance + jnp.where(manipulability >= config.min_manipulability, 0.0, 100.0),
+    if config.path_samples:
+        path_distance = _path_self_distance(chain, config, reference, solutions)
+        path_penalty = jnp.where(path_distance > 0.0, 10.0, 0.0)
+    else:
+        path_distance = jnp.full(config.num_seeds, -jnp.inf, jnp.float32)
+        path_penalty = 0.0
+    # converged seeds above the manipulability floor with a free path first, then those with a
+    # penetrating path, then the converged ones below the floor, each nearest to the reference
+    # first (distances < 10 rad); if none converged, the smallest pose error
+    score = jnp.where(converged, distance + path_penalty
+                      + jnp.where(manipulability >= config.min_manipulability, 0.0, 100.0),
                       1e3 + position_errors / config.position_tolerance + angles / config.orientation_tolerance)
     best = jnp.argmin(score)
     return IKSolution(solutions[best], position_errors[best], angles[best], manipulability[best], converged[best],
-                      converged.sum())
+                      converged.sum(), path_distance[best])
 
 
 def solve_ik(chain: KinematicChain, position, quaternion, reference, key, config: IKConfig = IKConfig()) -> IKSolution:

@@ -148,3 +148,30 @@ def test_make_goal_posture_near_solves_ik(panda):
         sj.make_goal(chain, position, quaternion, posture=target, posture_near=start)
     with pytest.raises(ValueError, match="posture_weight"):
         sj.check_goal(chain, plain.replace(posture_weight=np.float32(-1.0)))
+
+
+def test_path_check_prefers_a_solution_whose_path_clears_the_arm(panda):
+    # A global goal (benchmark seed 0, goal 30) whose nearest IK solution lies across the arm's own
+    # links from the start: a posture term pulling along that straight line drove the arm into
+    # itself on the MJX plant. With the path check the kept solution's path must be free.
+    from storm_jax.costs.collision import configuration_self_distance
+
+    robot, oracle = panda
+    chain = robot.chain
+    start = robot.configuration("start")
+    position, quaternion = _pose(oracle, chain, np.array([1.7585, -1.5404, 1.1381, -1.8451, -0.0052, 0.8456, 2.24]))
+    fractions = np.linspace(0.0, 1.0, 41)[1:, None]
+
+    def worst_on_path(q):
+        return float(np.max(np.asarray(configuration_self_distance(chain, start + fractions * (np.asarray(q) - start)))))
+
+    config = IKConfig()  # the default seeds, as make_goal uses
+    plain = solve_ik(chain, position, quaternion, start, jax.random.key(0), config)
+    checked = solve_ik(chain, position, quaternion, start, jax.random.key(0), IKConfig(path_samples=16))
+    assert bool(plain.converged) and bool(checked.converged)
+    assert float(plain.path_self_distance) == -np.inf  # not checked
+    assert worst_on_path(plain.joint_positions) > 0.0  # the nearest solution's path penetrates
+    assert worst_on_path(checked.joint_positions) < 0.0  # the kept one's is free, also at 40 points
+    assert float(checked.path_self_distance) < 0.0
+    with pytest.raises(ValueError, match="path_samples"):
+        IKConfig(path_samples=-1)

@@ -88,16 +88,25 @@ def ik_posture(chain: KinematicChain, goal: Goal, near, key=None, config=None) -
     posture_weight 1 (the solution's errors: `storm_jax.ik.solve_ik`).
 
     config: an IKConfig; default IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN x the default
-    ManipulabilityCost threshold): of the solutions, those the manipulability cost would push away
-    from come last. A pose out of reach gets the closest configuration found.
+    ManipulabilityCost threshold, path_samples=IK_PATH_SAMPLES where the robot has collision
+    spheres): of the solutions, those the manipulability cost would push away from come last, and
+    before them those whose straight joint path from `near` runs through the arm itself. A pose out
+    of reach gets the closest configuration found.
     """
     import jax
 
+    from storm_jax.costs.collision import default_spheres_file
     from storm_jax.goals import default_min_manipulability  # goals imports this module
     from storm_jax.ik import IKConfig, solve_ik
 
     if config is None:
-        config = IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN * default_min_manipulability(reacher_costs()))
+        try:
+            default_spheres_file(chain)
+            path_samples = IK_PATH_SAMPLES
+        except ValueError:  # a chain without collision spheres: no path check
+            path_samples = 0
+        config = IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN * default_min_manipulability(reacher_costs()),
+                          path_samples=path_samples)
     key = jax.random.key(0) if key is None else key
     solution = solve_ik(chain, np.asarray(goal.position), np.asarray(goal.quaternion), near, key, config)
     return goal.replace(posture=solution.joint_positions, posture_weight=jnp.float32(1.0))
@@ -133,6 +142,10 @@ def ik_postures(chain: KinematicChain, goals, near, seed: int = 0, config=None) 
 # the IK posture keeps this factor above the manipulability cost's threshold: a posture right at
 # the threshold would sit on that cost's step (measured on the global goal set, issue 11 notes)
 IK_MANIPULABILITY_MARGIN = 1.1
+# points checked on the straight joint path from the current joints to each IK solution: on the
+# global goal set (seed 0) one goal's nearest solution lay across the arm's own links (2.5 cm deep
+# at the worst of 21 points); on MJX the links touched and the arm stopped 3.9 cm short
+IK_PATH_SAMPLES = 16
 
 
 def check_goal(chain: KinematicChain, goal) -> Goal:
