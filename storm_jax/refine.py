@@ -80,7 +80,7 @@ def refine_plan(objective: Callable[[jnp.ndarray], jnp.ndarray], controls: jnp.n
     limit [dof]: the acceleration bound; every iterate is clipped to [-limit, limit]. Returns the
     best iterate (a non-finite cost never counts as better).
     """
-    import optax  # only a controller that refines needs it
+    import optax  # on first use: `import storm_jax` stays light
 
     controls = jnp.clip(controls, -limit, limit)
     if not config.enabled:
