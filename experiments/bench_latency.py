@@ -114,8 +114,8 @@ def parse_args(argv=None):
     parser.add_argument("--batch", type=int, nargs="+")
     parser.add_argument("--info", nargs="+", choices=INFO_CHOICES, help="MPCConfig.info (default full)")
     parser.add_argument("--refine-steps", dest="refine_steps", type=int, nargs="+",
-                        help="MPCConfig.refine: optimiser steps on the sampled plan per step (default: "
-                             "RefineConfig's, 10; 0: sampling only)")
+                        help="MPCConfig.refine: optimiser steps on the sampled plan per step (default 0, "
+                             "MPCConfig's: sampling only; 10 is RefineConfig's)")
     parser.add_argument("--refine-method", dest="refine_method", default="lbfgs", choices=("adam", "lbfgs"),
                         help="MPCConfig.refine's optimiser (default lbfgs, RefineConfig's)")
     parser.add_argument("--calls", type=int, help="timed calls per row (default 200; --tiny 5; --stages 100; "
@@ -172,7 +172,7 @@ from storm_jax.sampling import sample_noise  # noqa: E402
 from storm_jax.sim.kinematic import kinematic_advance, kinematic_reset, make_kinematic_plant  # noqa: E402
 
 GRID = dict(particles=(100, 500, 1000, 4000), horizon=(15, 30, 60), iterations=(1, 3),
-            cost_stack=("pose", "full"), batch=(1, 64, 1024), info=("full",), refine_steps=(sj.RefineConfig().steps,))
+            cost_stack=("pose", "full"), batch=(1, 64, 1024), info=("full",), refine_steps=(0,))
 # row order: first axis outermost
 AXES = ("batch", "cost_stack", "particles", "horizon", "iterations", "info", "refine_steps")
 ROW_FIELDS = ("particles", "horizon", "iterations", "cost_stack", "batch", "info", "refine_steps")  # a row's tuple

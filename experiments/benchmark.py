@@ -53,6 +53,9 @@ def parse_args(argv=None):
     parser.add_argument("--particles", type=int, default=None, help="MPC particles (default: MPCConfig's)")
     parser.add_argument("--horizon", type=int, default=None, help="MPC horizon steps (default: MPCConfig's)")
     parser.add_argument("--iterations", type=int, default=None, help="MPPI iterations (default: MPCConfig's)")
+    parser.add_argument("--refine-steps", type=int, default=None,
+                        help="L-BFGS steps on the sampled plan (MPCConfig.refine = RefineConfig(steps=N); default: "
+                             "MPCConfig's, off)")
     parser.add_argument("--preset", choices=("default", "previous"), default="default",
                         help="controller settings: MPCConfig's defaults, or 'previous': the defaults before the "
                              "control-quality changes (1 iteration, plan from the measured state, no brake particles, "
@@ -64,6 +67,8 @@ def parse_args(argv=None):
     parser.add_argument("--output", type=Path, default=Path("results/benchmark"), help="folder for results.json")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
+    if args.refine_steps is not None and args.refine_steps < 0:
+        parser.error("--refine-steps must be >= 0")
     for name in ("episodes", "chunk_size", "particles", "horizon", "iterations"):
         value = getattr(args, name)
         if value is not None and value < 1:
@@ -131,6 +136,8 @@ def main(argv=None) -> int:
         task = sj.ReachTask(costs=tuple(sj.StopCost(max_acceleration=1.0) if isinstance(term, sj.StopCost) else term
                                         for term in sj.reacher_costs()))
         overrides = dict(PREVIOUS_DEFAULTS, **overrides)
+    if args.refine_steps is not None:
+        overrides["refine"] = sj.RefineConfig(steps=args.refine_steps)
     config = sj.MPCConfig(**overrides)
     controller = sj.make_mpc(chain, config, task)
     steps = int(round(args.duration / config.control_dt))
