@@ -300,7 +300,7 @@ class FeedbackLoop:
     measurement."""
 
     def __init__(self, chain, start, particles, horizon, iterations, stack, batch, info, num_goals, seed, goal_seed,
-                 refine=sj.RefineConfig()):
+                 refine):
         self.config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info,
                                    refine=refine)
         self.controller = sj.make_mpc(chain, self.config, sj.ReachTask(costs=cost_stack(stack)))

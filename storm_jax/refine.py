@@ -86,9 +86,11 @@ def refine_plan(objective: Callable[[jnp.ndarray], jnp.ndarray], controls: jnp.n
     if not config.enabled:
         initial = objective(controls)
         return Refined(controls, initial, initial)
+    # scored where each iterate is (not optax.value_and_grad_from_state: the line search's stored
+    # value is of the point before the projection)
+    value_and_grad = jax.value_and_grad(objective)
     if config.method == "adam":
         optimiser = optax.adam(config.learning_rate)
-        value_and_grad = jax.value_and_grad(objective)
 
         def update(x, opt_state):
             value, grad = value_and_grad(x)
@@ -96,9 +98,6 @@ def refine_plan(objective: Callable[[jnp.ndarray], jnp.ndarray], controls: jnp.n
             return optax.apply_updates(x, updates), opt_state, value
     else:
         optimiser = optax.lbfgs()
-        # not optax.value_and_grad_from_state: the line search's stored value is of the point before
-        # the projection, and a clipped iterate must be scored where it is
-        value_and_grad = jax.value_and_grad(objective)
 
         def update(x, opt_state):
             value, grad = value_and_grad(x)
