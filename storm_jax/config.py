@@ -38,20 +38,21 @@ class MPCConfig:
     - covariance floor 0.02 with 30 % of the particles at a tenth of the noise (noise_scales): the
       large noise moves the arm, the small noise finds the last millimetres (floor 0.005 alone:
       median final error ~5 mm);
-    - 3 iterations (1: 24-28 of 32 held; 3: 30-32; 13.2 ms per step on 2 CPU cores);
-    - not the default yet: 1 iteration + `refine=RefineConfig()` (10 L-BFGS steps on the sampled
-      mean, storm_jax.refine; later on 2026-12-15; global goal set, seed 0, kinematic plant,
-      posture weight 300): 3 iterations alone 32/32 held, median time to reach 1.61 s; 1 iteration
-      + 10 L-BFGS steps 32/32, 1.18 s, median final error < 0.01 mm, and 100 % on the local and
-      global sets of both seeds on MJX (README, "Control quality"); 10.6 ms per step on the CPU.
-      It stays opt-in because with it one worker of the test suite grew past the CI machine's
-      23 GB (cause not found yet);
+    - 1 MPPI iteration + `refine=RefineConfig()`: 10 projected L-BFGS steps on the sampled mean
+      through the rollout (storm_jax.refine). Global goal set, seed 0, kinematic plant, posture
+      weight 300: 3 iterations without refinement 32/32 held, median time to reach 1.61 s (1
+      iteration: 24-28 of 32 local goals held); 1 iteration + 3 / 5 / 10 L-BFGS steps 32/32, 1.70 /
+      1.52 / 1.18 s, median final error < 0.01 mm with 10; on MJX 100 % held on the local and
+      global sets of the tuning and the held-out seed (README, "Control quality"). Step time on 2
+      CPU cores 10.6 ms (3 iterations, no refinement: 13.2 ms); compile of a step ~5x longer (a
+      32-particle Panda step: 11 s vs 2.3 s). `RefineConfig(steps=0)` is the sampling-only
+      controller;
     - StopCost max_acceleration 2 rad/s^2 (1: median time to reach 1.78 s; 2: 1.63 s).
     """
 
     num_particles: int = 500
     horizon: int = 30
-    iterations: int = 3
+    iterations: int = 1
     dt: float = 0.02  # first rollout step [s]
     max_dt: float = 0.2  # last rollout step [s]
     fixed_dt_steps: int | None = None  # steps at `dt` before the ramp; None: horizon // 2
@@ -89,10 +90,8 @@ class MPCConfig:
     info: str = "full"
 
     sampler: SamplerConfig = SamplerConfig()
-    # gradient steps on the sampled mean after the MPPI iterations (storm_jax.refine); off by
-    # default (see the docstring): MPCConfig(iterations=1, refine=RefineConfig()) is the measured
-    # faster setting
-    refine: RefineConfig = RefineConfig(steps=0)
+    # gradient steps on the sampled mean after the MPPI iterations (storm_jax.refine); steps=0: off
+    refine: RefineConfig = RefineConfig()
     state_limit_tolerance: float = 0.02  # how far [rad or m] a measured state may lie past its limits
     # Particles split between noise scales: ((scale, fraction), ...) multiplies the policy's standard
     # deviation for that fraction of the sampled particles; () = all at scale 1.

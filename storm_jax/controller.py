@@ -475,15 +475,23 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
 
     refined_costs = tuple(term for term in task.costs if term.differentiable)
     refined_terminal_costs = tuple(term for term in task.terminal_costs if term.differentiable)
+    # every term differentiated: the refined objective is the full cost, no separate scoring
+    all_refined = len(refined_costs) == len(task.costs) and len(refined_terminal_costs) == len(task.terminal_costs)
 
     def refine(state: RobotState, policy: GaussianPolicy, params: MPCParams) -> GaussianPolicy:
-        """The sampled mean after MPCConfig.refine's gradient steps (storm_jax.refine)."""
-        def objective(controls):
-            _, per_step = trajectory_costs(rollout(state, controls), params.task_params, params.weights,
-                                           refined_costs, refined_terminal_costs)
-            return discounted(per_step)
+        """The sampled mean after MPCConfig.refine's gradient steps (storm_jax.refine): the
+        gradient of the differentiable terms, each iterate judged by the full cost."""
+        def cost_of(costs, terminal_costs):
+            def cost(controls):
+                _, per_step = trajectory_costs(rollout(state, controls), params.task_params, params.weights,
+                                               costs, terminal_costs)
+                return discounted(per_step)
+            return cost
 
-        return policy.replace(mean=refine_plan(objective, policy.mean, acceleration_limit, config.refine).controls)
+        objective = cost_of(refined_costs, refined_terminal_costs)
+        score = None if all_refined else cost_of(task.costs, task.terminal_costs)
+        refined = refine_plan(objective, policy.mean, acceleration_limit, config.refine, score=score)
+        return policy.replace(mean=refined.controls)
 
     def start_state(measured: RobotState, last: JointCommand) -> RobotState:
         """The state the step plans from: the last command corrected toward the measurement."""

@@ -4,13 +4,21 @@ Sampling finds the basin, gradients finish: after the MPPI iterations the mean a
 sequence [horizon, dof] goes through `RefineConfig.steps` steps of Adam or L-BFGS (optax) on the
 same discounted cost the particles were ranked by, differentiated through the rollout (the
 cumulative-sum integrator, the FK and the cost terms). Each step is projected back onto the
-acceleration limits (a clip). The plan returned is the one of lowest cost seen, the sampled mean
-included, so refinement never makes the plan worse by the measure it optimises.
+acceleration limits (a clip). The plan returned is the one of lowest full cost seen, the sampled
+mean included, so refinement never makes the plan worse by the cost the particles were ranked by.
 
 What is differentiated: every active cost term whose class says `differentiable = True` (the
 default). Hinges (joint bounds, the stop cost) have a gradient almost everywhere, which is what a
-projected first-order step needs; a term that is a step function of the state (a classifier's
-verdict) says `differentiable = False` and is left out of the refined objective. The sampled
+projected first-order step needs. A term that says `differentiable = False` is left out of the
+gradient but not out of the decision: the refined plan replaces the sampled one only if its full
+cost (`score`, every term) is no higher, so a plan that the other terms' gradient takes into, say,
+an obstacle is not kept.
+Opted out: a term that is a step function of the state (a classifier's verdict), and the exact
+collision terms (`SelfCollisionCost` and the link-sphere terms: world primitives, voxel SDF,
+learned scene collision). Their reverse-mode graphs, unrolled over shapes and link sphere groups,
+were what XLA's CPU compiler choked on: one Panda step with a `WorldCollisionCost` and 10 L-BFGS
+steps took 115 s to compile for a world of one sphere (2026-12-15, 2-core CPU; 0 steps: 29 s) and
+grew past 17 GB for the default world capacity (8 spheres, 8 boxes, 4 capsules). The sampled
 update still ranks the particles by every term.
 
 Batched problems (a vmapped step) agree with one-at-a-time steps in cost, not bitwise: L-BFGS's
@@ -74,17 +82,20 @@ def _finite(tree):
 
 
 def refine_plan(objective: Callable[[jnp.ndarray], jnp.ndarray], controls: jnp.ndarray, limit: jnp.ndarray,
-                config: RefineConfig) -> Refined:
+                config: RefineConfig, score: Callable[[jnp.ndarray], jnp.ndarray] | None = None) -> Refined:
     """`config.steps` projected optimiser steps on objective(controls [H, dof]) -> [] from `controls`.
 
     limit [dof]: the acceleration bound; every iterate is clipped to [-limit, limit]. Returns the
-    best iterate (a non-finite cost never counts as better).
+    iterate of lowest objective (a non-finite one never counts as better). score: None, or the full
+    cost when the objective leaves terms out: then that iterate is returned only if its score is
+    no higher than the input's (else the clipped input), and `initial_cost` / `cost` are scores.
+    `score` runs once, outside the loop, on both plans at once (vmapped: one copy of its graph).
     """
     import optax  # on first use: `import storm_jax` stays light
 
     controls = jnp.clip(controls, -limit, limit)
     if not config.enabled:
-        initial = objective(controls)
+        initial = (objective if score is None else score)(controls)
         return Refined(controls, initial, initial)
     # scored where each iterate is (not optax.value_and_grad_from_state: the line search's stored
     # value is of the point before the projection)
@@ -120,4 +131,8 @@ def refine_plan(objective: Callable[[jnp.ndarray], jnp.ndarray], controls: jnp.n
     start = (controls, optimiser.init(controls), controls, inf, inf)
     last, _, best, best_cost, initial = jax.lax.fori_loop(0, config.steps, body, start)
     best, best_cost = keep_better(best, best_cost, last, objective(last))
-    return Refined(best, initial, best_cost)
+    if score is None:
+        return Refined(best, initial, best_cost)
+    initial_score, best_score = jax.vmap(score)(jnp.stack([controls, best]))  # one graph of the score
+    keep = jnp.isfinite(best_score) & (best_score <= initial_score)
+    return Refined(jnp.where(keep, best, controls), initial_score, jnp.where(keep, best_score, initial_score))

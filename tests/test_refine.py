@@ -58,6 +58,23 @@ def test_steps_zero_is_the_clipped_input():
     assert float(result.cost) == float(result.initial_cost)
 
 
+
+@pytest.mark.parametrize("method", ["adam", "lbfgs"])
+def test_a_plan_worse_by_the_full_score_is_not_kept(method):
+    # the objective (the differentiable terms) pulls to 1.0; a term the gradient does not see (a
+    # "wall" costing 100 beyond 0.5) makes that plan worse overall: the sampled plan comes back.
+    # Without the wall in the score the refined plan is kept.
+    objective = quadratic(np.ones((2, 3)))
+    wall = lambda x: objective(x) + 100.0 * (x > 0.5).sum()  # noqa: E731
+    start = jnp.zeros((2, 3), jnp.float32)
+    config = sj.RefineConfig(steps=30, method=method, learning_rate=0.1)
+    blocked = sj.refine_plan(objective, start, LIMIT, config, score=wall)
+    np.testing.assert_array_equal(np.asarray(blocked.controls), np.zeros((2, 3)))
+    assert float(blocked.cost) == float(blocked.initial_cost) == pytest.approx(float(wall(start)))
+    free = sj.refine_plan(objective, start, LIMIT, config, score=objective)
+    assert float(free.cost) < 0.1 * float(free.initial_cost)
+    np.testing.assert_allclose(np.asarray(free.controls), np.ones((2, 3)), atol=0.1)
+
 @pytest.mark.parametrize("bad, message", [
     (dict(steps=-1), "steps"), (dict(steps=1.5), "steps"), (dict(method="sgd"), "method"),
     (dict(learning_rate=0.0), "learning_rate"),

@@ -132,7 +132,11 @@ def test_a_schedule_and_a_task_update_change_the_parameters_every_step(panda, to
 
 
 def test_weight_sweep_of_16_settings_compiles_once_and_matches_separate_runs(panda):
-    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=32, horizon=8, iterations=2))
+    # sampling only: the batched and the separate steps then agree to 1e-4; with L-BFGS refinement
+    # they agree in cost, not to 1e-4 in the plan (storm_jax.refine; tests/test_controller.py's
+    # vmap test checks that case)
+    config = sj.MPCConfig(num_particles=32, horizon=8, iterations=2, refine=sj.RefineConfig(steps=0))
+    controller = sj.make_mpc(panda, config)
     state = sj.make_state(START)
     goal = sj.make_goal(panda, [0.45, 0.2, 0.45], [0.0, 1.0, 0.0, 0.0])
     base = controller.init(state, goal, jax.random.key(0))

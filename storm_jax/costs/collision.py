@@ -227,6 +227,9 @@ class SelfCollisionCost(CostTerm):
     """
 
     name: ClassVar[str] = "self_collision"
+    # left out of the refinement's gradient, still judged (storm_jax.refine: its unrolled reverse
+    # mode compiles for minutes on the CPU)
+    differentiable: ClassVar[bool] = False
     weight: float = 5000.0
     margin: float = 0.02
     spheres_file: str | None = None
@@ -250,6 +253,9 @@ class LinkSphereCost(CostTerm):
     Cost per step: weight * sum over links of max(0, worst sphere penetration + margin).
     """
 
+    # left out of the refinement's gradient, still judged (storm_jax.refine: the reverse mode of the
+    # shape-by-shape distances compiled for minutes and past 17 GB on the CPU)
+    differentiable: ClassVar[bool] = False
     weight: float = 5000.0
     margin: float = 0.02
     # The base cannot move: its spheres (on the table / floor) would only add a constant. None: the
