@@ -12,6 +12,14 @@ the full configuration).
     python experiments/benchmark.py --sets local --plants kinematic mjx --episodes 16 --seed 9001
     python experiments/benchmark.py --episodes 4 --particles 64 --horizon 15 --duration 1   # smoke size
     python experiments/benchmark.py --robot ur5e --sets local global --plants kinematic mjx --episodes 16
+    python experiments/benchmark.py --controller resolved_rate --sets local --plants kinematic mjx   # a baseline
+    python experiments/benchmark.py --controller osc --gains position_stiffness=100 position_damping=20
+
+--controller picks what runs the goals: the MPC (default), or one of the operational-space
+baselines of storm_jax.baselines (resolved_rate: damped-least-squares velocity control; osc:
+operational-space control with the MJX mass matrix), on the same goal sets, IK postures, plants and
+closed loop. --gains NAME=VALUE sets a baseline's gains (ResolvedRateGains / OSCGains fields);
+the MPC's size flags do not apply to them.
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ from common import GOAL_SET_NAMES, config_record, format_table, mpc_overrides, r
 PREVIOUS_DEFAULTS = dict(iterations=1, feedback_position=1.0, feedback_velocity=1.0, brake_times=(),
                          covariance_floor=0.005, noise_scales=())
 DEFAULT_MIN_MANIPULABILITY = 0.05  # when the cost set has no manipulability term
+CONTROLLERS = ("mpc", "resolved_rate", "osc")
 
 # name: (velocity gain of the kinematic plant, or None for MJX; LoopConfig fields)
 PLANTS = {
@@ -63,6 +72,10 @@ def parse_args(argv=None):
     parser.add_argument("--posture", choices=("ik", "none"), default=None,
                         help="goal postures: 'ik' (default; the IK solution nearest to the start, make_goal's "
                              "posture_near) or 'none' (no posture; the default with --preset previous)")
+    parser.add_argument("--controller", choices=CONTROLLERS, default="mpc",
+                        help="mpc (default), or a baseline of storm_jax.baselines: resolved_rate, osc")
+    parser.add_argument("--gains", nargs="+", default=[], metavar="NAME=VALUE",
+                        help="a baseline's gains (fields of ResolvedRateGains / OSCGains; default: its config's)")
     parser.add_argument("--chunk-size", type=int, default=16, help="worlds per call of the compiled loop")
     parser.add_argument("--output", type=Path, default=Path("results/benchmark"), help="folder for results.json")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -75,7 +88,32 @@ def parse_args(argv=None):
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     if not args.duration > 0:
         parser.error("--duration must be > 0")
+    if args.controller != "mpc":
+        mpc_only = [flag for flag, value in (("--particles", args.particles), ("--horizon", args.horizon),
+                                             ("--iterations", args.iterations), ("--refine-steps", args.refine_steps))
+                    if value is not None] + (["--preset previous"] if args.preset == "previous" else [])
+        if mpc_only:
+            parser.error(f"{', '.join(mpc_only)}: MPC settings, not for --controller {args.controller}")
+    elif args.gains:
+        parser.error("--gains is for the baselines (--controller resolved_rate / osc); the MPC's weights are "
+                     "its task's")
+    try:
+        args.gains = parse_gains(args.gains)
+    except ValueError as error:
+        parser.error(str(error))
     return args
+
+
+def parse_gains(items) -> dict:
+    """{name: float} of NAME=VALUE strings (the names are checked by the baseline's config)."""
+    gains = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        try:
+            gains[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--gains takes NAME=VALUE with a number, got {item!r}") from None
+    return gains
 
 
 if __name__ == "__main__":
@@ -87,6 +125,24 @@ import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
 from storm_jax.goals import default_min_manipulability, sample_goal_set  # noqa: E402
+
+
+def make_baseline_config(name: str, gains: dict):
+    """The baseline's config with its default gains updated by `gains` (checked there)."""
+    config = sj.ResolvedRateConfig() if name == "resolved_rate" else sj.OSCConfig()
+    return config.replace(gains=config.gains.replace(**gains)) if gains else config
+
+
+def make_controller(name: str, robot, mpc_config, task, baseline_config, plant):
+    """The controller for one plant: the MPC (the same for every plant), or a baseline (the OSC
+    reads M(q) from an MJX plant's model; on a kinematic plant from the robot's default scene)."""
+    from storm_jax import sim
+
+    if name == "mpc":
+        return sj.make_mpc(robot.chain, mpc_config, task)
+    if name == "resolved_rate":
+        return sj.make_resolved_rate(robot, baseline_config, task)
+    return sj.make_osc(robot, baseline_config, task, plant=plant if isinstance(plant, sim.Plant) else None)
 
 
 def make_plant(name: str, robot, control_dt: float):
@@ -114,6 +170,8 @@ def episode_records(metrics: dict, goal_set) -> list[dict]:
             "final_orientation_error_rad": float(metrics["final_orientation_error"][i]),
             "joint_limit_violation_rad": float(metrics["joint_limit_violation"][i]),
             "jerk_rms_rad_s3": number(metrics["jerk_rms"][i]),
+            "ee_path_length_m": float(metrics["ee_path_length"][i]),
+            "contact_steps": int(metrics["contact_steps"][i]),
             "max_self_penetration_m": float(metrics["max_self_penetration"][i]),
             "max_scene_penetration_m": float(metrics["max_scene_penetration"][i]),
         }
@@ -139,8 +197,9 @@ def main(argv=None) -> int:
     if args.refine_steps is not None:
         overrides["refine"] = sj.RefineConfig(steps=args.refine_steps)
     config = sj.MPCConfig(**overrides)
-    controller = sj.make_mpc(chain, config, task)
-    steps = int(round(args.duration / config.control_dt))
+    baseline_config = None if args.controller == "mpc" else make_baseline_config(args.controller, args.gains)
+    control_dt = config.control_dt if baseline_config is None else baseline_config.control_dt
+    steps = int(round(args.duration / control_dt))
     # goals above the manipulability cost's threshold (below it that cost pulls away from them); the
     # hard set's low-manipulability goals lie below it
     threshold = default_min_manipulability(task.costs) or DEFAULT_MIN_MANIPULABILITY
@@ -156,8 +215,10 @@ def main(argv=None) -> int:
 
     starts = np.repeat(start[None], args.episodes, axis=0)
     rows, runs = [], []
+    print(f"controller: {args.controller}", flush=True)
     for plant_name in args.plants:
-        plant = make_plant(plant_name, robot, config.control_dt)
+        plant = make_plant(plant_name, robot, control_dt)
+        controller = make_controller(args.controller, robot, config, task, baseline_config, plant)
         loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps, **PLANTS[plant_name][1]))
         torque_limits = plant.torque_limits if isinstance(plant, sim.Plant) else None
         for set_name, goal_set in goal_sets.items():
@@ -167,7 +228,7 @@ def main(argv=None) -> int:
             metrics = sim.episode_metrics(log, chain, torque_limits=torque_limits)
             summary = sim.summarize(metrics)
             seconds = time.perf_counter() - began
-            rows.append(dict(set=set_name, plant=plant_name, preset=args.preset, posture=posture, held=f"{summary['success_rate']:.1%}",
+            rows.append(dict(controller=args.controller, set=set_name, plant=plant_name, preset=args.preset, posture=posture, held=f"{summary['success_rate']:.1%}",
                              reached=f"{summary['reach_rate']:.1%}", ttr=summary["median_time_to_reach"],
                              settle=summary["median_settling_time"], final_mm=1000 * summary["median_final_position_error"],
                              p95_mm=1000 * summary["p95_final_position_error"],
@@ -175,26 +236,31 @@ def main(argv=None) -> int:
                              limit=summary["max_joint_limit_violation"],
                              self_mm=1000 * summary["max_self_penetration"],
                              scene_mm=1000 * summary["max_scene_penetration"], jerk=summary["median_jerk_rms"],
-                             wall_s=seconds))
-            runs.append({"set": set_name, "plant": plant_name, "preset": args.preset, "posture": posture, "summary": summary, "wall_time_s": seconds,
+                             path_m=summary["median_ee_path_length"],
+                             contact_episodes=int((metrics["contact_steps"] > 0).sum()), wall_s=seconds))
+            runs.append({"controller": args.controller, "set": set_name, "plant": plant_name, "preset": args.preset, "posture": posture, "summary": summary, "wall_time_s": seconds,
                          "episodes": episode_records(metrics, goal_set)})
             print(f"{set_name} x {plant_name}: held {summary['success_rate']:.1%}, reached "
                   f"{summary['reach_rate']:.1%}, median time to reach {summary['median_time_to_reach']:.2f} s "
                   f"({seconds:.0f} s)", flush=True)
 
-    columns = [("set", "set", "s"), ("plant", "plant", "s"), ("preset", "settings", "s"), ("posture", "posture", "s"), ("held", "held to end", "s"),
+    columns = [("controller", "controller", "s"), ("set", "set", "s"), ("plant", "plant", "s"), ("preset", "settings", "s"), ("posture", "posture", "s"), ("held", "held to end", "s"),
                ("reached", "reached", "s"), ("ttr", "median time to reach [s]", ".2f"),
                ("settle", "median settling [s]", ".2f"), ("final_mm", "median final error [mm]", ".1f"),
                ("p95_mm", "p95 final error [mm]", ".1f"), ("overshoot_mm", "max overshoot [mm]", ".1f"),
                ("limit", "max joint-limit violation [rad]", ".4f"), ("self_mm", "max self penetration [mm]", ".1f"),
-               ("scene_mm", "max floor/table penetration [mm]", ".1f"), ("jerk", "median RMS jerk [rad/s^3]", ".1f")]
+               ("scene_mm", "max floor/table penetration [mm]", ".1f"), ("jerk", "median RMS jerk [rad/s^3]", ".1f"),
+               ("path_m", "median EE path [m]", ".3f"), ("contact_episodes", "episodes with contact", "d")]
     print(format_table(rows, columns))
 
     results = {
         "metadata": run_metadata(),
         "robot": robot.name,
         "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-        "mpc": config_record(config),
+        "controller": args.controller,
+        # the MPC's config only where it ran; a baseline's config (with its gains) otherwise
+        "mpc": config_record(config) if baseline_config is None else None,
+        "baseline": None if baseline_config is None else config_record(baseline_config),
         "task": config_record(task),
         "goal_sets": {name: {"version": s.version, "seed": s.seed, "count": len(s.goals), "tries": s.tries,
                              "rejected": s.rejected} for name, s in goal_sets.items()},

@@ -16,6 +16,11 @@ every step, per scene and cost set) and, with --rerun, DIR/episodes.rrd (open it
     python experiments/obstacles.py                          # 2 scenes x 2 cost sets x 4 goals
     python experiments/obstacles.py --moving-target          # the target moves into a block and out again
     python experiments/obstacles.py --episodes 2 --duration 2 --particles 200 --horizon 20   # quick
+    python experiments/obstacles.py --controller resolved_rate   # a baseline (storm_jax.baselines) in the same scenes
+
+--controller resolved_rate / osc runs an operational-space baseline with its default gains instead
+of the MPC, once per scene (it has no cost terms, so no collision cost: the table's contacts and
+minimum clearance say what that costs); its row is named after the controller, not a cost set.
 
 Run time of the default run, 2-core CPU: 2 min 8 s measured 2026-12-13 on an idle machine, when the
 controller ran 1 MPPI iteration per step; 14.6 min measured 2026-12-15 with 3 iterations (today's
@@ -81,6 +86,9 @@ def parse_args(argv=None):
                         help="self-collision term of the collision cost set: the jointNERF net (STORM's "
                              "choice) or the exact sphere check (~7x slower per step)")
     parser.add_argument("--cost-sets", nargs="+", default=list(COST_SETS), choices=list(COST_SETS))
+    parser.add_argument("--controller", choices=("mpc", "resolved_rate", "osc"), default="mpc",
+                        help="mpc (default; one run per cost set) or a baseline of storm_jax.baselines (one run "
+                             "per scene, no collision cost)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("results/obstacles"))
     parser.add_argument("--rerun", action="store_true",
@@ -119,6 +127,27 @@ def start_quaternion(robot) -> np.ndarray:
     _, rotation = sj.link_pose(robot.chain, robot.configuration("start"))
     quaternion = np.asarray(sj.matrix_to_quaternion(rotation), np.float64)
     return quaternion / np.linalg.norm(quaternion)
+
+
+def scene_variants(args) -> list[str]:
+    """What runs in each scene: the MPC once per cost set, a baseline once (its name)."""
+    return list(args.cost_sets) if args.controller == "mpc" else [args.controller]
+
+
+def controller_size(args) -> str:
+    """What the runs print about the controller: the MPC's size, or the baseline's name."""
+    return f"{args.particles} particles x {args.horizon} steps" if args.controller == "mpc" else args.controller
+
+
+def scene_controller(args, robot, variant: str, obstacle_world, config, plant):
+    """The controller of one variant: the MPC with the variant's cost set, or a baseline (the OSC
+    reads M(q) from the scene plant's MJX model)."""
+    if args.controller == "resolved_rate":
+        return sj.make_resolved_rate(robot, sj.ResolvedRateConfig(control_dt=config.control_dt))
+    if args.controller == "osc":
+        return sj.make_osc(robot, sj.OSCConfig(control_dt=config.control_dt), plant=plant)
+    costs = scene_costs(variant, obstacle_world, args.self_collision)
+    return sj.make_mpc(robot.chain, config, sj.ReachTask(costs=costs))
 
 
 def scene_costs(cost_name: str, obstacle_world, self_collision: str):
@@ -191,17 +220,17 @@ def run_moving_target(args, robot) -> int:
     depth = -np.asarray(world_signed_distance(world, jnp.asarray(paths[:, hidden].mean(1), jnp.float32)))
     starts = np.repeat(start[None], args.episodes, axis=0)
     results = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-               "timeline_s": MOVING_TARGET, "cost_sets": {}}
-    print(f"moving target into a block: {len(args.cost_sets)} cost set(s), {args.episodes} episode(s) of "
-          f"{args.duration:g} s, {args.particles} particles x {args.horizon} steps on the MJX plant", flush=True)
+               "controller": args.controller, "timeline_s": MOVING_TARGET, "cost_sets": {}}
+    print(f"moving target into a block ({args.controller}): {len(scene_variants(args))} run(s), "
+          f"{args.episodes} episode(s) of {args.duration:g} s, {controller_size(args)} on the MJX plant", flush=True)
     curves, recorded = {}, []
     returned = int(round(MOVING_TARGET["out"] / dt))  # log row of the target's return to A (row k is t_{k+1})
-    for cost_name in args.cost_sets:
+    for cost_name in scene_variants(args):
         began = time.perf_counter()
-        costs = scene_costs(cost_name, obstacle_world, args.self_collision)
-        controller = sj.make_mpc(chain, config, sj.ReachTask(costs=costs))
-        loop = make_closed_loop(controller, make_plant(robot, dt, scene), LoopConfig(num_steps=steps,
-                                                                                   log_top_paths=args.rerun))
+        plant = make_plant(robot, dt, scene)
+        controller = scene_controller(args, robot, cost_name, obstacle_world, config, plant)
+        loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps,
+                                                              log_top_paths=args.rerun and args.controller == "mpc"))
         log = loop.run(starts, first, args.seed, schedule=schedule)
         metrics = episode_metrics(log, chain)
         clearance = np.asarray(jax.jit(lambda q: world_clearance(chain, world, q))(log.joint_positions))  # [W, T]
@@ -213,7 +242,8 @@ def run_moving_target(args, robot) -> int:
         curves[cost_name] = distance.mean(0)
         if args.rerun:
             recorded.append(dict(joint_positions=log.joint_positions[0], goal_position=paths[0, -1],
-                                 goal_quaternion=quaternion, top_ee_paths=log.top_ee_paths[0],
+                                 goal_quaternion=quaternion, top_ee_paths=None if log.top_ee_paths is None
+                                 else log.top_ee_paths[0],
                                  boxes=np.asarray(SCENES["blocks"], np.float32)))
         record = {
             "scene_contact_steps_mean": float(metrics["scene_contact_steps"].mean()),
@@ -257,10 +287,12 @@ def main(argv=None) -> int:
     chain = robot.chain
     start, goals = scene_goals(robot, args.episodes, args.seed)
     starts = np.repeat(start[None], args.episodes, axis=0)
-    results = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, "scenes": {}}
-    print(f"{len(args.scenes)} scene(s) x {len(args.cost_sets)} cost set(s), {args.episodes} episode(s) of "
-          f"{args.duration:g} s each, {args.particles} particles x {args.horizon} steps on the MJX plant: one "
-          "compile per scene and cost set", flush=True)
+    results = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+               "controller": args.controller, "scenes": {}}
+    size = controller_size(args)
+    runs = f"{len(args.cost_sets)} cost set(s)" if args.controller == "mpc" else f"1 run ({args.controller})"
+    print(f"{len(args.scenes)} scene(s) x {runs}, {args.episodes} episode(s) of {args.duration:g} s each, {size} on "
+          "the MJX plant: one compile per scene and run", flush=True)
     clearance_curves, recorded = {}, []
     for scene_name in args.scenes:
         scene = scene_config(scene_name)
@@ -269,15 +301,15 @@ def main(argv=None) -> int:
         # The cost gets the same World as static config (baked into the compiled step); a
         # controller whose goals carry `world` (its arrays) would take a new scene without recompiling.
         results["scenes"][scene_name] = {}
-        for cost_name in args.cost_sets:
-            costs = scene_costs(cost_name, obstacle_world, args.self_collision)
+        for cost_name in scene_variants(args):
             began = time.perf_counter()
             config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon)
             control_dt = config.control_dt
-            controller = sj.make_mpc(chain, config, sj.ReachTask(costs=costs))
             plant = make_plant(robot, config.control_dt, scene)
+            controller = scene_controller(args, robot, cost_name, obstacle_world, config, plant)
             steps = int(round(args.duration / config.control_dt))
-            loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps, log_top_paths=args.rerun))
+            paths = args.rerun and args.controller == "mpc"  # a baseline plans no paths to log
+            loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps, log_top_paths=paths))
             log = run_episodes(loop, starts, goals, args.seed, chunk_size=args.episodes, progress=not args.no_progress)
             metrics = episode_metrics(log, chain)
             clearance = np.asarray(jax.jit(lambda q: world_clearance(chain, world, q))(log.joint_positions))  # [W, T]
@@ -285,7 +317,8 @@ def main(argv=None) -> int:
             clearance_curves[f"{scene_name}, {cost_name}"] = clearance.min(0)  # per step: the closest episode
             if args.rerun:
                 recorded.append(dict(joint_positions=log.joint_positions[0], goal_position=goals[0].position,
-                                     goal_quaternion=goals[0].quaternion, top_ee_paths=log.top_ee_paths[0],
+                                     goal_quaternion=goals[0].quaternion,
+                                     top_ee_paths=None if log.top_ee_paths is None else log.top_ee_paths[0],
                                      boxes=np.asarray(SCENES[scene_name], np.float32)))
             record = {
                 "success_rate": float(metrics["success"].mean()),
@@ -297,6 +330,8 @@ def main(argv=None) -> int:
                 "self_contact_steps_mean": float(metrics["self_contact_steps"].mean()),
                 "max_scene_penetration_m": float(metrics["max_scene_penetration"].max()),
                 "median_final_position_error_m": float(np.median(metrics["final_position_error"])),
+                "median_ee_path_length_m": float(np.median(metrics["ee_path_length"])),
+                "median_jerk_rms": float(np.median(metrics["jerk_rms"])),
                 "wall_time_s": round(time.perf_counter() - began, 1),
                 "episodes": [{"success": bool(s), "min_clearance_m": float(c), "scene_contact_steps": int(k),
                               "final_position_error_m": float(e)}

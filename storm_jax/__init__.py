@@ -4,6 +4,8 @@ Importing this package sets no JAX or XLA option and imports no plotting or logg
 """
 
 from storm_jax.assets import load_panda, load_planar_arm, load_point_robot, robot_file, robots_dir
+from storm_jax.baselines import (BaselineController, BaselineParams, OSCConfig, OSCGains, ResolvedRateConfig,
+                                 ResolvedRateGains, make_osc, make_resolved_rate)
 from storm_jax.config import MPCConfig
 from storm_jax.controller import (Controller, MPCParams, StepInfo, check_batch, check_state, make_mpc, make_state,
                                   stack_problems)

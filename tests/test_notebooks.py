@@ -21,7 +21,10 @@ NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
 EXPECTED = {
     "sampling_ablation.ipynb": {"planar_sampling": "strategy", "panda_sampling": "variant"},
     "covariance_and_costs_ablation.ipynb": {"panda_ablation": "variant"},
+    "controllers_comparison.ipynb": {"controllers": "controller"},
 }
+# rows of a tiny run's table where it is not 2 variants: 3 controllers on the MJX plant
+TINY_ROWS = {"controllers": 3}
 
 
 def _outputs(notebook):
@@ -62,8 +65,14 @@ def test_notebook_runs_at_tiny_size(name, tmp_path, monkeypatch):
         assert f"| {first_column} | " in markdown, f"{name}: no {table} table in the outputs"
         with open(output / f"{table}.csv", newline="") as handle:
             rows = list(csv.DictReader(handle))
-        assert len(rows) == 2, f"{table}: tiny runs compare 2 variants, got {len(rows)} rows"
+        expected_rows = TINY_ROWS.get(table, 2)
+        assert len(rows) == expected_rows, f"{table}: tiny runs give {expected_rows} rows, got {len(rows)}"
         assert all(0.0 <= float(row["success_rate"]) <= 1.0 for row in rows)
+    if name == "controllers_comparison.ipynb":
+        with open(output / "controllers.csv", newline="") as handle:
+            compared = list(csv.DictReader(handle))
+        assert [(row["controller"], row["plant"]) for row in compared] == [
+            ("MPC", "mjx"), ("resolved rate", "mjx"), ("OSC", "mjx")]
     if name == "sampling_ablation.ipynb":
         with open(output / "planar_sampling.csv", newline="") as handle:
             planar = list(csv.DictReader(handle))

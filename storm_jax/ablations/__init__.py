@@ -20,11 +20,13 @@ from storm_jax.ablations.planar import (
     run_planar,
     sample_start_goal_pairs,
 )
+from storm_jax.ablations.controllers import PLANT_NAMES, compare_controllers, controller_builders, goal_set_problem
 from storm_jax.ablations.panda import PandaReachingProblem, compare_panda_configs, panda_reaching_problem, without_cost
 from storm_jax.ablations.tables import markdown_table, save_table
 
 __all__ = [
-    "FIG3_TASK", "PandaReachingProblem", "PlanarEpisodes", "PlanarTask", "STRATEGY_LABELS", "compare_panda_configs",
+    "FIG3_TASK", "PLANT_NAMES", "PandaReachingProblem", "compare_controllers", "controller_builders",
+    "goal_set_problem", "PlanarEpisodes", "PlanarTask", "STRATEGY_LABELS", "compare_panda_configs",
     "compare_planar_strategies", "markdown_table", "panda_reaching_problem", "planar_reacher_config",
     "planar_summary", "plot_planar_episode", "run_planar", "sample_start_goal_pairs", "save_table", "without_cost",
 ]

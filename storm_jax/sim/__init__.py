@@ -33,6 +33,7 @@ from storm_jax.sim.metrics import (
     episode_metrics,
     finite_difference_jerk,
     limit_violation,
+    path_length,
     pose_errors,
     reach_metrics,
     summarize,
@@ -76,7 +77,7 @@ __all__ = [
     "Box", "ClosedLoop", "MovingObstacle", "camera_cloud", "compose_updates", "moving_obstacle_path",
     "learned_perception_update", "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update", "MujocoPlant", "MujocoState", "PlantFunctions", "plant_functions", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "Plant",
     "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
-    "finite_difference_jerk", "joint_reference", "kinematic_advance", "kinematic_reset", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant",
+    "finite_difference_jerk", "joint_reference", "kinematic_advance", "kinematic_reset", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant", "path_length",
     "plant_advance", "plant_observation", "plant_reset", "pose_errors", "reach_metrics", "reset_mujoco", "scene_xml", "simulate_commands",
     "stack_goals", "summarize", "time_to_reach", "velocity_violation",
 ]

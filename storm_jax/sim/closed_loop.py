@@ -138,9 +138,9 @@ class ClosedLoop(NamedTuple):
     """A built closed loop (see the module docstring)."""
 
     run: Callable  # (start_positions [W, dof], task_params, keys, weights=None, schedule=None, temperature=None)
-    simulate: Callable  # the jitted loop: (start_positions [W, dof], batched MPCParams, schedule) -> EpisodeLog
-    initial_params: Callable  # (start_positions, task_params, keys, weights=None, temperature=None) -> MPCParams
-    controller: Controller
+    simulate: Callable  # the jitted loop: (start_positions [W, dof], batched params, schedule) -> EpisodeLog
+    initial_params: Callable  # (start_positions, task_params, keys, weights=None, temperature=None) -> params
+    controller: Controller  # or a baseline (storm_jax.baselines): see check_controller
     plant: Plant | MujocoPlant | KinematicPlant
     config: LoopConfig
 
@@ -218,9 +218,37 @@ def _key_list(keys, worlds: int) -> list:
     return keys
 
 
+# What the loop reads of a controller: the MPC's Controller has all of it; any other object (the
+# operational-space baselines, storm_jax.baselines) is accepted when it has it too.
+CONTROLLER_FIELDS = ("chain", "task", "config", "init", "mpc_step")
+CONTROLLER_CONFIG_FIELDS = ("control_dt", "info")
+
+
+def check_controller(controller) -> None:
+    """A TypeError unless `controller` is a Controller (make_mpc) or an object with what the loop
+    uses: `chain`, `task`, `config.control_dt`, `config.info`, `init(state, task_params, key,
+    weights=None, temperature=None)` and `mpc_step(state, params) -> (JointCommand, params,
+    StepInfo)` (vmapped over worlds; the log's cost is `info.total_cost`, None allowed)."""
+    if isinstance(controller, Controller):
+        return
+    missing = [name for name in CONTROLLER_FIELDS if not hasattr(controller, name)]
+    config = getattr(controller, "config", None)
+    if config is not None:
+        missing += [f"config.{name}" for name in CONTROLLER_CONFIG_FIELDS if not hasattr(config, name)]
+    missing += [f"{name} (callable)" for name in ("init", "mpc_step")
+                if hasattr(controller, name) and not callable(getattr(controller, name))]
+    if missing:
+        raise TypeError(f"controller must be a Controller (see make_mpc) or an object with chain, task, config "
+                        f"(control_dt, info), init and mpc_step (e.g. storm_jax.baselines.make_resolved_rate); "
+                        f"{type(controller).__name__} lacks {', '.join(missing)}")
+
+
 def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopConfig(),
                      task_update: Callable | None = None) -> ClosedLoop:
     """Builds the closed loop of a controller and a plant of the same robot.
+
+    controller: a Controller (make_mpc) or any object with the fields `check_controller` names
+        (the operational-space baselines of storm_jax.baselines).
 
     task_update: optional `(step, state, task_params) -> task_params`, traced into the loop and
         applied before every controller call (step: [] int32 control step; state: the measured
@@ -229,8 +257,7 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         clouds: `storm_jax.sim.perception.plant_sensors`) calls it as `(step, state, task_params,
         observation)`; the cameras cast only then, and only on their frame steps.
     """
-    if not isinstance(controller, Controller):
-        raise TypeError(f"controller must be a Controller (see make_mpc), got {type(controller).__name__}")
+    check_controller(controller)
     functions = plant_functions(plant)
     if not isinstance(config, LoopConfig):
         raise TypeError(f"config must be a LoopConfig, got {type(config).__name__}")
@@ -323,7 +350,8 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
     jitted = jax.jit(simulate)
 
     def initial_params(start_positions, task_params, keys, weights=None, temperature=None) -> MPCParams:
-        """Checked, stacked controller params, one world per row of `start_positions` [W, dof].
+        """Checked, stacked controller params (`controller.init`'s), one world per row of
+        `start_positions` [W, dof].
 
         weights: None (the task's), one {name: {field: value}} for every world, or a list of W of
         them; temperature: None (MPCConfig.beta), one value, or a list of W values (None: beta).

@@ -134,6 +134,20 @@ def finite_difference_jerk(positions, dt: float) -> np.ndarray:
     return np.diff(np.asarray(positions, np.float64), n=3, axis=-2) / dt**3
 
 
+def path_length(positions) -> np.ndarray:
+    """Length [m] of the polyline through positions [..., steps, 3] (the sum of its segment
+    lengths; 0 for one sample). [...]
+
+    For an EpisodeLog's ee_positions (rows at t = control_dt ... T) it leaves out the first
+    period's motion from the start pose: under a millimetre for a command accelerating from rest
+    at 5 rad/s^2.
+    """
+    positions = np.asarray(positions, np.float64)
+    if positions.ndim < 2 or positions.shape[-1] != 3:
+        raise ValueError(f"positions must be [..., steps, 3], got {positions.shape}")
+    return np.linalg.norm(np.diff(positions, axis=-2), axis=-1).sum(-1)
+
+
 def _rms(x, axes) -> np.ndarray:
     return np.sqrt(np.mean(np.square(x), axis=axes)) if np.size(x) else np.full(np.shape(x)[:1], np.nan)
 
@@ -159,7 +173,8 @@ def episode_metrics(log, chain: KinematicChain, position_tolerance: float = POSI
     reached, time_to_reach [s] (inf if never), held_to_end, settling_time [s], left_after_reach,
     overshoot [m] (see `reach_metrics`); success = held_to_end (reached and kept within tolerance
     to the end of the episode; a goal reached and then left is not a success); joint_limit_violation
-    [rad] and velocity_limit_violation [rad/s] (0 if none); max_self_penetration,
+    [rad] and velocity_limit_violation [rad/s] (0 if none); ee_path_length [m] (`path_length` of
+    the logged end-effector positions); max_self_penetration,
     max_scene_penetration [m]; contact_steps, self_contact_steps, scene_contact_steps (control
     steps with any penetrating contact); jerk_rms, jerk_max [rad/s^3] (finite differences of the
     plant positions at control_dt); tracking_error_max, tracking_error_rms [rad] (command vs plant
@@ -187,6 +202,7 @@ def episode_metrics(log, chain: KinematicChain, position_tolerance: float = POSI
         success=reach["held_to_end"],
         joint_limit_violation=limit_violation(q, chain.lower_limits, chain.upper_limits),
         velocity_limit_violation=velocity_violation(log.joint_velocities, chain.velocity_limits),
+        ee_path_length=path_length(log.ee_positions),
         max_self_penetration=self_depth.max(-1),
         max_scene_penetration=scene_depth.max(-1),
         contact_steps=(np.asarray(log.num_contacts) > 0).sum(-1),
@@ -218,7 +234,8 @@ def summarize(metrics: dict) -> dict:
     median / p95 final position error; median final orientation error; median time to reach over
     the episodes that reached and median settling time over those held to the end (NaN if none);
     median and max overshoot over the episodes that reached (NaN if none); maxima of the limit
-    violations, penetrations and tracking error; median RMS jerk.
+    violations, penetrations and tracking error; median RMS jerk; median end-effector path length
+    (when the metrics have it).
     """
     missing = [name for name in _SUMMARY_INPUTS if name not in metrics]
     if missing:
@@ -253,6 +270,8 @@ def summarize(metrics: dict) -> dict:
         max_tracking_error=float(np.max(metrics["tracking_error_max"])),
         median_jerk_rms=float(np.median(metrics["jerk_rms"])),
     )
+    if "ee_path_length" in metrics:
+        summary["median_ee_path_length"] = float(np.median(metrics["ee_path_length"]))
     if "max_torque_ratio" in metrics:
         summary["max_torque_ratio"] = float(np.max(metrics["max_torque_ratio"]))
     return summary
