@@ -23,8 +23,8 @@ of the MPC, once per scene (it has no cost terms, so no collision cost: the tabl
 minimum clearance say what that costs); its row is named after the controller, not a cost set.
 
 Run time of the default run, 2-core CPU: 2 min 8 s measured 2026-12-13 on an idle machine, when the
-controller ran 1 MPPI iteration per step; 14.6 min measured 2026-12-15 with 3 iterations (today's
-default) while other jobs shared the machine. Each scene and cost set compiles its own loop first.
+controller ran 1 MPPI iteration per step without refinement; 14.6 min measured 2026-12-15 with 3
+iterations while other jobs shared the machine. Each scene and cost set compiles its own loop first.
 
 --moving-target (an unreachable region, paper §4's reactive reaching): in the blocks scene the
 target starts 20 cm in front of the first block, moves into the block's centre (where no pose of
