@@ -16,6 +16,11 @@ ROBOT = sj.load_robot("franka_panda")
 START = ROBOT.configuration("start")
 
 
+# Tests of the sampling machinery (brake and noise-scale particles, the start-state blend) use the
+# sampling-only controller: its step compiles ~5x faster than the refining default's.
+SAMPLING_ONLY = sj.RefineConfig(steps=0)
+
+
 @pytest.fixture(scope="module")
 def panda():
     return ROBOT.chain
@@ -253,7 +258,7 @@ def test_brake_particles_come_to_rest_at_their_time(panda):
         assert (speeds[~after] > 1e-3).all()  # still moving before
         rates = accelerations[~after & (ends <= duration)] / -velocity  # constant deceleration
         np.testing.assert_allclose(rates, 1.0 / duration, rtol=1e-5)
-    config = sj.MPCConfig(num_particles=40, horizon=30, brake_times=(0.1, 0.33))
+    config = sj.MPCConfig(num_particles=40, horizon=30, brake_times=(0.1, 0.33), refine=SAMPLING_ONLY)
     controller = sj.make_mpc(panda, config)
     policy = sj.GaussianPolicy(jnp.zeros((30, 7)), jnp.full(7, 0.1))
     controls = controller.particle_controls(policy, jnp.zeros((config.num_sampled_particles, 30, 7)), velocity)
@@ -263,7 +268,8 @@ def test_brake_particles_come_to_rest_at_their_time(panda):
 
 
 def test_noise_scales_split_the_sampled_particles(panda):
-    config = sj.MPCConfig(num_particles=106, horizon=6, brake_times=(), noise_scales=((1.0, 0.7), (0.1, 0.3)))
+    config = sj.MPCConfig(num_particles=106, horizon=6, brake_times=(), noise_scales=((1.0, 0.7), (0.1, 0.3)),
+                          refine=SAMPLING_ONLY)
     scales = config.particle_noise_scales()
     assert scales.shape == (100,) and (scales == 1.0).sum() == 70 and (scales == np.float32(0.1)).sum() == 30
     controller = sj.make_mpc(panda, config)
@@ -278,7 +284,7 @@ def test_noise_scales_split_the_sampled_particles(panda):
 def test_start_state_blends_the_last_command_and_the_measurement(panda):
     """feedback_position / feedback_velocity: where the step plans from (oracle: the first row of
     the mean trajectory is start + dt * (v0 + dt a0))."""
-    config = sj.MPCConfig(num_particles=32, horizon=8, feedback_position=0.25, feedback_velocity=0.0)
+    config = sj.MPCConfig(num_particles=32, horizon=8, feedback_position=0.25, feedback_velocity=0.0, refine=SAMPLING_ONLY)
     controller = sj.make_mpc(panda, config)
     state = sj.make_state(START, np.full(7, 0.1))
     params = controller.init(state, reachable_goals(panda, 1, seed=2)[0], jax.random.key(1))
@@ -366,7 +372,8 @@ def test_compiled_step_rejects_other_shapes_and_donation_consumes_params(panda):
 
 
 def test_closed_loop_refuses_to_log_paths_the_controller_does_not_compute(panda):
-    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=12, horizon=3, iterations=1, info="costs"))
+    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=12, horizon=3, iterations=1, info="costs",
+                                                 refine=SAMPLING_ONLY))
     plant = sim.make_kinematic_plant(panda, controller.config.control_dt)
     with pytest.raises(ValueError, match="info='full'"):  # before anything is traced
         sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=2, log_top_paths=True))

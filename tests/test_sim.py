@@ -24,6 +24,12 @@ OPEN_LOOP_STEPS = 75  # 1.5 s
 READY = np.array([0.0, -0.7853, 0.0, -2.356, 0.0, 1.5707, 0.7853])
 
 
+# The loop and plant mechanics are tested with the sampling-only controller (its compile is ~5x
+# shorter than the refining default's); the default itself runs in `default_reach` and in
+# tests/test_controller.py's robustness matrix.
+SAMPLING_ONLY = storm_jax.RefineConfig(steps=0)
+
+
 @pytest.fixture(scope="module")
 def robot():
     return load_robot("franka_panda")
@@ -44,7 +50,7 @@ def start(chain):
 
 @pytest.fixture(scope="module")
 def controller(chain):
-    return storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=60, horizon=15))
+    return storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=60, horizon=15, refine=SAMPLING_ONLY))
 
 
 @pytest.fixture(scope="module")
@@ -599,7 +605,7 @@ def test_kinematic_plant_executes_the_commanded_velocity_with_its_gain(chain):
 
 
 def test_loop_latency_noise_and_unmeasured_acceleration(robot, chain, start):
-    controller = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=32, horizon=8))
+    controller = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=32, horizon=8, refine=SAMPLING_ONLY))
     plant = sim.make_kinematic_plant(chain, controller.config.control_dt)
     goal = pose_goal(chain, start + 0.3)
     starts = np.asarray(start, np.float32)[None]
@@ -616,7 +622,8 @@ def test_loop_latency_noise_and_unmeasured_acceleration(robot, chain, start):
     # the default controller plans from its commanded velocity (feedback_velocity 0): velocity
     # noise does not reach it; one that plans from the measured velocity sees it
     np.testing.assert_array_equal(run(velocity_noise=0.01).joint_positions, plain.joint_positions)
-    measuring = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=32, horizon=8, feedback_velocity=1.0))
+    measuring = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=32, horizon=8, feedback_velocity=1.0,
+                                                              refine=SAMPLING_ONLY))
 
     def run_measuring(**changes):
         loop = sim.make_closed_loop(measuring, plant, sim.LoopConfig(num_steps=6, **changes))
@@ -658,7 +665,7 @@ def test_run_episodes_reports_the_compile_then_a_bar(robot, chain, start, capsys
     """(That the episodes do not depend on the chunking: tests/test_experiments.py, on the demo.)"""
     from storm_jax.sim.episodes import run_episodes
 
-    controller = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=16, horizon=4, iterations=1))
+    controller = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=16, horizon=4, iterations=1, refine=SAMPLING_ONLY))
     loop = sim.make_closed_loop(controller, sim.make_kinematic_plant(chain, controller.config.control_dt),
                                 sim.LoopConfig(num_steps=3))
     goals = list(storm_jax.sample_goal_set(robot, "local", 3, 5, start).goals)
