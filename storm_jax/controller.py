@@ -480,7 +480,8 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
 
     def refine(state: RobotState, policy: GaussianPolicy, params: MPCParams) -> GaussianPolicy:
         """The sampled mean after MPCConfig.refine's gradient steps (storm_jax.refine): the
-        gradient of the differentiable terms, each iterate judged by the full cost."""
+        gradient of the differentiable terms; with terms left out, the result is kept only if its
+        full cost is no higher than the sampled plan's."""
         def cost_of(costs, terminal_costs):
             def cost(controls):
                 _, per_step = trajectory_costs(rollout(state, controls), params.task_params, params.weights,

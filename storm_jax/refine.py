@@ -4,8 +4,10 @@ Sampling finds the basin, gradients finish: after the MPPI iterations the mean a
 sequence [horizon, dof] goes through `RefineConfig.steps` steps of Adam or L-BFGS (optax) on the
 same discounted cost the particles were ranked by, differentiated through the rollout (the
 cumulative-sum integrator, the FK and the cost terms). Each step is projected back onto the
-acceleration limits (a clip). The plan returned is the one of lowest full cost seen, the sampled
-mean included, so refinement never makes the plan worse by the cost the particles were ranked by.
+acceleration limits (a clip). The plan returned is the iterate of lowest cost, the sampled mean
+included; when terms are left out of the gradient (below) it replaces the sampled plan only if its
+full cost is no higher. Refinement never makes the plan worse by the cost the particles were
+ranked by.
 
 What is differentiated: every active cost term whose class says `differentiable = True` (the
 default). Hinges (joint bounds, the stop cost) have a gradient almost everywhere, which is what a
@@ -17,7 +19,8 @@ Opted out: a term that is a step function of the state (a classifier's verdict),
 collision terms (`SelfCollisionCost` and the link-sphere terms: world primitives, voxel SDF,
 learned scene collision). Their reverse-mode graphs, unrolled over shapes and link sphere groups,
 were what XLA's CPU compiler choked on: one Panda step with a `WorldCollisionCost` and 10 L-BFGS
-steps took 115 s to compile for a world of one sphere (2026-12-15, 2-core CPU; 0 steps: 29 s) and
+steps took 115 s to compile for a world of one sphere (2026-12-15, 2-core CPU, other jobs beside it;
+no refinement, default world: 29 s) and
 grew past 17 GB for the default world capacity (8 spheres, 8 boxes, 4 capsules). The sampled
 update still ranks the particles by every term.
 
