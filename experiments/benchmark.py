@@ -29,7 +29,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import GOAL_SET_NAMES, config_record, format_table, mpc_overrides, run_metadata, set_xla_flags, write_json
+from common import GOAL_SET_NAMES, add_mpc_arguments, config_record, format_table, mpc_overrides, run_metadata, set_xla_flags, write_json
 
 PREVIOUS_DEFAULTS = dict(iterations=1, feedback_position=1.0, feedback_velocity=1.0, brake_times=(),
                          covariance_floor=0.005, noise_scales=())
@@ -59,12 +59,7 @@ def parse_args(argv=None):
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the goal sets and the controllers' keys (default 0; 9001 is the held-out seed)")
     parser.add_argument("--duration", type=float, default=4.0, help="simulated seconds per episode (default 4)")
-    parser.add_argument("--particles", type=int, default=None, help="MPC particles (default: MPCConfig's)")
-    parser.add_argument("--horizon", type=int, default=None, help="MPC horizon steps (default: MPCConfig's)")
-    parser.add_argument("--iterations", type=int, default=None, help="MPPI iterations (default: MPCConfig's)")
-    parser.add_argument("--refine-steps", type=int, default=None,
-                        help="L-BFGS steps on the sampled plan (MPCConfig.refine = RefineConfig(steps=N); default: "
-                             "MPCConfig's, off)")
+    add_mpc_arguments(parser)
     parser.add_argument("--preset", choices=("default", "previous"), default="default",
                         help="controller settings: MPCConfig's defaults, or 'previous': the defaults before the "
                              "control-quality changes (1 iteration, plan from the measured state, no brake particles, "
@@ -80,8 +75,6 @@ def parse_args(argv=None):
     parser.add_argument("--output", type=Path, default=Path("results/benchmark"), help="folder for results.json")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    if args.refine_steps is not None and args.refine_steps < 0:
-        parser.error("--refine-steps must be >= 0")
     for name in ("episodes", "chunk_size", "particles", "horizon", "iterations"):
         value = getattr(args, name)
         if value is not None and value < 1:
@@ -194,8 +187,6 @@ def main(argv=None) -> int:
         task = sj.ReachTask(costs=tuple(sj.StopCost(max_acceleration=1.0) if isinstance(term, sj.StopCost) else term
                                         for term in sj.reacher_costs()))
         overrides = dict(PREVIOUS_DEFAULTS, **overrides)
-    if args.refine_steps is not None:
-        overrides["refine"] = sj.RefineConfig(steps=args.refine_steps)
     config = sj.MPCConfig(**overrides)
     baseline_config = None if args.controller == "mpc" else make_baseline_config(args.controller, args.gains)
     control_dt = config.control_dt if baseline_config is None else baseline_config.control_dt

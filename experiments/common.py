@@ -113,15 +113,34 @@ def time_series_plot(path, curves: dict, dt: float, ylabel: str, *, scale: float
     plt.close(figure)
 
 
+def nonnegative_int(text: str) -> int:
+    """argparse type: an int >= 0."""
+    import argparse
+
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def add_mpc_arguments(parser) -> None:
+    """The controller-size flags every MPC script shares: --particles / --horizon / --iterations /
+    --refine-steps (None: MPCConfig's default; read by `mpc_overrides`)."""
+    parser.add_argument("--particles", type=int, default=None, help="MPC particles (default: MPCConfig's, 500)")
+    parser.add_argument("--horizon", type=int, default=None, help="MPC horizon steps (default: MPCConfig's, 30)")
+    parser.add_argument("--iterations", type=int, default=None, help="MPPI iterations (default: MPCConfig's, 1)")
+    parser.add_argument("--refine-steps", dest="refine_steps", type=nonnegative_int, default=None,
+                        help="L-BFGS steps on the sampled plan, MPCConfig.refine = RefineConfig(steps=N) "
+                             "(default: MPCConfig's, 10; 0: sampling only)")
+
+
 def add_episode_arguments(parser, output: str) -> None:
-    """The experiment scripts' shared flags: --seed, the controller size (--particles / --horizon /
-    --iterations, default MPCConfig's), --rerun and --output (default results/<output>)."""
+    """The experiment scripts' shared flags: --seed, the controller size (`add_mpc_arguments`),
+    --rerun and --output (default results/<output>)."""
     from pathlib import Path
 
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--particles", type=int, default=None, help="MPC particles (default: MPCConfig's)")
-    parser.add_argument("--horizon", type=int, default=None, help="MPC horizon steps (default: MPCConfig's)")
-    parser.add_argument("--iterations", type=int, default=None, help="MPPI iterations (default: MPCConfig's)")
+    add_mpc_arguments(parser)
     parser.add_argument("--rerun", action="store_true", help="also write DIR/episodes.rrd")
     parser.add_argument("--output", type=Path, default=Path("results") / output)
 
@@ -170,9 +189,15 @@ def run_reporting(loop, description: str, *args, **kwargs):
 
 
 def mpc_overrides(args) -> dict:
-    """MPCConfig fields from a script's --particles / --horizon / --iterations (None: MPCConfig's default)."""
+    """MPCConfig fields from a script's --particles / --horizon / --iterations / --refine-steps
+    (None: MPCConfig's default)."""
     pairs = (("num_particles", args.particles), ("horizon", args.horizon), ("iterations", args.iterations))
-    return {name: value for name, value in pairs if value is not None}
+    overrides = {name: value for name, value in pairs if value is not None}
+    if getattr(args, "refine_steps", None) is not None:
+        import storm_jax as sj
+
+        overrides["refine"] = sj.RefineConfig(steps=args.refine_steps)
+    return overrides
 
 
 def now_iso() -> str:

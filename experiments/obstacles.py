@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import set_xla_flags, time_series_plot
+from common import add_mpc_arguments, mpc_overrides, set_xla_flags, time_series_plot
 
 # (centre [3], half size [3]) per box, metres.
 SCENES = {
@@ -80,8 +80,7 @@ def parse_args(argv=None):
     parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
     parser.add_argument("--episodes", type=int, default=4, help="goals per scene")
     parser.add_argument("--duration", type=float, default=6.0, help="simulated seconds per episode")
-    parser.add_argument("--particles", type=int, default=500)
-    parser.add_argument("--horizon", type=int, default=30)
+    add_mpc_arguments(parser)
     parser.add_argument("--self-collision", choices=("learned", "exact"), default="learned",
                         help="self-collision term of the collision cost set: the jointNERF net (STORM's "
                              "choice) or the exact sphere check (~7x slower per step)")
@@ -103,8 +102,9 @@ def parse_args(argv=None):
     if args.moving_target and args.duration < MOVING_TARGET["out"] + 0.5:
         parser.error(f"--moving-target needs --duration >= {MOVING_TARGET['out'] + 0.5} s (the target is back at "
                      f"{MOVING_TARGET['out']} s)")
-    if args.episodes < 1 or args.particles < 1 or args.horizon < 1 or not args.duration > 0:
-        parser.error("--episodes, --particles, --horizon and --duration must be positive")
+    if min(v for v in (args.episodes, args.particles, args.horizon, args.iterations) if v is not None) < 1 or \
+            not args.duration > 0:
+        parser.error("--episodes, --particles, --horizon, --iterations and --duration must be positive")
     return args
 
 
@@ -136,7 +136,12 @@ def scene_variants(args) -> list[str]:
 
 def controller_size(args) -> str:
     """What the runs print about the controller: the MPC's size, or the baseline's name."""
-    return f"{args.particles} particles x {args.horizon} steps" if args.controller == "mpc" else args.controller
+    if args.controller != "mpc":
+        return args.controller
+    import storm_jax as sj
+
+    config = sj.MPCConfig(**mpc_overrides(args))
+    return f"{config.num_particles} particles x {config.horizon} steps, {config.refine.steps} L-BFGS steps"
 
 
 def scene_controller(args, robot, variant: str, obstacle_world, config, plant):
@@ -208,7 +213,7 @@ def run_moving_target(args, robot) -> int:
     obstacle_world = scene.obstacle_world()
     world = obstacle_world.arrays()
     quaternion = start_quaternion(robot)
-    config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon)
+    config = sj.MPCConfig(**mpc_overrides(args))
     dt = config.control_dt
     paths, hidden = moving_target_path(args.episodes, args.seed, args.duration, dt)
     steps = paths.shape[1] - 1
@@ -303,7 +308,7 @@ def main(argv=None) -> int:
         results["scenes"][scene_name] = {}
         for cost_name in scene_variants(args):
             began = time.perf_counter()
-            config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon)
+            config = sj.MPCConfig(**mpc_overrides(args))
             control_dt = config.control_dt
             plant = make_plant(robot, config.control_dt, scene)
             controller = scene_controller(args, robot, cost_name, obstacle_world, config, plant)

@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import add_episode_arguments, set_xla_flags
+from common import add_episode_arguments, mpc_overrides, set_xla_flags
 
 SCENE_NAMES = ("static", "crossing")
 # world-term margin per scene [m] (every world model): a moving obstacle needs the larger one
@@ -324,7 +324,7 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
 
     chain = robot.chain
     scene = scene_config(name, robot, args)
-    config = sj.MPCConfig(num_particles=args.particles, horizon=args.horizon, iterations=args.iterations)
+    config = sj.MPCConfig(**mpc_overrides(args))
     margin, models, net = MARGINS[name], args.models, sj.load_scene_collision_net()
     model_costs = {"primitives": WorldCollisionCost(margin=margin), "voxel": VoxelCollisionCost(margin=margin),
                    "learned": LearnedSceneCollisionCost(margin=margin)}

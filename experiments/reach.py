@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import GOAL_SET_NAMES, config_record, panda_controller, set_xla_flags
+from common import GOAL_SET_NAMES, add_mpc_arguments, config_record, panda_controller, set_xla_flags
 
 
 def parse_args(argv=None):
@@ -32,10 +32,7 @@ def parse_args(argv=None):
     parser.add_argument("--seed", type=int, default=0, help="seed of the goals and of the controllers' PRNG keys")
     parser.add_argument("--output", type=Path, default=Path("results/reach"), help="folder for the result files")
     parser.add_argument("--duration", type=float, default=4.0, help="simulated seconds per episode (default 4)")
-    parser.add_argument("--particles", type=int, default=None, help="MPC particles (default: MPCConfig's, 500)")
-    parser.add_argument("--horizon", type=int, default=None, help="MPC horizon steps (default: MPCConfig's, 30)")
-    parser.add_argument("--iterations", type=int, default=None,
-                        help="MPPI iterations per control step (default: MPCConfig's, 3)")
+    add_mpc_arguments(parser)
     parser.add_argument("--no-ik-posture", action="store_true",
                         help="goals without the IK posture (make_goal's posture_near): the posture term is then off")
     parser.add_argument("--goal-set", default="local", choices=GOAL_SET_NAMES,

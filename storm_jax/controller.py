@@ -190,6 +190,18 @@ def brake_profile(dt, brake_times) -> np.ndarray:
 VELOCITY_LIMIT_FACTOR = 1.5
 
 
+def traced_inputs(state, params, params_type: type) -> RobotState:
+    """The structure checks of a jitted step's inputs (this runs while tracing: the values are the
+    checked `step`'s business): `state` a (q, qd, qdd) triple, `params` of `params_type` (what the
+    controller's init returns). Returns the state as a float32 RobotState."""
+    if not (isinstance(state, tuple) and len(state) == 3):
+        raise TypeError(f"state must be a RobotState(joint_positions, joint_velocities, joint_accelerations) "
+                        f"(e.g. make_state(q)), got {type(state).__name__} {getattr(state, 'shape', '')}")
+    if not isinstance(params, params_type):
+        raise TypeError(f"params must be the {params_type.__name__} returned by init, got {type(params).__name__}")
+    return RobotState(*(jnp.asarray(x, jnp.float32) for x in state))
+
+
 def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> RobotState:
     """Shape/dtype/finite checks of a RobotState, that it lies within the joint limits (by
     `tolerance`, rad or m) and that no velocity exceeds VELOCITY_LIMIT_FACTOR x its limit."""
@@ -501,14 +513,7 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
         return RobotState(q, qd, measured.joint_accelerations)
 
     def mpc_step(state: RobotState, params: MPCParams):
-        # Structure only (this runs while tracing): the values are `step`'s to check.
-        if not (isinstance(state, tuple) and len(state) == 3):
-            raise TypeError(f"state must be a RobotState(joint_positions, joint_velocities, joint_accelerations) "
-                            f"(e.g. make_state(q)), got {type(state).__name__} {getattr(state, 'shape', '')}")
-        if not isinstance(params, MPCParams):
-            raise TypeError(f"params must be the MPCParams returned by init, got {type(params).__name__}")
-        state = RobotState(*(jnp.asarray(x, jnp.float32) for x in state))
-        state = start_state(state, params.command)
+        state = start_state(traced_inputs(state, params, MPCParams), params.command)
         policy, key, controls, totals = optimise(state, params)
         if config.refine.enabled:
             policy = refine(state, policy, params)

@@ -36,13 +36,15 @@ def reachable_goals(chain, count, seed, spread=0.8, min_manipulability=0.06):
 # The robustness matrix: the default controller on the kinematic plant (its own model) and on the
 # kinematic plant with the execution and sensing errors a real arm has. Success is "held to the
 # end": within 1 cm / 0.05 rad from the first time the goal is reached (and held 0.2 s) to the end.
+# All cases run as one batch of worlds through one compiled loop (per-world perturbations; that
+# they equal the static LoopConfig / plant errors is test_sim.py's).
 PERTURBATIONS = {
-    "nominal": (1.0, {}),
-    "velocity_gain_0.95": (0.95, {}),
-    "velocity_gain_1.05": (1.05, {}),
-    "latency_one_period": (1.0, {"latency_steps": 1}),
-    "velocity_noise_0.01": (1.0, {"velocity_noise": 0.01}),
-    "acceleration_not_measured": (1.0, {"acceleration_estimate": "zero"}),
+    "nominal": {},
+    "velocity_gain_0.95": {"velocity_gain": 0.95},
+    "velocity_gain_1.05": {"velocity_gain": 1.05},
+    "latency_one_period": {"latency_steps": 1},
+    "velocity_noise_0.01": {"velocity_noise": 0.01},
+    "acceleration_not_measured": {"acceleration_estimate": "zero"},
 }
 MATRIX_GOALS = 5
 MATRIX_SECONDS = 4.0  # as experiments/benchmark.py: the median time to reach is ~1.6 s, the slowest ~3 s
@@ -53,15 +55,23 @@ def matrix_goals(panda):
     return sj.sample_goal_set(ROBOT, "local", MATRIX_GOALS, 11, START)
 
 
-@pytest.fixture(scope="module", params=list(PERTURBATIONS))
-def perturbed_run(request, panda, matrix_goals):
-
-    gain, loop_changes = PERTURBATIONS[request.param]
+@pytest.fixture(scope="module")
+def matrix_run(panda, matrix_goals):
     controller = sj.make_mpc(panda, sj.MPCConfig())
-    plant = sim.make_kinematic_plant(panda, controller.config.control_dt, velocity_gain=gain)
+    plant = sim.make_kinematic_plant(panda, controller.config.control_dt)
     steps = int(round(MATRIX_SECONDS / controller.config.control_dt))
-    loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps, **loop_changes))
-    log = loop.run(np.repeat(START[None], MATRIX_GOALS, 0), list(matrix_goals.goals), 11)
+    loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps))
+    cases = len(PERTURBATIONS)
+    keys = list(jax.random.split(jax.random.key(11), MATRIX_GOALS)) * cases  # the same keys in every case
+    settings = [setting for setting in PERTURBATIONS.values() for _ in range(MATRIX_GOALS)]
+    return loop.run(np.repeat(START[None], MATRIX_GOALS * cases, 0), list(matrix_goals.goals) * cases, keys,
+                    perturbations=settings)
+
+
+@pytest.fixture(scope="module", params=list(PERTURBATIONS))
+def perturbed_run(request, panda, matrix_run):
+    index = list(PERTURBATIONS).index(request.param)
+    log = jax.tree.map(lambda x: x[index * MATRIX_GOALS:(index + 1) * MATRIX_GOALS], matrix_run)
     return request.param, log, sim.episode_metrics(log, panda)
 
 

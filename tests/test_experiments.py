@@ -47,7 +47,10 @@ def run_in_process(script: str, *args) -> str:
     return printed.getvalue() + errors.getvalue()
 
 
-REACH_ARGS = ("--episodes", "3", "--particles", "32", "--horizon", "10", "--duration", "0.4", "--seed", "7")
+# Tiny runs are sampling-only (--refine-steps 0): a refining step compiles ~5x longer, and the
+# default controller's closed loops are test_sim.py's and test_controller.py's.
+SAMPLING_ONLY = ("--refine-steps", "0")
+REACH_ARGS = ("--episodes", "3", "--particles", "32", "--horizon", "10", "--duration", "0.4", "--seed", "7", *SAMPLING_ONLY)
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +97,7 @@ def test_reach_is_reproducible_from_the_seed(reach_run, tmp_path):
 def test_benchmark_writes_goal_sets_and_one_run_per_set_and_plant(tmp_path):
     printed = run_in_process("benchmark.py", "--sets", "local", "hard", "--plants", "kinematic", "latency_1",
                         "--episodes", "3", "--particles", "24", "--horizon", "6", "--iterations", "1", "--duration",
-                        "0.3", "--no-progress", "--output", str(tmp_path))
+                        "0.3", *SAMPLING_ONLY, "--no-progress", "--output", str(tmp_path))
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["goal_sets"]) == {"local", "hard"}
     for record in results["goal_sets"].values():
@@ -106,7 +109,7 @@ def test_benchmark_writes_goal_sets_and_one_run_per_set_and_plant(tmp_path):
         assert len(run["episodes"]) == 3
     assert [episode["kind"] for episode in results["runs"][1]["episodes"]] == ["near_limit", "low_manipulability",
                                                                                  "large_rotation"]
-    assert results["mpc"]["num_particles"] == 24
+    assert results["mpc"]["num_particles"] == 24 and results["mpc"]["refine"]["steps"] == 0
     assert "held to end" in printed
 
 
@@ -116,7 +119,8 @@ def test_sweep_on_two_host_devices_writes_csv_and_plot(tmp_path):
     # 2 static settings (particles) x 2 runtime ones (the temperature): 2 compiled loops for 4 rows.
     # The kinematic plant: the grid, the sharding and the outputs do not depend on the plant, and
     # the MJX loop is what the reach tests compile (two MJX compiles here took ~70 s of this test).
-    result = run_script("experiments/sweep.py", "--grid", "particles=16,24", "beta=0.5,2", "--plant", "kinematic",
+    result = run_script("experiments/sweep.py", "--grid", "particles=16,24", "beta=0.5,2", "refine_steps=0", "--plant",
+                        "kinematic",
                         "--episodes", "2", "--duration", "0.2", "--output", str(out), env_extra={"XLA_FLAGS": flags})
     assert "kinematic plant, on 2 device(s)" in result.stdout
     assert "4 setting(s) ran through 2 compiled loop(s)" in result.stdout
@@ -279,8 +283,8 @@ def test_obstacles_script_writes_its_table_plot_and_recording(tmp_path):
     """One scene, the collision cost set, one short episode: the script runs and records clearance
     and contact for the scene it built (the MJX closed-loop property is tests/test_sim.py's)."""
     printed = run_in_process("obstacles.py", "--scenes", "blocks", "--cost-sets", "reacher+collision", "--episodes",
-                             "1", "--duration", "0.2", "--particles", "16", "--horizon", "6", "--rerun", "--output",
-                             tmp_path)
+                             "1", "--duration", "0.2", "--particles", "16", "--horizon", "6", *SAMPLING_ONLY, "--rerun",
+                             "--output", tmp_path)
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["args"]["episodes"] == 1 and results["args"]["scenes"] == ["blocks"]  # typed, not strings
     record = results["scenes"]["blocks"]["reacher+collision"]
@@ -323,7 +327,7 @@ def test_track_script_writes_its_table_plot_and_recording(tmp_path):
     """Two paths x two modes at tiny size through one compiled MJX loop: rows, PNG, recording."""
     printed = run_in_process("track.py", "--paths", "circle", "steps", "--modes", "prediction, noise",
                "no prediction, no noise", "--episodes", "1", "--duration", "3.2", "--particles", "16", "--horizon", "6",
-               "--iterations", "1", "--rerun", "--output", str(tmp_path))
+               "--iterations", "1", *SAMPLING_ONLY, "--rerun", "--output", str(tmp_path))
     results = json.loads((tmp_path / "results.json").read_text())
     assert [(row["path"], row["mode"]) for row in results["rows"]] == [
         ("circle", "prediction, noise"), ("circle", "no prediction, no noise"),
@@ -341,23 +345,24 @@ def test_track_script_writes_its_table_plot_and_recording(tmp_path):
 
 def test_orient_script_writes_its_table_and_plot(tmp_path):
     printed = run_in_process("orient.py", "--episodes", "1", "--dwell", "0.3", "--particles", "16", "--horizon", "6",
-               "--iterations", "1", "--rerun", "--output", str(tmp_path))
+               "--iterations", "1", *SAMPLING_ONLY, "--rerun", "--output", str(tmp_path))
     results = json.loads((tmp_path / "results.json").read_text())
     assert [row["costs"] for row in results["rows"]] == [
-        "goal orientation", "goal orientation + cone 300", "goal orientation + cone 3000", "position only",
+        "goal orientation", "goal orientation + cone 300", "goal orientation + cone 3000",
+        "goal orientation 100 + cone 3000", "goal orientation 250 + cone 3000", "position only",
         "position only + cone 3000"]
     for row in results["rows"]:
         assert 0 <= row["median_quaternion_error_percent"] < 100 and row["waypoints_within_1cm"].endswith("/4")
         assert row["max_cone_violation_deg"] >= 0
     assert (tmp_path / "orientation.png").stat().st_size > 1000 and (tmp_path / "episodes.rrd").stat().st_size > 1000
-    assert "compiling the closed loop, then running 1 episodes x 5 settings" in printed
+    assert "compiling the closed loop, then running 1 episodes x 7 settings" in printed
 
 
 def test_benchmark_takes_another_robot(tmp_path):
     """--robot: the same benchmark on the UR5e (6 joints): its goal sets, its start, its chain."""
     printed = run_in_process("benchmark.py", "--robot", "ur5e", "--sets", "local", "--plants", "kinematic",
                              "--episodes", "2", "--particles", "16", "--horizon", "6", "--iterations", "1", "--duration",
-                             "0.2", "--no-progress", "--output", str(tmp_path))
+                             "0.2", *SAMPLING_ONLY, "--no-progress", "--output", str(tmp_path))
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["robot"] == "ur5e" and "robot ur5e: 6 joints" in printed
     episodes = results["runs"][0]["episodes"]

@@ -645,6 +645,54 @@ def test_loop_latency_noise_and_unmeasured_acceleration(robot, chain, start):
     np.testing.assert_allclose(c_late.commanded_positions[0, 1], late.commanded_positions[0, 1], atol=1e-4)
 
 
+def test_per_world_perturbations_equal_the_static_errors_in_one_compiled_loop(chain, start, loop):
+    # plans from the measured velocity (feedback_velocity 1), so the velocity noise reaches the plan;
+    # 60 x 15 as the module's controller (a 32 x 8 one barely moves the arm in 0.5 s)
+    controller = storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=60, horizon=15, feedback_velocity=1.0,
+                                                               refine=SAMPLING_ONLY))
+    goal = pose_goal(chain, start + 0.3)
+    starts = np.asarray(start, np.float32)[None]
+    key = jax.random.key(5)
+    cases = [(1.0, {}), (1.05, {}), (1.0, {"latency_steps": 2}), (1.0, {"latency_steps": 1}),
+             (1.0, {"velocity_noise": 0.02}), (0.9, {"acceleration_estimate": "zero", "latency_steps": 1}),
+             (1.0, {"acceleration_estimate": "finite_difference"})]
+    static = []
+    for gain, changes in cases:  # each error the static way: its own plant / LoopConfig, its own compile
+        plant = sim.make_kinematic_plant(chain, controller.config.control_dt, velocity_gain=gain)
+        static.append(sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=25, **changes)).run(
+            starts, [goal], [key]))
+    batched_loop = sim.make_closed_loop(controller, sim.make_kinematic_plant(chain, controller.config.control_dt),
+                                        sim.LoopConfig(num_steps=25))
+    settings = [dict(changes, velocity_gain=gain) for gain, changes in cases]
+    batched = batched_loop.run(np.repeat(starts, len(cases), 0), [goal] * len(cases), [key] * len(cases),
+                               perturbations=settings)
+    # float32 in a batch of 7 vs one world: summation orders differ (accelerations are the noisiest)
+    tolerance = dict(joint_positions=2e-5, commanded_positions=2e-5, joint_velocities=2e-4, commanded_accelerations=2e-3)
+    for world, single in enumerate(static):
+        for field, atol in tolerance.items():
+            np.testing.assert_allclose(getattr(batched, field)[world], getattr(single, field)[0], atol=atol,
+                                       err_msg=f"{cases[world]}: {field}")
+    moved = np.abs(static[0].joint_positions[0, -1] - start).max()
+    # the cases differ (each error changes the run; on a kinematic plant the finite difference of the
+    # velocities is the commanded acceleration, so that case only has to agree)
+    for world in range(1, len(cases) - 1):
+        assert np.abs(static[world].joint_positions - static[0].joint_positions).max() > 0.01 * moved, cases[world]
+    # other values with the same largest latency and noise: the same compiled loop
+    batched_loop.run(np.repeat(starts, len(cases), 0), [goal] * len(cases), [key] * len(cases),
+                     perturbations=[dict(s, velocity_gain=1.02) for s in settings])
+    assert batched_loop.simulate._cache_size() == 1
+    with pytest.raises(ValueError, match="unknown field"):
+        batched_loop.run(starts, [goal], [key], perturbations={"gain": 1.1})
+    with pytest.raises(ValueError, match="latency_steps"):
+        batched_loop.run(starts, [goal], [key], perturbations={"latency_steps": -1})
+    with pytest.raises(ValueError, match="velocity_gain must be"):
+        batched_loop.run(starts, [goal], [key], perturbations={"velocity_gain": 0.0})
+    with pytest.raises(ValueError, match="2 perturbation settings for 1 worlds"):
+        batched_loop.run(starts, [goal], [key], perturbations=[{}, {}])
+    with pytest.raises(ValueError, match="velocity_gain needs a KinematicPlant"):  # MJX: its own execution errors
+        loop.perturbations({"velocity_gain": 1.05}, 1)
+
+
 def test_ur5e_plant_tracks_a_sinusoid_from_its_collision_free_start():
     """The second shipped arm runs on the same plant code: its scene has its six joints, the URDF's
     torque limits and robot.json's gains; from its start it tracks a smooth joint trajectory (C

@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from storm_jax.ablations.panda import PandaReachingProblem
+from storm_jax.ablations.panda import PandaReachingProblem, run_problem
 from storm_jax.robot.robot import Robot, load_robot
 
 __all__ = ["PLANT_NAMES", "compare_controllers", "controller_builders", "goal_set_problem"]
@@ -74,8 +74,7 @@ def compare_controllers(builders: dict[str, Callable], problem: PandaReachingPro
     penetrating contact and the deepest penetration; median final position error; wall time with
     the compile) and {(name, plant): storm_jax.sim.episode_metrics(...)} for plots.
     """
-    from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_kinematic_plant, make_plant, summarize
-    from storm_jax.sim.episodes import run_episodes
+    from storm_jax.sim import LoopConfig, make_closed_loop, make_kinematic_plant, make_plant
 
     unknown = [name for name in plants if name not in PLANT_NAMES]
     if unknown:
@@ -89,23 +88,11 @@ def compare_controllers(builders: dict[str, Callable], problem: PandaReachingPro
             controller = build(plant)
             steps = int(round(duration / controller.config.control_dt))
             loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps))
-            log = run_episodes(loop, problem.starts, problem.goals, problem.seed, chunk_size=chunk_size)
-            metrics = episode_metrics(log, problem.robot.chain)
-            summary = summarize(metrics)
+            metrics, columns = run_problem(loop, problem, chunk_size)
             all_metrics[(name, plant_name)] = metrics
             depth = np.maximum(metrics["max_self_penetration"], metrics["max_scene_penetration"])
-            rows.append(dict(
-                controller=name,
-                plant=plant_name,
-                success_rate=summary["success_rate"],
-                median_time_to_reach_s=summary["median_time_to_reach"],
-                median_ee_path_length_m=summary["median_ee_path_length"],
-                median_jerk_rms=summary["median_jerk_rms"],
-                max_joint_limit_violation_rad=summary["max_joint_limit_violation"],
-                max_velocity_limit_violation_rad_s=summary["max_velocity_limit_violation"],
-                episodes_with_contact=int((metrics["contact_steps"] > 0).sum()),
-                max_penetration_mm=1000 * float(depth.max()),
-                median_final_position_error_cm=100 * summary["median_final_position_error"],
-                wall_time_s=time.perf_counter() - started,
-            ))
+            rows.append(dict(controller=name, plant=plant_name, **columns,
+                             median_ee_path_length_m=float(np.median(metrics["ee_path_length"])),
+                             episodes_with_contact=int((metrics["contact_steps"] > 0).sum()),
+                             max_penetration_mm=1000 * float(depth.max()), wall_time_s=time.perf_counter() - started))
     return rows, all_metrics

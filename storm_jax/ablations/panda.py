@@ -55,6 +55,28 @@ def without_cost(task: Task, name: str) -> Task:
     return dataclasses.replace(task, costs=tuple(term for term in task.costs if term.name != name))
 
 
+def run_problem(loop, problem: PandaReachingProblem, chunk_size: int | None = None) -> tuple[dict, dict]:
+    """Runs `loop` on the problem's goals (its seed's PRNG keys) and returns (metrics, columns):
+    storm_jax.sim.episode_metrics of the log and the table columns every comparison shares (success =
+    held to the end, median time to reach of the episodes that reached, median RMS jerk [rad/s^3],
+    the largest joint position / velocity limit violations, median final position error)."""
+    from storm_jax.sim import episode_metrics, summarize
+    from storm_jax.sim.episodes import run_episodes
+
+    log = run_episodes(loop, problem.starts, problem.goals, problem.seed, chunk_size=chunk_size)
+    metrics = episode_metrics(log, problem.robot.chain)
+    summary = summarize(metrics)
+    columns = dict(
+        success_rate=summary["success_rate"],
+        median_time_to_reach_s=summary["median_time_to_reach"],
+        median_jerk_rms=summary["median_jerk_rms"],
+        max_joint_limit_violation_rad=summary["max_joint_limit_violation"],
+        max_velocity_limit_violation_rad_s=summary["max_velocity_limit_violation"],
+        median_final_position_error_cm=100 * summary["median_final_position_error"],
+    )
+    return metrics, columns
+
+
 def compare_panda_configs(variants: dict, problem: PandaReachingProblem, duration: float = 4.0,
                           chunk_size: int | None = None) -> tuple[list[dict], dict]:
     """Runs every {name: MPCConfig or (MPCConfig, Task)} on the problem's goals in the MJX closed loop
@@ -65,8 +87,7 @@ def compare_panda_configs(variants: dict, problem: PandaReachingProblem, duratio
     violations and how many episodes had any, median final position error, wall time including
     the compile) and {name: storm_jax.sim.episode_metrics(...)} for plots.
     """
-    from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant, summarize
-    from storm_jax.sim.episodes import run_episodes
+    from storm_jax.sim import LoopConfig, make_closed_loop, make_plant
 
     plants, rows, all_metrics = {}, [], {}
     for name, variant in variants.items():
@@ -77,20 +98,9 @@ def compare_panda_configs(variants: dict, problem: PandaReachingProblem, duratio
         plant = plants[config.control_dt]
         steps = int(round(duration / config.control_dt))
         loop = make_closed_loop(make_mpc(problem.robot, config, task), plant, LoopConfig(num_steps=steps))
-        log = run_episodes(loop, problem.starts, problem.goals, problem.seed, chunk_size=chunk_size)
-        metrics = episode_metrics(log, problem.robot.chain)
-        summary = summarize(metrics)
+        metrics, columns = run_problem(loop, problem, chunk_size)
         all_metrics[name] = metrics
-        rows.append(dict(
-            variant=name,
-            success_rate=summary["success_rate"],
-            median_time_to_reach_s=summary["median_time_to_reach"],
-            median_jerk_rms=summary["median_jerk_rms"],
-            max_joint_limit_violation_rad=summary["max_joint_limit_violation"],
-            max_velocity_limit_violation_rad_s=summary["max_velocity_limit_violation"],
-            episodes_over_limits=int(((metrics["joint_limit_violation"] > 0)
-                                      | (metrics["velocity_limit_violation"] > 0)).sum()),
-            median_final_position_error_cm=100 * summary["median_final_position_error"],
-            wall_time_s=time.perf_counter() - started,
-        ))
+        over_limits = (metrics["joint_limit_violation"] > 0) | (metrics["velocity_limit_violation"] > 0)
+        rows.append(dict(variant=name, **columns, episodes_over_limits=int(over_limits.sum()),
+                         wall_time_s=time.perf_counter() - started))
     return rows, all_metrics

@@ -306,8 +306,7 @@ def make_entry_points(name: str, chain: KinematicChain, task: ReachTask, config,
     """The BaselineController around a controller's unchecked per-world step
     `raw_step(state, goal, gains) -> (JointCommand)`: init / with_gains / step with their checks,
     and the jitted mpc_step."""
-    from storm_jax.controller import StepInfo, check_state
-    from storm_jax.types import RobotState
+    from storm_jax.controller import StepInfo, check_state, traced_inputs
 
     def default_gains():
         return merge_gains(default_gains_object, None, positive_gains)
@@ -334,14 +333,7 @@ def make_entry_points(name: str, chain: KinematicChain, task: ReachTask, config,
                               key=check_key(key))
 
     def mpc_step(state, params: BaselineParams):
-        # Structure only (this runs while tracing): the values are `step`'s to check.
-        if not (isinstance(state, tuple) and len(state) == 3):
-            raise TypeError(f"state must be a RobotState(joint_positions, joint_velocities, joint_accelerations), "
-                            f"got {type(state).__name__}")
-        if not isinstance(params, BaselineParams):
-            raise TypeError(f"params must be the BaselineParams returned by init, got {type(params).__name__}")
-        state = RobotState(*(jnp.asarray(x, jnp.float32) for x in state))
-        command = raw_step(state, params.task_params, params.gains)
+        command = raw_step(traced_inputs(state, params, BaselineParams), params.task_params, params.gains)
         return command, params, StepInfo(level="none")
 
     jitted = jax.jit(mpc_step)

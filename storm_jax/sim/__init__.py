@@ -22,6 +22,8 @@ from storm_jax.sim.closed_loop import (
     ClosedLoop,
     EpisodeLog,
     LoopConfig,
+    PERTURBATION_FIELDS,
+    Perturbations,
     PlantFunctions,
     make_closed_loop,
     plant_functions,
@@ -75,7 +77,7 @@ from storm_jax.sim.scene import (
 
 __all__ = [
     "Box", "ClosedLoop", "MovingObstacle", "camera_cloud", "compose_updates", "moving_obstacle_path",
-    "learned_perception_update", "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update", "MujocoPlant", "MujocoState", "PlantFunctions", "plant_functions", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "Plant",
+    "learned_perception_update", "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update", "MujocoPlant", "MujocoState", "PlantFunctions", "plant_functions", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "PERTURBATION_FIELDS", "Perturbations", "Plant",
     "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
     "finite_difference_jerk", "joint_reference", "kinematic_advance", "kinematic_reset", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant", "path_length",
     "plant_advance", "plant_observation", "plant_reset", "pose_errors", "reach_metrics", "reset_mujoco", "scene_xml", "simulate_commands",

@@ -77,6 +77,29 @@ class LoopConfig:
             raise ValueError(f"LoopConfig.velocity_noise must be a finite number >= 0, got {self.velocity_noise!r}")
 
 
+PERTURBATION_FIELDS = ("velocity_gain", "latency_steps", "velocity_noise", "acceleration_estimate")
+
+
+@struct.dataclass
+class Perturbations:
+    """Per-world execution and sensing errors, as data: worlds with different errors run through one
+    compiled loop (`ClosedLoop.run(..., perturbations=...)`; LoopConfig's fields are the same errors,
+    static, for every world). Built by `ClosedLoop.perturbations`; arrays are [worlds].
+
+    velocity_gain: the executed joint velocity is this times the commanded one (a KinematicPlant
+    only: on top of the plant's own gain); latency_steps: as LoopConfig's, per world, at most
+    `buffer`; velocity_noise: std [rad/s] of the measured velocities' noise; acceleration_estimate:
+    the index of LoopConfig.acceleration_estimate's option in ACCELERATION_ESTIMATES.
+    """
+
+    velocity_gain: Array  # [worlds] float32
+    latency_steps: Array  # [worlds] int32
+    velocity_noise: Array  # [worlds] float32
+    acceleration_estimate: Array  # [worlds] int32
+    buffer: int = struct.field(pytree_node=False, default=0)  # the largest latency: the queue's length
+    noisy: bool = struct.field(pytree_node=False, default=False)  # any world with velocity noise
+
+
 @struct.dataclass
 class EpisodeLog:
     """What a closed-loop run records; row k is the plant at t = (k + 1) * control_dt.
@@ -137,9 +160,11 @@ class EpisodeLog:
 class ClosedLoop(NamedTuple):
     """A built closed loop (see the module docstring)."""
 
-    run: Callable  # (start_positions [W, dof], task_params, keys, weights=None, schedule=None, temperature=None)
-    simulate: Callable  # the jitted loop: (start_positions [W, dof], batched params, schedule) -> EpisodeLog
+    run: Callable  # (start_positions [W, dof], task_params, keys, weights=None, schedule=None, temperature=None,
+    #                 perturbations=None)
+    simulate: Callable  # the jitted loop: (start_positions [W, dof], batched params, schedule, Perturbations) -> EpisodeLog
     initial_params: Callable  # (start_positions, task_params, keys, weights=None, temperature=None) -> params
+    perturbations: Callable  # (settings, worlds) -> Perturbations: per-world errors, checked
     controller: Controller  # or a baseline (storm_jax.baselines): see check_controller
     plant: Plant | MujocoPlant | KinematicPlant
     config: LoopConfig
@@ -269,24 +294,31 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
     control_dt = controller.config.control_dt
     if abs(control_dt - plant.control_dt) > 1e-9:
         raise ValueError(f"the plant was built for control_dt {plant.control_dt}, the controller runs at {control_dt}")
-    steps, latency = config.num_steps, config.latency_steps
+    steps = config.num_steps
     if config.log_top_paths and controller.config.info != "full":
         raise ValueError(f"LoopConfig.log_top_paths needs the controller's paths: MPCConfig.info='full' "
                          f"(this controller computes {controller.config.info!r})")
 
-    def measured(q, qd, executed: JointCommand, last_velocity, noise=None):
-        """What the controller sees of the plant (q, qd [+ noise]) after it executed `executed`."""
-        if config.acceleration_estimate == "finite_difference":
-            qdd = (qd - last_velocity) / control_dt
-        elif config.acceleration_estimate == "zero":
-            qdd = jnp.zeros_like(qd)
+    def measured(q, qd, executed: JointCommand, last_velocity, noise=None, perturbations=None):
+        """What the controller sees of the plant (q, qd [+ noise]) after it executed `executed`
+        ([worlds, dof] each); the errors are LoopConfig's or, when given, the per-world ones."""
+        estimates = {"finite_difference": lambda: (qd - last_velocity) / control_dt,
+                     "zero": lambda: jnp.zeros_like(qd), "command": lambda: executed.joint_accelerations}
+        if perturbations is None:
+            qdd = estimates[config.acceleration_estimate]()
+            std = config.velocity_noise
         else:
-            qdd = executed.joint_accelerations
+            choice = perturbations.acceleration_estimate[:, None]
+            qdd = sum(jnp.where(choice == index, estimates[name](), 0.0) for index, name in enumerate(ACCELERATION_ESTIMATES))
+            std = perturbations.velocity_noise[:, None]
         if noise is not None:
-            qd = qd + config.velocity_noise * noise
+            qd = qd + std * noise
         return RobotState(q, qd, qdd)
 
-    def simulate(start_positions, params: MPCParams, schedule=None) -> EpisodeLog:
+    def simulate(start_positions, params: MPCParams, schedule=None, perturbations: Perturbations | None = None
+                 ) -> EpisodeLog:
+        latency = config.latency_steps if perturbations is None else perturbations.buffer
+        draws = bool(config.velocity_noise) if perturbations is None else perturbations.noisy
         plant_state = jax.vmap(functions.reset)(start_positions)
         zeros = jnp.zeros_like(start_positions)
         at_rest = JointCommand(start_positions, zeros, zeros)
@@ -302,12 +334,12 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
             plant_state, params, executed, pending, last_velocity, noise_keys = carry
             index, step_params = inputs
             noise = None
-            if config.velocity_noise:  # static: a noise-free loop draws no random numbers
+            if draws:  # static: a noise-free loop draws no random numbers
                 split = jax.vmap(jax.random.split)(noise_keys)
                 noise_keys, draw = split[:, 0], split[:, 1]
                 noise = jax.vmap(lambda key: jax.random.normal(key, (chain.dof,)))(draw)
             q, qd = jax.vmap(functions.joints)(plant_state)
-            state = measured(q, qd, executed, last_velocity, noise)
+            state = measured(q, qd, executed, last_velocity, noise, perturbations)
             if step_params is not None:
                 params = params.replace(task_params=step_params)
             if task_update is not None:
@@ -321,12 +353,20 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
             used = params.task_params
             command, params, info = jax.vmap(controller.mpc_step)(state, params)
             if latency:
+                # queue[i]: the command issued latency - i periods ago; a world of latency l runs queue[latency - l]
                 queue = jax.tree.map(lambda p, c: jnp.concatenate([p, c[None]], 0), pending, command)
-                current = jax.tree.map(lambda x: x[0], queue)
+                if perturbations is None:
+                    current = jax.tree.map(lambda x: x[0], queue)
+                else:
+                    slot = latency - perturbations.latency_steps
+                    current = jax.tree.map(lambda x: jax.vmap(lambda q, i: q[i], in_axes=(1, 0))(x, slot), queue)
                 pending = jax.tree.map(lambda x: x[1:], queue)
             else:
                 current = command
-            plant_state, contacts = jax.vmap(functions.step)(plant_state, executed, current)
+            executing = current
+            if perturbations is not None:  # a velocity gain error (kinematic plants): the plant runs a scaled command
+                executing = current._replace(joint_velocities=perturbations.velocity_gain[:, None] * current.joint_velocities)
+            plant_state, contacts = jax.vmap(functions.step)(plant_state, executed, executing)
             q_after, qd_after = jax.vmap(functions.joints)(plant_state)
             ee_positions, ee_rotations = jax.vmap(lambda q: link_pose(chain, q))(q_after)
             record = dict(
@@ -382,25 +422,67 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
                             else jnp.asarray(x), schedule)
 
-    def run(start_positions, task_params, keys, weights=None, schedule=None, temperature=None) -> EpisodeLog:
+    def make_perturbations(settings, worlds: int) -> Perturbations:
+        """Per-world errors from `settings`: one {field: value} for every world or a list of
+        `worlds` of them (None or {}: LoopConfig's); fields: PERTURBATION_FIELDS, each defaulting
+        to LoopConfig's value (velocity_gain to 1)."""
+        settings = list(settings) if isinstance(settings, (list, tuple)) else [settings] * worlds
+        if len(settings) != worlds:
+            raise ValueError(f"{len(settings)} perturbation settings for {worlds} worlds: give one per world (or one for all)")
+        rows = []
+        for index, setting in enumerate(settings):
+            setting = {} if setting is None else setting
+            if not isinstance(setting, dict):
+                raise TypeError(f"perturbations[{index}] must be a dict {{field: value}} or None, got {type(setting).__name__}")
+            unknown = sorted(set(setting) - set(PERTURBATION_FIELDS))
+            if unknown:
+                raise ValueError(f"perturbations[{index}]: unknown field(s) {unknown}; known: {', '.join(PERTURBATION_FIELDS)}")
+            row = dict(dict(velocity_gain=1.0, latency_steps=config.latency_steps, velocity_noise=config.velocity_noise,
+                            acceleration_estimate=config.acceleration_estimate), **setting)
+            # LoopConfig's own checks give the errors for latency, noise and the estimate
+            LoopConfig(num_steps=steps, latency_steps=row["latency_steps"], velocity_noise=row["velocity_noise"],
+                       acceleration_estimate=row["acceleration_estimate"])
+            gain = row["velocity_gain"]
+            if not (isinstance(gain, (int, float, np.floating, np.integer)) and np.isfinite(gain) and gain > 0):
+                raise ValueError(f"perturbations[{index}]: velocity_gain must be a finite number > 0, got {gain!r}")
+            if gain != 1.0 and not isinstance(plant, KinematicPlant):
+                raise ValueError(f"perturbations[{index}]: velocity_gain needs a KinematicPlant (a physics plant's "
+                                 f"execution error is its own), this loop's plant is a {type(plant).__name__}")
+            rows.append(row)
+        column = lambda name: [row[name] for row in rows]  # noqa: E731
+        return Perturbations(
+            velocity_gain=jnp.asarray(column("velocity_gain"), jnp.float32),
+            latency_steps=jnp.asarray(column("latency_steps"), jnp.int32),
+            velocity_noise=jnp.asarray(column("velocity_noise"), jnp.float32),
+            acceleration_estimate=jnp.asarray([ACCELERATION_ESTIMATES.index(v) for v in column("acceleration_estimate")],
+                                              jnp.int32),
+            buffer=max(column("latency_steps")), noisy=any(v > 0 for v in column("velocity_noise")))
+
+    def run(start_positions, task_params, keys, weights=None, schedule=None, temperature=None,
+            perturbations=None) -> EpisodeLog:
         """The closed loop over a batch of worlds, one jitted call; returns an EpisodeLog of numpy.
 
         start_positions: [W, dof]; task_params: W task parameter pytrees (a list, or one pytree with
         [W, ...] arrays), the ones used before the schedule starts and, without a schedule, for the
         whole episode; keys: an int seed, a PRNG key array [W], or a list of W keys; weights: see
         `initial_params` (also for `temperature`); schedule: task parameters for every step ([W,
-        steps, ...] arrays), e.g. a moving target. A `MujocoPlant` drops its host data of the
-        previous run first.
+        steps, ...] arrays), e.g. a moving target; perturbations: None (LoopConfig's errors for
+        every world), or one {field: value} for all / a list of W of them, fields
+        PERTURBATION_FIELDS (e.g. {"velocity_gain": 1.05}, {"latency_steps": 1}): the robustness
+        of one controller to several errors in one compiled loop (a new largest latency, or noise
+        where there was none, compiles anew). A `MujocoPlant` drops its host data of the previous
+        run first.
         """
         params = initial_params(start_positions, task_params, keys, weights, temperature)
         starts = jnp.asarray(check_joint_array(plant, start_positions, "start_positions", batched=True))
         schedule = check_schedule(schedule, starts.shape[0])
+        errors = None if perturbations is None else make_perturbations(perturbations, starts.shape[0])
         if isinstance(plant, MujocoPlant):
             plant.release()
-        return jitted(starts, params, schedule).to_numpy()
+        return jitted(starts, params, schedule, errors).to_numpy()
 
-    return ClosedLoop(run=run, simulate=jitted, initial_params=initial_params, controller=controller, plant=plant,
-                      config=config)
+    return ClosedLoop(run=run, simulate=jitted, initial_params=initial_params, perturbations=make_perturbations,
+                      controller=controller, plant=plant, config=config)
 
 
 def stack_goals(goals: Sequence):
