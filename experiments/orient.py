@@ -1,13 +1,13 @@
 """An orientation constraint while the position target moves (the paper's cup held upright), MJX plant.
 
-Each episode visits 4 waypoints 10-20 cm around the start (a new one every `--dwell` s). Five cost
-settings, one compiled loop (runtime weights): the goal orientation (the start's) on or off, and
-`ToolAxisCost` (the tool axis kept within a 5 degree cone around its start direction over the whole
-horizon) off, at weight 300 or at its default 3000; the position term is `tracking_task()`'s (1000
-per metre). Writes DIR/results.json, DIR/
+Each episode visits 4 waypoints 10-20 cm around the start (a new one every `--dwell` s). Seven cost
+settings (`--settings`), one compiled loop (runtime weights): the goal orientation (the start's) on
+or off, at the reacher's weight 25 or raised to 100 / 250, and `ToolAxisCost` (the tool axis kept
+within a 5 degree cone around its start direction over the whole horizon) off, at weight 300 or at
+its default 3000; the position term is `tracking_task()`'s (1000 per metre). Writes DIR/results.json, DIR/
 orientation.png (the tool axis angle over time, episode 0) and, with --rerun, DIR/episodes.rrd.
 
-    python experiments/orient.py          # 8 episodes x 5 settings: 357 s on a 2-core CPU, 2026-12-15
+    python experiments/orient.py          # 8 episodes x 7 settings: 880 s on a 2-core CPU, 2026-12-15
     python experiments/orient.py --episodes 1 --particles 32 --horizon 8 --dwell 0.5
 
 Metrics: the median quaternion error in % (100 min(|q - q_goal|, |q + q_goal|), ~ 100 x half the
@@ -29,9 +29,22 @@ from common import (add_episode_arguments, config_record, panda_controller, rand
 
 
 
+SETTINGS = {  # runtime weights per cost setting (the rest: the task's)
+    "goal orientation": {"tool_axis": {"weight": 0.0}},
+    "goal orientation + cone 300": {"tool_axis": {"weight": 300.0}},
+    "goal orientation + cone 3000": {},
+    "goal orientation 100 + cone 3000": {"goal_pose": {"orientation_weight": 100.0}},
+    "goal orientation 250 + cone 3000": {"goal_pose": {"orientation_weight": 250.0}},
+    "position only": {"goal_pose": {"orientation_weight": 0.0}, "tool_axis": {"weight": 0.0}},
+    "position only + cone 3000": {"goal_pose": {"orientation_weight": 0.0}, "tool_axis": {"weight": 3000.0}},
+}
+
+
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS),
+                        help="cost settings to run (one compiled loop; default: all seven)")
     parser.add_argument("--dwell", type=float, default=2.5, help="seconds per waypoint")
     add_episode_arguments(parser, "orient")
     args = parser.parse_args(argv)
@@ -81,13 +94,7 @@ def main(argv=None) -> int:
     # of worlds through one compiled loop.
     task = sj.ReachTask(costs=tracking_task().costs + (sj.ToolAxisCost(axis=TOOL_AXIS, direction=direction,
                                                                        max_angle=CONE),))
-    modes = {  # runtime weights per mode (the rest: the task's)
-        "goal orientation": {"tool_axis": {"weight": 0.0}},
-        "goal orientation + cone 300": {"tool_axis": {"weight": 300.0}},
-        "goal orientation + cone 3000": {},
-        "position only": {"goal_pose": {"orientation_weight": 0.0}, "tool_axis": {"weight": 0.0}},
-        "position only + cone 3000": {"goal_pose": {"orientation_weight": 0.0}, "tool_axis": {"weight": 3000.0}},
-    }
+    modes = {name: SETTINGS[name] for name in args.settings}
     loop = sim.make_closed_loop(sj.make_mpc(robot, config, task), plant,
                                 sim.LoopConfig(num_steps=steps, log_top_paths=args.rerun))
     episodes = args.episodes

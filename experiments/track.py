@@ -9,7 +9,7 @@ row per path and mode), DIR/tracking.png (tracking error over time on the first 
 --rerun, DIR/episodes.rrd (the first episode of each mode on the first path: true target in red,
 the perceived one in yellow).
 
-    python experiments/track.py           # all paths x 4 modes (with --episodes 2: 409 s, 2-core CPU, 2026-12-15)
+    python experiments/track.py           # all paths x 4 modes (with --episodes 2: 324 s, 2-core CPU, 2026-12-15)
     python experiments/track.py --paths circle --episodes 1 --duration 2 --particles 64 --horizon 10
 
 Perception (storm_jax.tasks.track.Perception): 30 Hz samples, 30 ms latency, Gaussian position noise

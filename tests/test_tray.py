@@ -68,6 +68,41 @@ def test_ball_cost_matches_a_numpy_loop(panda):
     assert got[0] > 0 and got[-1] == 0.0  # past prediction_time nothing counts
 
 
+def test_the_default_ball_model_lags_the_tray_acceleration(panda):
+    """tray_acceleration=True (the default; False: the paper's model): (5/7) (g_t - a_t), a_t the tray centre's acceleration in the tray
+    plane; from rest (no velocity-product term) it is the centre's FK second derivative along q'',
+    here by central differences of link_pose (an oracle independent of the Jacobian)."""
+    chain, tray = panda.chain, Tray()
+    rng = np.random.default_rng(7)
+    start = panda.configuration("start")
+    q = np.stack([start + rng.normal(scale=0.1, size=chain.dof) for _ in range(4)]).astype(np.float32)
+    qdd = rng.normal(scale=2.0, size=(4, chain.dof)).astype(np.float32)
+    positions, rotations, jacobians = [], [], []
+    for row in q:
+        position, rotation = sj.link_pose(chain, row)
+        positions.append(np.asarray(position)), rotations.append(np.asarray(rotation))
+        jacobians.append(np.asarray(sj.jacobian(chain, row)))
+    zeros = jnp.zeros((4, chain.dof), jnp.float32)
+    rollout = sj.Rollout(jnp.asarray(q), zeros, jnp.asarray(qdd), jnp.full(4, 0.02), jnp.asarray(np.stack(positions)),
+                         jnp.asarray(np.stack(rotations)), jnp.asarray(np.stack(jacobians)),
+                         jnp.zeros((4, chain.num_links, 3)), jnp.zeros((4, chain.num_links, 3, 3)), zeros[0])
+    paper = np.asarray(BallOnTrayCost(tray=tray, tray_acceleration=False).ball_accelerations(rollout))
+    lagging = np.asarray(BallOnTrayCost(tray=tray).ball_accelerations(rollout))  # the default
+
+    def centre(joints):
+        position, rotation = sj.link_pose(chain, np.asarray(joints, np.float32))
+        return np.asarray(tray.pose(np.asarray(position, np.float64), np.asarray(rotation, np.float64))[0])
+
+    step = 1e-2
+    for k in range(4):
+        # d/ds centre(q + s qdd) at s = 0 is J_c qdd, the centre's acceleration from rest
+        acceleration = (centre(q[k] + step * qdd[k]) - centre(q[k] - step * qdd[k])) / (2 * step)
+        tray_rotation = rotations[k] @ np.diag([1.0, -1.0, -1.0])
+        in_plane = tray_rotation.T @ acceleration
+        np.testing.assert_allclose(paper[k] - lagging[k], ROLLING * in_plane[:2], rtol=2e-2, atol=2e-3)
+    assert np.abs(paper - lagging).max() > 0.1  # the accelerations matter at these rates
+
+
 def test_a_level_tray_predicts_a_ball_at_rest(panda):
     chain = panda.chain
     level = np.tile(Rotation.from_euler("x", np.pi).as_matrix(), (6, 1, 1))
@@ -141,20 +176,24 @@ def test_task_checks(panda):
 
 
 def test_tray_script_end_to_end(tmp_path):
-    """The experiment at tiny size, in-process: the three settings through one compiled MJX loop."""
+    """The experiment at tiny size, in-process: the four settings through one compiled MJX loop."""
     spec = importlib.util.spec_from_file_location("tray_experiment", ROOT / "experiments" / "tray.py")
     sys.path.insert(0, str(ROOT / "experiments"))
     try:
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
         assert module.main(["--episodes", "1", "--targets", "1", "--dwell", "0.3", "--particles", "16", "--horizon",
-                            "6", "--iterations", "1", "--rerun", "--output", str(tmp_path)]) == 0
+                            "6", "--iterations", "1", "--refine-steps", "0", "--rerun", "--output", str(tmp_path)]) == 0
     finally:
         sys.path.remove(str(ROOT / "experiments"))
     results = json.loads((tmp_path / "results.json").read_text())
-    assert [row["setting"] for row in results["rows"]] == ["ball term (TrayTask)", "ball term, position weight 300",
-                                                           "ball term off"]
+    assert [row["setting"] for row in results["rows"]] == ["ball term (TrayTask)", "ball term, position weight 100",
+                                                           "ball term, position weight 1000", "ball term off"]
     for row in results["rows"]:
         # 0.3 s from rest: the ball is still on the tray, near where it started (4 cm off the centre)
         assert row["fell_off"] == 0 and 0 < row["median_ball_distance_cm"] < 8
+        assert len(row["per_episode_max_once_centred_cm"]) == 1 and 0 <= row["episodes_within_2cm_once_centred"] <= 1
+    assert results["config"]["mpc"]["refine"]["steps"] == 0
+    ball_term = [term for term in results["config"]["task"]["costs"] if "tray_acceleration" in term]
+    assert len(ball_term) == 1 and ball_term[0]["tray_acceleration"] is True  # the default model
     assert (tmp_path / "ball.png").stat().st_size > 1000 and (tmp_path / "episodes.rrd").stat().st_size > 1000

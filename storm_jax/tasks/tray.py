@@ -8,11 +8,14 @@
                             task_update=ball_observer(robot.chain, tray))
 
 The plant simulates the real thing: a box fixed to the end-effector link and a free ball with
-contact and friction (MuJoCo rolls it). Inside the MPC the ball is a much simpler model, the
-paper's: it rolls on the tray plane with acceleration (5/7) g_t, g_t the in-plane component of
+contact and friction (MuJoCo rolls it). Inside the MPC the ball is a much simpler model: the
+paper's rolls it on the tray plane with acceleration (5/7) g_t, g_t the in-plane component of
 gravity in the tray frame (a solid sphere rolling without slipping), no friction, no tray
-acceleration or rotation effects. Its state (position and velocity in the tray frame) is part of
-the task parameters, read from the plant by `ball_observer` before every control step; the
+acceleration or rotation effects; the default (`BallOnTrayCost.tray_acceleration`) adds the
+tray's own in-plane acceleration, which the ball lags: (5/7) (g_t - a_t). With the paper's model
+alone the ball wandered farther on the MJX plant (up to 6.7 cm vs 0.8-1.7 cm: see
+BallOnTrayCost). The ball's state (position and velocity in the tray frame) is part of the task
+parameters, read from the plant by `ball_observer` before every control step; the
 `BallOnTrayCost` rolls it forward over each particle's horizon (the same cumulative-sum
 integrator as the joints) and charges its distance from the centre, its speed, and any approach
 to the edge. The controller is unchanged.
@@ -112,9 +115,9 @@ class BallOnTrayCost(CostTerm):
     Per step: centre_weight * |p| + velocity_weight * |v| + edge_weight * (max(|p_x| / (h_x - r),
     |p_y| / (h_y - r)) - edge_fraction)_+ ; p, v the ball's predicted position and velocity in the
     tray frame [m, m/s], h the half size, r the radius. Only the steps within `prediction_time` [s]
-    count: the model ignores friction and the tray's own motion, so its far predictions are the
-    least trustworthy; too short a window, though, and the speed a corrective tilt gives costs
-    more than the distance it gains (see the defaults).
+    count: the model ignores friction and (unless `tray_acceleration`) the tray's own motion, so
+    its far predictions are the least trustworthy; too short a window, though, and the speed a
+    corrective tilt gives costs more than the distance it gains (see the defaults).
     """
 
     name: ClassVar[str] = "ball_on_tray"
@@ -129,12 +132,25 @@ class BallOnTrayCost(CostTerm):
     edge_fraction: float = 0.6
     prediction_time: float = 1.5
     tray: Tray = Tray()
+    # True: the ball also lags the tray's own in-plane acceleration, (5/7) (g_t - a_t), a_t from
+    # the planned joint accelerations (J q'' at the tray centre; the velocity-product term J' q' is
+    # left out). False: the paper's model, gravity alone. Measured (MJX, 20 episodes, 3 tray
+    # targets, ball from the centre, 2026-12-15): the paper's model let the ball wander to 6.7 cm
+    # (5 of 20 episodes within 2 cm throughout); with the tray's acceleration 0.8-1.7 cm, 20 of 20
+    tray_acceleration: bool = True
+
+    def ball_accelerations(self, rollout: Rollout) -> jnp.ndarray:
+        """[horizon, 2] the model's ball acceleration in the tray frame at every step."""
+        centres, rotations = self.tray.pose(rollout.ee_positions, rollout.ee_rotations)  # [H, 3], [H, 3, 3]
+        in_plane = -GRAVITY * rotations[:, 2, :]  # R^T (0, 0, -g): the world z row of R
+        if self.tray_acceleration:
+            twist_rate = jnp.einsum("hij,hj->hi", rollout.ee_jacobians, rollout.joint_accelerations)  # [H, 6]
+            centre_acceleration = twist_rate[:, :3] + jnp.cross(twist_rate[:, 3:], centres - rollout.ee_positions)
+            in_plane = in_plane - jnp.einsum("hji,hj->hi", rotations, centre_acceleration)  # - R^T a
+        return ROLLING * in_plane[:, :2]
 
     def __call__(self, rollout: Rollout, params, chain) -> jnp.ndarray:
-        _, rotations = self.tray.pose(rollout.ee_positions, rollout.ee_rotations)  # [H, 3, 3]
-        gravity_in_tray = -GRAVITY * rotations[:, 2, :]  # R^T (0, 0, -g): the world z row of R
-        acceleration = ROLLING * gravity_in_tray[:, :2]
-        ball = integrate(params.ball_position, params.ball_velocity, acceleration, rollout.dt)
+        ball = integrate(params.ball_position, params.ball_velocity, self.ball_accelerations(rollout), rollout.dt)
         cost = self.centre_weight * jnp.sqrt((ball.joint_positions**2).sum(-1) + 1e-12)
         cost = cost + self.velocity_weight * jnp.sqrt((ball.joint_velocities**2).sum(-1) + 1e-12)
         usable = jnp.asarray(self.tray.half_size, jnp.float32) - self.tray.ball_radius
@@ -144,11 +160,14 @@ class BallOnTrayCost(CostTerm):
         return self.weight * jnp.where(trusted, cost, 0.0)
 
 
-def tray_costs(tray: Tray = Tray()) -> tuple[CostTerm, ...]:
-    """TrayTask's default terms: the hand's pose (position 100 / m; orientation 5, low, so the ball
-    term can tilt the tray), stop, joint bounds, manipulability, and the ball."""
-    return (GoalPoseCost(orientation_weight=5.0), StopCost(), JointBoundsCost(), ManipulabilityCost(),
-            BallOnTrayCost(tray=tray))
+def tray_costs(tray: Tray = Tray(), tray_acceleration: bool = True) -> tuple[CostTerm, ...]:
+    """TrayTask's default terms: the hand's pose (position 300 / m; orientation 5, low, so the ball
+    term can tilt the tray), stop, joint bounds, manipulability, and the ball (`tray_acceleration`:
+    see BallOnTrayCost). Position weight measured with the tray's acceleration in the model (MJX,
+    20 episodes, ball from the centre, 2026-12-15): 100 -> ball within 0.8 cm, tray 10.4 cm from its
+    targets at the end of a 2.5 s dwell (median); 300 -> 1.7 cm, 2.7 cm; 1000 -> 5.6 cm, 0.2 cm."""
+    return (GoalPoseCost(position_weight=300.0, orientation_weight=5.0), StopCost(), JointBoundsCost(),
+            ManipulabilityCost(), BallOnTrayCost(tray=tray, tray_acceleration=tray_acceleration))
 
 
 @dataclasses.dataclass(frozen=True)
