@@ -21,7 +21,7 @@ from storm_jax.costs.collision import robot_collision_model
 from storm_jax.robot.kinematics import frames as frames_of
 from storm_jax.robot.spheres import posed_spheres
 from storm_jax.sim.plant import _import_mjx
-from storm_jax.perception import DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points, is_frame_step, robot_point_mask
+from storm_jax.perception import DepthCamera, cloud_from_ranges, filter_robot_points, is_frame_step, robot_point_mask
 from storm_jax.world import Box, Sphere, VoxelGrid, VoxelSDF, World, query_sdf, voxel_sdf_from_cloud, voxel_sdf_from_points
 
 BALL = Sphere(center=(0.55, 0.45, 0.45), radius=0.07)
