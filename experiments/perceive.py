@@ -71,6 +71,8 @@ def parse_args(argv=None):
     parser.add_argument("--sdf", action="store_true",
                         help="only the bench: jitted SDF rebuild (64^3 grid, 10k / 50k points) against scipy, "
                              "and the ray cast at a few resolutions; writes DIR/sdf_bench.json")
+    parser.add_argument("--margin", type=float, default=None,
+                        help="the world terms' margin [m] in every scene (default: 0.02 static, 0.06 crossing)")
     parser.add_argument("--bench-calls", type=int, default=20, help="timed calls per bench row")
     parser.add_argument("--no-progress", action="store_true")
     add_episode_arguments(parser, "perceive")
@@ -80,6 +82,8 @@ def parse_args(argv=None):
            args.bench_calls) < 1 or not args.duration > 0:
         parser.error("--episodes, --width, --height, --particles, --horizon, --iterations, --bench-calls and "
                      "--duration must be positive")
+    if args.margin is not None and not 0 <= args.margin < 0.5:
+        parser.error("--margin must be in [0, 0.5) m")
     return args
 
 
@@ -325,7 +329,8 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
     chain = robot.chain
     scene = scene_config(name, robot, args)
     config = sj.MPCConfig(**mpc_overrides(args))
-    margin, models, net = MARGINS[name], args.models, sj.load_scene_collision_net()
+    margin = MARGINS[name] if args.margin is None else args.margin
+    models, net = args.models, sj.load_scene_collision_net()
     model_costs = {"primitives": WorldCollisionCost(margin=margin), "voxel": VoxelCollisionCost(margin=margin),
                    "learned": LearnedSceneCollisionCost(margin=margin)}
     costs = (LearnedSelfCollisionCost(),) + tuple(model_costs[m] for m in models)
