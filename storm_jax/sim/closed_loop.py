@@ -3,6 +3,7 @@
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=100))
     log = loop.run(start_positions, task_params, keys)      # [worlds, steps, ...], one jitted call
     log = loop.run(starts, goals, keys, schedule=moving_goals)   # task parameters replaced every step
+    log = loop.run(starts, goals, keys, perturbations=[{}, {"latency_steps": 1}])  # errors per world
 
 `plant` is any of: the MJX `Plant` (make_plant: a batch of worlds in MJX), `MujocoPlant(plant)` (the
 same model in C MuJoCo through callbacks: one or a few worlds, the reference), or a `KinematicPlant`
