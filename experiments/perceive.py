@@ -9,8 +9,10 @@ Scenes (robot base frame; the floor z = 0 is in every world model):
             hand while the arm holds a target a few cm from its start pose (one per episode);
             the controller sees it only through the cameras. The way out: the arm can step
             aside (the ball is slow next to the arm's speed and acceleration limits); the world
-            terms' margin is 6 cm in this scene (2 cm in static) so that the arm starts moving
-            while the ball is still ~0.4 s away (the rollouts assume the world stands still).
+            terms' margin is 8 cm in this scene (2 cm in static; `--margin`) so that the arm
+            starts moving while the ball is still ~0.5 s away (the rollouts assume the world
+            stands still): with 6 cm the voxel world let the ball touch the arm in 2 and 4 of
+            20 episodes (seeds 0, 9001), with 8 cm in none (2026-12-15).
 
 World models, both in one compiled loop per scene (switched per world by runtime weights):
   primitives: `WorldCollisionCost` on the exact shapes, the moving ball moved every control step
@@ -51,7 +53,7 @@ from common import add_episode_arguments, mpc_overrides, set_xla_flags
 
 SCENE_NAMES = ("static", "crossing")
 # world-term margin per scene [m] (every world model): a moving obstacle needs the larger one
-MARGINS = {"static": 0.02, "crossing": 0.06}
+MARGINS = {"static": 0.02, "crossing": 0.08}
 HOLD_SPREAD = np.array([0.03, 0.03, 0.03])  # crossing: held targets within +-3 cm of the start hand
 MODELS = ("primitives", "voxel", "learned")
 COST_NAMES = {"primitives": "world_collision", "voxel": "voxel_collision", "learned": "learned_scene_collision"}
@@ -72,7 +74,7 @@ def parse_args(argv=None):
                         help="only the bench: jitted SDF rebuild (64^3 grid, 10k / 50k points) against scipy, "
                              "and the ray cast at a few resolutions; writes DIR/sdf_bench.json")
     parser.add_argument("--margin", type=float, default=None,
-                        help="the world terms' margin [m] in every scene (default: 0.02 static, 0.06 crossing)")
+                        help="the world terms' margin [m] in every scene (default: 0.02 static, 0.08 crossing)")
     parser.add_argument("--bench-calls", type=int, default=20, help="timed calls per bench row")
     parser.add_argument("--no-progress", action="store_true")
     add_episode_arguments(parser, "perceive")
