@@ -114,8 +114,8 @@ def parse_args(argv=None):
     parser.add_argument("--batch", type=int, nargs="+")
     parser.add_argument("--info", nargs="+", choices=INFO_CHOICES, help="MPCConfig.info (default full)")
     parser.add_argument("--refine-steps", dest="refine_steps", type=int, nargs="+",
-                        help="MPCConfig.refine: optimiser steps on the sampled plan per step (default 0, "
-                             "MPCConfig's: sampling only; 10 is RefineConfig's)")
+                        help="MPCConfig.refine: optimiser steps on the sampled plan per step (default 0: "
+                             "sampling only; RefineConfig's default, MPCConfig's, is 3)")
     parser.add_argument("--refine-method", dest="refine_method", default="lbfgs", choices=("adam", "lbfgs"),
                         help="MPCConfig.refine's optimiser (default lbfgs, RefineConfig's)")
     parser.add_argument("--calls", type=int, help="timed calls per row (default 200; --tiny 5; --stages 100; "

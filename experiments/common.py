@@ -131,7 +131,7 @@ def add_mpc_arguments(parser) -> None:
     parser.add_argument("--iterations", type=int, default=None, help="MPPI iterations (default: MPCConfig's, 1)")
     parser.add_argument("--refine-steps", dest="refine_steps", type=nonnegative_int, default=None,
                         help="L-BFGS steps on the sampled plan, MPCConfig.refine = RefineConfig(steps=N) "
-                             "(default: MPCConfig's, 10; 0: sampling only)")
+                             "(default: MPCConfig's, 3; 0: sampling only)")
 
 
 def add_episode_arguments(parser, output: str) -> None:

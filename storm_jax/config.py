@@ -38,15 +38,12 @@ class MPCConfig:
     - covariance floor 0.02 with 30 % of the particles at a tenth of the noise (noise_scales): the
       large noise moves the arm, the small noise finds the last millimetres (floor 0.005 alone:
       median final error ~5 mm);
-    - 1 MPPI iteration + `refine=RefineConfig()`: 10 projected L-BFGS steps on the sampled mean
-      through the rollout (storm_jax.refine). Global goal set, seed 0, kinematic plant, posture
-      weight 300: 3 iterations without refinement 32/32 held, median time to reach 1.61 s (1
-      iteration: 24-28 of 32 local goals held); 1 iteration + 3 / 5 / 10 L-BFGS steps 32/32, 1.70 /
-      1.52 / 1.18 s, median final error < 0.01 mm with 10; on MJX 100 % held on the local and
-      global sets of the tuning and the held-out seed (README, "Control quality"). Step time on 2
-      CPU cores 10.6 ms (3 iterations, no refinement: 13.2 ms); compile of a step ~5x longer (a
-      32-particle Panda step: 11 s vs 2.3 s). `RefineConfig(steps=0)` is the sampling-only
-      controller;
+    - 1 MPPI iteration + `refine=RefineConfig()`: 3 projected L-BFGS steps on the sampled mean
+      through the rollout (storm_jax.refine), each step size picked from a fixed grid in one
+      batched cost call, the first direction preconditioned by the integrator's structure. It
+      replaced 10 L-BFGS steps with optax's zoom line search (2026-12-20), which were 14x the
+      sampling step on a GPU; docs/decisions.md has both measured. `RefineConfig(steps=0)` is
+      the sampling-only controller;
     - StopCost max_acceleration 2 rad/s^2 (1: median time to reach 1.78 s; 2: 1.63 s).
     """
 

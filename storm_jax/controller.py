@@ -46,7 +46,7 @@ from storm_jax.config import MPCConfig
 from storm_jax.costs.base import Rollout, evaluate_terms
 from storm_jax.integrate import dt_schedule, integrate
 from storm_jax.policy import GaussianPolicy, shift_policy, time_shift_matrix, update_policy
-from storm_jax.refine import refine_plan
+from storm_jax.refine import integrator_preconditioner, refine_plan
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.kinematics import check_joint_vector, frames, jacobian_from_frames, reach_sphere
 from storm_jax.sampling import make_noise_bank, sample_noise
@@ -485,15 +485,21 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
             )
         return command, carried, info
 
-    refined_costs = tuple(term for term in task.costs if term.differentiable)
-    refined_terminal_costs = tuple(term for term in task.terminal_costs if term.differentiable)
+    preconditioner = (integrator_preconditioner(dt, np.asarray(discount), config.refine.damping)
+                      if config.refine.enabled and config.refine.preconditioner == "integrator" else None)
+
+    def in_gradient(term) -> bool:
+        return term.differentiable and term.name not in config.refine.exclude_from_gradient
+
+    refined_costs = tuple(term for term in task.costs if in_gradient(term))
+    refined_terminal_costs = tuple(term for term in task.terminal_costs if in_gradient(term))
     # every term differentiated: the refined objective is the full cost, no separate scoring
     all_refined = len(refined_costs) == len(task.costs) and len(refined_terminal_costs) == len(task.terminal_costs)
 
     def refine(state: RobotState, policy: GaussianPolicy, params: MPCParams) -> GaussianPolicy:
         """The sampled mean after MPCConfig.refine's gradient steps (storm_jax.refine): the
-        gradient of the differentiable terms; with terms left out, the result is kept only if its
-        full cost is no higher than the sampled plan's."""
+        gradient of the differentiable terms not in `exclude_from_gradient`; with terms left out,
+        the full cost judges the steps (and the result is never worse by it than the sampled plan)."""
         def cost_of(costs, terminal_costs):
             def cost(controls):
                 _, per_step = trajectory_costs(rollout(state, controls), params.task_params, params.weights,
@@ -503,7 +509,8 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
 
         objective = cost_of(refined_costs, refined_terminal_costs)
         score = None if all_refined else cost_of(task.costs, task.terminal_costs)
-        refined = refine_plan(objective, policy.mean, acceleration_limit, config.refine, score=score)
+        refined = refine_plan(objective, policy.mean, acceleration_limit, config.refine, score=score,
+                              preconditioner=preconditioner)
         return policy.replace(mean=refined.controls)
 
     def start_state(measured: RobotState, last: JointCommand) -> RobotState:

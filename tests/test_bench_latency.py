@@ -182,3 +182,38 @@ def test_stages_mode_writes_its_rows(tmp_path):
     names = [r["stage"] for r in rows]
     assert "full mpc_step (feedback loop)" in names and any(n.startswith("cost: ") for n in names)
     assert all(r["info"] == "full" and positive_finite(r["median_ms"]) for r in rows)
+
+
+def test_bench_default_times_the_variants_side_by_side(tmp_path):
+    # experiments/bench_default.py: the default and sampling-only rows from one interleaved loop,
+    # with the compile split and the batch row
+    import dataclasses
+
+    import storm_jax as sj
+
+    output = tmp_path / "default.json"
+    script = str(ROOT / "experiments" / "bench_default.py")
+    result = subprocess.run([sys.executable, script, "--particles", "16", "--horizon", "6", "--calls", "6",
+                             "--warmup", "1", "--batch", "2", "--batch-calls", "2", "--loop-steps", "3",
+                             "--batch-variants", "default", "--output", str(output)],
+                            cwd=ROOT, capture_output=True, text=True, env=dict(os.environ))
+    assert result.returncode == 0, result.stdout + result.stderr
+    rows = {row["variant"]: row for row in json.loads(output.read_text())["rows"]}
+    assert set(rows) == {"default", "sampling"}
+    assert rows["sampling"]["refine"]["steps"] == 0 and rows["sampling"]["ratio_to_sampling"] == 1.0
+    assert rows["default"]["refine"] == json.loads(json.dumps(dataclasses.asdict(sj.RefineConfig())))
+    for row in rows.values():
+        assert row["calls"] == 6 and row["cache_size"] == 1 and row["finite"]
+        assert row["p50_ms"] <= row["p90_ms"] <= row["p99_ms"] <= row["max_ms"]
+        for key in ("compile_s", "trace_s", "xla_compile_s", "loop_compile_s", "loop_xla_compile_s", "ratio_to_sampling"):
+            assert positive_finite(row[key]), (key, row[key])
+    assert positive_finite(rows["default"]["batch_p50_ms"]) and rows["default"]["batch"] == 2
+    assert "batch_p50_ms" not in rows["sampling"]  # --batch-variants default
+    assert "x sampling" in result.stdout
+
+
+def test_bench_default_rejects_an_unknown_refine_field():
+    # the variant specs are parsed before JAX starts: a typo is an argparse error, not a traceback
+    result = subprocess.run([sys.executable, str(ROOT / "experiments" / "bench_default.py"), "--variant",
+                             "fast=steps=2,dampng=1"], cwd=ROOT, capture_output=True, text=True, env=dict(os.environ))
+    assert result.returncode == 2 and "unknown RefineConfig field 'dampng'" in result.stderr

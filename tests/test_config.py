@@ -16,7 +16,9 @@ def test_defaults_are_storms_franka_values_and_the_measured_changes():
     assert config.num_particles == 500
     assert config.horizon == 30
     assert config.iterations == 1
-    assert config.refine == sj.RefineConfig() and (config.refine.steps, config.refine.method) == (10, "lbfgs")
+    assert config.refine == sj.RefineConfig()
+    assert (config.refine.steps, config.refine.method, config.refine.line_search) == (3, "lbfgs", "grid")
+    assert config.refine.preconditioner == "integrator" and config.refine.exclude_from_gradient == ("manipulability",)
     assert config.beta == 1.0
     assert config.gamma == 0.98
     assert config.step_size_mean == 0.98
@@ -26,7 +28,7 @@ def test_defaults_are_storms_franka_values_and_the_measured_changes():
     # and the docstring states those numbers
     doc = " ".join(MPCConfig.__doc__.split())
     for text in ("500 particles", "horizon 30", "beta 1", "gamma 0.98", "mean step 0.98",
-                 "5 null particles", "5 rad/s^2", "1 MPPI iteration", "10 projected L-BFGS steps", "feedback_position 0.2", "feedback_velocity 0",
+                 "5 null particles", "5 rad/s^2", "1 MPPI iteration", "3 projected L-BFGS steps", "feedback_position 0.2", "feedback_velocity 0",
                  "brake_times (0.1, 0.3)", "covariance floor 0.02", "StopCost max_acceleration 2"):
         assert text in doc, text
     assert (config.feedback_position, config.feedback_velocity) == (0.2, 0.0)
