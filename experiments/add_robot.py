@@ -69,11 +69,11 @@ from storm_jax.robot.spheres import (  # noqa: E402
     SphereFitConfig,
     fit_link_spheres,
     inside_any,
-    link_pair_contact_rates,
     primitive_surface_points,
     read_collision_primitives,
     sphere_volume_excess,
 )
+from storm_jax.sim.checks import link_pair_contact_rates  # noqa: E402
 
 
 def _number(value: float) -> str:

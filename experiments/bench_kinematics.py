@@ -37,7 +37,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from storm_jax.assets import load_panda  # noqa: E402
+from storm_jax.robot.robot import load_panda  # noqa: E402
 from storm_jax.robot import kinematics as K  # noqa: E402
 
 

@@ -1,6 +1,6 @@
 """Control-quality benchmark: goal sets x plants, with "held to the end of the episode" as success.
 
-Goal sets (`storm_jax.goals.sample_goal_set`, collision-free goal configurations, versioned):
+Goal sets (`storm_jax.bench.goals.sample_goal_set`, collision-free goal configurations, versioned):
 local (near the start), global (the whole workspace), hard (near joint limits, low manipulability,
 > 120 degree rotations). Plants: the kinematic model itself, the kinematic model with execution
 and sensing errors (velocity gain 0.95 / 1.05, one control period of latency, 0.01 rad/s velocity
@@ -117,7 +117,8 @@ set_xla_flags()
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.goals import default_min_manipulability, sample_goal_set  # noqa: E402
+from storm_jax.bench.goals import sample_goal_set  # noqa: E402
+from storm_jax.costs.terms import default_min_manipulability  # noqa: E402
 
 
 def make_baseline_config(name: str, gains: dict):

@@ -20,7 +20,7 @@ import sys
 
 CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
 # Names the scripts' argument parsers offer before jax is imported (so --help answers at once);
-# tests/test_experiments.py checks them against storm_jax.goals.GOAL_SETS and tasks.track.PATHS.
+# tests/test_experiments.py checks them against storm_jax.bench.goals.GOAL_SETS and tasks.track.PATHS.
 GOAL_SET_NAMES = ("local", "global", "hard")
 TARGET_PATH_NAMES = ("circle", "circle_fast", "figure_eight", "random_walk", "steps")
 

@@ -30,7 +30,7 @@ if __name__ == "__main__":
 import numpy as np  # noqa: E402
 
 import add_robot  # noqa: E402
-from storm_jax.assets import robot_file  # noqa: E402
+from storm_jax.robot.assets import robot_file  # noqa: E402
 from storm_jax.robot.spheres import (  # noqa: E402
     inside_any,
     primitive_surface_points,

@@ -206,7 +206,7 @@ def moving_target_path(count: int, seed: int, duration: float, control_dt: float
 def run_moving_target(args, robot) -> int:
     """--moving-target: the blocks scene, the target into the first block and out (module docstring)."""
     from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant
-    from storm_jax.sim.metrics import pose_errors, reach_metrics
+    from storm_jax.tasks.metrics import pose_errors, reach_metrics
     from storm_jax.tasks.track import tracking_schedule
     chain, start = robot.chain, robot.configuration("start")
     scene = scene_config("blocks")

@@ -375,7 +375,7 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
     learned_timing = time_calls(encode, [(data, jnp.asarray(robot.configuration("start")), jax.random.key(0))],
                                 args.bench_calls, 2) if "learned" in models else {"median_ms": None}
     if name == "crossing":  # dodged: no scene contact (ball or floor), and back at the target at the end
-        from storm_jax.sim.metrics import POSITION_TOLERANCE
+        from storm_jax.tasks.metrics import POSITION_TOLERANCE
 
         success = (metrics["scene_contact_steps"] == 0) & (metrics["final_position_error"] <= POSITION_TOLERANCE)
     else:

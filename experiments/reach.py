@@ -36,7 +36,7 @@ def parse_args(argv=None):
     parser.add_argument("--no-ik-posture", action="store_true",
                         help="goals without the IK posture (make_goal's posture_near): the posture term is then off")
     parser.add_argument("--goal-set", default="local", choices=GOAL_SET_NAMES,
-                        help="which goal set (storm_jax.goals.sample_goal_set; default local: the start plus "
+                        help="which goal set (storm_jax.bench.goals.sample_goal_set; default local: the start plus "
                              "U[-1, 1] rad per joint)")
     parser.add_argument("--min-manipulability", type=float, default=None,
                         help="keep goals whose configuration has sqrt(det(J J^T)) at least this (default: the "
@@ -68,7 +68,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.goals import default_min_manipulability, sample_goal_set  # noqa: E402
+from storm_jax.bench.goals import sample_goal_set  # noqa: E402
+from storm_jax.costs.terms import default_min_manipulability  # noqa: E402
 
 
 # Held to the end is the success; a goal reached and then left again (drifted out of tolerance) is not.

@@ -76,7 +76,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.goals import default_min_manipulability, sample_goal_set, sample_reaching_goals  # noqa: E402
+from storm_jax.bench.goals import sample_goal_set, sample_reaching_goals  # noqa: E402
+from storm_jax.costs.terms import default_min_manipulability  # noqa: E402
 
 # setting name -> (parser of one value, how it changes an MPCConfig)
 SETTINGS = {

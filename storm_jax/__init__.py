@@ -3,7 +3,6 @@
 Importing this package sets no JAX or XLA option and imports no plotting or logging library.
 """
 
-from storm_jax.assets import load_panda, load_planar_arm, load_point_robot, robot_file, robots_dir
 from storm_jax.baselines import (BaselineController, BaselineParams, OSCConfig, OSCGains, ResolvedRateConfig,
                                  ResolvedRateGains, make_osc, make_resolved_rate)
 from storm_jax.config import MPCConfig
@@ -25,12 +24,13 @@ from storm_jax.costs import (
     costs_from_dict,
     reacher_costs,
 )
-from storm_jax.goals import GOAL_SETS, GoalSet, sample_goal_set, sample_reaching_goals
+from storm_jax.bench.goals import GOAL_SETS, GoalSet, sample_goal_set, sample_reaching_goals
 from storm_jax.geometry import matrix_to_quaternion, quaternion_to_matrix, rotation_angle
 from storm_jax.integrate import dt_schedule, integrate
 from storm_jax.policy import GaussianPolicy, mppi_weights, shift_policy, update_policy
 from storm_jax.robot.chain import KinematicChain, load_chain
-from storm_jax.robot.robot import SHIPPED_ROBOTS, Robot, load_robot
+from storm_jax.robot.assets import robot_file, robots_dir
+from storm_jax.robot.robot import SHIPPED_ROBOTS, Robot, load_panda, load_planar_arm, load_point_robot, load_robot
 from storm_jax.robot.kinematics import (
     LinkPoses,
     forward_kinematics,

@@ -167,7 +167,7 @@ def test_the_scripts_light_name_lists_match_the_library():
         import common
     finally:
         sys.path.remove(str(ROOT / "experiments"))
-    from storm_jax.goals import GOAL_SETS
+    from storm_jax.bench.goals import GOAL_SETS
     from storm_jax.tasks.track import PATHS
 
     assert common.GOAL_SET_NAMES == GOAL_SETS and common.TARGET_PATH_NAMES == PATHS

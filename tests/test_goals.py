@@ -1,4 +1,4 @@
-"""Goal sets (storm_jax.goals) and the static collision check they rely on (storm_jax.sim.checks).
+"""Goal sets (storm_jax.bench.goals) and the static collision check they rely on (storm_jax.sim.checks).
 
 No simulation and no MJX: the checker is plain MuJoCo (mj_forward), the goal sets draw a few
 goals each. Its penetration depths are checked against the cost-side exact geometry (the same
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import storm_jax
-from storm_jax import goals as goal_sets
+from storm_jax.bench import goals as goal_sets
 from storm_jax.costs.collision import configuration_self_distance, default_spheres_file, world_clearance
 from storm_jax.geometry import quaternion_to_matrix, rotation_angle
 from storm_jax.robot.kinematics import forward_kinematics

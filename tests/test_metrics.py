@@ -1,4 +1,4 @@
-"""Reach / hold / settle metrics (storm_jax.sim.metrics) on synthetic error traces: numpy only.
+"""Reach / hold / settle metrics (storm_jax.tasks.metrics) on synthetic error traces: numpy only.
 
 dt = 0.02 s and hold_time = 0.2 s throughout unless noted: a hold is 10 intervals, 11 samples.
 Sample k is at t = (k + 1) dt (an EpisodeLog's rows).
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import storm_jax
-from storm_jax.sim.metrics import episode_metrics, reach_metrics, summarize, time_to_reach
+from storm_jax.tasks.metrics import episode_metrics, reach_metrics, summarize, time_to_reach
 
 DT = 0.02
 STEPS = 40

@@ -174,7 +174,7 @@ def test_editable_install_finds_the_checkouts_robots(source_copy, tmp_path):
     pip_install(python, "--no-build-isolation", "-e", source_copy)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    code = ("import storm_jax, storm_jax.assets as a; from storm_jax.robot import load_robot; "
+    code = ("import storm_jax, storm_jax.robot.assets as a; from storm_jax.robot import load_robot; "
             "print('PACKAGE', storm_jax.__file__); print('ROBOTS', a.robots_dir()); "
             "print('URDF', load_robot('point_robot').urdf_path)")
     output = run([python, "-c", code], cwd=elsewhere, env=clean_env())

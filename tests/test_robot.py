@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 import yourdfpy
 
-from storm_jax.assets import PANDA_URDF, PLANAR_ARM_URDF, load_panda, load_planar_arm, load_point_robot, robot_file
+from storm_jax.robot.assets import PANDA_URDF, PLANAR_ARM_URDF, robot_file
+from storm_jax.robot.robot import load_panda, load_planar_arm, load_point_robot
 from storm_jax.robot import kinematics as K
 from storm_jax.robot import load_robot
 from storm_jax.robot.chain import load_chain
@@ -628,7 +629,7 @@ def test_robot_from_chain_is_bare(panda):
 def test_robot_files_ship_from_an_override_folder(tmp_path, monkeypatch):
     import shutil
 
-    from storm_jax.assets import robots_dir
+    from storm_jax.robot.assets import robots_dir
     from storm_jax.robot import load_robot
 
     shutil.copytree(robots_dir(), tmp_path / "robots")

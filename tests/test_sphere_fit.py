@@ -19,10 +19,10 @@ from storm_jax.robot.chain import load_chain
 from storm_jax.robot.spheres import (
     SphereFitConfig,
     fit_link_spheres,
-    link_pair_contact_rates,
     primitive_signed_distance,
     read_collision_primitives,
 )
+from storm_jax.sim.checks import link_pair_contact_rates
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 

@@ -26,10 +26,11 @@ PLANT_NAMES = ("mjx", "kinematic")
 
 
 def goal_set_problem(name: str = "global", num_episodes: int = 16, seed: int = 0) -> PandaReachingProblem:
-    """The benchmark's goal set `name` (storm_jax.goals.sample_goal_set: local, global, hard) from the
+    """The benchmark's goal set `name` (storm_jax.bench.goals.sample_goal_set: local, global, hard) from the
     Panda's start, each goal with its IK posture nearest to the start, as experiments/benchmark.py
     builds them."""
-    from storm_jax.goals import default_min_manipulability, sample_goal_set
+    from storm_jax.bench.goals import sample_goal_set
+    from storm_jax.costs.terms import default_min_manipulability
     from storm_jax.tasks.reach import ReachTask, ik_postures
 
     robot = load_robot("franka_panda")

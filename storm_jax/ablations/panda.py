@@ -35,9 +35,9 @@ class PandaReachingProblem(NamedTuple):
 
 
 def panda_reaching_problem(num_episodes: int = 16, seed: int = 0, spread: float = 1.0) -> PandaReachingProblem:
-    """`num_episodes` reachable goals from the Panda's start configuration (storm_jax.goals), each
+    """`num_episodes` reachable goals from the Panda's start configuration (storm_jax.bench.goals), each
     with its IK posture nearest to the start (what make_goal's posture_near gives a user)."""
-    from storm_jax.goals import sample_reaching_goals
+    from storm_jax.bench.goals import sample_reaching_goals
     from storm_jax.tasks.reach import ik_postures
 
     robot = load_robot("franka_panda")

@@ -25,11 +25,11 @@ from typing import Any, NamedTuple, Sequence
 import jax
 import numpy as np
 
-from storm_jax.assets import load_point_robot
 from storm_jax.config import MPCConfig
 from storm_jax.controller import make_mpc
 from storm_jax.costs.obstacles import EndEffectorObstacleCost
 from storm_jax.costs.terms import GoalPoseCost, JointBoundsCost, StopCost
+from storm_jax.robot.robot import load_point_robot
 from storm_jax.sampling import SamplerConfig
 from storm_jax.tasks.reach import ReachTask, make_goal
 from storm_jax.world import Box, Sphere, World, world_signed_distance
@@ -233,7 +233,7 @@ def run_planar(config: MPCConfig | None = None, starts=None, goals=None, seeds: 
 
 
 def _episodes(task, dt, positions, velocities, accelerations, top_paths, mean_paths, starts, goals):
-    from storm_jax.sim.metrics import finite_difference_jerk, time_to_reach
+    from storm_jax.tasks.metrics import finite_difference_jerk, time_to_reach
 
     error = np.linalg.norm(positions[:, 1:] - goals[:, None], axis=-1)  # rows at t = (k + 1) dt
     reach = time_to_reach(error, np.zeros_like(error), dt, task.goal_tolerance, np.inf, task.hold_time)

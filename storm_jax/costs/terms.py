@@ -139,6 +139,16 @@ class ManipulabilityCost(CostTerm):
         return self.weight * jnp.where(score < self.threshold, 1.0 - score, 0.0)
 
 
+def default_min_manipulability(costs) -> float:
+    """The threshold of the active manipulability cost in `costs` (0 if none).
+
+    Below it that cost pulls the arm away from the goal configuration, so benchmarks sample goals
+    above it.
+    """
+    thresholds = [term.threshold for term in costs if isinstance(term, ManipulabilityCost) and term.active]
+    return thresholds[0] if thresholds else 0.0
+
+
 def gram_determinant(gram: jnp.ndarray) -> jnp.ndarray:
     """det of symmetric positive semi-definite matrices [..., n, n] by an unrolled LDL^T.
 

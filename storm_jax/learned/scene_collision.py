@@ -232,7 +232,7 @@ def save_scene_collision_net(path: str | Path, net: SceneCollisionNet) -> None:
 
 def default_scene_collision_weights() -> Path:
     """The shipped net: robots/franka_panda/scene_collision_net.npz (trained in the Panda's workspace)."""
-    from storm_jax.assets import robots_dir
+    from storm_jax.robot.assets import robots_dir
 
     return robots_dir() / "franka_panda" / "scene_collision_net.npz"
 

@@ -39,6 +39,7 @@ from typing import Mapping
 import numpy as np
 from flax import struct
 
+from storm_jax.robot.assets import robot_file
 from storm_jax.robot.chain import KinematicChain, load_chain, read_robot_json, robot_json_for
 
 # Robots shipped in the package's robots/ folder: name -> description file (relative to it).
@@ -203,9 +204,6 @@ class Robot:
 def _resolve_description(name_or_path: str | Path) -> tuple[Path | None, Path | None]:
     """(robot description JSON or None, URDF or None: then the JSON names it)."""
     if isinstance(name_or_path, str) and name_or_path in SHIPPED_ROBOTS:
-        # Imported here: storm_jax.assets imports this package's chain module.
-        from storm_jax.assets import robot_file
-
         return robot_file(*SHIPPED_ROBOTS[name_or_path]), None
     if not isinstance(name_or_path, (str, Path)):
         raise TypeError(f"load_robot takes a robot name or a path, got {type(name_or_path).__name__}")
@@ -318,4 +316,24 @@ def shipped_robot_for(chain: KinematicChain) -> Robot | None:
     return robot if set(chain.link_names) <= set(robot.chain.link_names) else None
 
 
-__all__ = ["Robot", "SHIPPED_ROBOTS", "load_robot", "shipped_robot_for"]
+def _shipped_chain(name: str, end_effector_link: str | None = None, **kwargs) -> KinematicChain:
+    return load_robot(name, end_effector_link=end_effector_link, **kwargs).chain
+
+
+def load_panda(end_effector_link: str = "panda_tcp", **kwargs) -> KinematicChain:
+    """The Franka Panda arm's chain (7 joints); `load_robot("franka_panda")` gives the whole robot."""
+    return _shipped_chain("franka_panda", end_effector_link, **kwargs)
+
+
+def load_point_robot(**kwargs) -> KinematicChain:
+    """The 2-D holonomic point robot's chain (two slides) of the paper's Fig. 3."""
+    return _shipped_chain("point_robot", **kwargs)
+
+
+def load_planar_arm(**kwargs) -> KinematicChain:
+    """A 3-link planar arm with a slide, used by the tests to show nothing is Panda-specific."""
+    return _shipped_chain("planar_arm", **kwargs)
+
+
+__all__ = ["Robot", "SHIPPED_ROBOTS", "load_planar_arm", "load_panda", "load_point_robot", "load_robot",
+           "shipped_robot_for"]

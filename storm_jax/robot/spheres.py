@@ -487,37 +487,3 @@ def _half_extent(primitive: CollisionPrimitive) -> np.ndarray:
     if primitive.kind == "cylinder":
         return np.array([primitive.size[0], primitive.size[0], primitive.size[1]])
     return np.full(3, primitive.size[0])
-
-
-def link_pair_contact_rates(urdf_path: str | Path, samples: int = 2000, seed: int = 0) -> dict[tuple[str, str], float]:
-    """{(link, link): fraction of configurations with a contact between the two links' collision
-    geoms}, over `samples` configurations uniform in the joint limits ([-pi, pi] where unlimited).
-
-    Plain MuJoCo on the URDF with its own contact filter: geoms of one rigid body (links welded by
-    fixed joints) and of a body and its parent body are never tested, so those pairs never appear
-    (but a link's pairs with the root link, which MuJoCo welds to the world, do). Every link is
-    kept a MuJoCo body of its own name (fusestatic off). Imports MuJoCo when called.
-    """
-    import mujoco
-
-    spec = mujoco.MjSpec.from_file(str(urdf_path))
-    spec.compiler.fusestatic = False
-    model = spec.compile()
-    data = mujoco.MjData(model)
-    limited = model.jnt_limited.astype(bool)
-    lower = np.where(limited, model.jnt_range[:, 0], -np.pi)
-    upper = np.where(limited, model.jnt_range[:, 1], np.pi)
-    rng = np.random.default_rng(seed)
-    counts: dict[tuple[str, str], int] = {}
-    for q in rng.uniform(lower, upper, (samples, model.njnt)):
-        data.qpos[model.jnt_qposadr] = q  # hinge and slide joints: one qpos each
-        mujoco.mj_forward(model, data)
-        pairs = set()
-        for contact in data.contact[: data.ncon]:
-            if contact.dist < 0:
-                bodies = sorted((model.body(model.geom_bodyid[contact.geom[0]]).name,
-                                 model.body(model.geom_bodyid[contact.geom[1]]).name))
-                pairs.add(tuple(bodies))
-        for pair in pairs:
-            counts[pair] = counts.get(pair, 0) + 1
-    return {pair: count / samples for pair, count in sorted(counts.items())}

@@ -1,5 +1,6 @@
 """The physics plant the controller is judged on: an MJX / MuJoCo scene of the robot, batched
-closed loops with the controller, and evaluation metrics.
+closed loops with the controller, and (re-exported from storm_jax.tasks.metrics, where the reaching
+task's success is defined) the evaluation metrics.
 
     plant = make_plant(robot, controller.config.control_dt)      # or make_kinematic_plant(robot.chain, dt)
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=100))
@@ -31,7 +32,7 @@ from storm_jax.sim.closed_loop import (
 )
 from storm_jax.sim.mujoco_plant import MujocoPlant, MujocoState
 from storm_jax.sim.kinematic import KinematicPlant, KinematicState, kinematic_advance, kinematic_reset, make_kinematic_plant
-from storm_jax.sim.metrics import (
+from storm_jax.tasks.metrics import (
     episode_metrics,
     finite_difference_jerk,
     limit_violation,

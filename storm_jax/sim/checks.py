@@ -9,11 +9,15 @@ The model is the plant's own scene (`build_model`), so a configuration counts as
 exactly when the simulator would report penetrating contacts there: same spheres, same floor /
 table / obstacles, same contact filtering (parent/child bodies and collision_spheres.json's
 "skip_pairs" excluded; no self-contacts at all when `SceneConfig.self_collision` is off).
+
+`link_pair_contact_rates(urdf)`: how often two links' own collision geoms touch over random
+configurations (experiments/add_robot.py skips the pairs that overlap by construction).
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import NamedTuple
 
 import mujoco
@@ -146,3 +150,35 @@ class ConfigurationChecker:
         found = [(body_name(contact.geom1[i]), body_name(contact.geom2[i]), float(-dist[i]))
                  for i in range(len(dist)) if dist[i] < 0]
         return sorted(found, key=lambda item: -item[2])
+
+
+def link_pair_contact_rates(urdf_path: str | Path, samples: int = 2000, seed: int = 0) -> dict[tuple[str, str], float]:
+    """{(link, link): fraction of configurations with a contact between the two links' collision
+    geoms}, over `samples` configurations uniform in the joint limits ([-pi, pi] where unlimited).
+
+    Plain MuJoCo on the URDF with its own contact filter: geoms of one rigid body (links welded by
+    fixed joints) and of a body and its parent body are never tested, so those pairs never appear
+    (but a link's pairs with the root link, which MuJoCo welds to the world, do). Every link is
+    kept a MuJoCo body of its own name (fusestatic off).
+    """
+    spec = mujoco.MjSpec.from_file(str(urdf_path))
+    spec.compiler.fusestatic = False
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    limited = model.jnt_limited.astype(bool)
+    lower = np.where(limited, model.jnt_range[:, 0], -np.pi)
+    upper = np.where(limited, model.jnt_range[:, 1], np.pi)
+    rng = np.random.default_rng(seed)
+    counts: dict[tuple[str, str], int] = {}
+    for q in rng.uniform(lower, upper, (samples, model.njnt)):
+        data.qpos[model.jnt_qposadr] = q  # hinge and slide joints: one qpos each
+        mujoco.mj_forward(model, data)
+        pairs = set()
+        for contact in data.contact[: data.ncon]:
+            if contact.dist < 0:
+                bodies = sorted((model.body(model.geom_bodyid[contact.geom[0]]).name,
+                                 model.body(model.geom_bodyid[contact.geom[1]]).name))
+                pairs.add(tuple(bodies))
+        for pair in pairs:
+            counts[pair] = counts.get(pair, 0) + 1
+    return {pair: count / samples for pair, count in sorted(counts.items())}

@@ -28,7 +28,6 @@ import math
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from storm_jax.perception import (DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points, frame_ratio,
@@ -37,23 +36,6 @@ from storm_jax.sim.plant import Plant, _import_mjx, plant_observation
 from storm_jax.sim.scene import SceneConfig
 from storm_jax.world.shapes import Box
 from storm_jax.world.voxel import VoxelGrid, voxel_sdf_from_cloud
-
-# the geom types mjx.ray intersects (mujoco-mjx 3.17: mujoco/mjx/_src/ray.py)
-RAY_GEOM_TYPES = (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
-                  mujoco.mjtGeom.mjGEOM_ELLIPSOID, mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_MESH)
-
-
-def check_ray_geoms(model: mujoco.MjModel) -> None:
-    """Raises if a visible geom of `model` has a type mjx.ray cannot intersect (it would be
-    invisible to the simulated cameras)."""
-    visible = model.geom_rgba[:, 3] != 0
-    unsupported = sorted({mujoco.mjtGeom(int(t)).name for t in model.geom_type[visible]
-                          if int(t) not in [int(k) for k in RAY_GEOM_TYPES]})
-    if unsupported:
-        from importlib import metadata
-
-        raise ValueError(f"the scene has visible geoms of types {unsupported}, which mjx.ray (mujoco-mjx "
-                         f"{metadata.version('mujoco-mjx')}) cannot intersect: the cameras would not see them")
 
 
 def ray_cast(plant: Plant, data, camera: DepthCamera) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -252,5 +234,5 @@ def moving_obstacle_path(scene: SceneConfig, times) -> np.ndarray:
     return np.asarray(scene.moving_obstacle.position(np.asarray(times, np.float32)), np.float64)
 
 
-__all__ = ["RAY_GEOM_TYPES", "camera_cloud", "check_ray_geoms", "cloud_size", "compose_updates",
+__all__ = ["camera_cloud", "cloud_size", "compose_updates",
            "learned_perception_update", "moving_obstacle_path", "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update"]

@@ -67,6 +67,24 @@ def _import_mjx():
     return mjx
 
 
+# the geom types mjx.ray intersects (mujoco-mjx 3.17: mujoco/mjx/_src/ray.py)
+RAY_GEOM_TYPES = (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
+                  mujoco.mjtGeom.mjGEOM_ELLIPSOID, mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_MESH)
+
+
+def check_ray_geoms(model: mujoco.MjModel) -> None:
+    """Raises if a visible geom of `model` has a type mjx.ray cannot intersect (it would be
+    invisible to the simulated cameras)."""
+    visible = model.geom_rgba[:, 3] != 0
+    unsupported = sorted({mujoco.mjtGeom(int(t)).name for t in model.geom_type[visible]
+                          if int(t) not in [int(k) for k in RAY_GEOM_TYPES]})
+    if unsupported:
+        from importlib import metadata
+
+        raise ValueError(f"the scene has visible geoms of types {unsupported}, which mjx.ray (mujoco-mjx "
+                         f"{metadata.version('mujoco-mjx')}) cannot intersect: the cameras would not see them")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrackingConfig:
     """How the plant turns a JointCommand into a joint reference over one control period.
@@ -174,8 +192,6 @@ def make_plant(robot: Robot, control_dt: float, scene: SceneConfig = SceneConfig
         moving_mocap = int(model.body_mocapid[moving_body])
     robot_geoms = (model.geom_bodyid != 0) & ~np.isin(model.geom_bodyid, [tray_body, ball_body, moving_body])
     if scene.cameras:
-        from storm_jax.sim.perception import check_ray_geoms  # (that module imports this one)
-
         check_ray_geoms(model)
     mjx_model = _import_mjx().put_model(model)
     return Plant(

@@ -5,6 +5,7 @@
 
 `Task` (base.py) is the interface; `ReachTask` (reach.py) reaches a `Goal` pose, optionally among
 obstacles (its collision costs read `goal.world` / `goal.voxel_sdf`). A new task is a new module.
+`metrics.py`: the reach / hold / settle metrics of closed-loop episodes (`ReachTask.metrics`).
 """
 
 from storm_jax.tasks.base import Task

@@ -19,9 +19,10 @@ import numpy as np
 from flax import struct
 
 from storm_jax.costs.base import CostTerm
-from storm_jax.costs.terms import PostureCost, reacher_costs
+from storm_jax.costs.terms import PostureCost, default_min_manipulability, reacher_costs
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.tasks.base import Task, concrete
+from storm_jax.tasks.metrics import episode_metrics
 from storm_jax.world.primitives import PrimitiveWorld
 from storm_jax.world.voxel import VoxelSDF
 
@@ -96,7 +97,6 @@ def ik_posture(chain: KinematicChain, goal: Goal, near, key=None, config=None) -
     import jax
 
     from storm_jax.costs.collision import default_spheres_file
-    from storm_jax.goals import default_min_manipulability  # goals imports this module
     from storm_jax.ik import IKConfig, solve_ik
 
     if config is None:
@@ -181,7 +181,7 @@ def check_goal(chain: KinematicChain, goal) -> Goal:
 
 @dataclasses.dataclass(frozen=True)
 class ReachTask(Task):
-    """Reach a `Goal` pose; success is judged by storm_jax.sim.episode_metrics (held to the end).
+    """Reach a `Goal` pose; success is judged by storm_jax.tasks.metrics.episode_metrics (held to the end).
 
     costs: default `reach_costs()`: STORM's reacher set (pose 100 / 25, stop, joint bounds,
     manipulability) and a posture term (weight 300) that acts only on goals with an IK posture
@@ -205,6 +205,4 @@ class ReachTask(Task):
         return {"goal_position": params.position, "goal_quaternion": params.quaternion}
 
     def metrics(self, log, chain: KinematicChain) -> dict:
-        from storm_jax.sim.metrics import episode_metrics
-
         return episode_metrics(log, chain)

@@ -293,7 +293,7 @@ def sample_goal_set(robot, name: str, count: int, seed: int, start, *,
     whose floor, table and obstacles the configurations must not penetrate (default
     SceneConfig(): the floor), nor the robot itself when its self_collision is on.
     min_manipulability: the manipulability threshold of the goals (e.g.
-    `default_min_manipulability(costs)`); the "hard" set's low-manipulability goals lie below it
+    `storm_jax.costs.terms.default_min_manipulability(costs)`); the "hard" set's low-manipulability goals lie below it
     (it must exceed LOW_MANIPULABILITY_FLOOR there). collision_tolerance [m]: the penetration depth
     that counts as a collision (default: the checker's, 1 mm). Raises RuntimeError when
     `max_tries` candidates do not give `count` goals.
@@ -352,15 +352,3 @@ def sample_goal_set(robot, name: str, count: int, seed: int, start, *,
     configurations.setflags(write=False)
     return GoalSet(name=name, seed=int(seed), version=GOAL_SET_VERSION, goals=tuple(goals),
                    configurations=configurations, kinds=tuple(kinds), rejected=rejected, tries=tries)
-
-
-def default_min_manipulability(costs) -> float:
-    """The threshold of the active manipulability cost in `costs` (0 if none).
-
-    Below it that cost pulls the arm away from the goal configuration, so benchmarks sample goals
-    above it.
-    """
-    from storm_jax.costs.terms import ManipulabilityCost
-
-    thresholds = [term.threshold for term in costs if isinstance(term, ManipulabilityCost) and term.active]
-    return thresholds[0] if thresholds else 0.0

@@ -1,4 +1,5 @@
-"""Where the robot descriptions shipped with storm_jax live, and shortcuts to load them.
+"""Where the robot descriptions shipped with storm_jax live (the shortcuts that load them,
+`load_panda` and its kind, are in `storm_jax.robot.robot`).
 
 The repository keeps them in its top-level `robots/` folder; an installed wheel carries the same
 files as `storm_jax/robots/` (pyproject.toml maps one onto the other), so `robots_dir()` finds
@@ -10,9 +11,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from storm_jax.robot.chain import KinematicChain
-
-_PACKAGE = Path(__file__).resolve().parent
+_PACKAGE = Path(__file__).resolve().parent.parent  # storm_jax/
 
 
 def robots_dir() -> Path:
@@ -49,25 +48,3 @@ def robot_file(*parts: str) -> Path:
     if not path.exists():
         raise FileNotFoundError(f"robot file not found: {path}")
     return path
-
-
-def _shipped_chain(name: str, end_effector_link: str | None = None, **kwargs) -> KinematicChain:
-    # Imported here: storm_jax.robot.robot imports this module lazily the other way round.
-    from storm_jax.robot.robot import load_robot
-
-    return load_robot(name, end_effector_link=end_effector_link, **kwargs).chain
-
-
-def load_panda(end_effector_link: str = "panda_tcp", **kwargs) -> KinematicChain:
-    """The Franka Panda arm's chain (7 joints); `load_robot("franka_panda")` gives the whole robot."""
-    return _shipped_chain("franka_panda", end_effector_link, **kwargs)
-
-
-def load_point_robot(**kwargs) -> KinematicChain:
-    """The 2-D holonomic point robot's chain (two slides) of the paper's Fig. 3."""
-    return _shipped_chain("point_robot", **kwargs)
-
-
-def load_planar_arm(**kwargs) -> KinematicChain:
-    """A 3-link planar arm with a slide, used by the tests to show nothing is Panda-specific."""
-    return _shipped_chain("planar_arm", **kwargs)
