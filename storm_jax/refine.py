@@ -115,13 +115,13 @@ class RefineConfig:
         return self.steps > 0
 
 
-def integrator_preconditioner(dt, discount, relative_damping: float = 1e-3) -> np.ndarray:
+def integrator_preconditioner(dt, discount, relative_damping: float) -> np.ndarray:
     """[H, H] (A^T diag(discount) A + lambda I)^-1, A [H, H] the map from a joint's accelerations to
     its positions under storm_jax.integrate (q_h = sum_k A[h, k] u_k + terms of the start state).
 
     A cost of the positions has the gradient A^T dc/dq in the accelerations: an early acceleration
     moves every later position, a late one almost none, so a plain gradient step is dominated by
-    the early controls (A^T A is ill-conditioned: its condition number is ~1e6 for STORM's
+    the early controls (A^T A is ill-conditioned: its condition number is ~5e7 for STORM's
     schedule). This matrix undoes that structure, so a step acts like one on the positions.
     lambda = relative_damping x the largest diagonal entry keeps the late controls (which move
     no position within the horizon) from being amplified without bound.
