@@ -485,8 +485,11 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
             )
         return command, carried, info
 
+    # only the grid L-BFGS reads it (refine_plan ignores it for Adam and the zoom search)
+    grid_lbfgs = config.refine.method == "lbfgs" and config.refine.line_search == "grid"
     preconditioner = (integrator_preconditioner(dt, np.asarray(discount), config.refine.damping)
-                      if config.refine.enabled and config.refine.preconditioner == "integrator" else None)
+                      if config.refine.enabled and grid_lbfgs and config.refine.preconditioner == "integrator"
+                      else None)
 
     def in_gradient(term) -> bool:
         return term.differentiable and term.name not in config.refine.exclude_from_gradient
