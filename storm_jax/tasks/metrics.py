@@ -116,7 +116,7 @@ def reach_metrics(position_error, orientation_error, dt: float, position_toleran
 
 
 def limit_violation(values, lower, upper) -> np.ndarray:
-    """Largest excursion of values [..., steps, dof] outside [lower, upper] [dof]; 0 if none. [...]"""
+    """Largest excursion of values [..., steps, dof] outside [lower, upper] (each [dof]); 0 if none. [...]"""
     values = np.asarray(values, np.float64)
     lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
     excess = np.maximum(np.maximum(values - upper, lower - values), 0.0)
