@@ -71,3 +71,6 @@ nav:
       - Baselines and IK: api/baselines.md
       - Plants (sim): api/sim.md
       - Building blocks: api/blocks.md
+
+exclude_docs: |
+  render_results.py

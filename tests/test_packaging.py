@@ -163,7 +163,7 @@ def test_core_dependencies_are_minimal_and_dev_holds_every_extra():
     names = [requirement.split(">")[0].split("<")[0].split("=")[0] for requirement in project["dependencies"]]
     assert names == ["numpy", "jax", "jaxlib", "flax", "yourdfpy", "optax"]
     extras = project["optional-dependencies"]
-    for extra in ("sim", "experiments"):
+    for extra in ("sim", "experiments", "docs"):
         missing = [requirement for requirement in extras[extra] if requirement not in extras["dev"]]
         assert not missing, f"dev lacks {extra}'s {missing}"
 
