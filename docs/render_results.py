@@ -521,6 +521,10 @@ def render_all() -> dict[Path, str]:
     return pages
 
 
+def shown(path: Path) -> Path:
+    return path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="exit 1 if a committed page differs from the JSON")
@@ -529,13 +533,13 @@ def main() -> int:
     if args.check:
         stale = [path for path, text in pages.items() if not path.exists() or path.read_text() != text]
         for path in stale:
-            print(f"{path.relative_to(ROOT)} differs from what the measurements give: "
+            print(f"{shown(path)} differs from what the measurements give: "
                   "run python docs/render_results.py", file=sys.stderr)
         return 1 if stale else 0
     RESULTS.mkdir(parents=True, exist_ok=True)
     for path, text in pages.items():
         path.write_text(text)
-        print(f"wrote {path.relative_to(ROOT)}")
+        print(f"wrote {shown(path)}")
     return 0
 
 

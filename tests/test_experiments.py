@@ -190,17 +190,17 @@ def test_readme_loop_example_runs():
 
 
 def test_readme_collision_example_runs():
-    """The README's collision block, run on its own, builds a controller, a goal carrying the
+    """The collision page's block (docs/collision.md), run on its own, builds a controller, a goal carrying the
     scene's world and the MJX plant of the same scene, and runs the closed loop on it."""
     import re
 
     import numpy as np
 
-    text = (ROOT / "README.md").read_text()
-    block = re.search(r"## Collision avoidance\n\n```python\n(.*?)```", text, re.S)
-    assert block is not None, "README lost its collision example"
+    text = (ROOT / "docs" / "collision.md").read_text()
+    block = re.search(r"^# Collision avoidance\n\n```python\n(.*?)```", text, re.S | re.M)
+    assert block is not None, "docs/collision.md lost its collision example"
     namespace = {}
-    exec(compile(block.group(1), "README.md", "exec"), namespace)  # on its own, as written
+    exec(compile(block.group(1), "docs/collision.md", "exec"), namespace)  # on its own, as written
     controller, goal, plant, log = namespace["controller"], namespace["goal"], namespace["plant"], namespace["log"]
     assert int(goal.world.box_mask.sum()) == 1 and int(goal.world.sphere_mask.sum()) == 1
     assert plant.model.ngeom == 82 + 1 + 2  # robot spheres, floor, the two obstacles
@@ -232,24 +232,26 @@ def test_readme_task_and_plant_examples_run():
     assert abs(log.ee_positions[0, -1, 2] - 0.35) < 0.03  # the hand followed the lowered height
 
 
-# README sections whose python blocks the tests here run, each with checks of what the block does;
-# test_every_other_readme_python_block_runs runs the rest.
+# Sections (of the README and the docs/ topic pages) whose python blocks the tests here run, each
+# with checks of what the block does; test_every_other_readme_python_block_runs runs the rest.
 README_SECTIONS_WITH_THEIR_OWN_TEST = ("Use it from your own loop", "Robots, tasks, plants",
                                        "Conventions: units, frames, timing, what to send to the robot",
                                        "Collision avoidance")
 
 
 def readme_python_blocks() -> list[tuple[str, str]]:
-    """(section heading, code) of every python block of the README, in order."""
+    """(section heading, code) of every python block of the README and of the docs/ topic pages,
+    in order (a page's blocks under its latest heading of any level up to ###)."""
     import re
 
-    blocks, section = [], None
-    text = (ROOT / "README.md").read_text()
-    for match in re.finditer(r"^## (.+?)$|^```python\n(.*?)^```", text, re.S | re.M):
-        if match.group(1) is not None:
-            section = match.group(1).strip()
-        else:
-            blocks.append((section, match.group(2)))
+    blocks = []
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        section = None
+        for match in re.finditer(r"^#{1,3} (.+?)$|^```python\n(.*?)^```", page.read_text(), re.S | re.M):
+            if match.group(1) is not None:
+                section = match.group(1).strip()
+            else:
+                blocks.append((section, match.group(2)))
     return blocks
 
 
@@ -276,7 +278,7 @@ def test_every_other_readme_python_block_runs():
     assert set(README_SECTIONS_WITH_THEIR_OWN_TEST) <= sections, "a README section lost its python block"
     for section, code in blocks:
         if section not in README_SECTIONS_WITH_THEIR_OWN_TEST:
-            exec(compile(code, f"README.md ({section})", "exec"), {})  # each block on its own, as written
+            exec(compile(code, f"docs ({section})", "exec"), {})  # each block on its own, as written
 
 
 def test_obstacles_script_writes_its_table_plot_and_recording(tmp_path):
