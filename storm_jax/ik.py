@@ -5,8 +5,8 @@ shrunk by a margin; the solution kept is the converged one nearest to a referenc
 (typically the robot's current one). The reaching task uses it for its posture: a sampling MPC
 that only sees the end-effector pose gets stuck where reaching the goal needs a detour in joint
 space (a wrist that has to unwind the long way past its limit, an elbow on the wrong side); a
-joint-space pull toward a nearby IK solution removes those local minima (README, "Control
-quality").
+joint-space pull toward a nearby IK solution removes those local minima
+(docs/control-quality.md).
 
 Everything here is float32, jitted once per (chain, IKConfig), and written for one seed, vmapped.
 """

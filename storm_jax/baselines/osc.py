@@ -85,7 +85,7 @@ class OSCGains:
 
     Stiffnesses in 1/s^2 and dampings in 1/s: they act on accelerations (the task through Lambda,
     the posture through M), so they are the same for a light and a heavy arm. Critical damping is
-    2 sqrt(stiffness). Tuned on the benchmark's seed 0 (README, "Controllers compared").
+    2 sqrt(stiffness). Tuned on the benchmark's seed 0 (docs/baselines.md).
     """
 
     position_stiffness: float = 64.0  # [1/s^2]

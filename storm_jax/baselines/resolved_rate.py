@@ -66,7 +66,7 @@ from storm_jax.types import JointCommand, RobotState
 class ResolvedRateGains:
     """The resolved-rate gains (a pytree of [] float32 in the params; Python floats in the config).
 
-    Tuned on the benchmark's seed 0 (README, "Controllers compared").
+    Tuned on the benchmark's seed 0 (docs/baselines.md).
     """
 
     position_gain: float = 4.0  # [1/s] twist per metre of position error

@@ -152,10 +152,9 @@ def default_min_manipulability(costs) -> float:
 def gram_determinant(gram: jnp.ndarray) -> jnp.ndarray:
     """det of symmetric positive semi-definite matrices [..., n, n] by an unrolled LDL^T.
 
-    jnp.linalg.det (an LU factorisation per matrix through LAPACK) and batched `@` made this cost
-    73% of a 500 x 30 step on the CPU (13.9 of 19 ms); elementwise arithmetic over the static n is
-    ~15x cheaper. A pivot below float32 round-off of the largest diagonal entry counts as 0 (a
-    singular matrix gives 0, never NaN).
+    Element-wise arithmetic over the static n, much cheaper on the CPU than an LU factorisation
+    per matrix (docs/decisions.md has the measurement). A pivot below float32 round-off of the
+    largest diagonal entry counts as 0 (a singular matrix gives 0, never NaN).
     """
     n = gram.shape[-1]
     scale = jnp.max(jnp.stack([gram[..., i, i] for i in range(n)], -1), -1)
@@ -263,8 +262,8 @@ class ToolAxisCost(CostTerm):
     """
 
     name: ClassVar[str] = "tool_axis"
-    # 3000: next to tracking_task's position weight 1000, 300 let the axis leave a 5 degree cone by
-    # up to 4.3 degrees (26 % of the steps); 3000 by 0.02 (experiments/orient.py, 2026-12-15)
+    # 3000: next to tracking_task's position weight 1000 a weaker cone is left noticeably
+    # (docs/decisions.md)
     weight: float = 3000.0
     axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     direction: tuple[float, float, float] = (0.0, 0.0, -1.0)

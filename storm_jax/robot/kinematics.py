@@ -25,9 +25,7 @@ class LinkPoses(NamedTuple):
 def matmul3(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     """[..., 3, 3] @ [..., 3, 3] as broadcast-multiply-and-sum.
 
-    Measured with experiments/bench_kinematics.py (Panda FK + Jacobian, 500 x 30 configurations,
-    2-core CPU, jax 0.9.2): 3.3 ms this way vs 4.1 ms with `@` (1.23x; 1.56x with XLA's default
-    CPU flags). At 50 x 30 `@` was slightly faster, at MPC sizes this form wins.
+    Faster than `@` on the CPU at the controller's sizes (docs/decisions.md).
     """
     return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
 

@@ -115,12 +115,10 @@ def ik_posture(chain: KinematicChain, goal: Goal, near, key=None, config=None) -
 def reach_costs() -> tuple[CostTerm, ...]:
     """ReachTask's default terms: `reacher_costs()` and PostureCost(weight=300).
 
-    The posture term pulls toward the goal's IK posture (make_goal(..., posture_near=q)). On the
-    global goal set (seed 0, 32 goals, kinematic plant, 2026-12-15, 3 sampling iterations) weight
-    30 took the goals held to the end from 25 to 30-31; 100 / 300 / 1000 held 32/32 with median
-    times to reach 1.64 / 1.61 / 1.57 s (30: 1.76 s): a strong pull to one IK branch keeps the arm
-    out of the local minima where the position is reached with the wrist on the wrong side (README,
-    "Control quality"). Goals without a posture (posture_weight 0) are unaffected.
+    The posture term pulls toward the goal's IK posture (make_goal(..., posture_near=q)): a strong
+    pull to one IK branch keeps the arm out of the local minima where the position is reached with
+    the wrist on the wrong side (docs/decisions.md has the weights measured). Goals without a
+    posture (posture_weight 0) are unaffected.
     """
     return reacher_costs() + (PostureCost(weight=300.0),)
 
@@ -140,7 +138,7 @@ def ik_postures(chain: KinematicChain, goals, near, seed: int = 0, config=None) 
 
 
 # the IK posture keeps this factor above the manipulability cost's threshold: a posture right at
-# the threshold would sit on that cost's step (measured on the global goal set, issue 11 notes)
+# the threshold would sit on that cost's step (docs/decisions.md)
 IK_MANIPULABILITY_MARGIN = 1.1
 # points checked on the straight joint path from the current joints to each IK solution: on the
 # global goal set (seed 0) one goal's nearest solution lay across the arm's own links (2.5 cm deep

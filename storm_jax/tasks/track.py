@@ -63,14 +63,9 @@ def tracking_task() -> ReachTask:
 
     The pose cost is linear in the distance: at 100 / m a 1 cm lag costs 1 per step, within the
     MPPI temperature (1), so the sampled plans cannot tell 1 cm from 3 cm behind a moving target.
-    Measured (kinematic plant, defaults 500 x 30 x 3, 0.15 m circle at 10 s per lap, noise-free
-    perception with prediction, 6 s, 2026-12-15; the runtime-weight sweep of one compiled loop):
-    position weight 100 -> median distance to the target 8.4 cm, 300 -> 1.4 cm, 1000 -> 1.1 cm,
-    3000 (orientation 75) -> 1.2 cm; without prediction 5.3 cm at 1000. Tuned on that circle only.
-    The price is orientation: holding the start orientation while the hand circles costs position
-    (same runs, position weight 1000, orientation weight 25 / 100 / 250 / 500: 1.1 / 1.3 / 3.4 / 4.4
-    cm behind, median orientation error 0.23 / 0.095 / 0.006 / 0.002 rad). 25 keeps the reacher's
-    orientation weight; raise it (a runtime weight) where the orientation matters more.
+    Holding the start orientation while the hand moves costs position, so the orientation weight
+    stays the reacher's 25; raise it (a runtime weight) where the orientation matters more. The
+    weights measured: docs/decisions.md.
     """
     return ReachTask(costs=(GoalPoseCost(position_weight=1000.0), StopCost(), JointBoundsCost(), ManipulabilityCost()))
 

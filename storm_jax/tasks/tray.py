@@ -122,10 +122,8 @@ class BallOnTrayCost(CostTerm):
 
     name: ClassVar[str] = "ball_on_tray"
     weight: float = 1.0
-    # measured (2026-12-15, MJX, 200 particles, ball 4 cm off the centre of a still tray): with
-    # centre 300 / velocity 30 and a 0.6 s prediction the ball rolled out to 10 cm in 2 s (the
-    # first 0.3 s of 0.02 s steps dominate, where the speed a tilt gives costs more than the
-    # distance it gains); with a 1.5 s prediction 2.2 cm after 2 s, and with 1000 / 100 0.5 cm
+    # a short prediction is dominated by its first steps, where the speed a tilt gives costs more
+    # than the distance it gains; these weights and 1.5 s kept the ball centred (docs/decisions.md)
     centre_weight: float = 1000.0
     velocity_weight: float = 100.0
     edge_weight: float = 3000.0
@@ -134,9 +132,8 @@ class BallOnTrayCost(CostTerm):
     tray: Tray = Tray()
     # True: the ball also lags the tray's own in-plane acceleration, (5/7) (g_t - a_t), a_t from
     # the planned joint accelerations (J q'' at the tray centre; the velocity-product term J' q' is
-    # left out). False: the paper's model, gravity alone. Measured (MJX, 20 episodes, 3 tray
-    # targets, ball from the centre, 2026-12-15): the paper's model let the ball wander to 6.7 cm
-    # (5 of 20 episodes within 2 cm throughout); with the tray's acceleration 0.8-1.7 cm, 20 of 20
+    # left out). False: the paper's model, gravity alone, which lets the ball wander farther
+    # (docs/decisions.md)
     tray_acceleration: bool = True
 
     def ball_accelerations(self, rollout: Rollout) -> jnp.ndarray:
@@ -163,9 +160,8 @@ class BallOnTrayCost(CostTerm):
 def tray_costs(tray: Tray = Tray(), tray_acceleration: bool = True) -> tuple[CostTerm, ...]:
     """TrayTask's default terms: the hand's pose (position 300 / m; orientation 5, low, so the ball
     term can tilt the tray), stop, joint bounds, manipulability, and the ball (`tray_acceleration`:
-    see BallOnTrayCost). Position weight measured with the tray's acceleration in the model (MJX,
-    20 episodes, ball from the centre, 2026-12-15): 100 -> ball within 0.8 cm, tray 10.4 cm from its
-    targets at the end of a 2.5 s dwell (median); 300 -> 1.7 cm, 2.7 cm; 1000 -> 5.6 cm, 0.2 cm."""
+    see BallOnTrayCost). The position weight trades the ball's stillness against the tray's
+    progress to its targets (docs/decisions.md)."""
     return (GoalPoseCost(position_weight=300.0, orientation_weight=5.0), StopCost(), JointBoundsCost(),
             ManipulabilityCost(), BallOnTrayCost(tray=tray, tray_acceleration=tray_acceleration))
 

@@ -89,8 +89,8 @@ def query_sdf(sdf: VoxelSDF, points: jnp.ndarray, corners: jnp.ndarray | None = 
     """Trilinearly interpolated signed distance [...] at points [..., 3].
 
     corners: `cell_corners(sdf)`, or None to read the 8 corners from the grid (8 gathers per
-    point, each from a flat index). With the table, one gather per point: on the 2-core CPU the
-    controller's voxel cost (74 spheres x 200 particles x 20 steps) is ~2x faster with it.
+    point, each from a flat index). With the table, one gather per point, which makes the
+    controller's voxel cost faster (docs/decisions.md).
     """
     points = jnp.asarray(points, jnp.float32)
     nx, ny, nz = sdf.values.shape
@@ -186,8 +186,8 @@ def _lower_envelope(squared: jnp.ndarray, axis: int) -> jnp.ndarray:
     """d(x) = min_i squared(i) + (x - i)^2 along `axis`: one separable pass of the exact EDT.
 
     Brute force over the row's n sources, unrolled: n element-wise min-adds over the whole grid
-    (n^4 work for an n^3 grid), which XLA fuses into one loop. Measured on the 2-core CPU (64^3,
-    both transforms): 29 ms unrolled, 60 ms as a fori_loop, 190 ms as a [.., n, n] broadcast-and-reduce.
+    (n^4 work for an n^3 grid), which XLA fuses into one loop: faster on the CPU than a fori_loop
+    or a [.., n, n] broadcast-and-reduce (docs/decisions.md).
     """
     squared = jnp.moveaxis(squared, axis, 0)
     n = squared.shape[0]
