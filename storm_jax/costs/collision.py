@@ -55,7 +55,7 @@ class RobotCollisionModel(NamedTuple):
     pair_radii: np.ndarray  # [pairs] r_i + r_j (numpy: safe to cache, a constant under jit)
     # The same pairs as rows: sphere i against the contiguous slice lo:hi of spheres, with
     # offsets[i, lo:hi] = r_i + r_j for a pair and -FAR for a non-pair inside the slice.
-    # Slices are ~2x faster than a gather of every pair on the CPU.
+    # Slices are faster than a gather of every pair on the CPU (docs/decisions.md).
     rows: tuple  # ((i, lo, hi), ...)
     offsets: np.ndarray  # [spheres, spheres]
 
@@ -227,8 +227,8 @@ class SelfCollisionCost(CostTerm):
     """
 
     name: ClassVar[str] = "self_collision"
-    # left out of the refinement's gradient, still judged (storm_jax.refine: its unrolled reverse
-    # mode compiles for minutes on the CPU)
+    # left out of the refinement's gradient, still judged: its unrolled reverse mode compiles for
+    # minutes on the CPU (docs/decisions.md)
     differentiable: ClassVar[bool] = False
     weight: float = 5000.0
     margin: float = 0.02
@@ -253,8 +253,8 @@ class LinkSphereCost(CostTerm):
     Cost per step: weight * sum over links of max(0, worst sphere penetration + margin).
     """
 
-    # left out of the refinement's gradient, still judged (storm_jax.refine: the reverse mode of the
-    # shape-by-shape distances compiled for minutes and past 17 GB on the CPU)
+    # left out of the refinement's gradient, still judged: the reverse mode of the shape-by-shape
+    # distances compiles too long and too large on the CPU (docs/decisions.md)
     differentiable: ClassVar[bool] = False
     weight: float = 5000.0
     margin: float = 0.02

@@ -77,7 +77,7 @@ def posed_sphere_groups(spheres: LinkSpheres, link_positions: jnp.ndarray,
     centre = p_link + R_link c with the link-frame centres c as constants, one group per link that
     has spheres (static loop), as coordinate planes. Per-link planes let a cost reduce each link
     without concatenating or gathering: XLA then fuses pose -> distance -> per-link max into one
-    loop (on the CPU ~4x faster than the [..., spheres, 3] layout for the world cost).
+    loop (faster on the CPU than a [..., spheres, 3] layout: docs/decisions.md).
     """
     links = np.asarray(spheres.link_indices)
     local = np.asarray(spheres.centres, np.float32)

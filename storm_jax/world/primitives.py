@@ -120,8 +120,8 @@ def make_world(spheres=(), boxes=(), capsules=(), table_height: float | None = N
 
 
 # The distance functions work on coordinate planes x, y, z (each [...]) with a static loop over
-# the shapes (counts are small and static): on the CPU this is ~30x faster than [..., K, 3] arrays
-# with a trailing axis of 3. `world_signed_distance_xyz` keeps a running minimum (no stacked
+# the shapes (counts are small and static): on the CPU much faster than [..., K, 3] arrays with a
+# trailing axis of 3 (docs/decisions.md). `world_signed_distance_xyz` keeps a running minimum (no stacked
 # [..., K] intermediate), so XLA fuses a whole world query into one loop.
 
 
