@@ -75,5 +75,14 @@ def test_every_relative_link_names_an_existing_file():
     assert checked > 20 and not broken, broken
 
 
+def test_every_code_fence_is_closed():
+    """An unclosed fence swallows the rest of a page (and its python blocks would not run)."""
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]:
+        fences = [line for line in page.read_text().splitlines() if line.lstrip().startswith("```")]
+        assert len(fences) % 2 == 0, page
+        opening = fences[0::2]
+        assert all(line.strip() != "```" for line in opening), f"{page}: a fence opens without a language"
+
+
 def test_readme_is_a_guide_of_at_most_400_lines():
     assert len((ROOT / "README.md").read_text().splitlines()) <= 400
