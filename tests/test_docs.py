@@ -11,8 +11,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -46,8 +44,7 @@ def test_results_check_fails_on_a_stale_page(tmp_path, monkeypatch):
 
 
 def test_mkdocs_builds_strict(tmp_path):
-    pytest.importorskip("mkdocs")
-    pytest.importorskip("mkdocstrings_handlers.python")
+    """mkdocs and mkdocstrings come with `.[dev]` (the `docs` extra): missing, this fails, not skips."""
     result = run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")])
     assert result.returncode == 0, f"mkdocs build --strict failed:\n{result.stdout}\n{result.stderr}"
     assert (tmp_path / "site" / "api" / "controller" / "index.html").stat().st_size > 10_000  # docstrings rendered
