@@ -510,10 +510,12 @@ def run_stages(args, chain, start, meta):
     warmup = args.warmup if args.warmup is not None else (1 if args.tiny else 5)
     info = (args.info or ["full"])[0]
     config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info)
+    # the controller's own stages (storm_jax.controller), each on its setup
+    from storm_jax.controller import (discounted, discounted_costs, mppi_update, particle_controls, particle_noise,
+                                      rollout, shift, step_outputs, trajectory_costs)
     controller = sj.make_mpc(chain, config, sj.ReachTask(costs=cost_stack(stack)))
-    dof, sampled = chain.dof, config.num_sampled_particles
-    dt = jnp.asarray(controller.dt)
-    discount = jnp.asarray(config.gamma ** np.arange(horizon), jnp.float32)
+    setup, dof, sampled = controller.setup, chain.dof, config.num_sampled_particles
+    dt, discount = jnp.asarray(setup.dt), setup.discount
     print(f"stages of one step: {particles} particles x horizon {horizon}, {iterations} iteration(s), "
           f"cost stack {stack} ({', '.join(t.name for t in controller.task.costs if t.active)}); {calls} calls each")
 
@@ -527,27 +529,24 @@ def run_stages(args, chain, start, meta):
     keys = list(jax.random.split(jax.random.key(args.seed), 8))
 
     def sample(key, policy):
-        return controller.particle_controls(controller.shift(policy),
-                                            sample_noise(config.sampler, key, sampled, horizon, dof),
-                                            state.joint_velocities)
+        return particle_controls(setup, shift(setup, policy), particle_noise(setup, key), state.joint_velocities)
 
     def kinematics(q):
         position, rotation, jac = sj.pose_and_jacobian(chain, q)
         return position, rotation, jac
 
     def rollouts_of(state, controls):
-        return jax.vmap(controller.rollout, in_axes=(None, 0))(state, controls)
+        return jax.vmap(lambda s, u: rollout(setup, s, u), in_axes=(None, 0))(state, controls)
 
     def total_costs(rollouts, goal):
-        _, per_step = jax.vmap(controller.trajectory_costs, in_axes=(0, None, None))(rollouts, goal, weights)
-        return (per_step * discount).sum(-1)
+        _, per_step = jax.vmap(lambda r: trajectory_costs(setup, r, goal, weights))(rollouts)
+        return discounted(setup, per_step)
 
     def update(policy, controls, totals):
-        return controller.update(policy, controls, totals, temperature)
+        return mppi_update(setup, policy, controls, totals, temperature)
 
     def epilogue(state, policy, controls, totals, goal):
-        return controller.step_outputs(state, policy, jax.random.key(0), controls, totals,
-                                       params.replace(task_params=goal))
+        return step_outputs(setup, state, policy, jax.random.key(0), controls, totals, params.replace(task_params=goal))
 
     # materialised inputs of the later stages
     controls = jax.jit(sample)(keys[0], policy)
@@ -581,8 +580,8 @@ def run_stages(args, chain, start, meta):
                   lambda r, g, term=term: (jax.vmap(lambda x: term(x, g, chain))(r) * discount).sum(-1),
                   [(rollouts, goal)], "detail")
     stage("costs: all terms, discounted totals", total_costs, [(rollouts, goal)], "step")
-    stage("rollout + all costs, fused (controller.discounted_costs)",
-          lambda s, u, g: controller.discounted_costs(s, g, weights, u)[1], [(state, controls, goal)], "detail")
+    stage("rollout + all costs, fused (discounted_costs)",
+          lambda s, u, g: discounted_costs(setup, s, g, weights, u)[1], [(state, controls, goal)], "detail")
     stage("MPPI update (weights, mean, covariance)", update, [(policy, controls, totals)], "step")
     shown = {"full": f"top-k, {config.num_top_paths + 2} rollouts, mean costs", "costs": "argmin, 1 rollout, mean costs",
              "none": "the command only"}[info]

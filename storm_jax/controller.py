@@ -25,15 +25,21 @@ executables across processes, turn on JAX's persistent compilation cache yoursel
 first compile, e.g. `jax.config.update("jax_compilation_cache_dir", "/tmp/jax-cache")`: storm_jax
 sets no JAX option.
 
-`make_mpc` composes the pipeline's stages, each exposed on the returned `Controller` (the latency
-benchmark times these same functions): `rollout` (integration + kinematics of one particle),
+The step is composed of module-level stages, each a plain function of the controller's static
+`MPCSetup` (computed once by `make_setup`; `controller.setup`) and pytrees, with its shapes in its
+docstring: `start_state` (feedback correction), `particle_noise` + `particle_controls` (sampled,
+mean, null and brake particles), `rollout` (integration + kinematics of one particle),
 `trajectory_costs` (the task's terms, with the terminal ones), `discounted_costs` (all particles),
-`particle_controls` (sampled, mean, null and brake particles), `update` (the MPPI update) and
-`shift` (the warm start), and `step_outputs` (command, carried params and diagnostics).
+`mppi_update`, `mppi_iteration` / `optimise` (the MPPI loop), `refine` (storm_jax.refine),
+`shift` (the warm start), `step_outputs` (command, carried params, diagnostics) and `mpc_step`
+(all of them). `make_mpc` checks its inputs, builds the setup and jits `mpc_step` bound to it; the
+latency benchmark times the same stages, e.g. `rollout(controller.setup, state, controls)`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import warnings
 from typing import Any, Callable, NamedTuple
 
@@ -234,32 +240,7 @@ def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> RobotS
     return RobotState(q, qd, qdd)
 
 
-class Controller(NamedTuple):
-    """A built controller: pure functions closed over a chain, a task and a static config."""
-
-    init: Callable  # (state, task_params, key, weights=None, temperature=None) -> MPCParams (checked)
-    step: Callable  # (state, params) -> (JointCommand, MPCParams, StepInfo): checks inputs, then mpc_step
-    mpc_step: Callable  # the same, jitted, no checks
-    step_batch: Callable  # (states, params) stacked [B, ...]: checks the batch, then jax.vmap(mpc_step), jitted
-    # (state, params, batch=False, donate_params=False) -> the step compiled ahead of time for these
-    # example inputs (checked as step / step_batch check them): see `compile_step` below
-    compile: Callable
-    with_weights: Callable  # (params, weights={name: {field: value}}, temperature=None) -> MPCParams (checked)
-    default_weights: Callable  # () -> {name: {field: value}} the task's configured weights
-    rollout: Callable  # (state, controls [H, dof]) -> Rollout
-    trajectory_costs: Callable  # (rollout, task_params, weights) -> ({name: [H]}, total [H])
-    discounted_costs: Callable  # (state, task_params, weights, controls [P, H, dof]) -> (rollouts, [P])
-    particle_controls: Callable  # (policy, noise [sampled, H, dof], start velocities [dof]) -> [P, H, dof]
-    update: Callable  # (policy, controls [P, H, dof], costs [P], temperature) -> policy (the MPPI update)
-    shift: Callable  # (policy) -> policy shifted one control period (the warm start)
-    step_outputs: Callable  # (state, policy, key, controls, totals, params) -> mpc_step's outputs
-    config: MPCConfig
-    task: Task
-    chain: KinematicChain
-    dt: np.ndarray  # [horizon]
-
-
-def _check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, Any]:
+def check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, Any]:
     """Validates runtime weights against the task's active terms; returns float32 arrays."""
     terms = task.weighted_terms()
     if not isinstance(weights, dict):
@@ -294,6 +275,462 @@ def _check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, 
     return checked, (None if temperature is None else jnp.asarray(temperature, jnp.float32))
 
 
+# ---------------------------------------------------------------------------------------------
+# What make_mpc computes once
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MPCSetup:
+    """The static part of a controller, computed once by `make_setup` from (chain, config, task).
+
+    Every stage below takes it as its first argument. The jitted step closes over it, so its
+    arrays are compile-time constants, never traced arguments (changing one means a new
+    controller). `eq=False`: compared and hashed by identity (it holds arrays).
+    """
+
+    chain: KinematicChain
+    config: MPCConfig
+    task: Task
+    dt: np.ndarray  # [horizon] rollout time steps (integrate.dt_schedule)
+    discount: jnp.ndarray  # [horizon] gamma ** h
+    acceleration_limit: jnp.ndarray  # [dof] the chain's limits, clamped by MPCConfig.max_acceleration
+    noise_bank: jnp.ndarray | None  # [sampled, horizon, dof] SamplerConfig.fixed_bank's noise, else None
+    time_shift: jnp.ndarray | None  # [horizon, horizon] shift_mode "time"'s matrix, else None
+    noise_scale: jnp.ndarray  # [sampled, 1, 1] each sampled particle's noise scale (MPCConfig.noise_scales)
+    brake_profiles: jnp.ndarray  # [brakes, horizon] (brake_profile)
+    terminal_names: dict  # {terminal term name: its weights' key "terminal_<name>"}
+    refine_preconditioner: np.ndarray | None  # [horizon, horizon] for the grid L-BFGS, else None
+    refined_costs: tuple  # the task's terms in the refinement's gradient
+    refined_terminal_costs: tuple
+    reach_centre: np.ndarray  # [3] the sphere the end-effector can reach (kinematics.reach_sphere)
+    reach_radius: float
+
+    @property
+    def horizon(self) -> int:
+        return self.config.horizon
+
+    @property
+    def dof(self) -> int:
+        return self.chain.dof
+
+    @property
+    def keeps_particles(self) -> bool:
+        """Whether the last iteration's particles leave the MPPI loop: only when the epilogue reads
+        them, for diagnostics (info "costs" / "full") or the best particle's command."""
+        return self.config.info != "none" or self.config.command_from == "best"
+
+    @property
+    def refines_every_term(self) -> bool:
+        """Every term is differentiated: the refined objective is the full cost, no separate score."""
+        return (len(self.refined_costs) == len(self.task.costs)
+                and len(self.refined_terminal_costs) == len(self.task.terminal_costs))
+
+
+def make_setup(chain: KinematicChain, config: MPCConfig, task: Task) -> MPCSetup:
+    """The MPCSetup of a checked (chain, config, task); a ValueError if a joint has no acceleration limit."""
+    horizon, dof = config.horizon, chain.dof
+    dt = dt_schedule(horizon, config.dt, config.max_dt, config.fixed_dt_steps)
+    discount = jnp.asarray(config.gamma ** np.arange(horizon), jnp.float32)
+    limit = np.asarray(chain.acceleration_limits, np.float64)
+    if config.max_acceleration is not None:
+        limit = np.minimum(limit, config.max_acceleration)
+    if not np.all(np.isfinite(limit)):
+        raise ValueError("the chain has no acceleration limits for some joints: set MPCConfig.max_acceleration")
+    bank = None
+    if config.sampler.fixed_bank:
+        bank = jnp.asarray(make_noise_bank(config.sampler, config.num_sampled_particles, horizon, dof, seed=0))
+    time_shift = (jnp.asarray(time_shift_matrix(dt, config.shift_steps, config.shift_fill))
+                  if config.shift_mode == "time" else None)
+    # only the grid L-BFGS reads it (refine_plan ignores it for Adam and the zoom search)
+    grid_lbfgs = config.refine.method == "lbfgs" and config.refine.line_search == "grid"
+    preconditioner = (integrator_preconditioner(dt, np.asarray(discount), config.refine.damping)
+                      if config.refine.enabled and grid_lbfgs and config.refine.preconditioner == "integrator"
+                      else None)
+
+    def in_gradient(term) -> bool:
+        return term.differentiable and term.name not in config.refine.exclude_from_gradient
+
+    reach_centre, reach_radius = reach_sphere(chain)
+    return MPCSetup(
+        chain=chain, config=config, task=task, dt=dt, discount=discount,
+        acceleration_limit=jnp.asarray(limit, jnp.float32), noise_bank=bank, time_shift=time_shift,
+        noise_scale=jnp.asarray(config.particle_noise_scales()[:, None, None], jnp.float32),
+        brake_profiles=jnp.asarray(brake_profile(dt, config.brake_times)),
+        terminal_names={term.name: TERMINAL_PREFIX + term.name for term in task.terminal_costs},
+        refine_preconditioner=preconditioner,
+        refined_costs=tuple(term for term in task.costs if in_gradient(term)),
+        refined_terminal_costs=tuple(term for term in task.terminal_costs if in_gradient(term)),
+        reach_centre=reach_centre, reach_radius=reach_radius)
+
+
+# ---------------------------------------------------------------------------------------------
+# The stages of one step (traced: plain functions of the setup and pytrees)
+# ---------------------------------------------------------------------------------------------
+
+
+def start_state(setup: MPCSetup, measured: RobotState, last: JointCommand) -> RobotState:
+    """The state the step plans from: the last command [dof] each corrected toward the measurement
+    [dof] by MPCConfig.feedback_position / feedback_velocity (the measured accelerations as they are)."""
+    config = setup.config
+    q = last.joint_positions + config.feedback_position * (measured.joint_positions - last.joint_positions)
+    qd = last.joint_velocities + config.feedback_velocity * (measured.joint_velocities - last.joint_velocities)
+    return RobotState(q, qd, measured.joint_accelerations)
+
+
+def particle_noise(setup: MPCSetup, key: jax.Array) -> jnp.ndarray:
+    """[sampled, H, dof] the sampled particles' noise: the fixed bank, or fresh samples from `key`."""
+    if setup.noise_bank is not None:
+        return setup.noise_bank
+    return sample_noise(setup.config.sampler, key, setup.config.num_sampled_particles, setup.horizon, setup.dof)
+
+
+def particle_controls(setup: MPCSetup, policy: GaussianPolicy, noise: jnp.ndarray,
+                      start_velocities: jnp.ndarray) -> jnp.ndarray:
+    """Sampled, mean, null and brake particles, clipped to the acceleration limit: [particles, H, dof].
+
+    policy: mean [H, dof], covariance [dof]; noise [sampled, H, dof]; start_velocities [dof]: the
+    brake particles decelerate from them.
+    """
+    config, horizon = setup.config, setup.horizon
+    sampled = policy.mean + jnp.sqrt(policy.covariance) * setup.noise_scale * noise  # [sampled, H, dof]
+    parts = [sampled]
+    if config.include_mean_particle:
+        parts.append(policy.mean[None])
+    if config.num_null_particles:
+        parts.append(jnp.zeros((config.num_null_particles, horizon, setup.dof), jnp.float32))
+    if config.brake_times:
+        parts.append(-setup.brake_profiles[:, :, None] * start_velocities)
+    controls = jnp.concatenate(parts, axis=0)
+    return jnp.clip(controls, -setup.acceleration_limit, setup.acceleration_limit)
+
+
+def rollout(setup: MPCSetup, state: RobotState, controls: jnp.ndarray) -> Rollout:
+    """One particle: controls [H, dof] integrated from `state` ([dof] each), with the FK of every
+    link ([H, links, 3], [H, links, 3, 3]) and the end-effector Jacobian [H, 6, dof]."""
+    chain, dt = setup.chain, setup.dt
+    trajectory = integrate(state.joint_positions, state.joint_velocities, controls, dt)
+
+    def kinematics(q):
+        rotations, positions = frames(chain, q)
+        jac = jacobian_from_frames(chain, rotations, positions, chain.end_effector)
+        return jnp.stack(positions), jnp.stack(rotations), jac
+
+    link_positions, link_rotations, jacobians = jax.vmap(kinematics)(trajectory.joint_positions)
+    return Rollout(
+        joint_positions=trajectory.joint_positions,
+        joint_velocities=trajectory.joint_velocities,
+        joint_accelerations=trajectory.joint_accelerations,
+        dt=jnp.asarray(dt),
+        ee_positions=link_positions[:, chain.end_effector],
+        ee_rotations=link_rotations[:, chain.end_effector],
+        ee_jacobians=jacobians,
+        link_positions=link_positions,
+        link_rotations=link_rotations,
+        start_accelerations=state.joint_accelerations,
+    )
+
+
+def trajectory_costs(setup: MPCSetup, traj: Rollout, task_params, weights: dict, costs=None, terminal_costs=None):
+    """({name: [H]} weighted cost per term, total [H]) of one rollout; terminal terms at H-1
+    (named "terminal_<name>").
+
+    costs / terminal_costs: the terms to evaluate (None: the task's; the refinement passes the
+    differentiable ones)."""
+    task, chain, horizon = setup.task, setup.chain, setup.horizon
+    costs = task.costs if costs is None else costs
+    terminal_costs = task.terminal_costs if terminal_costs is None else terminal_costs
+    terms = evaluate_terms(costs, traj, task_params, chain, weights)
+    total = sum(terms.values()) if terms else jnp.zeros(horizon, jnp.float32)
+    if terminal_costs:
+        last = jax.tree_util.tree_map(lambda x: x[-1:] if x.ndim and x.shape[0] == horizon else x, traj)
+        terminal_weights = {term: weights[name] for term, name in setup.terminal_names.items() if name in weights}
+        terminal = evaluate_terms(terminal_costs, last, task_params, chain, terminal_weights)
+        for name, value in terminal.items():
+            step_cost = jnp.zeros(horizon, jnp.float32).at[-1].set(value[0])
+            terms[TERMINAL_PREFIX + name] = step_cost
+            total = total + step_cost
+    return terms, total
+
+
+def discounted(setup: MPCSetup, per_step: jnp.ndarray) -> jnp.ndarray:
+    """[...] the discounted sum over the last axis of per-step costs [..., H]."""
+    return (per_step * setup.discount).sum(-1)
+
+
+def discounted_costs(setup: MPCSetup, state: RobotState, task_params, weights: dict, controls: jnp.ndarray):
+    """(rollouts [P, ...], discounted total costs [P]) of controls [P, H, dof] from `state`."""
+    rollouts = jax.vmap(functools.partial(rollout, setup), in_axes=(None, 0))(state, controls)
+    _, per_step = jax.vmap(functools.partial(trajectory_costs, setup), in_axes=(0, None, None))(
+        rollouts, task_params, weights)
+    return rollouts, discounted(setup, per_step)
+
+
+def mppi_update(setup: MPCSetup, policy: GaussianPolicy, controls: jnp.ndarray, totals: jnp.ndarray,
+                temperature: jnp.ndarray) -> GaussianPolicy:
+    """The MPPI update (eq. 4-5) of the policy from controls [P, H, dof] and their costs [P] at the
+    temperature [], with the config's step sizes and covariance settings."""
+    config = setup.config
+    return update_policy(
+        policy, controls, totals, beta=temperature, step_size_mean=config.step_size_mean,
+        step_size_covariance=config.step_size_covariance, covariance_type=config.covariance_type,
+        adapt_covariance=config.adapt_covariance, covariance_floor=config.covariance_floor,
+        relative_temperature=config.relative_temperature)
+
+
+def shift(setup: MPCSetup, policy: GaussianPolicy) -> GaussianPolicy:
+    """The warm start: the plan [H, dof] moved on by one control period (MPCConfig.shift_mode)."""
+    config = setup.config
+    if config.shift_mode == "time":
+        return policy.replace(mean=setup.time_shift @ policy.mean)
+    return shift_policy(policy, config.shift_steps, config.shift_fill)
+
+
+def mppi_iteration(setup: MPCSetup, state: RobotState, params: MPCParams, carry: tuple) -> tuple:
+    """One iteration of Algorithm 1: sample, roll out, cost, update.
+
+    carry: (policy, key) and, when `setup.keeps_particles`, the last iteration's controls
+    [P, H, dof] and costs [P]; returns the same structure.
+    """
+    policy, key = carry[0], carry[1]
+    key, noise_key = jax.random.split(key)
+    controls = particle_controls(setup, policy, particle_noise(setup, noise_key), state.joint_velocities)
+    _, totals = discounted_costs(setup, state, params.task_params, params.weights, controls)
+    policy = mppi_update(setup, policy, controls, totals, params.temperature)
+    return (policy, key, controls, totals) if setup.keeps_particles else (policy, key)
+
+
+def optimise(setup: MPCSetup, state: RobotState, params: MPCParams):
+    """MPCConfig.iterations MPPI iterations from the shifted plan: (policy, key, controls
+    [P, H, dof], costs [P]) of the last iteration (controls and costs None unless kept)."""
+    config = setup.config
+    start = (shift(setup, params.policy), params.key)
+    iteration = lambda _, carry: mppi_iteration(setup, state, params, carry)  # noqa: E731
+    if not setup.keeps_particles:
+        return jax.lax.fori_loop(0, config.iterations, iteration, start) + (None, None)
+    empty = (jnp.zeros((config.num_particles, setup.horizon, setup.dof), jnp.float32),
+             jnp.zeros(config.num_particles, jnp.float32))
+    return jax.lax.fori_loop(0, config.iterations, iteration, start + empty)
+
+
+def refine(setup: MPCSetup, state: RobotState, policy: GaussianPolicy, params: MPCParams) -> GaussianPolicy:
+    """The sampled mean [H, dof] after MPCConfig.refine's gradient steps (storm_jax.refine): the
+    gradient of the differentiable terms not in `exclude_from_gradient`; with terms left out,
+    the full cost judges the steps (and the result is never worse by it than the sampled plan)."""
+    def cost_of(costs, terminal_costs):
+        def cost(controls):
+            _, per_step = trajectory_costs(setup, rollout(setup, state, controls), params.task_params,
+                                           params.weights, costs, terminal_costs)
+            return discounted(setup, per_step)
+        return cost
+
+    task = setup.task
+    objective = cost_of(setup.refined_costs, setup.refined_terminal_costs)
+    score = None if setup.refines_every_term else cost_of(task.costs, task.terminal_costs)
+    refined = refine_plan(objective, policy.mean, setup.acceleration_limit, setup.config.refine, score=score,
+                          preconditioner=setup.refine_preconditioner)
+    return policy.replace(mean=refined.controls)
+
+
+def beyond_reach(setup: MPCSetup, task_params) -> jnp.ndarray:
+    """[] m: how far the task's target lies outside the end-effector's reach sphere (0 inside, or
+    without a target)."""
+    target = setup.task.target_position(task_params)
+    if target is None:
+        return jnp.zeros((), jnp.float32)
+    distance = jnp.linalg.norm(jnp.asarray(target, jnp.float32) - jnp.asarray(setup.reach_centre, jnp.float32))
+    return jnp.maximum(distance - setup.reach_radius, 0.0)
+
+
+def step_outputs(setup: MPCSetup, state: RobotState, policy: GaussianPolicy, key, controls, totals,
+                 params: MPCParams):
+    """The end of a step: (command, carried params, StepInfo with as much as MPCConfig.info asks
+    for), from the last iteration's policy, particle controls [particles, H, dof] and discounted
+    costs [particles] (both may be None with info "none" and command_from "mean": nothing reads
+    them then)."""
+    config, limit = setup.config, setup.acceleration_limit
+    mean = jnp.clip(policy.mean, -limit, limit)
+    top = None
+    if config.info == "full" and config.num_top_paths:
+        _, top = jax.lax.top_k(-totals, config.num_top_paths)
+    # the lowest cost: top_k's first where the full diagnostics sort anyway, else argmin (both
+    # give the first of equal minima)
+    best = top[0] if top is not None else (None if totals is None else jnp.argmin(totals))
+    if config.command_from == "mean":
+        first = mean[0]
+    else:
+        first = controls[best, 0]
+    velocity = state.joint_velocities + config.control_dt * first
+    command = JointCommand(state.joint_positions + config.control_dt * velocity, velocity, first)
+    carried = params.replace(policy=policy, key=key, command=command)
+    if config.info == "none":
+        return command, carried, StepInfo(level="none")
+    one_rollout = functools.partial(rollout, setup)
+    if config.info == "costs":
+        mean_rollout = one_rollout(state, mean)
+        shown_rollouts = None
+    else:
+        # mean, best and the top paths re-run as one batch rather than three rollouts
+        # (docs/decisions.md, "Measured notes moved from the controller's docstrings")
+        shown = [mean[None], controls[best][None]]
+        if top is not None:
+            shown.append(controls[top])
+        shown_rollouts = jax.vmap(one_rollout, in_axes=(None, 0))(state, jnp.concatenate(shown, 0))
+        mean_rollout = jax.tree_util.tree_map(lambda x: x[0], shown_rollouts)
+    terms, total = trajectory_costs(setup, mean_rollout, params.task_params, params.weights)
+    info = StepInfo(
+        total_cost=discounted(setup, total),
+        best_cost=totals[best],
+        term_costs={name: discounted(setup, value) for name, value in terms.items()},
+        covariance=policy.covariance,
+        goal_beyond_reach=beyond_reach(setup, params.task_params),
+        level=config.info,
+    )
+    if shown_rollouts is not None:
+        best_rollout = jax.tree_util.tree_map(lambda x: x[1], shown_rollouts)
+        info = info.replace(
+            mean_trajectory=JointTrajectory(mean_rollout.joint_positions, mean_rollout.joint_velocities,
+                                            mean_rollout.joint_accelerations),
+            best_trajectory=JointTrajectory(best_rollout.joint_positions, best_rollout.joint_velocities,
+                                            best_rollout.joint_accelerations),
+            mean_ee_path=mean_rollout.ee_positions,
+            top_ee_paths=shown_rollouts.ee_positions[2:],
+        )
+    return command, carried, info
+
+
+def mpc_step(setup: MPCSetup, state: RobotState, params: MPCParams):
+    """One control step, unchecked (traceable): (state [dof] each, params) -> (JointCommand,
+    MPCParams, StepInfo). `make_mpc` jits it with the setup bound."""
+    state = start_state(setup, traced_inputs(state, params, MPCParams), params.command)
+    policy, key, controls, totals = optimise(setup, state, params)
+    if setup.config.refine.enabled:
+        policy = refine(setup, state, policy, params)
+    return step_outputs(setup, state, policy, key, controls, totals, params)
+
+
+# ---------------------------------------------------------------------------------------------
+# Host side: params and the checks before tracing
+# ---------------------------------------------------------------------------------------------
+
+
+def default_weights(task: Task) -> dict:
+    """{name: {field: value}} of every active term as the task configures it (float32)."""
+    return {name: {field: jnp.asarray(value, jnp.float32) for field, value in term.default_weights().items()}
+            for name, term in task.weighted_terms().items()}
+
+
+def with_weights(task: Task, params: MPCParams, weights: dict | None = None, temperature=None) -> MPCParams:
+    """params with some cost weights ({name: {field: value}}) and/or the temperature replaced
+    (checked: active terms and their weight fields only, finite values >= 0, temperature > 0)."""
+    if not isinstance(params, MPCParams):
+        raise TypeError(f"params must be the MPCParams returned by init, got {type(params).__name__}")
+    checked, temperature = check_weight_values(task, weights or {}, temperature)
+    merged = {name: dict(fields) for name, fields in params.weights.items()}
+    for name, fields in checked.items():
+        merged[name].update(fields)
+    return params.replace(weights=merged, temperature=params.temperature if temperature is None else temperature)
+
+
+def init_params(setup: MPCSetup, state, task_params, key, weights: dict | None = None, temperature=None) -> MPCParams:
+    """Initial params: zero mean, the configured covariance, the checked task parameters, the
+    PRNG key, the state as the last command, the task's weights (updated by `weights`) and the
+    config's temperature (MPCConfig.beta, unless `temperature` is given)."""
+    chain, config, task = setup.chain, setup.config, setup.task
+    state = check_state(chain, state, config.state_limit_tolerance)
+    task_params = task.check_params(chain, task_params)
+    if not (isinstance(key, jax.Array) and (jnp.issubdtype(key.dtype, jax.dtypes.prng_key) or key.shape == (2,))):
+        raise TypeError("key must be a JAX PRNG key, e.g. jax.random.key(0)")
+    policy = GaussianPolicy(mean=jnp.zeros((setup.horizon, setup.dof), jnp.float32),
+                            covariance=jnp.full((setup.dof,), config.initial_covariance, jnp.float32))
+    # the command is a copy: params sharing a buffer with the state could not be donated with it
+    command = JointCommand(*(jnp.array(x, copy=True) for x in state))
+    params = MPCParams(policy=policy, task_params=task_params, key=key, command=command,
+                       weights=default_weights(task), temperature=jnp.asarray(config.beta, jnp.float32))
+    return with_weights(task, params, weights, temperature)
+
+
+def check_inputs(setup: MPCSetup, state, params: MPCParams):
+    """`step`'s checks: the state, the task parameters and the weights (clear errors before tracing)."""
+    chain, task, shape = setup.chain, setup.task, (setup.horizon, setup.dof)
+    state = check_state(chain, state, setup.config.state_limit_tolerance)
+    if not isinstance(params, MPCParams):
+        raise TypeError(f"params must be the MPCParams returned by init, got {type(params).__name__}")
+    params = params.replace(task_params=task.check_params(chain, params.task_params))
+    if params.policy.mean.shape != shape:
+        raise ValueError(f"params.policy.mean must have shape {shape}, got {params.policy.mean.shape}")
+    if not isinstance(params.command, JointCommand):
+        raise TypeError("params.command must be the JointCommand of the last step (use the params init returns)")
+    expected = {name: set(term.weight_fields()) for name, term in task.weighted_terms().items()}
+    if not isinstance(params.weights, dict) or {n: set(f) for n, f in params.weights.items()} != expected:
+        raise ValueError("params.weights must hold every active term's weights (use init / with_weights)")
+    check_weight_values(task, params.weights, params.temperature)
+    return state, params
+
+
+def check_batch_inputs(setup: MPCSetup, states, params: MPCParams):
+    """`step_batch`'s checks: the batch axis of every leaf, each problem's state, the params' structure."""
+    if not (isinstance(states, tuple) and len(states) == 3):
+        raise TypeError(f"states must be RobotStates stacked with stack_problems, got {type(states).__name__}")
+    if not isinstance(params, MPCParams):
+        raise TypeError(f"params must be MPCParams stacked with stack_problems, got {type(params).__name__}")
+    batch = check_batch(states, params)
+    for index in range(batch):
+        check_state(setup.chain, RobotState(*(x[index] for x in states)), setup.config.state_limit_tolerance)
+    if params.policy.mean.shape[1:] != (setup.horizon, setup.dof):
+        raise ValueError(f"params.policy.mean must have shape [B, {setup.horizon}, {setup.dof}], "
+                         f"got {params.policy.mean.shape}")
+    return RobotState(*states), params
+
+
+def beyond_reach_warning(setup: MPCSetup, task_params) -> str | None:
+    """The warning for a target outside the reach sphere, or None (on the host, in numpy: no extra
+    dispatch per step)."""
+    target = setup.task.target_position(task_params)
+    if target is None:
+        return None
+    centre, radius, chain = setup.reach_centre, setup.reach_radius, setup.chain
+    beyond = float(np.linalg.norm(np.asarray(target, np.float64) - centre)) - radius
+    if beyond <= 0:
+        return None
+    return (f"the goal lies {beyond:.3f} m beyond the reach of {chain.name}'s {chain.end_effector_link} (a sphere "
+            f"of {radius:.3f} m about {np.round(centre, 3).tolist()}): the arm stretches toward it and stops short; "
+            "info.goal_beyond_reach has the distance every step")
+
+
+# ---------------------------------------------------------------------------------------------
+# The controller
+# ---------------------------------------------------------------------------------------------
+
+
+class Controller(NamedTuple):
+    """A built controller: its setup and the functions bound to it (make_mpc)."""
+
+    init: Callable  # (state, task_params, key, weights=None, temperature=None) -> MPCParams (checked)
+    step: Callable  # (state, params) -> (JointCommand, MPCParams, StepInfo): checks inputs, then mpc_step
+    mpc_step: Callable  # the same, jitted, no checks
+    step_batch: Callable  # (states, params) stacked [B, ...]: checks the batch, then jax.vmap(mpc_step), jitted
+    # (state, params, batch=False, donate_params=False) -> the step compiled ahead of time for these
+    # example inputs (checked as step / step_batch check them): see `compile_step` in make_mpc
+    compile: Callable
+    with_weights: Callable  # (params, weights={name: {field: value}}, temperature=None) -> MPCParams (checked)
+    default_weights: Callable  # () -> {name: {field: value}} the task's configured weights
+    setup: MPCSetup  # what the stages take: rollout(controller.setup, state, controls), ...
+
+    # what a closed loop reads of any controller (sim.check_controller; the baselines have them too)
+    @property
+    def config(self) -> MPCConfig:
+        return self.setup.config
+
+    @property
+    def task(self) -> Task:
+        return self.setup.task
+
+    @property
+    def chain(self) -> KinematicChain:
+        return self.setup.chain
+
+
 def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -> Controller:
     """Builds the controller for a robot (a `Robot` or a bare `KinematicChain`), a static config
     and a task (default: `ReachTask()`, STORM's reacher)."""
@@ -305,289 +742,18 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
     task = ReachTask() if task is None else task
     if not isinstance(task, Task):
         raise TypeError(f"task must be a storm_jax Task (e.g. ReachTask()), got {type(task).__name__}")
-    horizon, dof = config.horizon, chain.dof
-    dt = dt_schedule(horizon, config.dt, config.max_dt, config.fixed_dt_steps)
-    discount = jnp.asarray(config.gamma ** np.arange(horizon), jnp.float32)
-    limit = np.asarray(chain.acceleration_limits, np.float64)
-    if config.max_acceleration is not None:
-        limit = np.minimum(limit, config.max_acceleration)
-    if not np.all(np.isfinite(limit)):
-        raise ValueError("the chain has no acceleration limits for some joints: set MPCConfig.max_acceleration")
-    acceleration_limit = jnp.asarray(limit, jnp.float32)
-    num_sampled = config.num_sampled_particles
-    bank = None
-    if config.sampler.fixed_bank:
-        bank = jnp.asarray(make_noise_bank(config.sampler, num_sampled, horizon, dof, seed=0))
-    time_shift = (jnp.asarray(time_shift_matrix(dt, config.shift_steps, config.shift_fill))
-                  if config.shift_mode == "time" else None)
-    noise_scale = jnp.asarray(config.particle_noise_scales()[:, None, None], jnp.float32)  # [sampled, 1, 1]
-    brake_profiles = jnp.asarray(brake_profile(dt, config.brake_times))  # [brakes, H]
-    terminal_names = {term.name: TERMINAL_PREFIX + term.name for term in task.terminal_costs}
-    reach_centre, reach_radius = reach_sphere(chain)
-
-    def beyond_reach(task_params) -> jnp.ndarray:
-        target = task.target_position(task_params)
-        if target is None:
-            return jnp.zeros((), jnp.float32)
-        distance = jnp.linalg.norm(jnp.asarray(target, jnp.float32) - jnp.asarray(reach_centre, jnp.float32))
-        return jnp.maximum(distance - reach_radius, 0.0)
-
-    def rollout(state: RobotState, controls: jnp.ndarray) -> Rollout:
-        """One particle: controls [H, dof] integrated from `state`, with FK and the end-effector Jacobian."""
-        trajectory = integrate(state.joint_positions, state.joint_velocities, controls, dt)
-
-        def kinematics(q):
-            rotations, positions = frames(chain, q)
-            jac = jacobian_from_frames(chain, rotations, positions, chain.end_effector)
-            return jnp.stack(positions), jnp.stack(rotations), jac
-
-        link_positions, link_rotations, jacobians = jax.vmap(kinematics)(trajectory.joint_positions)
-        return Rollout(
-            joint_positions=trajectory.joint_positions,
-            joint_velocities=trajectory.joint_velocities,
-            joint_accelerations=trajectory.joint_accelerations,
-            dt=jnp.asarray(dt),
-            ee_positions=link_positions[:, chain.end_effector],
-            ee_rotations=link_rotations[:, chain.end_effector],
-            ee_jacobians=jacobians,
-            link_positions=link_positions,
-            link_rotations=link_rotations,
-            start_accelerations=state.joint_accelerations,
-        )
-
-    def trajectory_costs(traj: Rollout, task_params, weights: dict, costs=task.costs, terminal_costs=task.terminal_costs):
-        """({name: [H]} weighted cost per term, total [H]) of one rollout; terminal terms at H-1.
-
-        costs / terminal_costs: the terms to evaluate (default: the task's; the refinement passes
-        the differentiable ones)."""
-        terms = evaluate_terms(costs, traj, task_params, chain, weights)
-        total = sum(terms.values()) if terms else jnp.zeros(horizon, jnp.float32)
-        if terminal_costs:
-            last = jax.tree_util.tree_map(lambda x: x[-1:] if x.ndim and x.shape[0] == horizon else x, traj)
-            terminal_weights = {term: weights[name] for term, name in terminal_names.items() if name in weights}
-            terminal = evaluate_terms(terminal_costs, last, task_params, chain, terminal_weights)
-            for name, value in terminal.items():
-                step_cost = jnp.zeros(horizon, jnp.float32).at[-1].set(value[0])
-                terms[TERMINAL_PREFIX + name] = step_cost
-                total = total + step_cost
-        return terms, total
-
-    def discounted(per_step):
-        return (per_step * discount).sum(-1)
-
-    def discounted_costs(state, task_params, weights, controls):
-        """Rollouts of controls [P, H, dof] and their discounted total costs [P]."""
-        rollouts = jax.vmap(rollout, in_axes=(None, 0))(state, controls)
-        _, per_step = jax.vmap(trajectory_costs, in_axes=(0, None, None))(rollouts, task_params, weights)
-        return rollouts, discounted(per_step)
-
-    def particle_controls(policy: GaussianPolicy, noise: jnp.ndarray, start_velocities: jnp.ndarray) -> jnp.ndarray:
-        """Sampled, mean, null and brake particles, clipped: [particles, H, dof].
-
-        noise [sampled, H, dof]; start_velocities [dof]: the brake particles decelerate from them.
-        """
-        sampled = policy.mean + jnp.sqrt(policy.covariance) * noise_scale * noise  # [sampled, H, dof]
-        parts = [sampled]
-        if config.include_mean_particle:
-            parts.append(policy.mean[None])
-        if config.num_null_particles:
-            parts.append(jnp.zeros((config.num_null_particles, horizon, dof), jnp.float32))
-        if config.brake_times:
-            parts.append(-brake_profiles[:, :, None] * start_velocities)
-        controls = jnp.concatenate(parts, axis=0)
-        return jnp.clip(controls, -acceleration_limit, acceleration_limit)
-
-    def update(policy: GaussianPolicy, controls, totals, temperature) -> GaussianPolicy:
-        """The MPPI update (eq. 4-5) with the config's step sizes and covariance settings."""
-        return update_policy(
-            policy, controls, totals, beta=temperature, step_size_mean=config.step_size_mean,
-            step_size_covariance=config.step_size_covariance, covariance_type=config.covariance_type,
-            adapt_covariance=config.adapt_covariance, covariance_floor=config.covariance_floor,
-            relative_temperature=config.relative_temperature)
-
-    def shift(policy: GaussianPolicy) -> GaussianPolicy:
-        """The warm start: the plan moved on by one control period (MPCConfig.shift_mode)."""
-        if config.shift_mode == "time":
-            return policy.replace(mean=time_shift @ policy.mean)
-        return shift_policy(policy, config.shift_steps, config.shift_fill)
-
-    # The last iteration's particles (controls [P, H, dof], costs [P]) leave the loop only when the
-    # epilogue reads them: for diagnostics (info "costs" / "full") or the best particle's command.
-    keep_particles = config.info != "none" or config.command_from == "best"
-
-    def optimise(state, params: MPCParams):
-        def iteration(_, carry):
-            policy, key = carry[0], carry[1]
-            key, noise_key = jax.random.split(key)
-            noise = bank if bank is not None else sample_noise(config.sampler, noise_key, num_sampled, horizon, dof)
-            controls = particle_controls(policy, noise, state.joint_velocities)
-            _, totals = discounted_costs(state, params.task_params, params.weights, controls)
-            policy = update(policy, controls, totals, params.temperature)
-            return (policy, key, controls, totals) if keep_particles else (policy, key)
-
-        start = (shift(params.policy), params.key)
-        if not keep_particles:
-            return jax.lax.fori_loop(0, config.iterations, iteration, start) + (None, None)
-        empty = (jnp.zeros((config.num_particles, horizon, dof), jnp.float32), jnp.zeros(config.num_particles, jnp.float32))
-        return jax.lax.fori_loop(0, config.iterations, iteration, start + empty)
-
-    def step_outputs(state: RobotState, policy: GaussianPolicy, key, controls, totals, params: MPCParams):
-        """The end of a step: the command, the carried params and the diagnostics (as much as
-        MPCConfig.info asks for), from the last iteration's policy, particle controls [particles,
-        H, dof] and discounted costs [particles] (both may be None with info "none" and
-        command_from "mean": nothing reads them then)."""
-        mean = jnp.clip(policy.mean, -acceleration_limit, acceleration_limit)
-        top = None
-        if config.info == "full" and config.num_top_paths:
-            _, top = jax.lax.top_k(-totals, config.num_top_paths)
-        # the lowest cost: top_k's first where the full diagnostics sort anyway, else argmin (both
-        # give the first of equal minima)
-        best = top[0] if top is not None else (None if totals is None else jnp.argmin(totals))
-        if config.command_from == "mean":
-            first = mean[0]
-        else:
-            first = controls[best, 0]
-        velocity = state.joint_velocities + config.control_dt * first
-        command = JointCommand(state.joint_positions + config.control_dt * velocity, velocity, first)
-        carried = params.replace(policy=policy, key=key, command=command)
-        if config.info == "none":
-            return command, carried, StepInfo(level="none")
-        if config.info == "costs":
-            mean_rollout = rollout(state, mean)
-            shown_rollouts = None
-        else:
-            # Mean, best and the top paths re-run as one batch rather than three rollouts: the same
-            # time on the CPU (measured); on a GPU, where this epilogue is latency-bound (0.29 ms of
-            # a 0.50 ms step on an H100), fewer separate kernel strings (not measured yet).
-            shown = [mean[None], controls[best][None]]
-            if top is not None:
-                shown.append(controls[top])
-            shown_rollouts = jax.vmap(rollout, in_axes=(None, 0))(state, jnp.concatenate(shown, 0))
-            mean_rollout = jax.tree_util.tree_map(lambda x: x[0], shown_rollouts)
-        terms, total = trajectory_costs(mean_rollout, params.task_params, params.weights)
-        info = StepInfo(
-            total_cost=discounted(total),
-            best_cost=totals[best],
-            term_costs={name: discounted(value) for name, value in terms.items()},
-            covariance=policy.covariance,
-            goal_beyond_reach=beyond_reach(params.task_params),
-            level=config.info,
-        )
-        if shown_rollouts is not None:
-            best_rollout = jax.tree_util.tree_map(lambda x: x[1], shown_rollouts)
-            info = info.replace(
-                mean_trajectory=JointTrajectory(mean_rollout.joint_positions, mean_rollout.joint_velocities,
-                                                mean_rollout.joint_accelerations),
-                best_trajectory=JointTrajectory(best_rollout.joint_positions, best_rollout.joint_velocities,
-                                                best_rollout.joint_accelerations),
-                mean_ee_path=mean_rollout.ee_positions,
-                top_ee_paths=shown_rollouts.ee_positions[2:],
-            )
-        return command, carried, info
-
-    # only the grid L-BFGS reads it (refine_plan ignores it for Adam and the zoom search)
-    grid_lbfgs = config.refine.method == "lbfgs" and config.refine.line_search == "grid"
-    preconditioner = (integrator_preconditioner(dt, np.asarray(discount), config.refine.damping)
-                      if config.refine.enabled and grid_lbfgs and config.refine.preconditioner == "integrator"
-                      else None)
-
-    def in_gradient(term) -> bool:
-        return term.differentiable and term.name not in config.refine.exclude_from_gradient
-
-    refined_costs = tuple(term for term in task.costs if in_gradient(term))
-    refined_terminal_costs = tuple(term for term in task.terminal_costs if in_gradient(term))
-    # every term differentiated: the refined objective is the full cost, no separate scoring
-    all_refined = len(refined_costs) == len(task.costs) and len(refined_terminal_costs) == len(task.terminal_costs)
-
-    def refine(state: RobotState, policy: GaussianPolicy, params: MPCParams) -> GaussianPolicy:
-        """The sampled mean after MPCConfig.refine's gradient steps (storm_jax.refine): the
-        gradient of the differentiable terms not in `exclude_from_gradient`; with terms left out,
-        the full cost judges the steps (and the result is never worse by it than the sampled plan)."""
-        def cost_of(costs, terminal_costs):
-            def cost(controls):
-                _, per_step = trajectory_costs(rollout(state, controls), params.task_params, params.weights,
-                                               costs, terminal_costs)
-                return discounted(per_step)
-            return cost
-
-        objective = cost_of(refined_costs, refined_terminal_costs)
-        score = None if all_refined else cost_of(task.costs, task.terminal_costs)
-        refined = refine_plan(objective, policy.mean, acceleration_limit, config.refine, score=score,
-                              preconditioner=preconditioner)
-        return policy.replace(mean=refined.controls)
-
-    def start_state(measured: RobotState, last: JointCommand) -> RobotState:
-        """The state the step plans from: the last command corrected toward the measurement."""
-        q = last.joint_positions + config.feedback_position * (measured.joint_positions - last.joint_positions)
-        qd = last.joint_velocities + config.feedback_velocity * (measured.joint_velocities - last.joint_velocities)
-        return RobotState(q, qd, measured.joint_accelerations)
-
-    def mpc_step(state: RobotState, params: MPCParams):
-        state = start_state(traced_inputs(state, params, MPCParams), params.command)
-        policy, key, controls, totals = optimise(state, params)
-        if config.refine.enabled:
-            policy = refine(state, policy, params)
-        return step_outputs(state, policy, key, controls, totals, params)
-
-    jitted_step = jax.jit(mpc_step)
-    jitted_batch = jax.jit(jax.vmap(mpc_step))
+    setup = make_setup(chain, config, task)
+    bound_step = functools.partial(mpc_step, setup)
+    jitted_step = jax.jit(bound_step)
+    jitted_batch = jax.jit(jax.vmap(bound_step))
     warned_beyond_reach = []  # one warning per controller, not one per step
 
-    def default_weights() -> dict:
-        """{name: {field: value}} of every active term as the task configures it (float32)."""
-        return {name: {field: jnp.asarray(value, jnp.float32) for field, value in term.default_weights().items()}
-                for name, term in task.weighted_terms().items()}
-
-    def with_weights(params: MPCParams, weights: dict | None = None, temperature=None) -> MPCParams:
-        """params with some cost weights ({name: {field: value}}) and/or the temperature replaced
-        (checked: active terms and their weight fields only, finite values >= 0, temperature > 0)."""
-        if not isinstance(params, MPCParams):
-            raise TypeError(f"params must be the MPCParams returned by init, got {type(params).__name__}")
-        checked, temperature = _check_weight_values(task, weights or {}, temperature)
-        merged = {name: dict(fields) for name, fields in params.weights.items()}
-        for name, fields in checked.items():
-            merged[name].update(fields)
-        return params.replace(weights=merged, temperature=params.temperature if temperature is None else temperature)
-
-    def init(state, task_params, key, weights: dict | None = None, temperature=None) -> MPCParams:
-        """Initial params: zero mean, the configured covariance, the checked task parameters, the
-        PRNG key, the state as the last command, the task's weights (updated by `weights`) and the
-        config's temperature (MPCConfig.beta, unless `temperature` is given)."""
-        state = check_state(chain, state, config.state_limit_tolerance)
-        task_params = task.check_params(chain, task_params)
-        if not (isinstance(key, jax.Array) and (jnp.issubdtype(key.dtype, jax.dtypes.prng_key) or key.shape == (2,))):
-            raise TypeError("key must be a JAX PRNG key, e.g. jax.random.key(0)")
-        policy = GaussianPolicy(mean=jnp.zeros((horizon, dof), jnp.float32),
-                                covariance=jnp.full((dof,), config.initial_covariance, jnp.float32))
-        # the command is a copy: params sharing a buffer with the state could not be donated with it
-        command = JointCommand(*(jnp.array(x, copy=True) for x in state))
-        params = MPCParams(policy=policy, task_params=task_params, key=key, command=command,
-                           weights=default_weights(), temperature=jnp.asarray(config.beta, jnp.float32))
-        return with_weights(params, weights, temperature)
-
     def checked_inputs(state, params: MPCParams):
-        """`step`'s checks: the state, the task parameters and the weights (clear errors before tracing)."""
-        state = check_state(chain, state, config.state_limit_tolerance)
-        if not isinstance(params, MPCParams):
-            raise TypeError(f"params must be the MPCParams returned by init, got {type(params).__name__}")
-        params = params.replace(task_params=task.check_params(chain, params.task_params))
-        if params.policy.mean.shape != (horizon, dof):
-            raise ValueError(f"params.policy.mean must have shape {(horizon, dof)}, got {params.policy.mean.shape}")
-        if not isinstance(params.command, JointCommand):
-            raise TypeError("params.command must be the JointCommand of the last step (use the params init returns)")
-        expected = {name: set(term.weight_fields()) for name, term in task.weighted_terms().items()}
-        if not isinstance(params.weights, dict) or {n: set(f) for n, f in params.weights.items()} != expected:
-            raise ValueError("params.weights must hold every active term's weights (use init / with_weights)")
-        _check_weight_values(task, params.weights, params.temperature)
-        target = None if warned_beyond_reach else task.target_position(params.task_params)
-        if target is not None:  # on the host, in numpy: no extra dispatch per step
-            beyond = float(np.linalg.norm(np.asarray(target, np.float64) - reach_centre)) - reach_radius
-            if beyond > 0:
-                warned_beyond_reach.append(beyond)
-                warnings.warn(f"the goal lies {beyond:.3f} m beyond the reach of {chain.name}'s "
-                              f"{chain.end_effector_link} (a sphere of {reach_radius:.3f} m about "
-                              f"{np.round(reach_centre, 3).tolist()}): the arm stretches toward it and stops short; "
-                              "info.goal_beyond_reach has the distance every step", stacklevel=3)
+        state, params = check_inputs(setup, state, params)
+        message = None if warned_beyond_reach else beyond_reach_warning(setup, params.task_params)
+        if message is not None:
+            warned_beyond_reach.append(message)
+            warnings.warn(message, stacklevel=3)
         return state, params
 
     def step(state, params: MPCParams):
@@ -595,24 +761,11 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
         runs the jitted step."""
         return jitted_step(*checked_inputs(state, params))
 
-    def checked_batch(states, params: MPCParams):
-        """`step_batch`'s checks: the batch axis of every leaf, each problem's state, the params' structure."""
-        if not (isinstance(states, tuple) and len(states) == 3):
-            raise TypeError(f"states must be RobotStates stacked with stack_problems, got {type(states).__name__}")
-        if not isinstance(params, MPCParams):
-            raise TypeError(f"params must be MPCParams stacked with stack_problems, got {type(params).__name__}")
-        batch = check_batch(states, params)
-        for index in range(batch):
-            check_state(chain, RobotState(*(x[index] for x in states)), config.state_limit_tolerance)
-        if params.policy.mean.shape[1:] != (horizon, dof):
-            raise ValueError(f"params.policy.mean must have shape [B, {horizon}, {dof}], got {params.policy.mean.shape}")
-        return RobotState(*states), params
-
     def step_batch(states, params: MPCParams):
         """B problems in one call: states and params stacked by stack_problems ([B, ...] leaves).
         Checks that every leaf has the batch axis, each problem's state (as `step`) and the
         params' structure, then runs the jitted `jax.vmap(mpc_step)`."""
-        return jitted_batch(*checked_batch(states, params))
+        return jitted_batch(*check_batch_inputs(setup, states, params))
 
     donating = {}  # the donating variants, built on first use
 
@@ -634,17 +787,15 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
         controller's carried arrays are small (the policy mean is horizon x dof), so measure
         before relying on it.
         """
-        state, params = checked_batch(state, params) if batch else checked_inputs(state, params)
+        state, params = check_batch_inputs(setup, state, params) if batch else checked_inputs(state, params)
         if donate_params:
             if batch not in donating:
-                donating[batch] = jax.jit(jax.vmap(mpc_step) if batch else mpc_step, donate_argnums=1)
+                donating[batch] = jax.jit(jax.vmap(bound_step) if batch else bound_step, donate_argnums=1)
             function = donating[batch]
         else:
             function = jitted_batch if batch else jitted_step
         return function.lower(state, params).compile()
 
-    return Controller(init=init, step=step, mpc_step=jitted_step, step_batch=step_batch, compile=compile_step,
-                      with_weights=with_weights,
-                      default_weights=default_weights, rollout=rollout, trajectory_costs=trajectory_costs,
-                      discounted_costs=discounted_costs, particle_controls=particle_controls, update=update,
-                      shift=shift, step_outputs=step_outputs, config=config, task=task, chain=chain, dt=dt)
+    return Controller(init=functools.partial(init_params, setup), step=step, mpc_step=jitted_step,
+                      step_batch=step_batch, compile=compile_step, with_weights=functools.partial(with_weights, task),
+                      default_weights=functools.partial(default_weights, task), setup=setup)

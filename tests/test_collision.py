@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import storm_jax as sj
+from storm_jax.controller import rollout as stage_rollout
 from storm_jax.costs.collision import (
     SelfCollisionCost,
     WorldCollisionCost,
@@ -115,13 +116,13 @@ def test_self_collision_cost_on_a_rollout(chain, samples):
     colliding = q[np.argmax(d)]
     controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=16, horizon=4))
     state = sj.make_state(colliding)
-    rollout = controller.rollout(state, jnp.zeros((4, chain.dof)))
+    rollout = stage_rollout(controller.setup, state, jnp.zeros((4, chain.dof)))
     term = SelfCollisionCost(margin=0.01)
     cost = np.asarray(term(rollout, None, chain))
     assert cost.shape == (4,)
     np.testing.assert_allclose(cost, 5000.0 * (d.max() + 0.01), rtol=1e-4)
     free = q[np.argmin(d)]
-    assert np.all(np.asarray(term(controller.rollout(sj.make_state(free), jnp.zeros((4, chain.dof))), None, chain)) == 0)
+    assert np.all(np.asarray(term(stage_rollout(controller.setup, sj.make_state(free), jnp.zeros((4, chain.dof))), None, chain)) == 0)
 
 
 def test_self_distance_batched_shapes(chain):

@@ -11,6 +11,7 @@ import pytest
 
 import storm_jax as sj
 from storm_jax import sim
+from storm_jax.controller import particle_controls
 
 ROBOT = sj.load_robot("franka_panda")
 START = ROBOT.configuration("start")
@@ -271,7 +272,7 @@ def test_brake_particles_come_to_rest_at_their_time(panda):
     config = sj.MPCConfig(num_particles=40, horizon=30, brake_times=(0.1, 0.33), refine=SAMPLING_ONLY)
     controller = sj.make_mpc(panda, config)
     policy = sj.GaussianPolicy(jnp.zeros((30, 7)), jnp.full(7, 0.1))
-    controls = controller.particle_controls(policy, jnp.zeros((config.num_sampled_particles, 30, 7)), velocity)
+    controls = particle_controls(controller.setup, policy, jnp.zeros((config.num_sampled_particles, 30, 7)), velocity)
     assert controls.shape == (40, 30, 7)
     # like every particle, clipped to the acceleration limit (5 rad/s^2: 0.7 rad/s cannot stop in 0.1 s)
     np.testing.assert_allclose(controls[-2:], np.clip(-profiles[:2, :, None] * velocity, -5.0, 5.0), atol=1e-6)
@@ -285,7 +286,7 @@ def test_noise_scales_split_the_sampled_particles(panda):
     controller = sj.make_mpc(panda, config)
     policy = sj.GaussianPolicy(jnp.zeros((6, 7)), jnp.full(7, 0.04))
     noise = jnp.ones((100, 6, 7))
-    controls = np.asarray(controller.particle_controls(policy, noise, jnp.zeros(7)))
+    controls = np.asarray(particle_controls(controller.setup, policy, noise, jnp.zeros(7)))
     np.testing.assert_allclose(controls[:100, 0, 0], 0.2 * scales, rtol=1e-6)
     with pytest.raises(ValueError, match="noise_scales"):
         sj.MPCConfig(noise_scales=((1.0, 0.5), (0.1, 0.4)))

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import storm_jax as sj
+from storm_jax.controller import rollout as stage_rollout
 from storm_jax.costs.collision import configuration_self_distance
 from storm_jax.learned import LearnedSelfCollisionCost, load_self_collision_net, save_self_collision_net
 
@@ -43,7 +44,7 @@ def test_learned_cost_on_a_rollout(chain):
     net = load_self_collision_net(PANDA_NET)
     controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=16, horizon=4))
     start = np.asarray([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8], np.float32)
-    rollout = controller.rollout(sj.make_state(start), jnp.zeros((4, chain.dof)))
+    rollout = stage_rollout(controller.setup, sj.make_state(start), jnp.zeros((4, chain.dof)))
     cost = np.asarray(LearnedSelfCollisionCost(margin=0.5)(rollout, None, chain))
     expected = 5000 * np.maximum(np.asarray(net(rollout.joint_positions)) + 0.5, 0)
     assert cost.shape == (4,)

@@ -6,6 +6,7 @@ import pytest
 
 import storm_jax as sj
 from storm_jax import sim
+from storm_jax.controller import rollout as stage_rollout
 from storm_jax.tasks.track import (
     PATHS,
     Perception,
@@ -99,12 +100,12 @@ def test_prediction_closes_the_lag_on_a_moving_target(panda):
 def test_pose_cost_predicts_a_moving_goal_at_constant_velocity(panda):
     chain = panda.chain
     controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=16, horizon=10, iterations=1))
-    rollout = controller.rollout(sj.make_state(panda.configuration("start")),
+    rollout = stage_rollout(controller.setup, sj.make_state(panda.configuration("start")),
                                  np.random.default_rng(0).normal(0, 1, (10, 7)).astype(np.float32))
     velocity = np.array([0.1, -0.2, 0.05])
     moving = sj.make_goal(chain, [0.4, 0.3, 0.5], velocity=velocity)
     term = sj.GoalPoseCost(orientation_weight=0.0)
-    times = np.cumsum(np.asarray(controller.dt, np.float64))  # row h is the state at the end of step h
+    times = np.cumsum(np.asarray(controller.setup.dt, np.float64))  # row h is the state at the end of step h
     expected = 100.0 * np.linalg.norm(np.asarray(rollout.ee_positions, np.float64)
                                       - (np.array([0.4, 0.3, 0.5]) + times[:, None] * velocity), axis=-1)
     np.testing.assert_allclose(term(rollout, moving, chain), expected, rtol=1e-5)

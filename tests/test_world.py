@@ -7,6 +7,7 @@ import pytest
 from flax import struct
 
 import storm_jax as sj
+from storm_jax.controller import rollout as stage_rollout
 from storm_jax.costs.collision import VoxelCollisionCost, WorldCollisionCost
 from storm_jax.world import (
     FAR,
@@ -104,7 +105,7 @@ def panda_rollout():
     chain = sj.load_panda()
     controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=16, horizon=4))
     start = np.asarray([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8], np.float32)
-    return chain, controller.rollout(sj.make_state(start), jnp.zeros((4, chain.dof)))
+    return chain, stage_rollout(controller.setup, sj.make_state(start), jnp.zeros((4, chain.dof)))
 
 
 def test_world_cost_from_goal_does_not_recompile(panda_rollout):
