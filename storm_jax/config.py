@@ -22,29 +22,24 @@ class MPCConfig:
     default of the runtime temperature (`MPCParams.temperature`, changeable without a recompile).
     Defaults start from STORM's Franka reacher: 500 particles, horizon 30 with dt 0.02 s rising to
     0.2 s, beta 1, gamma 0.98, 5 null particles, Halton + B-spline samples, max joint acceleration
-    5 rad/s^2, mean step 0.98. Measured changes
-    (2026-12-15; "held" = within 1 cm / 0.05 rad from the first reach to the end of a 4 s episode;
-    32 "local" goals, seed 0, kinematic plant unless said; experiments/benchmark.py):
+    5 rad/s^2, mean step 0.98. Where they differ, the change was measured on the Panda reacher
+    (docs/decisions.md, "Measured notes moved from the controller's docstrings"):
 
     - fresh randomly shifted Halton samples each call (STORM draws one bank: SamplerConfig.fixed_bank)
-      and orientation weight 25 (STORM 15: GoalPoseCost), both measured 2026-12-13;
+      and orientation weight 25 (STORM 15: GoalPoseCost);
     - feedback_position 0.2, feedback_velocity 0 (STORM's real-robot loop also blends its own
       command state with the measurement): planning from the measured state compounds any velocity
-      execution error; with a 2.5 % velocity gain error 2 of 16 goals were reached, with the
-      commanded velocity 16 of 16;
-    - brake_times (0.1, 0.3) s: after reaching, the zero-acceleration particles won and let the arm
-      coast away at ~0.03 rad/s (4-10 of 32 goals left tolerance again); with brake particles no
-      goal that was reached was left again;
+      execution error of the plant;
+    - brake_times (0.1, 0.3) s: particles that bring the arm to rest, so that after reaching it
+      does not coast away from the goal;
     - covariance floor 0.02 with 30 % of the particles at a tenth of the noise (noise_scales): the
-      large noise moves the arm, the small noise finds the last millimetres (floor 0.005 alone:
-      median final error ~5 mm);
+      large noise moves the arm, the small noise finds the last millimetres;
     - 1 MPPI iteration + `refine=RefineConfig()`: 3 projected L-BFGS steps on the sampled mean
       through the rollout (storm_jax.refine), each step size picked from a fixed grid in one
-      batched cost call, the first direction preconditioned by the integrator's structure. It
-      replaced 10 L-BFGS steps with optax's zoom line search (2026-12-20), which were 14x the
-      sampling step on a GPU; docs/decisions.md has both measured. `RefineConfig(steps=0)` is
-      the sampling-only controller;
-    - StopCost max_acceleration 2 rad/s^2 (1: median time to reach 1.78 s; 2: 1.63 s).
+      batched cost call, the first direction preconditioned by the integrator's structure; it
+      replaced 10 L-BFGS steps with optax's zoom line search, which cost far more per step.
+      `RefineConfig(steps=0)` is the sampling-only controller;
+    - StopCost max_acceleration 2 rad/s^2 (it reaches sooner than 1).
     """
 
     num_particles: int = 500
@@ -56,8 +51,8 @@ class MPCConfig:
     control_dt: float = 0.02  # period of the control loop: the command is integrated over it [s]
 
     beta: float = 1.0  # MPPI temperature: the default of MPCParams.temperature
-    # beta in units of median(C) - min(C) over the particles (an ablation knob: with beta 0.1 / 0.03
-    # it held 13 / 19 of 32 kinematic goals where the absolute beta 1 held 21, 1 iteration, 2026-12-15)
+    # beta in units of median(C) - min(C) over the particles (an ablation knob: it held fewer goals
+    # than the absolute beta; docs/decisions.md)
     relative_temperature: bool = False
     gamma: float = 0.98  # discount per step
     step_size_mean: float = 0.98
@@ -75,8 +70,8 @@ class MPCConfig:
     shift_steps: int = 1
     shift_fill: str = "repeat"  # or "zero"
     # "index": drop the first shift_steps rows (STORM); "time": resample the plan in time
-    # (policy.time_shift_matrix). The time shift keeps the plan's tail where it was planned; measured
-    # slower (median time to reach 2.6 vs 2.0 s on 32 kinematic goals), so the index shift stays.
+    # (policy.time_shift_matrix). The time shift keeps the plan's tail where it was planned but
+    # reached the goals later (docs/decisions.md), so the index shift stays.
     shift_mode: str = "index"
     command_from: str = "mean"  # or "best": the first action of the lowest-cost particle
     num_top_paths: int = 5  # end-effector paths of the best particles in `info`

@@ -286,9 +286,8 @@ class SamplerConfig:
             choice; see ``make_noise_bank``) rather than fresh samples each
             call (``sample_noise``: for Halton strategies a randomly shifted
             Halton set). Read by the controller. Off by default: on the
-            kinematic Panda reacher a fixed bank of 494 sequences stalled
-            short of the goals (1 of 6 within 1 cm / 0.05 rad after 3 s)
-            where fresh shifted Halton samples reached 5 of 6.
+            kinematic Panda reacher a fixed bank stalled short of goals
+            that fresh shifted Halton samples reached (docs/decisions.md).
         halton_skip: index of the first Halton point used (skips the origin
             and the most regular initial points).
         halton_permute_seed: seed of the Halton digit scramble, or None for
