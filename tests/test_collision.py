@@ -122,7 +122,8 @@ def test_self_collision_cost_on_a_rollout(chain, samples):
     assert cost.shape == (4,)
     np.testing.assert_allclose(cost, 5000.0 * (d.max() + 0.01), rtol=1e-4)
     free = q[np.argmin(d)]
-    assert np.all(np.asarray(term(stage_rollout(controller.setup, sj.make_state(free), jnp.zeros((4, chain.dof))), None, chain)) == 0)
+    free_rollout = stage_rollout(controller.setup, sj.make_state(free), jnp.zeros((4, chain.dof)))
+    assert np.all(np.asarray(term(free_rollout, None, chain)) == 0)
 
 
 def test_self_distance_batched_shapes(chain):
