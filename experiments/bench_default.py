@@ -14,15 +14,16 @@ What it measures, for every variant:
 - compile: the first call of the step split into trace / lower / XLA compile / first run, and the
   same split for the closed loop over the kinematic plant (`storm_jax.sim.make_closed_loop`, 2
   worlds, `--loop-steps` steps: the demo's kind of program);
-- latency: the feedback loop of experiments/bench_latency.py (the kinematic plant executes each
-  command, the goal moves every call; each call waited for), `--calls` timed calls after
+- latency: the feedback loop of experiments/bench_step.py (storm_jax.bench.latency.FeedbackLoop:
+  the kinematic plant executes each command, the goal moves every call; each call waited for),
+  `--calls` timed calls after
   `--warmup`. The variants' calls are interleaved (variant A call k, variant B call k, ...), so a
   load that comes and goes on a shared machine falls on all of them alike. p50 / p90 / p99 / max;
 - batch: with --batch B, `jax.vmap(mpc_step)` over B problems, `--batch-calls` timed calls;
 - the ratio of each variant's median to sampling's.
 
 JSON (--output): {"metadata", "rows": [one per variant and measurement]}; a table is printed last.
-XLA_FLAGS gets --xla_cpu_use_fusion_emitters=false appended before jax starts (experiments/common.py).
+XLA_FLAGS gets --xla_cpu_use_fusion_emitters=false appended before jax starts (storm_jax.bench.runner).
 """
 
 from __future__ import annotations
@@ -30,10 +31,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import time
 from pathlib import Path
 
-from common import format_table, peak_memory_bytes, run_metadata, set_xla_flags, write_json  # noqa: I001
 
 BUILT_IN = {"default": {}, "sampling": {"steps": 0}}
 
@@ -100,19 +99,19 @@ def parse_args(argv=None):
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer before jax starts
 
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
 set_xla_flags()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from bench_latency import FeedbackLoop, compiled_facts  # noqa: E402
+from storm_jax.bench.latency import FeedbackLoop  # noqa: E402
+from storm_jax.bench.runner import format_table, peak_memory_bytes, run_metadata, write_json  # noqa: E402
+from storm_jax.bench.timing import compiled_facts, summarize_ms, timed_compile  # noqa: E402
 
-
-def percentiles_ms(seconds) -> dict:
-    ms = 1e3 * np.asarray(seconds, np.float64)
-    return dict(p50_ms=float(np.median(ms)), p90_ms=float(np.percentile(ms, 90)),
-                p99_ms=float(np.percentile(ms, 99)), max_ms=float(ms.max()), mean_ms=float(ms.mean()))
+PERCENTILES = (50, 90, 99)  # the rows' p50_ms (= median_ms), p90_ms, p99_ms
 
 
 def closed_loop_compile(robot, config, loop_steps: int) -> dict:
@@ -126,15 +125,10 @@ def closed_loop_compile(robot, config, loop_steps: int) -> dict:
     goal = sj.make_goal(robot.chain, [0.45, 0.2, 0.45], [0.0, 1.0, 0.0, 0.0])
     starts = np.stack([start, start]).astype(np.float32)
     params = loop.initial_params(starts, [goal, goal], 0)
-    begin = time.perf_counter()
-    traced = loop.simulate.trace(jax.numpy.asarray(starts), params, None, None)
-    traced_at = time.perf_counter()
-    lowered = traced.lower()
-    lowered_at = time.perf_counter()
-    lowered.compile()
-    compiled_at = time.perf_counter()
-    return dict(loop_trace_s=traced_at - begin, loop_lower_s=lowered_at - traced_at,
-                loop_xla_compile_s=compiled_at - lowered_at, loop_compile_s=compiled_at - begin)
+    split, _ = timed_compile(loop.simulate, jax.numpy.asarray(starts), params, None, None)
+    record = {f"loop_{key}": value for key, value in split.items()}
+    record["loop_compile_s"] = sum(split.values())
+    return record
 
 
 def main(argv=None) -> int:
@@ -168,7 +162,7 @@ def main(argv=None) -> int:
             times[name].append(loop.call(k))
     for row in rows:
         loop = loops[row["variant"]]
-        row.update(percentiles_ms(times[row["variant"]]), calls=args.calls, cache_size=loop.step._cache_size(),
+        row.update(summarize_ms(times[row["variant"]], PERCENTILES), calls=args.calls, cache_size=loop.step._cache_size(),
                    finite=bool(np.all(np.isfinite(np.asarray(loop.command.joint_positions)))))
     sampling = next((row for row in rows if row["refine"]["steps"] == 0), None)
     for row in rows:
@@ -183,7 +177,7 @@ def main(argv=None) -> int:
             split, _ = loop.compile_split()
             loop.call(1)
             seconds = [loop.call(k) for k in range(2, 2 + args.batch_calls)]
-            row.update({f"batch_{key}": value for key, value in percentiles_ms(seconds).items()},
+            row.update({f"batch_{key}": value for key, value in summarize_ms(seconds, PERCENTILES).items()},
                        batch=args.batch, batch_compile_s=split["compile_s"], batch_peak_memory_bytes=peak_memory_bytes())
             del loop
             print(f"{row['variant']}: batch {args.batch} p50 {row['batch_p50_ms']:.2f} ms", flush=True)

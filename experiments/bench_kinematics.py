@@ -4,19 +4,17 @@ It also times the same kinematics with the 3x3 products written as `@` (jnp.matm
 `storm_jax.robot.kinematics.matmul3` / `matvec3` (broadcast-multiply-and-sum), to show why the
 library uses the latter.
 
-    python experiments/bench_kinematics.py --particles 500 --horizon 30 --repeats 100
+    python experiments/bench_kinematics.py --particles 500 --horizon 30 --repeats 100 --output kinematics.json
+
+JSON (--output): metadata (storm_jax.bench.runner.run_metadata) and one row per variant with
+compile_s (trace + compile + one run), calls and median_ms / p10_ms / p90_ms / min_ms / max_ms /
+mean_ms (storm_jax.bench.timing.time_calls, after one untimed call).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime
-import os
-import platform
-import time
-
-from common import set_xla_flags
 
 
 def parse_args(argv=None):
@@ -25,20 +23,25 @@ def parse_args(argv=None):
     parser.add_argument("--horizon", type=int, default=30)
     parser.add_argument("--repeats", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--output", help="write the metadata and the rows as JSON here")
     return parser.parse_args(argv)
 
 
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
 
-set_xla_flags()  # before jax is imported (README: "XLA flag on the CPU")
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
+set_xla_flags()  # before the first computation (README: "XLA flag on the CPU")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from storm_jax.robot.robot import load_panda  # noqa: E402
+from storm_jax.bench.runner import metadata_line, run_metadata, write_json  # noqa: E402
+from storm_jax.bench.timing import time_calls  # noqa: E402
 from storm_jax.robot import kinematics as K  # noqa: E402
+from storm_jax.robot.robot import load_panda  # noqa: E402
 
 
 def matmul3_at(a, b):
@@ -60,25 +63,6 @@ def matmul_products():
         K.matmul3, K.matvec3 = saved
 
 
-def build(chain, qs):
-    """jit(vmap(vmap(pose_and_jacobian))) lowered and compiled for qs; returns (compiled, seconds)."""
-    fn = jax.jit(jax.vmap(jax.vmap(lambda q: K.pose_and_jacobian(chain, q))))
-    start = time.perf_counter()
-    compiled = fn.lower(qs).compile()  # traced now, so a patch active around build() is used
-    jax.block_until_ready(compiled(qs))
-    return compiled, time.perf_counter() - start
-
-
-def time_calls(compiled, qs, repeats):
-    jax.block_until_ready(compiled(qs))  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(qs))
-        times.append(time.perf_counter() - start)
-    return 1e3 * np.asarray(times)
-
-
 def main(argv=None):
     args = parse_args(argv)
 
@@ -87,34 +71,32 @@ def main(argv=None):
     lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
     qs = jnp.asarray(rng.uniform(lower, upper, size=(args.particles, args.horizon, chain.dof)), jnp.float32)
 
-    device = jax.devices()[0]
-    print(f"date: {datetime.datetime.now().isoformat(timespec='seconds')}")
-    print(f"jax {jax.__version__}, device: {device.platform} {device.device_kind} "
-          f"(x{jax.device_count()}), host: {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} cpus")
-    print(f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')}")
+    meta = run_metadata()
+    print(metadata_line(meta))
     print(f"Panda FK + Jacobian ({chain.end_effector_link}) for {args.particles} particles x {args.horizon} "
           f"steps = {args.particles * args.horizon} configurations, {args.repeats} timed calls")
 
-    ours, ours_compile = build(chain, qs)
-    with matmul_products():
-        at, at_compile = build(chain, qs)
+    rows, outputs = [], []
+    for label, products in (("matmul3 (broadcast-sum)", contextlib.nullcontext), ("jnp.matmul (@)", matmul_products)):
+        fn = jax.jit(jax.vmap(jax.vmap(lambda q: K.pose_and_jacobian(chain, q))))
+        with products():  # the first call traces: a patch active around it is compiled in
+            row = dict(variant=label, **time_calls(fn, [(qs,)], args.repeats, warmup=1))
+        outputs.append(fn(qs))  # the executable traced above
+        rows.append(row)
+        print(f"{label:24s} compile {row['compile_s']:6.2f} s | per call: median {row['median_ms']:8.3f} ms, "
+              f"p10 {row['p10_ms']:8.3f} ms, p90 {row['p90_ms']:8.3f} ms")
     assert K.matmul3 is not matmul3_at
 
     # both variants compute the same thing
-    for a, b in zip(ours(qs), at(qs)):
+    for a, b in zip(*outputs):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
-
-    rows = []
-    for label, compiled, compile_s in (("matmul3 (broadcast-sum)", ours, ours_compile),
-                                       ("jnp.matmul (@)", at, at_compile)):
-        ms = time_calls(compiled, qs, args.repeats)
-        rows.append((label, compile_s, ms))
-        print(f"{label:24s} compile {compile_s:6.2f} s | per call: median {np.median(ms):8.3f} ms, "
-              f"p10 {np.percentile(ms, 10):8.3f} ms, p90 {np.percentile(ms, 90):8.3f} ms")
-    ratio = np.median(rows[1][2]) / np.median(rows[0][2])
+    ratio = rows[1]["median_ms"] / rows[0]["median_ms"]
     print(f"median(@) / median(matmul3) = {ratio:.2f}")
+    if args.output:
+        write_json(args.output, dict(metadata=meta, args=vars(args), rows=rows, ratio=ratio))
+        print(f"wrote {args.output}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -29,7 +29,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import GOAL_SET_NAMES, add_mpc_arguments, config_record, format_table, mpc_overrides, run_metadata, set_xla_flags, write_json
+from common import GOAL_SET_NAMES, add_mpc_arguments
 
 PREVIOUS_DEFAULTS = dict(iterations=1, feedback_position=1.0, feedback_velocity=1.0, brake_times=(),
                          covariance_floor=0.005, noise_scales=())
@@ -112,12 +112,15 @@ def parse_gains(items) -> dict:
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
 
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
 set_xla_flags()
 
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
 from storm_jax.bench.goals import sample_goal_set  # noqa: E402
+from storm_jax.bench.runner import config_record, format_table, mpc_overrides, run_metadata, write_json  # noqa: E402
 from storm_jax.costs.terms import default_min_manipulability  # noqa: E402
 
 

@@ -50,34 +50,14 @@ from pathlib import Path
 
 import numpy as np
 
-from common import add_mpc_arguments, mpc_overrides, set_xla_flags, time_series_plot
-
-# (centre [3], half size [3]) per box, metres.
-SCENES = {
-    "blocks": (((0.45, 0.05, 0.2), (0.07, 0.07, 0.2)), ((0.62, -0.12, 0.15), (0.06, 0.06, 0.15))),
-    "wall": (((0.45, 0.0, 0.25), (0.3, 0.01, 0.25)),),
-}
-
-
-def scene_config(name: str):
-    from storm_jax.sim import SceneConfig
-    from storm_jax.world import Box, World
-
-    return SceneConfig(obstacles=World(boxes=tuple(Box(center=c, half_size=h) for c, h in SCENES[name])))
-
+from common import OBSTACLE_SCENE_NAMES, add_mpc_arguments, time_series_plot
 
 COST_SETS = ("reacher", "reacher+collision")
-# --moving-target timeline [s]: at A until `leave`, A -> C (inside the first block) by `inside`, at C
-# until `back`, C -> A by `out`; A and C (metres, base frame) get U[-1, 1] x MOVING_SPREAD offsets.
-MOVING_TARGET = dict(A=(0.45, 0.34, 0.25), C=(0.45, 0.05, 0.25), leave=1.5, inside=2.5, back=4.5, out=5.5)
-MOVING_SPREAD = np.array([0.03, 0.0, 0.03])
-GOAL_CENTRE = np.array([0.45, -0.4, 0.25])
-GOAL_SPREAD = np.array([0.08, 0.06, 0.06])
 
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
+    parser.add_argument("--scenes", nargs="+", default=list(OBSTACLE_SCENE_NAMES), choices=OBSTACLE_SCENE_NAMES)
     parser.add_argument("--episodes", type=int, default=4, help="goals per scene")
     parser.add_argument("--duration", type=float, default=6.0, help="simulated seconds per episode")
     add_mpc_arguments(parser)
@@ -99,9 +79,12 @@ def parse_args(argv=None):
     args = parser.parse_args(argv)
     if args.moving_target and "--duration" not in (argv if argv is not None else sys.argv[1:]):
         args.duration = 8.0
-    if args.moving_target and args.duration < MOVING_TARGET["out"] + 0.5:
-        parser.error(f"--moving-target needs --duration >= {MOVING_TARGET['out'] + 0.5} s (the target is back at "
-                     f"{MOVING_TARGET['out']} s)")
+    if args.moving_target:
+        from storm_jax.bench.scenes import MOVING_TARGET  # (imports jax: --help has answered by now)
+
+        if args.duration < MOVING_TARGET["out"] + 0.5:
+            parser.error(f"--moving-target needs --duration >= {MOVING_TARGET['out'] + 0.5} s (the target is back "
+                         f"at {MOVING_TARGET['out']} s)")
     if min(v for v in (args.episodes, args.particles, args.horizon, args.iterations) if v is not None) < 1 or \
             not args.duration > 0:
         parser.error("--episodes, --particles, --horizon, --iterations and --duration must be positive")
@@ -111,22 +94,27 @@ def parse_args(argv=None):
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
 
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
 set_xla_flags()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
+from storm_jax.bench.runner import mpc_overrides  # noqa: E402
+from storm_jax.bench.scenes import (  # noqa: E402
+    GOAL_CENTRE,
+    GOAL_SPREAD,
+    MOVING_TARGET,
+    SCENES,
+    moving_target_path,
+    scene_config,
+    start_quaternion,
+)
 from storm_jax.costs.collision import SelfCollisionCost, WorldCollisionCost, world_clearance  # noqa: E402
 from storm_jax.learned import LearnedSelfCollisionCost  # noqa: E402
 from storm_jax.world import world_signed_distance  # noqa: E402
-
-
-def start_quaternion(robot) -> np.ndarray:
-    """The end-effector's orientation (w, x, y, z) at robot.json's "start", normalised (float64)."""
-    _, rotation = sj.link_pose(robot.chain, robot.configuration("start"))
-    quaternion = np.asarray(sj.matrix_to_quaternion(rotation), np.float64)
-    return quaternion / np.linalg.norm(quaternion)
 
 
 def scene_variants(args) -> list[str]:
@@ -183,24 +171,6 @@ def scene_goals(robot, count: int, seed: int):
     goals = [sj.make_goal(robot.chain, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion)
              for _ in range(count)]
     return robot.configuration("start"), goals
-
-
-def moving_target_path(count: int, seed: int, duration: float, control_dt: float):
-    """[count, steps + 1, 3] target positions at t_k = k control_dt (MOVING_TARGET's timeline) and
-    the block-hidden stretch as a boolean [steps + 1]."""
-    steps = int(round(duration / control_dt))
-    times = np.arange(steps + 1) * control_dt
-    m = MOVING_TARGET
-    # share of the way from A to C at each time: 0, ramp up, 1, ramp down, 0
-    share = np.interp(times, [0.0, m["leave"], m["inside"], m["back"], m["out"], max(duration, m["out"]) + 1.0],
-                      [0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
-    rng = np.random.default_rng(seed)
-    paths = []
-    for _ in range(count):
-        a = np.asarray(m["A"]) + rng.uniform(-1, 1, 3) * MOVING_SPREAD
-        c = np.asarray(m["C"]) + rng.uniform(-1, 1, 3) * MOVING_SPREAD
-        paths.append(a + share[:, None] * (c - a))
-    return np.asarray(paths), (times >= m["inside"]) & (times <= m["back"])
 
 
 def run_moving_target(args, robot) -> int:

@@ -24,8 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import (add_episode_arguments, config_record, panda_controller, random_waypoints, record_rerun, run_metadata,
-                    run_reporting, set_xla_flags, time_series_plot)
+from common import add_episode_arguments, record_rerun, time_series_plot
 
 
 
@@ -56,12 +55,15 @@ def parse_args(argv=None):
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
 
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
 set_xla_flags()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
+from storm_jax.bench.runner import config_record, panda_controller, random_waypoints, run_metadata, run_reporting  # noqa: E402
 from storm_jax.geometry import axis_angle_from, quaternion_distance  # noqa: E402
 from storm_jax.tasks.track import tracking_schedule, tracking_task  # noqa: E402
 

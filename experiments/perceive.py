@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import add_episode_arguments, mpc_overrides, set_xla_flags
+from common import add_episode_arguments
 
 SCENE_NAMES = ("static", "crossing")
 # world-term margin per scene [m] (every world model): a moving obstacle needs the larger one
@@ -57,8 +57,6 @@ MARGINS = {"static": 0.02, "crossing": 0.08}
 HOLD_SPREAD = np.array([0.03, 0.03, 0.03])  # crossing: held targets within +-3 cm of the start hand
 MODELS = ("primitives", "voxel", "learned")
 COST_NAMES = {"primitives": "world_collision", "voxel": "voxel_collision", "learned": "learned_scene_collision"}
-GOAL_CENTRE = np.array([0.45, -0.4, 0.25])
-GOAL_SPREAD = np.array([0.08, 0.06, 0.06])
 GRID = dict(origin=(-0.3, -0.8, 0.0), shape=(64, 72, 40), voxel_size=0.025)
 
 
@@ -92,12 +90,16 @@ def parse_args(argv=None):
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
 
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
 set_xla_flags()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
+from storm_jax.bench.runner import mpc_overrides  # noqa: E402
+from storm_jax.bench.scenes import GOAL_CENTRE, GOAL_SPREAD  # noqa: E402
 from storm_jax.costs import VoxelCollisionCost, WorldCollisionCost  # noqa: E402
 from storm_jax.costs.collision import world_clearance  # noqa: E402
 from storm_jax.learned import LearnedSceneCollisionCost, LearnedSelfCollisionCost  # noqa: E402
@@ -187,7 +189,7 @@ def mjx_data_at(plant, q, time_s=0.0):
 
 def step_times(robot, config, costs, goal, calls: int):
     """time_calls of the jitted controller step (one world) with `costs` added to the reacher's."""
-    from common import time_calls
+    from storm_jax.bench.timing import time_calls
 
     controller = sj.make_mpc(robot, config, sj.ReachTask(costs=sj.reach_costs() + costs))
     state = sj.make_state(robot.configuration("start"))
@@ -197,7 +199,8 @@ def step_times(robot, config, costs, goal, calls: int):
 
 def sdf_bench(args, robot) -> dict:
     """The SDF rebuild (jitted, 64^3 at 2 cm) at 10k / 50k points vs scipy, and the ray cast."""
-    from common import run_metadata, time_calls, write_json
+    from storm_jax.bench.runner import run_metadata, write_json
+    from storm_jax.bench.timing import time_calls
     from storm_jax.sim import make_plant, ray_cast
     from storm_jax.world import VoxelGrid, voxel_sdf_from_points
 
@@ -324,7 +327,7 @@ def rerun_episode(robot, plant, grid, scene, log, world: int, goal, seed: int) -
 
 
 def run_scene(name, robot, args, grid, recorded) -> dict:
-    from common import run_reporting
+    from storm_jax.bench.runner import run_reporting
     from storm_jax.sim import LoopConfig, compose_updates, episode_metrics, learned_perception_update, make_closed_loop, \
         make_plant, perception_update, tracked_obstacle_update
 
@@ -361,7 +364,7 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
     timing_goal = goals[0]
     timings = {model: step_times(robot, config, (LearnedSelfCollisionCost(), model_costs[model]), timing_goal,
                                  args.bench_calls) for model in models}
-    from common import time_calls
+    from storm_jax.bench.timing import time_calls
 
     perceive = perceive_function(robot, plant, grid)
     data = mjx_data_at(plant, robot.configuration("start"), 1.0)
@@ -410,7 +413,8 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from common import format_table, record_rerun, run_metadata, write_json
+    from common import record_rerun
+    from storm_jax.bench.runner import format_table, run_metadata, write_json
     from storm_jax.world import VoxelGrid
 
     robot = sj.load_robot("franka_panda")

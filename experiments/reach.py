@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import GOAL_SET_NAMES, add_mpc_arguments, config_record, panda_controller, set_xla_flags
+from common import GOAL_SET_NAMES, add_mpc_arguments
 
 
 def parse_args(argv=None):
@@ -62,6 +62,8 @@ def parse_args(argv=None):
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
 
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
 set_xla_flags()
 
 import jax  # noqa: E402
@@ -69,6 +71,7 @@ import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
 from storm_jax.bench.goals import sample_goal_set  # noqa: E402
+from storm_jax.bench.runner import config_record, panda_controller  # noqa: E402
 from storm_jax.costs.terms import default_min_manipulability  # noqa: E402
 
 

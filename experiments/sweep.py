@@ -33,7 +33,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import GOAL_SET_NAMES, set_xla_flags
+from common import GOAL_SET_NAMES
 
 
 def parse_args(argv=None):
@@ -69,6 +69,8 @@ def parse_args(argv=None):
 
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
+
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
 
 set_xla_flags()
 

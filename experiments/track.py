@@ -27,8 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import (TARGET_PATH_NAMES, add_episode_arguments, config_record, panda_controller, record_rerun,
-                    run_metadata, run_reporting, set_xla_flags, time_series_plot)
+from common import TARGET_PATH_NAMES, add_episode_arguments, record_rerun, time_series_plot
 
 MODES = {  # name: (prediction, noise)
     "prediction, noise": (True, True),
@@ -60,12 +59,15 @@ def parse_args(argv=None):
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
 
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
 set_xla_flags()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
+from storm_jax.bench.runner import config_record, panda_controller, run_metadata, run_reporting  # noqa: E402
 from storm_jax.tasks.track import (  # noqa: E402
     Perception,
     perceive,

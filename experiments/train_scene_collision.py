@@ -26,7 +26,6 @@ import sys
 import time
 from pathlib import Path
 
-from common import set_xla_flags, time_calls
 
 NEAR_BAND = 0.01  # "near contact": truly within 1 cm of contact or penetrating
 
@@ -58,6 +57,8 @@ def parse_args(argv=None):
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
 
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
 set_xla_flags()
 
 import jax  # noqa: E402
@@ -66,6 +67,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
+from storm_jax.bench.timing import time_calls  # noqa: E402
 from storm_jax.learned.scene_collision import (  # noqa: E402
     TARGET_SCALE,
     ClearanceHead,
@@ -250,7 +252,7 @@ def main(argv=None) -> int:
     encode = jax.jit(net.encode)
     report["encode_ms_3456_points"] = round(time_calls(encode, [(jnp.zeros((3456, 3)), jnp.ones(3456, bool))],
                                                        3 if args.quick else 10, warmup=1)["median_ms"], 2)
-    from common import run_metadata
+    from storm_jax.bench.runner import run_metadata
 
     report["metadata"] = run_metadata()
     report["total_seconds"] = round(time.perf_counter() - began, 1)
@@ -261,7 +263,7 @@ def main(argv=None) -> int:
     save_scene_collision_net(args.weights, net)
     path = args.report or Path("experiments/measurements") / \
         f"scene_collision_training_cpu_{datetime.date.today().isoformat()}.json"
-    from common import write_json
+    from storm_jax.bench.runner import write_json
 
     write_json(path, report)
     print(f"wrote {args.weights} ({args.weights.stat().st_size / 1e3:.0f} kB) and {path}")

@@ -24,7 +24,6 @@ import sys
 import time
 from pathlib import Path
 
-from common import set_xla_flags, time_calls
 
 
 def parse_args(argv=None):
@@ -55,6 +54,8 @@ def parse_args(argv=None):
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
 
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
 set_xla_flags()
 
 import jax  # noqa: E402
@@ -63,6 +64,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
+from storm_jax.bench.timing import time_calls  # noqa: E402
 from storm_jax.costs.collision import configuration_self_distance  # noqa: E402
 from storm_jax.learned.self_collision import (  # noqa: E402
     SelfCollisionMLP,

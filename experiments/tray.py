@@ -30,8 +30,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import (add_episode_arguments, config_record, mpc_overrides, random_waypoints, record_rerun, run_metadata,
-                    run_reporting, set_xla_flags, time_series_plot)
+from common import add_episode_arguments, record_rerun, time_series_plot
 
 
 SETTINGS = {  # name: runtime weights (the rest: TrayTask's, hand position weight 300)
@@ -67,12 +66,15 @@ def parse_args(argv=None):
 if __name__ == "__main__":
     parse_args()  # --help and bad arguments answer at once, before the slow imports below
 
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
 set_xla_flags()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
+from storm_jax.bench.runner import config_record, mpc_overrides, random_waypoints, run_metadata, run_reporting  # noqa: E402
 from storm_jax.tasks.tray import (  # noqa: E402
     Tray, TrayTask, ball_observer, ball_off_tray, level_link_rotation, tray_costs, tray_schedule)
 

@@ -1,4 +1,5 @@
-"""experiments/bench_latency.py runs end to end (tiny sizes) and writes the JSON it promises.
+"""The step benchmarks (experiments/bench_step.py, bench_stages.py, profile_step.py, bench_default.py)
+run end to end (tiny sizes) and write the JSON they promise; storm_jax.bench.profiling reads traces.
 
 No timing thresholds: only that the timings exist, are finite and positive.
 """
@@ -15,17 +16,17 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-SCRIPT = ROOT / "experiments" / "bench_latency.py"
-TINY_ROWS = {(16, 6, 1, "pose", 1), (16, 6, 1, "full", 3)}  # bench_latency.TINY_ROWS
+EXPERIMENTS = ROOT / "experiments"
+TINY_ROWS = {(16, 6, 1, "pose", 1), (16, 6, 1, "full", 3)}  # bench_step.TINY_ROWS
 ROW_KEYS = {"particles", "horizon", "iterations", "cost_stack", "batch", "status", "calls", "median_ms", "p10_ms",
             "p90_ms", "compile_s", "per_problem_us", "peak_memory_bytes", "cache_size", "device", "jax_version",
             "jaxlib_version", "date", "cpu_count"}
 
 
-def run_script(*args):
+def run_script(script, *args):
     # no wall-clock timeout: a loaded CI machine may be slow, never wrong
-    return subprocess.run([sys.executable, str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True,
-                          env=dict(os.environ))
+    return subprocess.run([sys.executable, str(EXPERIMENTS / script), *args], cwd=ROOT, capture_output=True,
+                          text=True, env=dict(os.environ))
 
 
 def positive_finite(value):
@@ -34,7 +35,7 @@ def positive_finite(value):
 
 def test_tiny_grid_writes_rows_with_timings(tmp_path):
     output = tmp_path / "latency.json"
-    result = run_script("--tiny", "--calls", "4", "--output", str(output), "--plot")
+    result = run_script("bench_step.py", "--tiny", "--calls", "4", "--output", str(output), "--plot")
     assert result.returncode == 0, result.stdout + result.stderr
     assert (tmp_path / "latency.png").stat().st_size > 1000
     rows = json.loads(output.read_text())
@@ -61,7 +62,7 @@ def test_tiny_grid_writes_rows_with_timings(tmp_path):
 
 def test_budget_skips_rows_and_still_writes_json(tmp_path):
     output = tmp_path / "skipped.json"
-    result = run_script("--tiny", "--max-seconds", "0", "--output", str(output))
+    result = run_script("bench_step.py", "--tiny", "--max-seconds", "0", "--output", str(output))
     assert result.returncode == 0, result.stdout + result.stderr
     rows = json.loads(output.read_text())
     assert len(rows) == len(TINY_ROWS)
@@ -69,19 +70,24 @@ def test_budget_skips_rows_and_still_writes_json(tmp_path):
     assert "skipped" in result.stdout
 
 
-def test_common_is_importable_without_side_effects():
+def test_common_and_runner_are_importable_without_side_effects():
+    # experiments/common.py (the scripts' flags) imports no jax; storm_jax.bench.runner starts no
+    # backend, so set_xla_flags() after importing it still takes effect (jax itself sets a few variables)
     code = ("import os, sys; sys.path.insert(0, 'experiments'); before = dict(os.environ); import common; "
             "assert dict(os.environ) == before; assert 'jax' not in sys.modules; "
-            "os.environ['XLA_FLAGS'] = '--foo=1'; assert common.set_xla_flags() == '--foo=1 ' + common.CPU_FLAG; "
-            "assert common.set_xla_flags() == '--foo=1 ' + common.CPU_FLAG")
+            "import jax; before = dict(os.environ); from storm_jax.bench import runner; "
+            "assert dict(os.environ) == before; "
+            "from jax._src import xla_bridge; assert not xla_bridge._backends; "
+            "os.environ['XLA_FLAGS'] = '--foo=1'; assert runner.set_xla_flags() == '--foo=1 ' + runner.CPU_FLAG; "
+            "assert runner.set_xla_flags() == '--foo=1 ' + runner.CPU_FLAG")
     result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
 
 
 def test_profile_mode_writes_a_kernel_table_and_hlo_counts(tmp_path):
     folder = tmp_path / "profile"
-    result = run_script("--tiny", "--profile", str(folder), "--info", "none", "--cost-stack", "pose", "--calls", "2",
-                        "--output", str(tmp_path / "profile.json"))
+    result = run_script("profile_step.py", str(folder), "--tiny", "--info", "none", "--cost-stack", "pose", "--calls",
+                        "2", "--output", str(tmp_path / "profile.json"))
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads((folder / "kernels.json").read_text())
     assert report["hlo"]["entry"]["fusions"] > 0 and report["hlo"]["module"]["instructions"] > 0
@@ -97,19 +103,18 @@ def test_profile_mode_writes_a_kernel_table_and_hlo_counts(tmp_path):
 
 
 def test_info_choices_are_the_config_levels():
-    # the script offers them before importing jax (instant --help): its copy must be the library's
+    # the scripts offer them before importing jax (instant --help): their copy must be the library's
     def constant(path, name):
         values = [node.value for node in ast.parse(path.read_text()).body if isinstance(node, ast.Assign)
                   and getattr(node.targets[0], "id", None) == name]
         assert len(values) == 1, (path, name)
         return ast.literal_eval(values[0])
 
-    assert constant(SCRIPT, "INFO_CHOICES") == constant(ROOT / "storm_jax" / "config.py", "INFO_LEVELS")
+    assert constant(EXPERIMENTS / "common.py", "INFO_CHOICES") == constant(ROOT / "storm_jax" / "config.py", "INFO_LEVELS")
 
 
 def test_profiling_parses_nested_cpu_events_and_gpu_device_streams(tmp_path):
-    sys.path.insert(0, str(ROOT / "experiments"))
-    import profiling
+    from storm_jax.bench import profiling
 
     def write(name, events):
         run = tmp_path / name / "plugins" / "profile" / "run"
@@ -151,8 +156,7 @@ def test_profiling_parses_nested_cpu_events_and_gpu_device_streams(tmp_path):
 
 
 def test_hlo_summary_counts_entry_and_module_ops():
-    sys.path.insert(0, str(ROOT / "experiments"))
-    import profiling
+    from storm_jax.bench import profiling
 
     text = "\n".join([
         "HloModule jit_f, entry_computation_layout={(f32[4]{0})->f32[4]{0}}",
@@ -176,7 +180,7 @@ def test_hlo_summary_counts_entry_and_module_ops():
 
 def test_stages_mode_writes_its_rows(tmp_path):
     output = tmp_path / "stages.json"
-    result = run_script("--tiny", "--stages", "--calls", "2", "--output", str(output))
+    result = run_script("bench_stages.py", "--tiny", "--calls", "2", "--output", str(output))
     assert result.returncode == 0, result.stdout + result.stderr
     rows = json.loads(output.read_text())
     names = [r["stage"] for r in rows]

@@ -167,10 +167,18 @@ def test_the_scripts_light_name_lists_match_the_library():
         import common
     finally:
         sys.path.remove(str(ROOT / "experiments"))
+    import storm_jax as sj
     from storm_jax.bench.goals import GOAL_SETS
+    from storm_jax.bench.latency import COST_STACKS, cost_stack
+    from storm_jax.bench.scenes import SCENES
     from storm_jax.tasks.track import PATHS
 
     assert common.GOAL_SET_NAMES == GOAL_SETS and common.TARGET_PATH_NAMES == PATHS
+    assert common.OBSTACLE_SCENE_NAMES == tuple(SCENES)
+    assert common.COST_STACK_NAMES == COST_STACKS and all(cost_stack(name) for name in COST_STACKS)
+    config = sj.MPCConfig()  # the defaults the help texts name
+    assert common.MPC_DEFAULTS == dict(particles=config.num_particles, horizon=config.horizon,
+                                       iterations=config.iterations, refine_steps=config.refine.steps)
 
 
 def test_readme_loop_example_runs():
@@ -298,25 +306,18 @@ def test_obstacles_script_writes_its_table_plot_and_recording(tmp_path):
 
 def test_obstacles_moving_target_goes_into_a_block_and_out():
     """--moving-target's path: from A into the first block (no contact-free hand reaches it) and back to A."""
-    import importlib.util
-
     import numpy as np
 
-    path = ROOT / "experiments" / "obstacles.py"
-    sys.path.insert(0, str(path.parent))
-    try:
-        spec = importlib.util.spec_from_file_location("experiment_obstacles_path", path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(path.parent))
-    paths, hidden = module.moving_target_path(3, 0, 8.0, 0.02)
+    from storm_jax.bench.scenes import MOVING_TARGET, moving_target_path, scene_config
+    from storm_jax.world import world_signed_distance
+
+    paths, hidden = moving_target_path(3, 0, 8.0, 0.02)
     assert paths.shape == (3, 401, 3) and hidden.shape == (401,)
     times = np.arange(401) * 0.02
-    timeline = module.MOVING_TARGET
+    timeline = MOVING_TARGET
     np.testing.assert_array_equal(hidden, (times >= timeline["inside"]) & (times <= timeline["back"]))
-    world = module.scene_config("blocks").obstacle_world().arrays()
-    distance = np.asarray(module.world_signed_distance(world, paths.reshape(-1, 3).astype(np.float32))).reshape(3, 401)
+    world = scene_config("blocks").obstacle_world().arrays()
+    distance = np.asarray(world_signed_distance(world, paths.reshape(-1, 3).astype(np.float32))).reshape(3, 401)
     assert (distance[:, hidden] < -0.03).all()  # deep inside the block while hidden
     assert (distance[:, times <= timeline["leave"]] > 0.15).all() and (distance[:, -1] > 0.15).all()  # out at A
     np.testing.assert_allclose(paths[:, 0], paths[:, -1])  # back where it started

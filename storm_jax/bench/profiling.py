@@ -5,7 +5,7 @@
     sources = hlo_sources(compiled.as_text())            # {instruction: its main source lines}
     write_report(folder, rows, summary, counts)          # kernels.json and kernels.md
 
-    python experiments/profiling.py DIR --steps 20 --module mpc_step   # the same from the shell
+    python experiments/profile_step.py DIR --reread --steps 20     # the same from the shell
 
 `jax.profiler.trace(folder)` (jax 0.9) writes `plugins/profile/<run>/<host>.trace.json.gz` (Chrome
 trace events, gzipped JSON: readable with the standard library, no TensorBoard) next to
@@ -253,35 +253,3 @@ def write_report(folder, rows: list[dict], summary: dict, hlo: dict | None = Non
     with open(md_path, "w") as handle:
         handle.write("\n".join(lines) + "\n")
     return [json_path, md_path]
-
-
-def main(argv=None) -> int:
-    """Re-reads a profile folder written by `bench_latency.py --profile DIR` (or any jax.profiler
-    trace folder): prints and rewrites its kernel table."""
-    import argparse
-
-    parser = argparse.ArgumentParser(description="per-kernel table of a jax.profiler trace folder (no jax needed)")
-    parser.add_argument("folder", help="the folder given to jax.profiler.trace (or bench_latency --profile DIR)")
-    parser.add_argument("--steps", type=int, help="profiled steps, for the per-step columns")
-    parser.add_argument("--module", help="keep the kernels of HLO modules whose name contains this")
-    parser.add_argument("--hlo", help="the optimized HLO text (default: FOLDER/step_hlo.txt when there)")
-    parser.add_argument("--top", type=int, default=25, help="rows to print")
-    args = parser.parse_args(argv)
-    rows, summary = kernel_table(args.folder, steps=args.steps, module=args.module)
-    hlo_path = args.hlo or os.path.join(args.folder, "step_hlo.txt")
-    hlo = None
-    if os.path.exists(hlo_path):
-        with open(hlo_path) as handle:
-            text = handle.read()
-        hlo, sources = hlo_summary(text), hlo_sources(text)
-        for row in rows:
-            row["source"] = sources.get(row.get("hlo_op") or "") or sources.get(row["name"])
-    print(json.dumps({k: v for k, v in summary.items()}, indent=1))
-    for row in rows[:args.top]:
-        print(f"{row['total_us']:12.1f} us {row['count']:6d} x  {row['name'][:60]:60s} {', '.join(row.get('source') or [])}")
-    write_report(args.folder, rows, summary, hlo, title=f"kernels of {args.folder}")
-    return 0 if rows else 1
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
