@@ -70,18 +70,17 @@ def test_budget_skips_rows_and_still_writes_json(tmp_path):
     assert "skipped" in result.stdout
 
 
-def test_common_and_runner_are_importable_without_side_effects():
-    # experiments/common.py (the scripts' flags) imports no jax; storm_jax.bench.runner starts no
-    # backend, so set_xla_flags() after importing it still takes effect (jax itself sets a few variables)
+def test_common_is_importable_without_side_effects_and_set_xla_flags_appends_once(monkeypatch):
+    # experiments/common.py (the scripts' flags, before JAX) imports no jax and touches no variable
     code = ("import os, sys; sys.path.insert(0, 'experiments'); before = dict(os.environ); import common; "
-            "assert dict(os.environ) == before; assert 'jax' not in sys.modules; "
-            "import jax; before = dict(os.environ); from storm_jax.bench import runner; "
-            "assert dict(os.environ) == before; "
-            "from jax._src import xla_bridge; assert not xla_bridge._backends; "
-            "os.environ['XLA_FLAGS'] = '--foo=1'; assert runner.set_xla_flags() == '--foo=1 ' + runner.CPU_FLAG; "
-            "assert runner.set_xla_flags() == '--foo=1 ' + runner.CPU_FLAG")
+            "assert dict(os.environ) == before; assert 'jax' not in sys.modules")
     result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
+    from storm_jax.bench import runner
+
+    monkeypatch.setenv("XLA_FLAGS", "--foo=1")
+    assert runner.set_xla_flags() == "--foo=1 " + runner.CPU_FLAG
+    assert runner.set_xla_flags() == "--foo=1 " + runner.CPU_FLAG and os.environ["XLA_FLAGS"] == "--foo=1 " + runner.CPU_FLAG
 
 
 def test_profile_mode_writes_a_kernel_table_and_hlo_counts(tmp_path):

@@ -1,7 +1,14 @@
-"""Benchmark helpers: what experiments and ablations share above the controller and the plants.
+"""Benchmark helpers: what experiments and tests share above the controller and the plants.
 
-`storm_jax.bench.goals`: reaching goals by construction, and the named, collision-free goal sets
-(their collision check runs the MuJoCo scene of `storm_jax.sim.checks`, imported when a set is
-drawn). This layer may import the controller, the plants and the tasks; nothing below it imports
-this package (tests/test_imports.py).
+- `goals`: reaching goals by construction, and the named, collision-free goal sets (their collision
+  check runs the MuJoCo scene of `storm_jax.sim.checks`, imported when a set is drawn);
+- `runner`: a script's plumbing: XLA flags, run metadata, JSON, tables, `run_benchmark`;
+- `timing`: percentile summaries, timed calls, the compile split, XLA's view of a compiled step;
+- `latency`: the step benchmarks' cost stacks, moving goals and feedback loop;
+- `profiling`: kernel tables from `jax.profiler` traces, op counts of HLO text (standard library);
+- `scenes`: the obstacle experiments' scenes, moving target and goals.
+
+The scripts in experiments/ are thin command lines over these (args -> run -> JSON + figures).
+This layer may import the controller, the plants and the tasks, never a viewer or matplotlib;
+nothing below it imports this package (tests/test_imports.py).
 """
