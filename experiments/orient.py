@@ -27,7 +27,6 @@ from pathlib import Path
 from common import add_episode_arguments, record_rerun, time_series_plot
 
 
-
 SETTINGS = {  # runtime weights per cost setting (the rest: the task's)
     "goal orientation": {"tool_axis": {"weight": 0.0}},
     "goal orientation + cone 300": {"tool_axis": {"weight": 300.0}},

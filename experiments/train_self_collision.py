@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 
-
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--uniform", type=int, default=60_000, help="uniform training samples")
