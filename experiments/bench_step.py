@@ -95,7 +95,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.bench.latency import FeedbackLoop  # noqa: E402
+from storm_jax.bench.latency import FeedbackLoop, base_goals  # noqa: E402
 from storm_jax.bench.runner import format_table, peak_memory_bytes, run_benchmark, write_json  # noqa: E402
 from storm_jax.bench.timing import cache_size, classify_error, compiled_facts, summarize_ms  # noqa: E402
 
@@ -119,13 +119,14 @@ TIMINGS = ("median_ms", "p10_ms", "p90_ms", "min_ms", "max_ms", "mean_ms", "per_
 
 
 def measure_row(chain, start, particles, horizon, iterations, stack, batch, info, refine, calls, warmup, seed,
-                goal_seed, deadline):
+                goal_seed, deadline, base):
     """Times one grid row; returns the row's measurements (status "ok" or "skipped").
 
-    seed: the PRNG keys of the controller; goal_seed: the goals (the same in every row of a batch size).
+    seed: the PRNG keys of the controller; goal_seed and base (its `base_goals`): the goals (the
+    same in every row of a batch size).
     """
     loop = FeedbackLoop(chain, start, particles, horizon, iterations, stack, batch, info, 1 + warmup + calls, seed,
-                        goal_seed, refine)
+                        goal_seed, refine, base)
     split, compiled = loop.compile_split()
     facts = compiled_facts(compiled)
     del compiled
@@ -184,6 +185,7 @@ def run_grid(args, chain, start, meta, t0):
     print(f"{len(plan)} rows, {calls} timed calls each after {warmup} warm-up calls"
           + (f", budget {args.max_seconds:.0f} s" if deadline else ""), flush=True)
     out_of_time = False
+    bases = {}  # base goals per batch size, drawn once: jax.clear_caches() after a row drops the FK executable
     for index, (particles, horizon, iterations, stack, batch, info, refine_steps) in enumerate(plan):
         row = dict(particles=particles, horizon=horizon, iterations=iterations, cost_stack=stack, batch=batch,
                    info=info, refine_steps=refine_steps)
@@ -195,8 +197,10 @@ def run_grid(args, chain, start, meta, t0):
             try:
                 refine = sj.RefineConfig(steps=refine_steps, method=args.refine_method)
                 row.update(refine_method=args.refine_method if refine_steps else None)
+                if batch not in bases:
+                    bases[batch] = base_goals(chain, start, batch, args.seed)
                 row.update(measure_row(chain, start, particles, horizon, iterations, stack, batch, info, refine,
-                                       calls, warmup, args.seed + index, args.seed, deadline))
+                                       calls, warmup, args.seed + index, args.seed, deadline, bases[batch]))
                 if row["status"] == "skipped":
                     out_of_time = True
                 elif row.get("cache_size") not in (1, None):

@@ -69,35 +69,30 @@ def cost_stack(name: str) -> tuple:
     raise ValueError(f"unknown cost stack {name!r}: pose, full, reacher, collision, collision_exact or all")
 
 
-_BASE_GOALS = {}
+# [n, dof] -> [n, 3] positions, [n, 3, 3] rotations; jitted once for every chain of one structure
+_batched_link_pose = jax.jit(jax.vmap(sj.link_pose, in_axes=(None, 0)))
 
 
 def base_goals(chain, start, count, seed):
-    """`count` reachable goal poses: FK of configurations within 0.5 rad of `start` (numpy, cached:
-    jax.clear_caches() after every grid row would otherwise mean one more FK compile per row)."""
-    cache_key = (id(chain), count, seed)
-    if cache_key not in _BASE_GOALS:
-        _BASE_GOALS[cache_key] = _base_goals(chain, start, count, seed)
-    return _BASE_GOALS[cache_key]
-
-
-def _base_goals(chain, start, count, seed):
+    """`count` reachable goal poses: FK of configurations within 0.5 rad of `start`, as float64
+    numpy (positions [count, 3], quaternions [count, 4])."""
     rng = np.random.default_rng(seed)
     lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
     qs = np.clip(start + rng.uniform(-0.5, 0.5, (count, chain.dof)), lower + 0.1, upper - 0.1).astype(np.float32)
-    positions, rotations = jax.jit(jax.vmap(lambda q: sj.link_pose(chain, q)))(jnp.asarray(qs))
+    positions, rotations = _batched_link_pose(chain, jnp.asarray(qs))
     quaternions = jax.vmap(sj.matrix_to_quaternion)(rotations)
     return np.asarray(positions, np.float64), np.asarray(quaternions, np.float64)
 
 
-def goal_sequence(chain, start, batch, num_calls, seed):
+def goal_sequence(chain, start, batch, num_calls, seed, base=None):
     """One device-resident Goal per call (fields [3] etc., or [batch, 3] etc. for batch > 1).
 
     Every problem's goal position moves along a horizontal circle of GOAL_RADIUS through its base
     position (one turn per GOAL_PERIOD calls, each problem with its own phase); orientation and
-    posture stay. Built before timing, so selecting a call's goal is a Python list lookup.
+    posture stay. Built before timing, so selecting a call's goal is a Python list lookup. base:
+    the `base_goals(chain, start, batch, seed)` to move (computed here when None).
     """
-    positions, quaternions = base_goals(chain, start, batch, seed)
+    positions, quaternions = base_goals(chain, start, batch, seed) if base is None else base
     posture = np.asarray(sj.make_goal(chain, positions[0], quaternions[0]).posture, np.float32)
     phase = np.random.default_rng(seed + 1).uniform(0, 2 * np.pi, batch)
     angle = 2 * np.pi * np.arange(num_calls)[:, None] / GOAL_PERIOD + phase  # [calls, batch]
@@ -131,17 +126,17 @@ def initial_problem(controller, start, goal, batch, seed):
 
 
 class FeedbackLoop:
-    """One row's controller in the feedback loop of the grid mode: `call` runs a step on a goal,
-    waits for every output, lets the kinematic plant execute the command and returns the next
-    measurement."""
+    """One controller in a feedback loop: `call` runs a step on a goal, waits for every output, lets
+    the kinematic plant execute the command and returns the step's wall time. base: the base goals
+    of `goal_sequence` (None: drawn from goal_seed)."""
 
     def __init__(self, chain, start, particles, horizon, iterations, stack, batch, info, num_goals, seed, goal_seed,
-                 refine):
+                 refine, base=None):
         self.config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info,
                                    refine=refine)
         self.controller = sj.make_mpc(chain, self.config, sj.ReachTask(costs=cost_stack(stack)))
         self.step = self.controller.mpc_step if batch == 1 else jax.jit(jax.vmap(self.controller.mpc_step))
-        self.goals = goal_sequence(chain, start, batch, num_goals, goal_seed)
+        self.goals = goal_sequence(chain, start, batch, num_goals, goal_seed, base)
         self.state, self.params = initial_problem(self.controller, start, self.goals[0], batch, seed)
         # the controller's own model executes each command (no tracking error): its state is the next measurement
         plant = make_kinematic_plant(chain, self.config.control_dt)
