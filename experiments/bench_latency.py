@@ -58,7 +58,7 @@ latency per problem against particles (one line per horizon and setting, a panel
 to `--output` (same name, .png).
 
 `--plant` times the MJX plant alone: `--loop-steps` control periods (default 25) of
-`jax.vmap(plant_advance)` over `--worlds` worlds (default 64 256 1024 4096) in one jitted
+`plant.step_batch` over `--worlds` worlds (default 64 256 1024 4096) in one jitted
 `lax.fori_loop`, tracking a sinusoidal joint command; world-steps/s = worlds x periods x substeps /
 s. `--profile DIR` captures a `jax.profiler` trace of `--calls` steps (default 20) of the first
 `--particles` / `--horizon` / `--cost-stack` / `--info` (default 500 x 30, full stack, full info,
@@ -169,7 +169,7 @@ from storm_jax.costs.terms import (  # noqa: E402
 )
 from storm_jax.integrate import integrate  # noqa: E402
 from storm_jax.sampling import sample_noise  # noqa: E402
-from storm_jax.sim.kinematic import kinematic_advance, kinematic_reset, make_kinematic_plant  # noqa: E402
+from storm_jax.sim.kinematic import make_kinematic_plant  # noqa: E402
 
 GRID = dict(particles=(100, 500, 1000, 4000), horizon=(15, 30, 60), iterations=(1, 3),
             cost_stack=("pose", "full"), batch=(1, 64, 1024), info=("full",), refine_steps=(0,))
@@ -309,9 +309,8 @@ class FeedbackLoop:
         self.state, self.params = initial_problem(self.controller, start, self.goals[0], batch, seed)
         # the controller's own model executes each command (no tracking error): its state is the next measurement
         plant = make_kinematic_plant(chain, self.config.control_dt)
-        self.advance = jax.jit(lambda s, c: kinematic_advance(plant, s, c))
-        self.plant_state = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape) if batch > 1 else x,
-                                        kinematic_reset(plant, start))
+        self.advance = jax.jit(plant.step if batch == 1 else plant.step_batch)
+        self.plant_state = plant.reset(start) if batch == 1 else plant.reset_batch(np.tile(start, (batch, 1)))
 
     def compile_split(self) -> tuple[dict, object]:
         """The first call as trace / lower / XLA compile / one run of the compiled step (seconds),
@@ -695,7 +694,7 @@ PLANT_PERIOD = 2.0  # [s] ... once in this time: q = q0 + a (1 - cos(w t)), star
 
 def run_plant(args, robot, start, meta):
     try:
-        from storm_jax.sim import make_plant, plant_advance, plant_reset
+        from storm_jax.sim import make_plant
     except ImportError as error:
         raise SystemExit(f"--plant needs storm_jax.sim with mujoco and mujoco-mjx installed: {error}")
     chain = robot.chain
@@ -716,15 +715,12 @@ def run_plant(args, robot, start, meta):
     @jax.jit
     def simulate(data, starts, amplitude):
         def period(k, carry):
-            data, previous = carry
-            command = command_at((k + 1) * control_dt, starts, amplitude)
-            data, _ = jax.vmap(lambda d, p, c: plant_advance(plant, d, p, c))(data, previous, command)
-            return data, command
+            return plant.step_batch(carry, command_at((k + 1) * control_dt, starts, amplitude))
 
-        data, _ = jax.lax.fori_loop(0, periods, period, (data, command_at(0.0, starts, amplitude)))
-        return data.qpos[:, :chain.dof]
+        state = jax.lax.fori_loop(0, periods, period, data)
+        return plant.observe_batch(state).joint_positions
 
-    reset = jax.jit(jax.vmap(lambda q: plant_reset(plant, q)))
+    reset = jax.jit(plant.reset_batch)
     rows = []
     rng = np.random.default_rng(args.seed)
     for worlds in worlds_list:

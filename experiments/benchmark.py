@@ -136,7 +136,7 @@ def make_controller(name: str, robot, mpc_config, task, baseline_config, plant):
         return sj.make_mpc(robot.chain, mpc_config, task)
     if name == "resolved_rate":
         return sj.make_resolved_rate(robot, baseline_config, task)
-    return sj.make_osc(robot, baseline_config, task, plant=plant if isinstance(plant, sim.Plant) else None)
+    return sj.make_osc(robot, baseline_config, task, plant=plant if isinstance(plant, sim.MjxPlant) else None)
 
 
 def make_plant(name: str, robot, control_dt: float):
@@ -212,7 +212,7 @@ def main(argv=None) -> int:
         plant = make_plant(plant_name, robot, control_dt)
         controller = make_controller(args.controller, robot, config, task, baseline_config, plant)
         loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps, **PLANTS[plant_name][1]))
-        torque_limits = plant.torque_limits if isinstance(plant, sim.Plant) else None
+        torque_limits = plant.torque_limits if isinstance(plant, sim.MjxPlant) else None
         for set_name, goal_set in goal_sets.items():
             began = time.perf_counter()
             log = run_episodes(loop, starts, goals[set_name], args.seed, chunk_size=args.chunk_size,

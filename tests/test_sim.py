@@ -587,15 +587,42 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(robot, 
     assert (final < 0.15).sum() >= 2, final  # ... and most went around the blocks, not stopped in front
 
 
+@pytest.mark.parametrize("which", ["kinematic", "mjx"])
+def test_a_hand_written_loop_over_the_plant_interface_is_the_closed_loop(which, controller, plant, start, reach_goals):
+    # The loop of storm_jax.sim's docstring, one world and 10 steps by hand: controller.step +
+    # plant.step + plant.observe gives the closed loop's log (vmapped there: float32 noise only).
+    steps = 10
+    plant = plant if which == "mjx" else sim.make_kinematic_plant(controller.chain, controller.config.control_dt)
+    step, observe = jax.jit(plant.step), jax.jit(plant.observe)
+    state = plant.reset(start)
+    params = controller.init(storm_jax.make_state(start), reach_goals[0], KEYS[0])
+    positions, commands = [], []
+    for _ in range(steps):
+        seen = observe(state)
+        measured = storm_jax.RobotState(seen.joint_positions, seen.joint_velocities, seen.joint_accelerations)
+        command, params, _ = controller.step(measured, params)
+        state = step(state, command)
+        positions.append(observe(state).joint_positions)
+        commands.append(command.joint_positions)
+    seen = observe(state)
+    assert seen.joint_positions.shape == seen.torques.shape == (7,) and seen.sensors is None
+    np.testing.assert_array_equal(seen.command.joint_positions, commands[-1])  # the state keeps the last command
+    log = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps)).run(start[None], reach_goals[:1],
+                                                                                        [KEYS[0]])
+    assert np.abs(log.joint_positions[0, -1] - start).max() > 1e-3  # the arm moved
+    np.testing.assert_allclose(np.array(positions), log.joint_positions[0], atol=1e-4)
+    np.testing.assert_allclose(np.array(commands), log.commanded_positions[0], atol=1e-4)
+
+
 def test_kinematic_plant_executes_the_commanded_velocity_with_its_gain(chain):
     plant = sim.make_kinematic_plant(chain, 0.02, velocity_gain=1.05)
-    state = sim.kinematic_reset(plant, READY)
+    state = plant.reset(READY)
     velocity = np.linspace(-0.3, 0.3, 7)
     command = JointCommand(READY + 0.02 * velocity, velocity, np.zeros(7))
-    after = sim.kinematic_advance(plant, state, command)
+    after = plant.step(state, command)
     np.testing.assert_allclose(after.qvel, 1.05 * velocity, rtol=1e-6)
     np.testing.assert_allclose(after.qpos, READY + 0.02 * 1.05 * velocity, atol=1e-6)
-    exact = sim.kinematic_advance(sim.make_kinematic_plant(chain, 0.02), state, command)
+    exact = sim.make_kinematic_plant(chain, 0.02).step(state, command)
     np.testing.assert_allclose(exact.qpos, command.joint_positions, atol=1e-6)  # gain 1: the command
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="velocity_gain"):

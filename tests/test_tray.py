@@ -143,7 +143,7 @@ def test_observer_reads_the_ball_in_the_tray_frame(panda, tray_plant):
     chain, tray = panda.chain, tray_plant.scene.tray
     start = panda.configuration("start")
     data = sim.reset_mujoco(tray_plant, start)
-    observation = sim.plant_observation(tray_plant, data.qpos.astype(np.float32), data.qvel.astype(np.float32))
+    observation = sim.ball_observation(tray_plant, data.qpos.astype(np.float32), data.qvel.astype(np.float32))
     params = tray_params(chain, [0.4, 0.0, 0.4], [0, 1, 0, 0], tray, ball_position=[0.0, 0.0])
     seen = ball_observer(chain, tray)(0, sj.make_state(start), params, observation)
     np.testing.assert_allclose(seen.ball_position, tray.ball_start, atol=1e-5)

@@ -51,9 +51,9 @@ def controller_builders(robot: Robot, mpc_config=None, resolved_rate_config=None
     from storm_jax.tasks.reach import ReachTask
 
     def osc(plant):
-        from storm_jax.sim import Plant
+        from storm_jax.sim import MjxPlant
 
-        return make_osc(robot, osc_config or OSCConfig(), plant=plant if isinstance(plant, Plant) else None)
+        return make_osc(robot, osc_config or OSCConfig(), plant=plant if isinstance(plant, MjxPlant) else None)
 
     return {
         "MPC": lambda plant: make_mpc(robot, mpc_config or MPCConfig(), ReachTask()),

@@ -196,9 +196,9 @@ def make_osc(robot, config: OSCConfig = OSCConfig(), task: ReachTask | None = No
         from storm_jax.sim.plant import make_plant
 
         plant = make_plant(robot, config.control_dt)
-    from storm_jax.sim.plant import Plant
+    from storm_jax.sim.plant import MjxPlant
 
-    if not isinstance(plant, Plant):
+    if not isinstance(plant, MjxPlant):
         raise TypeError(f"plant must be an MJX Plant (storm_jax.sim.make_plant), got {type(plant).__name__}")
     if tuple(plant.joint_names) != tuple(chain.joint_names):
         raise ValueError(f"the plant's joints {plant.joint_names} differ from the chain's {chain.joint_names}")

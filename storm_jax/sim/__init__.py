@@ -1,11 +1,24 @@
-"""The physics plant the controller is judged on: an MJX / MuJoCo scene of the robot, batched
-closed loops with the controller, and (re-exported from storm_jax.tasks.metrics, where the reaching
-task's success is defined) the evaluation metrics.
+"""The plants the controller is judged on (an MJX / C MuJoCo scene of the robot, or the
+controller's own kinematic model), batched closed loops with the controller, and (re-exported from
+storm_jax.tasks.metrics, where the reaching task's success is defined) the evaluation metrics.
 
     plant = make_plant(robot, controller.config.control_dt)      # or make_kinematic_plant(robot.chain, dt)
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=100))
     log = loop.run(start_positions, goals, keys)                # or MujocoPlant(plant): C MuJoCo
     summary = summarize(episode_metrics(log, chain))
+
+Every plant has one interface (`Plant`: reset / step / observe for one world, reset_batch /
+step_batch / observe_batch for a leading world axis); the loop above is this, step by step:
+
+    plant = make_plant(robot, controller.config.control_dt)
+    state = plant.reset(q0)                                     # q0 [dof]
+    params = controller.init(storm_jax.make_state(q0), goal, jax.random.key(0))
+    for _ in range(100):
+        seen = plant.observe(state)                             # Observation: joints, torques, contacts, sensors
+        measured = RobotState(seen.joint_positions, seen.joint_velocities, seen.joint_accelerations)
+        command, params, info = controller.step(measured, params)
+        state = plant.step(state, command)                      # one control period
+    # jit the two calls (jax.jit(plant.step)) for speed; PerturbedPlant(plant, errors) adds latency / noise
 
 Importing this package does not import `mujoco.mjx` (it prints warnings); the first plant does.
 On the CPU, set XLA_FLAGS=--xla_cpu_use_fusion_emitters=false before JAX starts (MJX compiles
@@ -19,19 +32,11 @@ except ImportError as missing:  # the core install has no plants: say which extr
                       "pip install 'storm_jax[sim]' (from a clone: pip install -e '.[sim]')") from missing
 
 from storm_jax.sim.checks import CollisionDepths, ConfigurationChecker
-from storm_jax.sim.closed_loop import (
-    ClosedLoop,
-    EpisodeLog,
-    LoopConfig,
-    PERTURBATION_FIELDS,
-    Perturbations,
-    PlantFunctions,
-    make_closed_loop,
-    plant_functions,
-    stack_goals,
-)
-from storm_jax.sim.mujoco_plant import MujocoPlant, MujocoState
-from storm_jax.sim.kinematic import KinematicPlant, KinematicState, kinematic_advance, kinematic_reset, make_kinematic_plant
+from storm_jax.sim.closed_loop import ClosedLoop, EpisodeLog, LoopConfig, make_closed_loop, stack_goals
+from storm_jax.sim.interface import ContactSummary, Observation, Plant, simulate_commands
+from storm_jax.sim.kinematic import KinematicPlant, KinematicState, make_kinematic_plant
+from storm_jax.sim.mujoco_plant import MujocoPlant, MujocoState, advance_mujoco, reset_mujoco
+from storm_jax.sim.perturbed import PERTURBATION_FIELDS, Perturbations, PerturbedPlant, PerturbedState
 from storm_jax.tasks.metrics import (
     episode_metrics,
     finite_difference_jerk,
@@ -44,26 +49,21 @@ from storm_jax.tasks.metrics import (
     velocity_violation,
 )
 from storm_jax.sim.plant import (
-    ContactSummary,
-    Plant,
+    MjxPlant,
+    MjxState,
     TrackingConfig,
-    advance_mujoco,
+    ball_observation,
+    camera_cloud,
     joint_reference,
     make_plant,
-    plant_advance,
-    plant_observation,
-    plant_reset,
-    reset_mujoco,
-    simulate_commands,
+    plant_sensors,
+    ray_cast,
 )
 from storm_jax.sim.perception import (
-    camera_cloud,
     compose_updates,
     learned_perception_update,
     moving_obstacle_path,
     perception_update,
-    plant_sensors,
-    ray_cast,
     tracked_obstacle_update,
 )
 from storm_jax.sim.scene import (
@@ -77,10 +77,13 @@ from storm_jax.sim.scene import (
 )
 
 __all__ = [
-    "Box", "ClosedLoop", "MovingObstacle", "camera_cloud", "compose_updates", "moving_obstacle_path",
-    "learned_perception_update", "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update", "MujocoPlant", "MujocoState", "PlantFunctions", "plant_functions", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog", "KinematicPlant", "KinematicState", "LoopConfig", "PERTURBATION_FIELDS", "Perturbations", "Plant",
-    "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "build_model", "build_spec", "episode_metrics",
-    "finite_difference_jerk", "joint_reference", "kinematic_advance", "kinematic_reset", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant", "path_length",
-    "plant_advance", "plant_observation", "plant_reset", "pose_errors", "reach_metrics", "reset_mujoco", "scene_xml", "simulate_commands",
-    "stack_goals", "summarize", "time_to_reach", "velocity_violation",
+    "Box", "ClosedLoop", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog",
+    "KinematicPlant", "KinematicState", "LoopConfig", "MjxPlant", "MjxState", "MovingObstacle", "MujocoPlant",
+    "MujocoState", "Observation", "PERTURBATION_FIELDS", "Perturbations", "PerturbedPlant", "PerturbedState", "Plant",
+    "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "ball_observation", "build_model", "build_spec",
+    "camera_cloud", "compose_updates", "episode_metrics", "finite_difference_jerk", "joint_reference",
+    "learned_perception_update", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant",
+    "moving_obstacle_path", "path_length", "perception_update", "plant_sensors", "pose_errors", "ray_cast",
+    "reach_metrics", "reset_mujoco", "scene_xml", "simulate_commands", "stack_goals", "summarize", "time_to_reach",
+    "tracked_obstacle_update", "velocity_violation",
 ]

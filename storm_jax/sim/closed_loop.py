@@ -5,12 +5,14 @@
     log = loop.run(starts, goals, keys, schedule=moving_goals)   # task parameters replaced every step
     log = loop.run(starts, goals, keys, perturbations=[{}, {"latency_steps": 1}])  # errors per world
 
-`plant` is any of: the MJX `Plant` (make_plant: a batch of worlds in MJX), `MujocoPlant(plant)` (the
-same model in C MuJoCo through callbacks: one or a few worlds, the reference), or a `KinematicPlant`
-(make_kinematic_plant: the controller's own model, optionally with a velocity gain error). Each is a
-reset / step pair over a state pytree with `qpos` and `qvel` (see `plant_functions`).
+`plant` is any `storm_jax.sim.Plant`: the MJX plant (make_plant: a batch of worlds in MJX),
+`MujocoPlant(plant)` (the same model in C MuJoCo through callbacks: one or a few worlds, the
+reference), a `KinematicPlant` (make_kinematic_plant: the controller's own model, optionally with a
+velocity gain error), or a wrapper of one. The loop uses only the plant interface (reset_batch /
+step_batch / observe_batch); it wraps the plant in a `PerturbedPlant` with LoopConfig's errors (or
+the per-world ones of `run(..., perturbations=...)`).
 
-One control step k: the plant's state at t_k = k * control_dt is measured (q, qd from the plant,
+One control step k: the plant's state at t_k = k * control_dt is observed (q, qd from the plant,
 plus Gaussian velocity noise if configured; qdd as `LoopConfig.acceleration_estimate` says); the
 task parameters for step k are set (from `schedule`, then `task_update`, when given);
 `controller.mpc_step` returns a command for t_{k+1}; the plant executes the command issued
@@ -36,13 +38,12 @@ from flax import struct
 
 from storm_jax.controller import Controller, MPCParams, make_state, stack_problems
 from storm_jax.robot.kinematics import link_pose
-from storm_jax.sim.kinematic import KinematicPlant, kinematic_advance, kinematic_reset
-from storm_jax.sim.mujoco_plant import MujocoPlant
-from storm_jax.sim.plant import ContactSummary, Plant, check_joint_array, plant_advance, plant_reset
-from storm_jax.types import Array, JointCommand, RobotState
+from storm_jax.sim.interface import Plant
+from storm_jax.sim.kinematic import KinematicPlant
+from storm_jax.sim.perturbed import ACCELERATION_ESTIMATES, PERTURBATION_FIELDS, Perturbations, PerturbedPlant
+from storm_jax.sim.plant import check_joint_array
+from storm_jax.types import Array, RobotState
 from storm_jax.validation import check_int
-
-ACCELERATION_ESTIMATES = ("command", "finite_difference", "zero")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,29 +77,6 @@ class LoopConfig:
                              f"got {self.acceleration_estimate!r}")
         if not (np.isfinite(self.velocity_noise) and self.velocity_noise >= 0):
             raise ValueError(f"LoopConfig.velocity_noise must be a finite number >= 0, got {self.velocity_noise!r}")
-
-
-PERTURBATION_FIELDS = ("velocity_gain", "latency_steps", "velocity_noise", "acceleration_estimate")
-
-
-@struct.dataclass
-class Perturbations:
-    """Per-world execution and sensing errors, as data: worlds with different errors run through one
-    compiled loop (`ClosedLoop.run(..., perturbations=...)`; LoopConfig's fields are the same errors,
-    static, for every world). Built by `ClosedLoop.perturbations`; arrays are [worlds].
-
-    velocity_gain: the executed joint velocity is this times the commanded one (a KinematicPlant
-    only: on top of the plant's own gain); latency_steps: as LoopConfig's, per world, at most
-    `buffer`; velocity_noise: std [rad/s] of the measured velocities' noise; acceleration_estimate:
-    the index of LoopConfig.acceleration_estimate's option in ACCELERATION_ESTIMATES.
-    """
-
-    velocity_gain: Array  # [worlds] float32
-    latency_steps: Array  # [worlds] int32
-    velocity_noise: Array  # [worlds] float32
-    acceleration_estimate: Array  # [worlds] int32
-    buffer: int = struct.field(pytree_node=False, default=0)  # the largest latency: the queue's length
-    noisy: bool = struct.field(pytree_node=False, default=False)  # any world with velocity noise
 
 
 @struct.dataclass
@@ -167,52 +145,8 @@ class ClosedLoop(NamedTuple):
     initial_params: Callable  # (start_positions, task_params, keys, weights=None, temperature=None) -> params
     perturbations: Callable  # (settings, worlds) -> Perturbations: per-world errors, checked
     controller: Controller  # or a baseline (storm_jax.baselines): see check_controller
-    plant: Plant | MujocoPlant | KinematicPlant
+    plant: Plant
     config: LoopConfig
-
-
-class PlantFunctions(NamedTuple):
-    """How the loop drives one world of a plant."""
-
-    reset: Callable  # (q [dof]) -> plant state
-    step: Callable  # (state, previous JointCommand, command) -> (state, ContactSummary of the period)
-    torques: Callable  # (state) -> [dof] actuator torques (zeros where the plant has none)
-    joints: Callable  # (state) -> (q [dof], qd [dof]): what the robot's joint sensors read
-    # (state, step, key) -> pytree of what else the plant measures (a tray's ball, a moving
-    # obstacle, camera clouds); step: [] int32, the same for every world; key: this world's sensor key
-    observe: Callable | None = None
-
-
-def _qpos_qvel(state):
-    return state.qpos, state.qvel
-
-
-def plant_functions(plant) -> PlantFunctions:
-    """The reset / step / torques / joints (/ observe) of the MJX `Plant`, a `MujocoPlant` or a
-    `KinematicPlant`."""
-    if isinstance(plant, Plant):
-        dof = plant.dof
-        observe = None
-        if plant.ball_body >= 0 or plant.moving_mocap >= 0 or plant.scene.cameras:
-            from storm_jax.sim.perception import plant_sensors
-
-            observe = lambda d, step, key: plant_sensors(plant, d, step, key)  # noqa: E731
-        return PlantFunctions(lambda q: plant_reset(plant, q), lambda d, p, c: plant_advance(plant, d, p, c),
-                              lambda d: d.actuator_force, lambda d: (d.qpos[:dof], d.qvel[:dof]), observe)
-    if isinstance(plant, MujocoPlant):
-        return PlantFunctions(plant.reset, plant.step, lambda state: state.torques, _qpos_qvel)
-    if isinstance(plant, KinematicPlant):
-        def step(state, previous, command):
-            zero = jnp.zeros((), jnp.float32)
-            return kinematic_advance(plant, state, command), ContactSummary(zero, zero, jnp.zeros((), jnp.int32))
-
-        observe = None
-        if plant.sensors is not None:
-            observe = lambda state, step, key: plant.sensors(state.qpos, step, key)  # noqa: E731
-        return PlantFunctions(lambda q: kinematic_reset(plant, q), step, lambda state: jnp.zeros_like(state.qpos),
-                              _qpos_qvel, observe)
-    raise TypeError(f"plant must be a Plant (make_plant), a MujocoPlant(plant) or a KinematicPlant "
-                    f"(make_kinematic_plant), got {type(plant).__name__}")
 
 
 def _task_param_list(task_params, worlds: int) -> list:
@@ -280,11 +214,13 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         applied before every controller call (step: [] int32 control step; state: the measured
         RobotState of one world): task parameters that follow the plant, e.g. a perceived target.
         A plant that measures more than the joints (a tray scene's ball, a moving obstacle, camera
-        clouds: `storm_jax.sim.perception.plant_sensors`) calls it as `(step, state, task_params,
+        clouds: `storm_jax.sim.plant.plant_sensors`) calls it as `(step, state, task_params,
         observation)`; the cameras cast only then, and only on their frame steps.
     """
     check_controller(controller)
-    functions = plant_functions(plant)
+    if not isinstance(plant, Plant):
+        raise TypeError(f"plant must be a storm_jax.sim.Plant: the MJX plant (make_plant), a MujocoPlant(plant), a "
+                        f"KinematicPlant (make_kinematic_plant) or a wrapper of one, got {type(plant).__name__}")
     if not isinstance(config, LoopConfig):
         raise TypeError(f"config must be a LoopConfig, got {type(config).__name__}")
     if task_update is not None and not callable(task_update):
@@ -300,91 +236,54 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         raise ValueError(f"LoopConfig.log_top_paths needs the controller's paths: MPCConfig.info='full' "
                          f"(this controller computes {controller.config.info!r})")
 
-    def measured(q, qd, executed: JointCommand, last_velocity, noise=None, perturbations=None):
-        """What the controller sees of the plant (q, qd [+ noise]) after it executed `executed`
-        ([worlds, dof] each); the errors are LoopConfig's or, when given, the per-world ones."""
-        estimates = {"finite_difference": lambda: (qd - last_velocity) / control_dt,
-                     "zero": lambda: jnp.zeros_like(qd), "command": lambda: executed.joint_accelerations}
-        if perturbations is None:
-            qdd = estimates[config.acceleration_estimate]()
-            std = config.velocity_noise
-        else:
-            choice = perturbations.acceleration_estimate[:, None]
-            qdd = sum(jnp.where(choice == index, estimates[name](), 0.0) for index, name in enumerate(ACCELERATION_ESTIMATES))
-            std = perturbations.velocity_noise[:, None]
-        if noise is not None:
-            qd = qd + std * noise
-        return RobotState(q, qd, qdd)
-
     def simulate(start_positions, params: MPCParams, schedule=None, perturbations: Perturbations | None = None
                  ) -> EpisodeLog:
-        latency = config.latency_steps if perturbations is None else perturbations.buffer
-        draws = bool(config.velocity_noise) if perturbations is None else perturbations.noisy
-        plant_state = jax.vmap(functions.reset)(start_positions)
-        zeros = jnp.zeros_like(start_positions)
-        at_rest = JointCommand(start_positions, zeros, zeros)
-        # commands issued but not yet executed, oldest first: [latency, worlds, dof] per field
-        pending = jax.tree.map(lambda x: jnp.repeat(x[None], latency, axis=0), at_rest)
-        noise_keys = jax.vmap(lambda key: jax.random.fold_in(key, 0x5EED))(params.key)
-        # the plant's sensors (camera noise, dropout): one key per world, folded with the step there
-        sensor_keys = jax.vmap(lambda key: jax.random.fold_in(key, 0x5E45))(params.key)
+        worlds = start_positions.shape[0]
+        if perturbations is None:
+            perturbations = Perturbations.same(worlds, latency_steps=config.latency_steps,
+                                               velocity_noise=config.velocity_noise,
+                                               acceleration_estimate=config.acceleration_estimate)
+        perturbed = PerturbedPlant(plant, perturbations)
+        # each world's key seeds its sensors (camera noise, dropout) and its velocity noise
+        plant_state = perturbed.reset_batch(start_positions, keys=params.key)
         # the schedule's leaves are [worlds, steps, ...]: scan over steps
         scheduled = None if schedule is None else jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), schedule)
 
         def control_step(carry, inputs):
-            plant_state, params, executed, pending, last_velocity, noise_keys = carry
+            plant_state, params = carry
             index, step_params = inputs
-            noise = None
-            if draws:  # static: a noise-free loop draws no random numbers
-                split = jax.vmap(jax.random.split)(noise_keys)
-                noise_keys, draw = split[:, 0], split[:, 1]
-                noise = jax.vmap(lambda key: jax.random.normal(key, (chain.dof,)))(draw)
-            q, qd = jax.vmap(functions.joints)(plant_state)
-            state = measured(q, qd, executed, last_velocity, noise, perturbations)
+            seen = perturbed.observe_batch(plant_state)
+            state = RobotState(seen.joint_positions, seen.joint_velocities, seen.joint_accelerations)
             if step_params is not None:
                 params = params.replace(task_params=step_params)
             if task_update is not None:
-                if functions.observe is None:
+                if seen.sensors is None:
                     updated = jax.vmap(task_update, in_axes=(None, 0, 0))(index, state, params.task_params)
                 else:
-                    observation = jax.vmap(functions.observe, in_axes=(0, None, 0))(plant_state, index, sensor_keys)
                     updated = jax.vmap(task_update, in_axes=(None, 0, 0, 0))(index, state, params.task_params,
-                                                                             observation)
+                                                                             seen.sensors)
                 params = params.replace(task_params=updated)
             used = params.task_params
             command, params, info = jax.vmap(controller.mpc_step)(state, params)
-            if latency:
-                # queue[i]: the command issued latency - i periods ago; a world of latency l runs queue[latency - l]
-                queue = jax.tree.map(lambda p, c: jnp.concatenate([p, c[None]], 0), pending, command)
-                if perturbations is None:
-                    current = jax.tree.map(lambda x: x[0], queue)
-                else:
-                    slot = latency - perturbations.latency_steps
-                    current = jax.tree.map(lambda x: jax.vmap(lambda q, i: q[i], in_axes=(1, 0))(x, slot), queue)
-                pending = jax.tree.map(lambda x: x[1:], queue)
-            else:
-                current = command
-            executing = current
-            if perturbations is not None:  # a velocity gain error (kinematic plants): the plant runs a scaled command
-                executing = current._replace(joint_velocities=perturbations.velocity_gain[:, None] * current.joint_velocities)
-            plant_state, contacts = jax.vmap(functions.step)(plant_state, executed, executing)
-            q_after, qd_after = jax.vmap(functions.joints)(plant_state)
-            ee_positions, ee_rotations = jax.vmap(lambda q: link_pose(chain, q))(q_after)
+            plant_state = perturbed.step_batch(plant_state, command)
+            current = plant_state.executed  # the command the plant ran this period (latency: an older one)
+            after = plant.observe_batch(plant_state.plant)  # the true state, without the sensing errors
+            ee_positions, ee_rotations = jax.vmap(lambda q: link_pose(chain, q))(after.joint_positions)
             record = dict(
-                joint_positions=q_after, joint_velocities=qd_after,
+                joint_positions=after.joint_positions, joint_velocities=after.joint_velocities,
                 commanded_positions=current.joint_positions, commanded_velocities=current.joint_velocities,
                 commanded_accelerations=current.joint_accelerations,
-                ee_positions=ee_positions, ee_rotations=ee_rotations, torques=jax.vmap(functions.torques)(plant_state),
-                self_penetration=contacts.self_penetration, scene_penetration=contacts.scene_penetration,
-                num_contacts=contacts.num_contacts, cost=info.total_cost, task_log=jax.vmap(task.log)(used),
+                ee_positions=ee_positions, ee_rotations=ee_rotations, torques=after.torques,
+                self_penetration=after.contacts.self_penetration, scene_penetration=after.contacts.scene_penetration,
+                num_contacts=after.contacts.num_contacts, cost=info.total_cost, task_log=jax.vmap(task.log)(used),
             )
             if config.log_top_paths:
                 record["top_ee_paths"] = info.top_ee_paths
                 record["mean_ee_paths"] = info.mean_ee_path
-            return (plant_state, params, current, pending, state.joint_velocities, noise_keys), record
+            return (plant_state, params), record
 
-        carry = (plant_state, params, at_rest, pending, zeros, noise_keys)
-        _, records = jax.lax.scan(control_step, carry, (jnp.arange(steps, dtype=jnp.int32), scheduled), length=steps)
+        _, records = jax.lax.scan(control_step, (plant_state, params), (jnp.arange(steps, dtype=jnp.int32), scheduled),
+                                  length=steps)
         records = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), records)  # [steps, worlds] -> [worlds, steps]
         return EpisodeLog(start_positions=start_positions, control_dt=control_dt, **records)
 
@@ -451,13 +350,14 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
                                  f"execution error is its own), this loop's plant is a {type(plant).__name__}")
             rows.append(row)
         column = lambda name: [row[name] for row in rows]  # noqa: E731
+        estimates = column("acceleration_estimate")
         return Perturbations(
             velocity_gain=jnp.asarray(column("velocity_gain"), jnp.float32),
             latency_steps=jnp.asarray(column("latency_steps"), jnp.int32),
             velocity_noise=jnp.asarray(column("velocity_noise"), jnp.float32),
-            acceleration_estimate=jnp.asarray([ACCELERATION_ESTIMATES.index(v) for v in column("acceleration_estimate")],
-                                              jnp.int32),
-            buffer=max(column("latency_steps")), noisy=any(v > 0 for v in column("velocity_noise")))
+            acceleration_estimate=jnp.asarray([ACCELERATION_ESTIMATES.index(v) for v in estimates], jnp.int32),
+            buffer=max(column("latency_steps")), noisy=any(v > 0 for v in column("velocity_noise")),
+            estimates=tuple(name for name in ACCELERATION_ESTIMATES if name in estimates))
 
     def run(start_positions, task_params, keys, weights=None, schedule=None, temperature=None,
             perturbations=None) -> EpisodeLog:
@@ -471,15 +371,12 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         every world), or one {field: value} for all / a list of W of them, fields
         PERTURBATION_FIELDS (e.g. {"velocity_gain": 1.05}, {"latency_steps": 1}): the robustness
         of one controller to several errors in one compiled loop (a new largest latency, or noise
-        where there was none, compiles anew). A `MujocoPlant` drops its host data of the previous
-        run first.
+        where there was none, compiles anew).
         """
         params = initial_params(start_positions, task_params, keys, weights, temperature)
         starts = jnp.asarray(check_joint_array(plant, start_positions, "start_positions", batched=True))
         schedule = check_schedule(schedule, starts.shape[0])
         errors = None if perturbations is None else make_perturbations(perturbations, starts.shape[0])
-        if isinstance(plant, MujocoPlant):
-            plant.release()
         return jitted(starts, params, schedule, errors).to_numpy()
 
     return ClosedLoop(run=run, simulate=jitted, initial_params=initial_params, perturbations=make_perturbations,

@@ -3,6 +3,7 @@
     plant = make_kinematic_plant(chain, control_dt=0.02)                     # perfect execution
     plant = make_kinematic_plant(chain, 0.02, velocity_gain=1.05)            # actuators 5 % fast
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=150))    # the same loop as MJX
+    state = plant.step(plant.reset(q0), command)                            # or by hand (storm_jax.sim.Plant)
     plant = make_kinematic_plant(chain, 0.02, sensors=my_sensors)           # + an observation source
 
 The plant integrates the commanded velocity over the period, scaled by `velocity_gain` g:
@@ -17,38 +18,58 @@ the robustness matrix of the benchmark. No contacts and no torques are simulated
 `sensors` (optional): what else the plant measures, a jittable (joint_positions [dof], step [] int32,
 key) -> dict of arrays, e.g. a point cloud from a camera model ("points" [P, 3], "point_valid" [P])
 or an obstacle's position ("obstacle_position" [3]): the loop's task_update reads it as the
-observation, as it reads the MJX plant's (`storm_jax.sim.perception.plant_sensors`). A scripted
+observation, as it reads the MJX plant's (`storm_jax.sim.plant.plant_sensors`). A scripted
 source without physics: it tests the perception side of the loop with no MJX step to compile.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
 from storm_jax.robot.chain import KinematicChain
+from storm_jax.sim.interface import Observation, Plant, at_rest, no_contacts, sensor_key
+from storm_jax.types import JointCommand
 
 
 class KinematicState(NamedTuple):
-    """The kinematic plant's state: joint positions and velocities, each [dof]."""
+    """One world of the kinematic plant: joint positions and velocities [dof], the command it
+    executed last, the control periods run [] int32 and its sensors' key."""
 
     qpos: jnp.ndarray
     qvel: jnp.ndarray
+    command: JointCommand
+    step: jnp.ndarray
+    key: jnp.ndarray
 
 
-class KinematicPlant(NamedTuple):
-    """A built kinematic plant (see the module docstring)."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class KinematicPlant(Plant):
+    """A built kinematic plant (see the module docstring); one world per call, batched by vmap."""
 
     joint_names: tuple[str, ...]
     control_dt: float
     velocity_gain: float
     sensors: Callable | None = None  # (q [dof], step, key) -> dict of observed arrays, or None
 
-    @property
-    def dof(self) -> int:
-        return len(self.joint_names)
+    def reset(self, joint_positions, joint_velocities=None, key=None) -> KinematicState:
+        """The plant at q [dof] (velocities default to 0)."""
+        command = at_rest(joint_positions, joint_velocities)
+        return KinematicState(command.joint_positions, command.joint_velocities, command, jnp.zeros((), jnp.int32),
+                              sensor_key(key))
+
+    def step(self, state: KinematicState, command: JointCommand) -> KinematicState:
+        """One control period: the command's velocity (a JointCommand of [dof]) executed with the gain."""
+        velocity = self.velocity_gain * command.joint_velocities
+        return KinematicState(state.qpos + self.control_dt * velocity, velocity, command, state.step + 1, state.key)
+
+    def observe(self, state: KinematicState) -> Observation:
+        sensors = None if self.sensors is None else self.sensors(state.qpos, state.step, state.key)
+        return Observation(state.qpos, state.qvel, state.command.joint_accelerations, state.command,
+                           jnp.zeros_like(state.qpos), no_contacts(), sensors)
 
 
 def make_kinematic_plant(chain: KinematicChain, control_dt: float, velocity_gain: float = 1.0,
@@ -64,16 +85,3 @@ def make_kinematic_plant(chain: KinematicChain, control_dt: float, velocity_gain
     if sensors is not None and not callable(sensors):
         raise TypeError(f"sensors must be a function (q, step, key) -> dict or None, got {type(sensors).__name__}")
     return KinematicPlant(tuple(chain.joint_names), float(control_dt), float(velocity_gain), sensors)
-
-
-def kinematic_reset(plant: KinematicPlant, joint_positions, joint_velocities=None) -> KinematicState:
-    """The plant at q [dof] (velocities default to 0)."""
-    q = jnp.asarray(joint_positions, jnp.float32)
-    qd = jnp.zeros_like(q) if joint_velocities is None else jnp.asarray(joint_velocities, jnp.float32)
-    return KinematicState(q, qd)
-
-
-def kinematic_advance(plant: KinematicPlant, state: KinematicState, command) -> KinematicState:
-    """One control period: the command's velocity (a JointCommand of [dof]) executed with the gain."""
-    velocity = plant.velocity_gain * command.joint_velocities
-    return KinematicState(state.qpos + plant.control_dt * velocity, velocity)

@@ -1,25 +1,13 @@
-"""Simulated depth cameras in the MJX plant, and the closed-loop updates that turn what the plant
-observes into the controller's world (perception in the loop).
+"""The closed-loop updates that turn what the plant observes (the MJX plant's depth cameras and
+moving obstacle: `storm_jax.sim.plant.plant_sensors`) into the controller's world (perception in
+the loop).
 
     scene = SceneConfig(cameras=(DepthCamera.looking_at(...),), moving_obstacle=MovingObstacle(...))
     plant = make_plant(robot, control_dt, scene)        # observes: "points", "point_valid", "obstacle_position"
-    cloud = camera_cloud(plant, data, key)              # PointCloud [cameras x P] of one world, jittable
     update = perception_update(robot.chain, grid, plant)   # the loop's task_update: cloud -> goal.voxel_sdf
     update = learned_perception_update(robot.chain, net, plant)   # cloud -> goal.scene_code (learned net)
     loop = make_closed_loop(controller, plant, config, task_update=update)
 
-Ray casting is `mujoco.mjx.ray`, vmapped over the pixels (and, in the loop, over the worlds). In
-mujoco-mjx 3.17 it intersects planes, spheres, capsules, ellipsoids, boxes and meshes; cylinders
-and height fields are not supported, so a scene with them would be missing from the cloud (the
-scenes here hold planes, spheres and boxes only; `ray_cast` refuses a model with unsupported
-visible geoms). Like MuJoCo's C `mj_ray` (the tests' reference), it skips geoms whose colour is
-fully transparent. The cast reads the geom poses of the data the plant returns, which MuJoCo
-computed at the start of the period's last simulator step (one 2 ms step old).
-
-The plant casts only at the cameras' rate (`storm_jax.perception.is_frame_step`: 30 Hz in a 50 Hz
-loop is 3 frames every 5 steps) under a `lax.cond` on the step index, which is the same for every
-world, so steps without a frame skip the cast rather than compute and discard it; on those steps
-the observation's cloud is empty and `perception_update` keeps the last world model.
 """
 
 from __future__ import annotations
@@ -27,79 +15,13 @@ from __future__ import annotations
 import math
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from storm_jax.perception import (DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points, frame_ratio,
-                                  is_frame_step, join_clouds)
-from storm_jax.sim.plant import Plant, _import_mjx, plant_observation
+from storm_jax.perception import PointCloud, filter_robot_points, frame_ratio, is_frame_step
+from storm_jax.sim.plant import MjxPlant
 from storm_jax.sim.scene import SceneConfig
 from storm_jax.world.shapes import Box
 from storm_jax.world.voxel import VoxelGrid, voxel_sdf_from_cloud
-
-
-def ray_cast(plant: Plant, data, camera: DepthCamera) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """(ranges [P], geom_ids [P]): the distance [m] along each of the camera's unit rays to the
-    first visible geom of one world's MJX data (-1 and geom -1 where the ray hits nothing); jittable."""
-    if not isinstance(camera, DepthCamera):
-        raise TypeError(f"camera must be a DepthCamera, got {type(camera).__name__}")
-    mjx = _import_mjx()
-    model = plant.mjx_model
-    if model.mat_rgba.shape[0] == 0:
-        # mjx.ray (3.17) reads mat_rgba[geom_matid] for every geom, which fails on a model without
-        # materials (ours: the URDF brings none); one opaque row is never selected (geom_matid -1
-        # takes the "no material" branch of its test) and makes the gather valid
-        model = model.replace(mat_rgba=jnp.ones((1, 4), jnp.float32))
-    origin, directions = camera.rays()
-    origin = jnp.asarray(origin)
-    return jax.vmap(lambda direction: mjx.ray(model, data, origin, direction))(jnp.asarray(directions))
-
-
-def camera_cloud(plant: Plant, data, key) -> PointCloud:
-    """The joined cloud [sum of the cameras' pixels] of the scene's cameras (SceneConfig.cameras)
-    for one world's MJX data, with each camera's noise and dropout (keys folded from `key`)."""
-    cameras = plant.scene.cameras
-    if not cameras:
-        raise ValueError("the plant's scene has no cameras: SceneConfig(cameras=(DepthCamera(...),))")
-    clouds = []
-    for index, camera in enumerate(cameras):
-        ranges, _ = ray_cast(plant, data, camera)
-        clouds.append(cloud_from_ranges(camera, jnp.where(ranges < 0, jnp.inf, ranges), jax.random.fold_in(key, index)))
-    return join_clouds(clouds)
-
-
-def cloud_size(scene: SceneConfig) -> int:
-    """Points per cloud of the scene's cameras (the static size of every observation)."""
-    return sum(camera.num_pixels for camera in scene.cameras)
-
-
-def plant_sensors(plant: Plant, data, step, key) -> dict | None:
-    """Everything one world of the MJX plant measures beyond the joints, at control step `step`
-    (a traced int32, the same for every world) with sensor noise from `key`:
-
-    - "ball_position", "ball_velocity" [3] (a tray scene: `plant_observation`);
-    - "obstacle_position" [3]: the moving obstacle's centre now (SceneConfig.moving_obstacle);
-    - "points" [P, 3], "point_valid" [P]: the cameras' cloud on a frame step, else all invalid.
-
-    None when the plant measures nothing more.
-    """
-    observation = dict(plant_observation(plant, data.qpos, data.qvel) or {})
-    if plant.moving_mocap >= 0:
-        observation["obstacle_position"] = plant.scene.moving_obstacle.position(data.time)
-    cameras = plant.scene.cameras
-    if cameras:
-        size = cloud_size(plant.scene)
-
-        def capture(_):
-            cloud = camera_cloud(plant, data, jax.random.fold_in(key, step))
-            return cloud.points, cloud.valid
-
-        def no_frame(_):
-            return jnp.zeros((size, 3), jnp.float32), jnp.zeros(size, bool)
-
-        frame = is_frame_step(step, cameras[0].rate_hz, plant.control_dt)
-        observation["points"], observation["point_valid"] = jax.lax.cond(frame, capture, no_frame, None)
-    return observation or None
 
 
 def _cloud_update(owner: str, chain, plant, margin, spheres_file, check_params, rebuild, rate_hz=None):
@@ -115,7 +37,7 @@ def _cloud_update(owner: str, chain, plant, margin, spheres_file, check_params, 
             raise ValueError(f"{owner} with a KinematicPlant needs rate_hz: the rate its sensors deliver frames at")
         rate = float(rate_hz)
         frame_ratio(rate, plant.control_dt)  # raises for a rate faster than the loop
-    elif isinstance(plant, Plant) and plant.scene.cameras:
+    elif isinstance(plant, MjxPlant) and plant.scene.cameras:
         rate = plant.scene.cameras[0].rate_hz
         if rate_hz is not None and float(rate_hz) != rate:
             raise ValueError(f"rate_hz {rate_hz!r} differs from the plant's cameras' {rate} Hz (leave it None)")
@@ -234,5 +156,5 @@ def moving_obstacle_path(scene: SceneConfig, times) -> np.ndarray:
     return np.asarray(scene.moving_obstacle.position(np.asarray(times, np.float32)), np.float64)
 
 
-__all__ = ["camera_cloud", "cloud_size", "compose_updates",
-           "learned_perception_update", "moving_obstacle_path", "perception_update", "plant_sensors", "ray_cast", "tracked_obstacle_update"]
+__all__ = ["compose_updates", "learned_perception_update", "moving_obstacle_path", "perception_update",
+           "tracked_obstacle_update"]

@@ -1,10 +1,10 @@
-"""The physics plant: a MuJoCo model of the robot tracking the controller's joint commands.
+"""The physics plant: a MuJoCo model of the robot tracking the controller's joint commands (MJX).
 
-    plant = make_plant(robot, control_dt=0.02)                      # robot = load_robot("franka_panda")
-    data = plant_reset(plant, q0)                                   # mjx.Data, jit/vmap-able
-    data, contacts = plant_advance(plant, data, previous, command)  # one control period (MJX)
-    mj_data = reset_mujoco(plant, q0)                               # the same in plain MuJoCo (C)
-    contacts = advance_mujoco(plant, mj_data, previous, command)
+    plant = make_plant(robot, control_dt=0.02)          # robot = load_robot("franka_panda")
+    state = plant.reset(q0)                             # MjxState (mjx.Data inside), jit/vmap-able
+    state = plant.step(state, command)                  # one control period (a JointCommand [dof])
+    seen = plant.observe(state)                         # Observation: joints, torques, contacts, sensors
+    states = plant.step_batch(states, commands)         # a batch of worlds (storm_jax.sim.Plant)
 
 Between two control calls the plant runs `substeps = control_dt / timestep` simulator steps. The
 joint reference over the period comes from the previous command and the new one (see
@@ -40,10 +40,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from storm_jax.types import Array, JointCommand
+from storm_jax.perception import DepthCamera, PointCloud, cloud_from_ranges, is_frame_step, join_clouds
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.robot import Robot
+from storm_jax.sim.interface import ContactSummary, Observation, Plant, at_rest, no_contacts, sensor_key
 from storm_jax.sim.scene import BALL_BODY, MOVING_BODY, TRAY_BODY, SceneConfig, build_model
+from storm_jax.types import JointCommand
 
 INTERPOLATIONS = ("linear", "hold")
 
@@ -105,20 +107,22 @@ class TrackingConfig:
                              f"got {self.interpolation!r}")
 
 
-class ContactSummary(NamedTuple):
-    """Contacts over one control period, maxima over its substeps (each [] per world).
+class MjxState(NamedTuple):
+    """One world of the MJX plant: the simulator data, the command it executed last (the start of
+    the next period's reference), the contacts of the last period, the control periods run []
+    int32 and the sensors' key."""
 
-    Depths are penetration depths [m] (0 without contact); `self_` is robot vs robot, `scene_` is
-    robot vs floor/table; num_contacts counts contacts with negative distance.
-    """
-
-    self_penetration: Array
-    scene_penetration: Array
-    num_contacts: Array
+    data: Any  # mjx.Data
+    command: JointCommand
+    contacts: ContactSummary
+    step: jnp.ndarray
+    key: jnp.ndarray
 
 
-class Plant(NamedTuple):
-    """A built plant: the MuJoCo model, its MJX copy, and the static facts the loops need."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class MjxPlant(Plant):
+    """A built plant: the MuJoCo model, its MJX copy, and the static facts the loops need; one
+    world per call (`reset` / `step` / `observe`), batched by vmap (storm_jax.sim.Plant)."""
 
     model: mujoco.MjModel
     mjx_model: Any  # mjx.Model
@@ -136,16 +140,78 @@ class Plant(NamedTuple):
     moving_mocap: int = -1  # mocap index of SceneConfig.moving_obstacle's body, -1 without one
 
     @property
-    def dof(self) -> int:
-        return len(self.joint_names)
-
-    @property
     def timestep(self) -> float:
         return float(self.model.opt.timestep)
 
+    @property
+    def has_sensors(self) -> bool:
+        """Whether the plant measures more than the joints (a tray's ball, a moving obstacle, cameras)."""
+        return self.ball_body >= 0 or self.moving_mocap >= 0 or bool(self.scene.cameras)
+
+    def reset(self, joint_positions, joint_velocities=None, key=None) -> MjxState:
+        """The plant at rest at q [dof] (velocities default to 0), after one forward pass.
+
+        The forward pass fills M and the bias forces that the first substep's feedforward reads; it
+        also gives the data the same pytree types as `step` returns (no retrace in scan).
+        """
+        mjx = _import_mjx()
+        command = at_rest(joint_positions, joint_velocities)
+        q, qd = command.joint_positions, command.joint_velocities
+        data = mjx.make_data(self.mjx_model)
+        extra_v = data.qvel.shape[0] - qd.shape[0]  # a tray scene's free ball
+        data = data.replace(qpos=jnp.concatenate([q, data.qpos[q.shape[0]:]]),
+                            qvel=jnp.concatenate([qd, jnp.zeros(extra_v, jnp.float32)]))
+        if self.ball_body >= 0:  # put the ball on the tray, at rest, where the tray is at q
+            data = mjx.kinematics(self.mjx_model, data)
+            ball = ball_start_position(self, data.xpos[self.tray_body], data.xmat[self.tray_body])
+            data = data.replace(qpos=data.qpos.at[-7:].set(jnp.concatenate([ball, jnp.array([1.0, 0, 0, 0])])))
+        data = mjx.forward(self.mjx_model, place_moving_obstacle(self, data))
+        return MjxState(data, command, no_contacts(), jnp.zeros((), jnp.int32), sensor_key(key))
+
+    def step(self, state: MjxState, command: JointCommand) -> MjxState:
+        """Runs one control period (`substeps` MJX steps) from the last command to `command`."""
+        mjx = _import_mjx()
+        model = self.mjx_model
+        stiffness, damping = jnp.asarray(self.stiffness), jnp.asarray(self.damping)
+        previous, dof = state.command, self.dof
+
+        def substep(data, index):
+            q_ref, qd_ref, qdd_ref = joint_reference(self, previous, command, index)
+            feedforward = data.qfrc_bias
+            if self.tracking.feedforward:  # the robot's rows of M (q) [qdd_ref, 0 for a free ball]
+                padded = jnp.concatenate([qdd_ref, jnp.zeros(feedforward.shape[0] - dof, qdd_ref.dtype)])
+                feedforward = feedforward + mjx.mul_m(model, data, padded)
+            data = place_moving_obstacle(self, data)  # where its path has it at the step's start
+            data = mjx.step(model, data.replace(ctrl=stiffness * q_ref + damping * qd_ref + feedforward[:dof]))
+            # contact distances of this step are those of the state it started from (mj_step order)
+            return data, _contact_summary_mjx(self, data)
+
+        data, per_step = jax.lax.scan(substep, state.data, jnp.arange(self.substeps))
+        contacts = ContactSummary(per_step.self_penetration.max(), per_step.scene_penetration.max(),
+                                  per_step.num_contacts.max())
+        return MjxState(data, command, contacts, state.step + 1, state.key)
+
+    def _joints(self, state: MjxState) -> Observation:
+        data, command = state.data, state.command
+        return Observation(data.qpos[:self.dof], data.qvel[:self.dof], command.joint_accelerations, command,
+                           data.actuator_force, state.contacts)
+
+    def observe(self, state: MjxState) -> Observation:
+        sensors = plant_sensors(self, state.data, state.step, state.key) if self.has_sensors else None
+        return self._joints(state)._replace(sensors=sensors)
+
+    def observe_batch(self, states: MjxState) -> Observation:
+        """observe over [worlds]; the cameras' frame test reads the step count of the first world
+        (a batch is stepped together), so steps without a frame skip the cast for every world."""
+        seen = jax.vmap(self._joints)(states)
+        if not self.has_sensors:
+            return seen
+        sensors = jax.vmap(plant_sensors, in_axes=(None, 0, None, 0))(self, states.data, states.step[0], states.key)
+        return seen._replace(sensors=sensors)
+
 
 def make_plant(robot: Robot, control_dt: float, scene: SceneConfig = SceneConfig(),
-               tracking: TrackingConfig = TrackingConfig()) -> Plant:
+               tracking: TrackingConfig = TrackingConfig()) -> MjxPlant:
     """Builds the scene of `robot` (its URDF, joints and gains, see `build_spec`) and checks it
     matches `robot.chain` (same joints, order, limits).
 
@@ -194,7 +260,7 @@ def make_plant(robot: Robot, control_dt: float, scene: SceneConfig = SceneConfig
     if scene.cameras:
         check_ray_geoms(model)
     mjx_model = _import_mjx().put_model(model)
-    return Plant(
+    return MjxPlant(
         model=model, mjx_model=mjx_model, scene=scene, tracking=tracking, joint_names=robot_names,
         control_dt=float(control_dt), substeps=substeps,
         stiffness=(-model.actuator_biasprm[:, 1]).astype(np.float32),
@@ -220,7 +286,7 @@ def check_joint_array(plant: Plant, values, name: str, batched: bool = False) ->
     return array.astype(np.float32)
 
 
-def joint_reference(plant: Plant, previous: JointCommand, command: JointCommand, substep):
+def joint_reference(plant: MjxPlant, previous: JointCommand, command: JointCommand, substep):
     """(q_ref, qd_ref, qdd_ref), each [dof], for substep `substep` (0-based) of a control period.
 
     The reference is the one for the substep's start time, `substep / substeps` of the way: the
@@ -240,27 +306,7 @@ def joint_reference(plant: Plant, previous: JointCommand, command: JointCommand,
     return q, qd, command.joint_accelerations
 
 
-def plant_reset(plant: Plant, joint_positions, joint_velocities=None):
-    """MJX data at rest at q [dof] (velocities default to 0), after one forward pass.
-
-    The forward pass fills M and the bias forces that the first substep's feedforward reads; it
-    also gives the data the same pytree types as `plant_advance` returns (no retrace in scan).
-    """
-    mjx = _import_mjx()
-    q = jnp.asarray(joint_positions, jnp.float32)
-    qd = jnp.zeros_like(q) if joint_velocities is None else jnp.asarray(joint_velocities, jnp.float32)
-    data = mjx.make_data(plant.mjx_model)
-    extra_v = data.qvel.shape[0] - qd.shape[0]  # a tray scene's free ball
-    data = data.replace(qpos=jnp.concatenate([q, data.qpos[q.shape[0]:]]),
-                        qvel=jnp.concatenate([qd, jnp.zeros(extra_v, jnp.float32)]))
-    if plant.ball_body >= 0:  # put the ball on the tray, at rest, where the tray is at q
-        data = mjx.kinematics(plant.mjx_model, data)
-        ball = ball_start_position(plant, data.xpos[plant.tray_body], data.xmat[plant.tray_body])
-        data = data.replace(qpos=data.qpos.at[-7:].set(jnp.concatenate([ball, jnp.array([1.0, 0, 0, 0])])))
-    return mjx.forward(plant.mjx_model, place_moving_obstacle(plant, data))
-
-
-def place_moving_obstacle(plant: Plant, data):
+def place_moving_obstacle(plant: MjxPlant, data):
     """`data` with the moving obstacle (if the scene has one) where its path has it at data.time:
     MJX data (jnp, returns new data) or MuJoCo's MjData (numpy, in place, returned)."""
     if plant.moving_mocap < 0:
@@ -272,22 +318,22 @@ def place_moving_obstacle(plant: Plant, data):
     return data.replace(mocap_pos=data.mocap_pos.at[plant.moving_mocap].set(position))
 
 
-def ball_start_position(plant: Plant, tray_position, tray_rotation):
+def ball_start_position(plant: MjxPlant, tray_position, tray_rotation):
     """World position [3] of the ball at reset: `Tray.ball_start` on the tray surface (jnp or np)."""
     tray = plant.scene.tray
     offset = tray_rotation @ np.array([tray.ball_start[0], tray.ball_start[1], tray.ball_radius], np.float32)
     return tray_position + offset
 
 
-def plant_observation(plant: Plant, qpos, qvel) -> dict | None:
-    """What the plant measures beyond the joints: the ball's world position [3] and linear
-    velocity [3] in a tray scene (None otherwise). Works on jnp and np arrays."""
+def ball_observation(plant: MjxPlant, qpos, qvel) -> dict | None:
+    """What a tray scene measures of its ball: world position [3] and linear velocity [3] (None
+    without a tray). Works on jnp and np arrays."""
     if plant.ball_body < 0:
         return None
     return {"ball_position": qpos[-7:-4], "ball_velocity": qvel[-6:-3]}
 
 
-def _contact_summary_mjx(plant: Plant, data) -> ContactSummary:
+def _contact_summary_mjx(plant: MjxPlant, data) -> ContactSummary:
     contact = data._impl.contact  # MJX keeps contacts in the backend-specific part of Data
     if contact.dist.shape[0] == 0:
         zero = jnp.zeros((), jnp.float32)
@@ -303,99 +349,80 @@ def _contact_summary_mjx(plant: Plant, data) -> ContactSummary:
     )
 
 
-def plant_advance(plant: Plant, data, previous: JointCommand, command: JointCommand):
-    """Runs one control period (`substeps` MJX steps) tracking `command`; one world, vmap for more.
+# The plant's sensors. Ray casting is `mujoco.mjx.ray`, vmapped over the pixels (and over the
+# worlds in observe_batch). In mujoco-mjx 3.17 it intersects planes, spheres, capsules, ellipsoids, boxes and meshes; cylinders
+# and height fields are not supported, so a scene with them would be missing from the cloud (the
+# scenes here hold planes, spheres and boxes only; `ray_cast` refuses a model with unsupported
+# visible geoms). Like MuJoCo's C `mj_ray` (the tests' reference), it skips geoms whose colour is
+# fully transparent. The cast reads the geom poses of the data the plant returns, which MuJoCo
+# computed at the start of the period's last simulator step (one 2 ms step old).
+#
+# The plant casts only at the cameras' rate (`storm_jax.perception.is_frame_step`: 30 Hz in a 50 Hz
+# loop is 3 frames every 5 steps) under a `lax.cond` on the step index, which is the same for every
+# world, so steps without a frame skip the cast rather than compute and discard it; on those steps
+# the observation's cloud is empty and `perception_update` keeps the last world model
+# (observe_batch keeps the frame test outside the vmap over worlds: a batched test would cast every step).
 
-    previous: the command of the previous period (the start state at the first one).
-    Returns (data, ContactSummary of the period).
-    """
+
+def ray_cast(plant: MjxPlant, data, camera: DepthCamera) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(ranges [P], geom_ids [P]): the distance [m] along each of the camera's unit rays to the
+    first visible geom of one world's MJX data (-1 and geom -1 where the ray hits nothing); jittable."""
+    if not isinstance(camera, DepthCamera):
+        raise TypeError(f"camera must be a DepthCamera, got {type(camera).__name__}")
     mjx = _import_mjx()
     model = plant.mjx_model
-    stiffness, damping = jnp.asarray(plant.stiffness), jnp.asarray(plant.damping)
-
-    dof = plant.dof
-
-    def substep(data, index):
-        q_ref, qd_ref, qdd_ref = joint_reference(plant, previous, command, index)
-        feedforward = data.qfrc_bias
-        if plant.tracking.feedforward:  # the robot's rows of M (q) [qdd_ref, 0 for a free ball]
-            padded = jnp.concatenate([qdd_ref, jnp.zeros(feedforward.shape[0] - dof, qdd_ref.dtype)])
-            feedforward = feedforward + mjx.mul_m(model, data, padded)
-        data = place_moving_obstacle(plant, data)  # where its path has it at the step's start
-        data = mjx.step(model, data.replace(ctrl=stiffness * q_ref + damping * qd_ref + feedforward[:dof]))
-        # contact distances of this step are those of the state it started from (mj_step order)
-        return data, _contact_summary_mjx(plant, data)
-
-    data, per_step = jax.lax.scan(substep, data, jnp.arange(plant.substeps))
-    return data, ContactSummary(per_step.self_penetration.max(), per_step.scene_penetration.max(),
-                                per_step.num_contacts.max())
+    if model.mat_rgba.shape[0] == 0:
+        # mjx.ray (3.17) reads mat_rgba[geom_matid] for every geom, which fails on a model without
+        # materials (ours: the URDF brings none); one opaque row is never selected (geom_matid -1
+        # takes the "no material" branch of its test) and makes the gather valid
+        model = model.replace(mat_rgba=jnp.ones((1, 4), jnp.float32))
+    origin, directions = camera.rays()
+    origin = jnp.asarray(origin)
+    return jax.vmap(lambda direction: mjx.ray(model, data, origin, direction))(jnp.asarray(directions))
 
 
-def reset_mujoco(plant: Plant, joint_positions, joint_velocities=None) -> mujoco.MjData:
-    """Plain MuJoCo data at q [dof] (velocities default to 0), after mj_forward."""
-    data = mujoco.MjData(plant.model)
-    dof = plant.dof
-    data.qpos[:dof] = check_joint_array(plant, joint_positions, "joint_positions")
-    if joint_velocities is not None:
-        data.qvel[:dof] = check_joint_array(plant, joint_velocities, "joint_velocities")
-    if plant.ball_body >= 0:
-        mujoco.mj_kinematics(plant.model, data)
-        rotation = data.xmat[plant.tray_body].reshape(3, 3)
-        data.qpos[-7:] = np.concatenate([ball_start_position(plant, data.xpos[plant.tray_body], rotation), [1, 0, 0, 0]])
-    mujoco.mj_forward(plant.model, place_moving_obstacle(plant, data))
-    return data
+def camera_cloud(plant: MjxPlant, data, key) -> PointCloud:
+    """The joined cloud [sum of the cameras' pixels] of the scene's cameras (SceneConfig.cameras)
+    for one world's MJX data, with each camera's noise and dropout (keys folded from `key`)."""
+    cameras = plant.scene.cameras
+    if not cameras:
+        raise ValueError("the plant's scene has no cameras: SceneConfig(cameras=(DepthCamera(...),))")
+    clouds = []
+    for index, camera in enumerate(cameras):
+        ranges, _ = ray_cast(plant, data, camera)
+        clouds.append(cloud_from_ranges(camera, jnp.where(ranges < 0, jnp.inf, ranges), jax.random.fold_in(key, index)))
+    return join_clouds(clouds)
 
 
-def _contact_summary_mujoco(plant: Plant, data: mujoco.MjData) -> ContactSummary:
-    n = data.ncon
-    if n == 0:
-        return ContactSummary(0.0, 0.0, 0)
-    dist = np.asarray(data.contact.dist[:n])
-    first, second = plant.robot_geoms[data.contact.geom1[:n]], plant.robot_geoms[data.contact.geom2[:n]]
-    is_self, is_scene = first & second, first ^ second
-    depth = np.maximum(-dist, 0.0)
-    return ContactSummary(float(np.max(np.where(is_self, depth, 0.0))), float(np.max(np.where(is_scene, depth, 0.0))),
-                          int(np.sum(dist < 0)))
+def cloud_size(scene: SceneConfig) -> int:
+    """Points per cloud of the scene's cameras (the static size of every observation)."""
+    return sum(camera.num_pixels for camera in scene.cameras)
 
 
-def advance_mujoco(plant: Plant, data: mujoco.MjData, previous: JointCommand, command: JointCommand) -> ContactSummary:
-    """`plant_advance` in plain MuJoCo (float64, in place on `data`); commands as numpy [dof]."""
-    model = plant.model
-    previous = JointCommand(*(np.asarray(x, np.float64) for x in previous))
-    command = JointCommand(*(np.asarray(x, np.float64) for x in command))
-    stiffness, damping = plant.stiffness.astype(np.float64), plant.damping.astype(np.float64)
-    inertial, padded = np.zeros(model.nv), np.zeros(model.nv)
-    dof = plant.dof
-    summaries = []
-    for index in range(plant.substeps):
-        q_ref, qd_ref, qdd_ref = joint_reference(plant, previous, command, index)
-        feedforward = data.qfrc_bias.copy()
-        if plant.tracking.feedforward:
-            padded[:dof] = qdd_ref
-            mujoco.mj_mulM(model, data, inertial, padded)
-            feedforward += inertial
-        data.ctrl[:] = stiffness * q_ref + damping * qd_ref + feedforward[:dof]
-        mujoco.mj_step(model, place_moving_obstacle(plant, data))
-        summaries.append(_contact_summary_mujoco(plant, data))
-    return ContactSummary(max(s.self_penetration for s in summaries), max(s.scene_penetration for s in summaries),
-                          max(s.num_contacts for s in summaries))
+def plant_sensors(plant: MjxPlant, data, step, key) -> dict | None:
+    """Everything one world of the MJX plant measures beyond the joints, at control step `step`
+    (a traced int32, the same for every world) with sensor noise from `key`:
 
+    - "ball_position", "ball_velocity" [3] (a tray scene: `ball_observation`);
+    - "obstacle_position" [3]: the moving obstacle's centre now (SceneConfig.moving_obstacle);
+    - "points" [P, 3], "point_valid" [P]: the cameras' cloud on a frame step, else all invalid.
 
-def simulate_commands(plant: Plant, start_positions, commands: JointCommand, start_velocities=None):
-    """Open loop (no controller): the plant tracking a given command sequence, MJX, one world.
-
-    commands: JointCommand of [steps, dof] arrays, one per control period. Returns
-    (joint_positions [steps, dof], joint_velocities [steps, dof], ContactSummary of [steps]) at the
-    end of each period. Jit-able (wrap in jax.jit with `plant` closed over).
+    None when the plant measures nothing more.
     """
-    data = plant_reset(plant, start_positions, start_velocities)
-    q, qd = data.qpos[:plant.dof], data.qvel[:plant.dof]
-    start = JointCommand(q, qd, jnp.zeros_like(q))
+    observation = dict(ball_observation(plant, data.qpos, data.qvel) or {})
+    if plant.moving_mocap >= 0:
+        observation["obstacle_position"] = plant.scene.moving_obstacle.position(data.time)
+    cameras = plant.scene.cameras
+    if cameras:
+        size = cloud_size(plant.scene)
 
-    def period(carry, command):
-        data, previous = carry
-        data, contacts = plant_advance(plant, data, previous, command)
-        return (data, command), (data.qpos[:plant.dof], data.qvel[:plant.dof], contacts)
+        def capture(_):
+            cloud = camera_cloud(plant, data, jax.random.fold_in(key, step))
+            return cloud.points, cloud.valid
 
-    _, (q, qd, contacts) = jax.lax.scan(period, (data, start), commands)
-    return q, qd, contacts
+        def no_frame(_):
+            return jnp.zeros((size, 3), jnp.float32), jnp.zeros(size, bool)
+
+        frame = is_frame_step(step, cameras[0].rate_hz, plant.control_dt)
+        observation["points"], observation["point_valid"] = jax.lax.cond(frame, capture, no_frame, None)
+    return observation or None
