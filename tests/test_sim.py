@@ -614,6 +614,31 @@ def test_a_hand_written_loop_over_the_plant_interface_is_the_closed_loop(which, 
     np.testing.assert_allclose(np.array(commands), log.commanded_positions[0], atol=1e-4)
 
 
+def test_perturbed_plant_delays_scales_and_blurs_any_plant(chain):
+    # The wrapper alone, on the kinematic plant (the loop tests above run it through the loop).
+    plant = sim.make_kinematic_plant(chain, 0.02)
+    errors = sim.Perturbations.same(2, velocity_gain=1.1, latency_steps=1, velocity_noise=0.05,
+                                    acceleration_estimate="zero")
+    perturbed = sim.PerturbedPlant(plant, errors)
+    starts = np.stack([READY, READY + 0.1]).astype(np.float32)
+    velocity = np.linspace(-0.3, 0.3, 7, dtype=np.float32)
+    command = JointCommand(starts + 0.02 * velocity, np.tile(velocity, (2, 1)), np.ones((2, 7), np.float32))
+    states = perturbed.reset_batch(starts, keys=jax.random.split(jax.random.key(1), 2))
+    held = perturbed.step_batch(states, command)  # one period late: the start is held
+    np.testing.assert_allclose(plant.observe_batch(held.plant).joint_positions, starts, atol=1e-7)
+    moved = perturbed.step_batch(held, command)  # now the first command, 10 % fast
+    np.testing.assert_allclose(plant.observe_batch(moved.plant).joint_positions, starts + 0.02 * 1.1 * velocity,
+                               atol=1e-6)
+    seen, true = perturbed.observe_batch(moved), plant.observe_batch(moved.plant)
+    blur = np.asarray(seen.joint_velocities - true.joint_velocities)
+    assert 0.01 < blur.std() < 0.1 and not np.allclose(blur[0], blur[1])  # noise per world
+    np.testing.assert_array_equal(seen.joint_accelerations, 0.0)  # not measured
+    np.testing.assert_array_equal(seen.command.joint_velocities, command.joint_velocities)  # logged before the gain
+    one = sim.PerturbedPlant(plant, sim.Perturbations.same(1, latency_steps=1))  # the one-world form: a batch of one
+    np.testing.assert_allclose(one.observe(one.step(one.reset(READY), JointCommand(*(x[0] for x in command)))
+                                           ).joint_positions, READY, atol=1e-6)
+
+
 def test_kinematic_plant_executes_the_commanded_velocity_with_its_gain(chain):
     plant = sim.make_kinematic_plant(chain, 0.02, velocity_gain=1.05)
     state = plant.reset(READY)
