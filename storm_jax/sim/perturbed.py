@@ -45,7 +45,7 @@ class Perturbations:
 
     acceleration_estimate: the index of the option in ACCELERATION_ESTIMATES. Static: `buffer`,
     the largest latency (the command queue's length); `noisy`, whether any world has velocity
-    noise; `estimates`, the options used (a world whose option is not among them gets zeros).
+    noise; `estimates`, the options the worlds use (only these are computed).
     """
 
     velocity_gain: Array  # [worlds] float32
