@@ -9,7 +9,7 @@ Closed loop (default): `storm_jax.sim`'s jitted MJX loop, `--loop-steps` control
 after the compiling one: world-steps and control steps per second, the real-time factor per world.
 
 `--plant`: the MJX plant alone, `--loop-steps` control periods (default 25) of
-`jax.vmap(plant_advance)` over `--worlds` worlds (default 64 256 1024 4096) in one jitted
+`plant.step_batch` over `--worlds` worlds (default 64 256 1024 4096) in one jitted
 `lax.fori_loop`, tracking a sinusoidal joint command; world-steps/s = worlds x periods x substeps /
 s. One world count running out of device memory is reported ("oom") and the others still run.
 
@@ -121,7 +121,7 @@ PLANT_PERIOD = 2.0  # [s] ... once in this time: q = q0 + a (1 - cos(w t)), star
 
 def run_plant(args, robot, start, meta):
     try:
-        from storm_jax.sim import make_plant, plant_advance, plant_reset
+        from storm_jax.sim import make_plant
     except ImportError as error:
         raise SystemExit(f"--plant needs storm_jax.sim with mujoco and mujoco-mjx installed: {error}")
     chain = robot.chain
@@ -142,15 +142,12 @@ def run_plant(args, robot, start, meta):
     @jax.jit
     def simulate(data, starts, amplitude):
         def period(k, carry):
-            data, previous = carry
-            command = command_at((k + 1) * control_dt, starts, amplitude)
-            data, _ = jax.vmap(lambda d, p, c: plant_advance(plant, d, p, c))(data, previous, command)
-            return data, command
+            return plant.step_batch(carry, command_at((k + 1) * control_dt, starts, amplitude))
 
-        data, _ = jax.lax.fori_loop(0, periods, period, (data, command_at(0.0, starts, amplitude)))
-        return data.qpos[:, :chain.dof]
+        state = jax.lax.fori_loop(0, periods, period, data)
+        return plant.observe_batch(state).joint_positions
 
-    reset = jax.jit(jax.vmap(lambda q: plant_reset(plant, q)))
+    reset = jax.jit(plant.reset_batch)
     rows = []
     rng = np.random.default_rng(args.seed)
     for worlds in worlds_list:

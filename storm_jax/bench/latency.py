@@ -30,7 +30,7 @@ from storm_jax.costs.terms import (
     StopCost,
     reacher_costs,
 )
-from storm_jax.sim.kinematic import kinematic_advance, kinematic_reset, make_kinematic_plant
+from storm_jax.sim.kinematic import make_kinematic_plant
 
 COST_STACKS = ("pose", "full", "reacher", "collision", "collision_exact", "all")
 # The sizes of the scripts' --tiny runs (the tests'): particles, horizon, iterations, worlds, loop steps.
@@ -140,9 +140,8 @@ class FeedbackLoop:
         self.state, self.params = initial_problem(self.controller, start, self.goals[0], batch, seed)
         # the controller's own model executes each command (no tracking error): its state is the next measurement
         plant = make_kinematic_plant(chain, self.config.control_dt)
-        self.advance = jax.jit(lambda s, c: kinematic_advance(plant, s, c))
-        self.plant_state = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape) if batch > 1 else x,
-                                        kinematic_reset(plant, start))
+        self.advance = jax.jit(plant.step if batch == 1 else plant.step_batch)
+        self.plant_state = plant.reset(start) if batch == 1 else plant.reset_batch(np.tile(start, (batch, 1)))
 
     def compile_split(self) -> tuple[dict, object]:
         """The first call as trace / lower / XLA compile / one run of the compiled step (seconds),
