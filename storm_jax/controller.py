@@ -55,6 +55,7 @@ from storm_jax.policy import GaussianPolicy, shift_policy, time_shift_matrix, up
 from storm_jax.refine import integrator_preconditioner, refine_plan
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.kinematics import check_joint_vector, frames, jacobian_from_frames, reach_sphere
+from storm_jax.robot.robot import Robot, as_robot
 from storm_jax.sampling import make_noise_bank, sample_noise
 from storm_jax.tasks.base import TERMINAL_PREFIX, Task, concrete
 from storm_jax.tasks.reach import ReachTask
@@ -124,10 +125,7 @@ def make_state(joint_positions, joint_velocities=None, joint_accelerations=None,
             raise ValueError(f"{name} must have the shape of joint_positions {q.shape}, got {value.shape}")
     state = RobotState(q, qd, qdd)
     if robot is not None:
-        chain = getattr(robot, "chain", robot)
-        if not isinstance(chain, KinematicChain):
-            raise TypeError(f"robot must be a Robot or a KinematicChain, got {type(robot).__name__}")
-        state = check_state(chain, state)
+        state = check_state(as_robot(robot, "make_state").chain, state)
     return state
 
 
@@ -282,7 +280,8 @@ def check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, A
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class MPCSetup:
-    """The static part of a controller, computed once by `make_setup` from (chain, config, task).
+    """The static part of a controller, computed once by `make_setup` from (robot, config, task);
+    `task` is the task with its terms bound to the robot.
 
     Every stage below takes it as its first argument. The jitted step closes over it, so its
     arrays are compile-time constants, never traced arguments (changing one means a new
@@ -327,8 +326,12 @@ class MPCSetup:
                 and len(self.refined_terminal_costs) == len(self.task.terminal_costs))
 
 
-def make_setup(chain: KinematicChain, config: MPCConfig, task: Task) -> MPCSetup:
-    """The MPCSetup of a checked (chain, config, task); a ValueError if a joint has no acceleration limit."""
+def make_setup(robot: Robot, config: MPCConfig, task: Task) -> MPCSetup:
+    """The MPCSetup of a checked (robot, config, task), with the task's terms bound to the robot
+    (`Task.bind`); a ValueError if a joint has no acceleration limit or a term needs robot data
+    (spheres, a net) the robot lacks."""
+    chain = robot.chain
+    task = task.bind(robot)
     horizon, dof = config.horizon, chain.dof
     dt = dt_schedule(horizon, config.dt, config.max_dt, config.fixed_dt_steps)
     discount = jnp.asarray(config.gamma ** np.arange(horizon), jnp.float32)
@@ -734,15 +737,13 @@ class Controller(NamedTuple):
 def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -> Controller:
     """Builds the controller for a robot (a `Robot` or a bare `KinematicChain`), a static config
     and a task (default: `ReachTask()`, STORM's reacher)."""
-    chain = getattr(robot, "chain", robot)
-    if not isinstance(chain, KinematicChain):
-        raise TypeError(f"robot must be a Robot (see load_robot) or a KinematicChain, got {type(robot).__name__}")
+    robot = as_robot(robot, "make_mpc")
     if not isinstance(config, MPCConfig):
         raise TypeError(f"config must be an MPCConfig, got {type(config).__name__}")
     task = ReachTask() if task is None else task
     if not isinstance(task, Task):
         raise TypeError(f"task must be a storm_jax Task (e.g. ReachTask()), got {type(task).__name__}")
-    setup = make_setup(chain, config, task)
+    setup = make_setup(robot, config, task)
     bound_step = functools.partial(mpc_step, setup)
     jitted_step = jax.jit(bound_step)
     jitted_batch = jax.jit(jax.vmap(bound_step))
@@ -797,5 +798,5 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
         return function.lower(state, params).compile()
 
     return Controller(init=functools.partial(init_params, setup), step=step, mpc_step=jitted_step,
-                      step_batch=step_batch, compile=compile_step, with_weights=functools.partial(with_weights, task),
-                      default_weights=functools.partial(default_weights, task), setup=setup)
+                      step_batch=step_batch, compile=compile_step, with_weights=functools.partial(with_weights, setup.task),
+                      default_weights=functools.partial(default_weights, setup.task), setup=setup)

@@ -44,7 +44,7 @@ class IKConfig:
     below it would pull the arm into the region that cost pushes it out of).
     path_samples: > 0 checks the straight joint-space path from the reference to each converged
     solution at this many points against self-collision (the robot's collision spheres:
-    `spheres_file`, default the shipped robot's); solutions whose path penetrates the arm itself
+    `spheres_file`, needed then, e.g. robot.spheres_file); solutions whose path penetrates the arm itself
     come after those whose path is free (a posture term pulls the arm along that line). 0: off.
     """
 
@@ -66,6 +66,9 @@ class IKConfig:
             raise ValueError(f"IKConfig.path_samples must be an integer >= 0, got {self.path_samples!r}")
         if self.spheres_file is not None:
             object.__setattr__(self, "spheres_file", str(self.spheres_file))
+        elif self.path_samples > 0:
+            raise ValueError("IKConfig.path_samples > 0 checks paths against the robot's collision spheres: "
+                             "give spheres_file (e.g. load_robot(name).spheres_file)")
         for name in ("num_seeds", "iterations"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -101,11 +104,12 @@ def _path_self_distance(chain: KinematicChain, config: IKConfig, reference, solu
     """[seeds] the largest self-distance on the straight joint path reference -> each solution
     (config.path_samples points, the reference itself excluded: where the arm is now is no
     property of the solution)."""
-    from storm_jax.costs.collision import configuration_self_distance  # it imports this module's neighbours
+    from storm_jax.costs.collision import chain_self_distance  # it imports this module's neighbours
+    from storm_jax.robot.collision_model import robot_collision_model
 
     fractions = jnp.linspace(0.0, 1.0, config.path_samples + 1, dtype=jnp.float32)[1:]
     paths = reference + fractions[None, :, None] * (solutions - reference)[:, None, :]  # [seeds, samples, dof]
-    return configuration_self_distance(chain, paths, config.spheres_file).max(-1)
+    return chain_self_distance(chain, robot_collision_model(chain, config.spheres_file), paths).max(-1)
 
 
 def _shrunk_limits(chain: KinematicChain, margin_fraction: float) -> tuple[jnp.ndarray, jnp.ndarray]:

@@ -3,7 +3,7 @@
     camera = DepthCamera.looking_at((1.4, 0.0, 0.9), target=(0.4, 0.0, 0.3), width=64, height=48)
     origin, directions = camera.rays()                          # [3], [P, 3] unit, robot base frame
     cloud = cloud_from_ranges(camera, ranges [P], key)          # PointCloud: points [P, 3], valid [P]
-    cloud = filter_robot_points(chain, joint_positions, cloud)  # the robot's own points -> invalid
+    cloud = filter_robot_points(chain, joint_positions, cloud, spheres_file=robot.spheres_file)  # own points -> invalid
     sdf = voxel_sdf_from_cloud(cloud.points, cloud.valid, grid) # storm_jax.world: the world model
 
 Nothing here needs MuJoCo: the ranges may come from a real depth camera (its z-depth image turned
@@ -191,8 +191,9 @@ def join_clouds(clouds) -> PointCloud:
 
 def robot_point_mask(chain, joint_positions, points, margin: float = 0.02, spheres_file=None) -> jnp.ndarray:
     """[P] bool: the points [P, 3] within `margin` [m] of one of the robot's collision spheres at
-    `joint_positions` [dof] (every sphere, those of the static links too); jittable."""
-    from storm_jax.costs.collision import robot_collision_model
+    `joint_positions` [dof] (every sphere, those of the static links too); jittable.
+    spheres_file: the robot's collision spheres (robot.spheres_file), required."""
+    from storm_jax.robot.collision_model import robot_collision_model
     from storm_jax.robot.kinematics import frames
     from storm_jax.robot.spheres import posed_spheres
 
@@ -204,6 +205,8 @@ def robot_point_mask(chain, joint_positions, points, margin: float = 0.02, spher
     if tuple(jnp.shape(joint_positions)) != (chain.dof,):
         raise ValueError(f"joint_positions must be [dof] = [{chain.dof}], got shape "
                          f"{tuple(jnp.shape(joint_positions))}")
+    if spheres_file is None:
+        raise ValueError("robot_point_mask needs the robot's spheres_file (e.g. load_robot(name).spheres_file)")
     model = robot_collision_model(chain, spheres_file)
     rotations, positions = frames(chain, jnp.asarray(joint_positions, jnp.float32))
     centres = posed_spheres(model.spheres, jnp.stack(positions), jnp.stack(rotations))  # [S, 3]

@@ -11,31 +11,34 @@ from storm_jax.costs.collision import (
     SelfCollisionCost,
     WorldCollisionCost,
     configuration_self_distance,
-    default_spheres_file,
-    robot_collision_model,
-    self_collision_pairs,
     self_distance,
 )
+from storm_jax.robot.collision_model import self_collision_pairs
 from storm_jax.robot.kinematics import frames
 from storm_jax.robot.spheres import load_skip_pairs, posed_spheres
 
 
 @pytest.fixture(scope="module")
-def chain():
-    return sj.load_panda()
+def robot():
+    return sj.load_robot("franka_panda", end_effector_link="panda_tcp")
 
 
 @pytest.fixture(scope="module")
-def samples(chain):
+def chain(robot):
+    return robot.chain
+
+
+@pytest.fixture(scope="module")
+def samples(robot, chain):
     """Uniform in-limit configurations and their exact self-distances (about 1 in 8 collides)."""
     rng = np.random.default_rng(1)
     q = rng.uniform(np.asarray(chain.lower_limits), np.asarray(chain.upper_limits), (600, chain.dof)).astype(np.float32)
-    d = np.asarray(jax.jit(lambda x: configuration_self_distance(chain, x))(q))
+    d = np.asarray(jax.jit(lambda x: configuration_self_distance(robot, x))(q))
     return q, d
 
 
-def test_posed_spheres_match_link_poses(chain):
-    model = robot_collision_model(chain)
+def test_posed_spheres_match_link_poses(robot, chain):
+    model = robot.collision_model
     q = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, chain.dof)), jnp.float32)
     rotations, positions = jax.vmap(lambda x: tuple(map(jnp.stack, frames(chain, x))))(q)  # [3, links, ...]
     centres = np.asarray(posed_spheres(model.spheres, positions, rotations))  # [3, S, 3]
@@ -46,8 +49,8 @@ def test_posed_spheres_match_link_poses(chain):
     np.testing.assert_allclose(centres, expected, atol=1e-5)
 
 
-def test_pairs_exclude_same_link_adjacent_and_skipped(chain):
-    model = robot_collision_model(chain)
+def test_pairs_exclude_same_link_adjacent_and_skipped(robot, chain):
+    model = robot.collision_model
     links = model.spheres.link_indices
     a, b = links[model.pair_first], links[model.pair_second]
     assert np.all(a != b) and np.all(model.pair_first < model.pair_second)
@@ -59,7 +62,7 @@ def test_pairs_exclude_same_link_adjacent_and_skipped(chain):
     # Rigidly connected links (link7 - link8 - hand - fingers) never change distance: not pairs.
     hand_group = {chain.link_index(n) for n in ("panda_link7", "panda_hand", "panda_leftfinger", "panda_rightfinger")}
     assert not any(pair <= hand_group for pair in pairs)
-    assert robot_collision_model(chain) is model  # cached: built once
+    assert SelfCollisionCost().bind(robot).model is model  # loaded once by load_robot, shared by the terms
 
 
 @pytest.mark.parametrize("name,count", [("franka_panda", 2081), ("ur5e", 718)])
@@ -81,7 +84,7 @@ def test_pairs_are_mujocos_candidate_pairs(name, count):
     mujoco.mj_forward(model, data)
     body = lambda geom: mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, model.geom_bodyid[geom])  # noqa: E731
     theirs = sorted(tuple(sorted((body(data.contact.geom1[i]), body(data.contact.geom2[i])))) for i in range(data.ncon))
-    ours_model = robot_collision_model(chain)
+    ours_model = robot.collision_model
     links = ours_model.spheres.link_indices
     ours = sorted(tuple(sorted((chain.link_names[links[a]], chain.link_names[links[b]])))
                   for a, b in zip(ours_model.pair_first, ours_model.pair_second))
@@ -111,13 +114,13 @@ def test_self_distance_matches_mujoco(chain, samples):
         assert abs(reference - d[i]) < 1e-4, (i, reference, d[i])
 
 
-def test_self_collision_cost_on_a_rollout(chain, samples):
+def test_self_collision_cost_on_a_rollout(robot, chain, samples):
     q, d = samples
     colliding = q[np.argmax(d)]
     controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=16, horizon=4))
     state = sj.make_state(colliding)
     rollout = stage_rollout(controller.setup, state, jnp.zeros((4, chain.dof)))
-    term = SelfCollisionCost(margin=0.01)
+    term = SelfCollisionCost(margin=0.01).bind(robot)
     cost = np.asarray(term(rollout, None, chain))
     assert cost.shape == (4,)
     np.testing.assert_allclose(cost, 5000.0 * (d.max() + 0.01), rtol=1e-4)
@@ -126,8 +129,8 @@ def test_self_collision_cost_on_a_rollout(chain, samples):
     assert np.all(np.asarray(term(free_rollout, None, chain)) == 0)
 
 
-def test_self_distance_batched_shapes(chain):
-    model = robot_collision_model(chain)
+def test_self_distance_batched_shapes(robot):
+    model = robot.collision_model
     centres = jnp.zeros((2, 5, len(model.spheres.radii), 3))
     assert self_distance(model, centres).shape == (2, 5)
 
@@ -164,14 +167,45 @@ def test_posed_spheres_any_link_order():
     np.testing.assert_allclose(np.asarray(posed_spheres(spheres, positions, rotations)), expected, atol=1e-6)
 
 
-def test_collision_model_cache_tells_apart_chains_that_drive_more_joints():
-    # Regression: the cache key once left out dof_indices, so the 8-joint chain (arm + one finger)
-    # got the 7-joint chain's pair list. A driven finger is its own rigid body: more pairs.
-    arm = sj.load_panda()
-    with_finger = sj.load_panda(joint_names=arm.joint_names + ("panda_finger_joint1",))
-    arm_pairs = len(robot_collision_model(arm).pair_first)
-    finger_pairs = len(robot_collision_model(with_finger).pair_first)
-    fresh = self_collision_pairs(with_finger, robot_collision_model(with_finger).spheres.link_indices,
-                                 load_skip_pairs(default_spheres_file(with_finger)))
+def test_collision_model_tells_apart_chains_that_drive_more_joints():
+    # Regression: a model cache's key once left out dof_indices, so the 8-joint chain (arm + one
+    # finger) got the 7-joint chain's pair list. A driven finger is its own rigid body: more pairs.
+    arm = sj.load_robot("franka_panda")
+    with_finger = sj.load_robot("franka_panda", joint_names=arm.joint_names + ("panda_finger_joint1",))
+    arm_pairs = len(arm.collision_model.pair_first)
+    finger_pairs = len(with_finger.collision_model.pair_first)
+    fresh = self_collision_pairs(with_finger.chain, with_finger.collision_model.spheres.link_indices,
+                                 load_skip_pairs(with_finger.spheres_file))
     assert finger_pairs == len(fresh[0])
     assert finger_pairs > arm_pairs
+
+
+def test_sphere_terms_take_the_robots_spheres_when_bound(robot, chain):
+    """A term reads the spheres it was bound to (no lookup by the chain): unbound it refuses, bound
+    to a robot without spheres make_mpc names the robot and the term before tracing, and an
+    explicit spheres_file builds its own model on the robot's chain."""
+    from storm_jax.robot.robot import Robot
+    from storm_jax.world import Box, World
+
+    world = World(boxes=(Box((0.4, 0.0, 0.4), (0.1, 0.1, 0.1)),))
+    rollout = stage_rollout(sj.make_mpc(robot, sj.MPCConfig(num_particles=16, horizon=4)).setup,
+                            sj.make_state(robot.configuration("start")), jnp.zeros((4, chain.dof)))
+    with pytest.raises(ValueError, match="bind it to a robot"):
+        SelfCollisionCost()(rollout, None, chain)
+    with pytest.raises(ValueError, match="bind it to a robot"):
+        WorldCollisionCost(world=world)(rollout, None, chain)
+    bare = Robot.from_chain(chain)
+    task = sj.ReachTask(costs=sj.reacher_costs() + (SelfCollisionCost(),))
+    with pytest.raises(ValueError, match=f"SelfCollisionCost needs collision spheres, and robot '{bare.name}'"):
+        sj.make_mpc(bare, sj.MPCConfig(num_particles=16, horizon=4), task)
+    with pytest.raises(ValueError, match="WorldCollisionCost needs collision spheres"):
+        WorldCollisionCost().bind(bare)
+    own = SelfCollisionCost(spheres_file=robot.spheres_file)
+    bound = own.bind(bare)
+    assert bound.model is not robot.collision_model
+    np.testing.assert_array_equal(np.asarray(bound(rollout, None, chain)),
+                                  np.asarray(SelfCollisionCost().bind(robot)(rollout, None, chain)))
+    np.testing.assert_array_equal(np.asarray(own(rollout, None, chain)), np.asarray(bound(rollout, None, chain)))
+    assert WorldCollisionCost().bind(robot).ignore_links == robot.static_links == ("panda_link0",)
+    with pytest.raises(TypeError, match="make_mpc takes a Robot"):
+        sj.make_mpc(robot.spheres_file)

@@ -182,11 +182,9 @@ def make_osc(robot, config: OSCConfig = OSCConfig(), task: ReachTask | None = No
     model in the default scene (the same arm; obstacles do not change M). With a plant, `robot` may
     also be a bare KinematicChain of the same joints.
     """
-    from storm_jax.robot.robot import Robot
+    from storm_jax.robot.robot import Robot, as_robot
 
-    chain = getattr(robot, "chain", robot)
-    if not isinstance(chain, KinematicChain):
-        raise TypeError(f"robot must be a Robot (or, with a plant, a KinematicChain), got {type(robot).__name__}")
+    chain = as_robot(robot, "make_osc").chain
     if not isinstance(config, OSCConfig):
         raise TypeError(f"config must be an OSCConfig, got {type(config).__name__}")
     task = check_reach_task(ReachTask() if task is None else task)

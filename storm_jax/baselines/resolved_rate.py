@@ -58,6 +58,7 @@ from storm_jax.baselines.common import (
 )
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.kinematics import pose_and_jacobian
+from storm_jax.robot.robot import as_robot
 from storm_jax.tasks.reach import ReachTask
 from storm_jax.types import JointCommand, RobotState
 
@@ -144,9 +145,7 @@ def make_resolved_rate(robot, config: ResolvedRateConfig = ResolvedRateConfig(),
                        task: ReachTask | None = None) -> BaselineController:
     """The resolved-rate controller of `robot` (a Robot or a KinematicChain) for a ReachTask's goals
     (the task's Goal check and log are used, its costs are not)."""
-    chain = getattr(robot, "chain", robot)
-    if not isinstance(chain, KinematicChain):
-        raise TypeError(f"robot must be a Robot or a KinematicChain, got {type(robot).__name__}")
+    chain = as_robot(robot, "make_resolved_rate").chain
     if not isinstance(config, ResolvedRateConfig):
         raise TypeError(f"config must be a ResolvedRateConfig, got {type(config).__name__}")
     task = check_reach_task(ReachTask() if task is None else task)

@@ -21,6 +21,5 @@ from storm_jax.costs.collision import (
     VoxelCollisionCost,
     WorldCollisionCost,
     configuration_self_distance,
-    robot_collision_model,
     self_distance,
 )

@@ -93,6 +93,12 @@ class CostTerm:
         bound.__dict__["_static"] = self.static
         return bound
 
+    def bind(self, robot) -> "CostTerm":
+        """This term with the robot data it reads (a `storm_jax.robot.Robot`: its collision
+        spheres, its learned net) taken in now, once; make_mpc binds every term of its task.
+        The base reads none: itself. A term that needs data the robot lacks raises a ValueError."""
+        return self
+
     def __call__(self, rollout: Rollout, params: Any, chain: KinematicChain) -> jnp.ndarray:
         """Weighted cost per step, [horizon]; `params` is the task's parameter pytree."""
         raise NotImplementedError

@@ -1,10 +1,11 @@
 """Collision costs on the robot's link spheres: exact self-collision and world primitives.
 
-    model = robot_collision_model(chain)              # spheres + static self-collision pairs (cached)
+    model = robot.collision_model                     # spheres + static self-collision pairs (load_robot)
     centres = posed_spheres(model.spheres, rollout.link_positions, rollout.link_rotations)  # [H, S, 3]
     d = self_distance(model, centres)                 # [H] largest penetration (STORM's sign)
     SelfCollisionCost(weight=5000, margin=0.02)       # weight * max(0, d + margin)
     WorldCollisionCost(weight=5000, margin=0.02, world=World(boxes=(Box(...),), table_height=0.0))
+    term.bind(robot)                                  # the robot's spheres (make_mpc binds every term)
 
 Sign convention (STORM's): a *self-distance* is positive when two spheres penetrate (by how much)
 and negative otherwise (minus the smallest gap). World signed distances (storm_jax.world) use the
@@ -14,11 +15,9 @@ usual SDF sign (negative inside); the costs turn them into penetration depth.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import numbers
-from pathlib import Path
-from typing import ClassVar, NamedTuple
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -26,132 +25,15 @@ import numpy as np
 
 from storm_jax.costs.base import CostTerm, Rollout
 from storm_jax.robot.chain import KinematicChain
-from storm_jax.robot.spheres import (
-    LinkSpheres,
-    load_skip_pairs,
-    load_spheres,
-    posed_sphere_groups,
-    posed_sphere_planes,
-    posed_spheres,
-)
+from storm_jax.robot.collision_model import RobotCollisionModel, robot_collision_model
+from storm_jax.robot.robot import Robot
+from storm_jax.robot.spheres import LinkSpheres, posed_sphere_groups, posed_sphere_planes, posed_spheres
 
 __all__ = [
-    "RobotCollisionModel", "SelfCollisionCost", "StaticData", "VoxelCollisionCost", "WorldCollisionCost",
+    "SelfCollisionCost", "StaticData", "VoxelCollisionCost", "WorldCollisionCost",
     "moving_spheres", "configuration_self_distance", "world_clearance",
-    "default_spheres_file",
-    "robot_collision_model", "self_collision_pairs", "self_distance", "self_distance_xyz",
+    "self_distance", "self_distance_xyz",
 ]
-
-
-_FAR = 1.0e3  # "no pair" offset: large and finite (no inf in gradients)
-
-
-class RobotCollisionModel(NamedTuple):
-    """The robot's spheres and the static list of sphere pairs checked for self-collision."""
-
-    spheres: LinkSpheres
-    pair_first: np.ndarray  # [pairs] sphere index
-    pair_second: np.ndarray  # [pairs] sphere index
-    pair_radii: np.ndarray  # [pairs] r_i + r_j (numpy: safe to cache, a constant under jit)
-    # The same pairs as rows: sphere i against the contiguous slice lo:hi of spheres, with
-    # offsets[i, lo:hi] = r_i + r_j for a pair and -FAR for a non-pair inside the slice.
-    # Slices are faster than a gather of every pair on the CPU (docs/decisions.md).
-    rows: tuple  # ((i, lo, hi), ...)
-    offsets: np.ndarray  # [spheres, spheres]
-
-
-def default_spheres_file(chain: KinematicChain) -> Path:
-    """The collision spheres of the shipped robot `chain` was loaded from (`Robot.spheres_file`)."""
-    from storm_jax.robot.robot import shipped_robot_for
-
-    robot = shipped_robot_for(chain)
-    if robot is None or robot.spheres_file is None:
-        raise ValueError(f"no collision spheres known for chain {chain.name!r}: pass spheres_file "
-                         "(e.g. robot.spheres_file of a Robot with a collision_spheres entry)")
-    return Path(robot.spheres_file)
-
-
-def default_static_links(chain: KinematicChain) -> tuple[str, ...]:
-    """The links whose spheres never move (`Robot.static_links`) of the shipped robot of `chain`, or ()."""
-    from storm_jax.robot.robot import shipped_robot_for
-
-    robot = shipped_robot_for(chain)
-    return () if robot is None else tuple(robot.static_links)
-
-
-def self_collision_pairs(chain: KinematicChain, link_indices, skip_pairs=()) -> tuple[np.ndarray, np.ndarray]:
-    """Sphere index pairs (i < j) [pairs] that may self-collide.
-
-    Links are grouped into rigid bodies first (a link joined to its parent by a fixed or frozen
-    joint moves with it, e.g. the Panda's link7, link8, hand and fingers). Excluded, as MuJoCo's
-    contact filter does: spheres of the same rigid body (their distances never change), of a body
-    and its parent body (joint-adjacent bodies always overlap at the joint), and of the link pairs
-    in `skip_pairs` (names, either order).
-    """
-    links = np.asarray(link_indices)
-    body = []  # per link: the nearest ancestor (itself included) moved by a joint, or the base
-    for link in range(len(chain.parents)):
-        while chain.parents[link] >= 0 and chain.dof_indices[link] < 0:
-            link = chain.parents[link]
-        body.append(link)
-    parent_body = [body[chain.parents[b]] if chain.parents[b] >= 0 else -1 for b in body]
-    skipped = set()
-    for a, b in skip_pairs:
-        if a in chain.link_names and b in chain.link_names:
-            ia, ib = chain.link_index(a), chain.link_index(b)
-            skipped |= {(ia, ib), (ib, ia)}
-
-    def may_collide(a: int, b: int) -> bool:
-        return (body[a] != body[b] and parent_body[a] != body[b] and parent_body[b] != body[a]
-                and (a, b) not in skipped)
-
-    first, second = np.triu_indices(len(links), k=1)
-    keep = np.array([may_collide(int(a), int(b)) for a, b in zip(links[first], links[second])], bool)
-    return first[keep], second[keep]
-
-
-class _HashById:
-    """Carries an unhashable value (the chain holds arrays) through lru_cache; all holders compare
-    equal, so the cache key is the rest of the arguments (the chain's static structure)."""
-
-    def __init__(self, value):
-        self.value = value
-
-    def __hash__(self):
-        return 0
-
-    def __eq__(self, other):
-        return isinstance(other, _HashById)
-
-
-@functools.lru_cache(maxsize=16)
-def _model_cache(chain_key, spheres_file: str, holder: _HashById) -> RobotCollisionModel:
-    chain = holder.value
-    # Built on the host even when first called inside a jit trace, and kept as numpy: a cached
-    # value must never be a tracer (numpy constants are embedded in whatever trace uses them).
-    with jax.ensure_compile_time_eval():
-        loaded = load_spheres(chain, spheres_file)
-    spheres = LinkSpheres(np.asarray(loaded.link_indices), np.asarray(loaded.centres, np.float32),
-                          np.asarray(loaded.radii, np.float32))
-    first, second = self_collision_pairs(chain, spheres.link_indices, load_skip_pairs(spheres_file))
-    radii = spheres.radii[first] + spheres.radii[second]
-    count = len(spheres.radii)
-    offsets = np.full((count, count), -_FAR, np.float32)
-    offsets[first, second] = radii
-    rows = tuple((int(i), int(second[first == i].min()), int(second[first == i].max()) + 1)
-                 for i in np.unique(first))
-    return RobotCollisionModel(spheres, first, second, radii, rows, offsets)
-
-
-def robot_collision_model(chain: KinematicChain, spheres_file: str | Path | None = None) -> RobotCollisionModel:
-    """Spheres of `chain` and its self-collision pairs, built once per (links, file) and cached."""
-    if not isinstance(chain, KinematicChain):
-        raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
-    path = str(Path(spheres_file) if spheres_file is not None else default_spheres_file(chain))
-    # Everything static that decides the pairs: which links move with which joint (dof_indices)
-    # changes the rigid bodies, so a chain that also drives a finger has more pairs.
-    key = (chain.name, chain.link_names, chain.parents, chain.joint_kinds, chain.dof_indices)
-    return _model_cache(key, path, _HashById(chain))
 
 
 def self_distance(model: RobotCollisionModel, centres: jnp.ndarray) -> jnp.ndarray:
@@ -174,12 +56,28 @@ def self_distance_xyz(model: RobotCollisionModel, x, y, z) -> jnp.ndarray:
     return best
 
 
-def configuration_self_distance(chain: KinematicChain, joint_positions: jnp.ndarray,
-                                spheres_file: str | Path | None = None) -> jnp.ndarray:
-    """Self-distance [...] of joint configurations [..., dof] (FK + `self_distance`); jit/vmap-able."""
-    from storm_jax.robot.kinematics import frames
+def collision_model_of(robot: Robot, owner: str) -> RobotCollisionModel:
+    """`robot.collision_model`, or a ValueError naming `owner` (what needs it) when it has none."""
+    if not isinstance(robot, Robot):
+        raise TypeError(f"{owner} needs a Robot (load_robot(...)), got {type(robot).__name__}")
+    if robot.collision_model is None:
+        raise ValueError(f"{owner} needs collision spheres, and robot {robot.name!r} has none: give it a "
+                         "collision_spheres.json (robot.json's \"collision_spheres\", or "
+                         "Robot.from_chain(chain, spheres_file=...))" + (" or the term a spheres_file"
+                                                                         if owner.endswith("Cost") else ""))
+    return robot.collision_model
 
-    model = robot_collision_model(chain, spheres_file)
+
+def configuration_self_distance(robot: Robot, joint_positions: jnp.ndarray) -> jnp.ndarray:
+    """Self-distance [...] of joint configurations [..., dof] of `robot` (FK on its chain +
+    `self_distance` of its collision model); jit/vmap-able."""
+    return chain_self_distance(robot.chain, collision_model_of(robot, "configuration_self_distance"),
+                               joint_positions)
+
+
+def chain_self_distance(chain: KinematicChain, model: RobotCollisionModel, joint_positions: jnp.ndarray) -> jnp.ndarray:
+    """`configuration_self_distance` of a chain and a collision model given apart (e.g. IKConfig's spheres)."""
+    from storm_jax.robot.kinematics import frames
 
     def one(q):
         rotations, positions = frames(chain, q)
@@ -190,16 +88,17 @@ def configuration_self_distance(chain: KinematicChain, joint_positions: jnp.ndar
     return jax.vmap(one)(flat).reshape(q.shape[:-1])
 
 
-def world_clearance(chain: KinematicChain, world, joint_positions: jnp.ndarray, spheres_file: str | Path | None = None,
-                    ignore_links=None) -> jnp.ndarray:
-    """Closest approach [...] of the link spheres to a PrimitiveWorld for configurations [..., dof]:
-    min over the spheres (those of `ignore_links` left out; None: the robot's static links) of
-    sd(centre) - r; < 0 is penetration.
+def world_clearance(robot: Robot, world, joint_positions: jnp.ndarray, ignore_links=None) -> jnp.ndarray:
+    """Closest approach [...] of `robot`'s link spheres to a PrimitiveWorld for configurations
+    [..., dof]: min over the spheres (those of `ignore_links` left out; None: the robot's static
+    links) of sd(centre) - r; < 0 is penetration.
     jit/vmap-able (the measure WorldCollisionCost's hinge is built on)."""
     from storm_jax.robot.kinematics import frames
     from storm_jax.world import world_signed_distance_xyz
 
-    spheres = moving_spheres(chain, spheres_file, default_static_links(chain) if ignore_links is None else ignore_links)
+    chain = robot.chain
+    model = collision_model_of(robot, "world_clearance")
+    spheres = moving_spheres(chain, model, robot.static_links if ignore_links is None else ignore_links)
 
     def one(q):
         rotations, positions = frames(chain, q)
@@ -217,13 +116,46 @@ def _check_margin(owner: str, margin) -> float:
     return float(margin)
 
 
+def check_sphere_fields(term) -> None:
+    """Validates (in place) the margin, spheres_file and model fields of a sphere cost term."""
+    owner = type(term).__name__
+    object.__setattr__(term, "margin", _check_margin(owner, term.margin))
+    if term.spheres_file is not None:
+        object.__setattr__(term, "spheres_file", str(term.spheres_file))
+    if term.model is not None and not isinstance(term.model, RobotCollisionModel):
+        raise TypeError(f"{owner}.model must be a RobotCollisionModel, got {type(term.model).__name__}")
+
+
+def bind_spheres(term, robot: Robot):
+    """`term` with its collision model: built from its own spheres_file for the robot's chain,
+    else the robot's; itself when it has one already."""
+    if term.model is not None:
+        return term
+    if term.spheres_file is not None and isinstance(robot, Robot):
+        return dataclasses.replace(term, model=robot_collision_model(robot.chain, term.spheres_file))
+    return dataclasses.replace(term, model=collision_model_of(robot, type(term).__name__))
+
+
+def bound_model(term, chain: KinematicChain) -> RobotCollisionModel:
+    """The collision model of a sphere cost term: the bound one; for an unbound term with a
+    spheres_file, built for `chain` now; else a ValueError."""
+    if term.model is not None:
+        return term.model
+    if term.spheres_file is not None:
+        return robot_collision_model(chain, term.spheres_file)
+    raise ValueError(f"{type(term).__name__} has no collision model: bind it to a robot (term.bind(robot); "
+                     "make_mpc does) or give it a spheres_file")
+
+
 @dataclasses.dataclass(frozen=True)
 class SelfCollisionCost(CostTerm):
     """Exact sphere self-collision (the function jointNERF learns): weight * max(0, d + margin) [H].
 
     d is `self_distance` of each step's configuration; `margin` [m] starts the cost before contact.
-    spheres_file: None = the spheres of the robot the chain was loaded from (`Robot.spheres_file`;
-    its "skip_pairs" are honoured).
+    spheres_file: None = the spheres of the robot the term is bound to (`bind`, which make_mpc
+    calls: `Robot.collision_model`); a file: those spheres (its "skip_pairs" honoured), built
+    into a model for the chain at `bind`.
+    model: the collision model in use (set by `bind`; compared by identity).
     """
 
     name: ClassVar[str] = "self_collision"
@@ -233,15 +165,17 @@ class SelfCollisionCost(CostTerm):
     weight: float = 5000.0
     margin: float = 0.02
     spheres_file: str | None = None
+    model: RobotCollisionModel | None = dataclasses.field(default=None, repr=False)
 
     def __post_init__(self):
         super().__post_init__()
-        object.__setattr__(self, "margin", _check_margin(type(self).__name__, self.margin))
-        if self.spheres_file is not None:
-            object.__setattr__(self, "spheres_file", str(self.spheres_file))
+        check_sphere_fields(self)
+
+    def bind(self, robot: Robot) -> "SelfCollisionCost":
+        return bind_spheres(self, robot)
 
     def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
-        model = robot_collision_model(chain, self.spheres_file)
+        model = bound_model(self, chain)
         x, y, z = posed_sphere_planes(model.spheres, rollout.link_positions, rollout.link_rotations)
         return self.weight * jnp.maximum(self_distance_xyz(model, x, y, z) + self.margin, 0.0)
 
@@ -261,21 +195,27 @@ class LinkSphereCost(CostTerm):
     # The base cannot move: its spheres (on the table / floor) would only add a constant. None: the
     # robot's static links (Robot.static_links, e.g. the Panda's link0).
     ignore_links: tuple[str, ...] | None = None
-    spheres_file: str | None = None
+    spheres_file: str | None = None  # None: the bound robot's spheres (as SelfCollisionCost's)
+    model: RobotCollisionModel | None = dataclasses.field(default=None, repr=False)
 
     def __post_init__(self):
         super().__post_init__()
-        object.__setattr__(self, "margin", _check_margin(type(self).__name__, self.margin))
+        check_sphere_fields(self)
         if self.ignore_links is not None:
             object.__setattr__(self, "ignore_links", tuple(str(n) for n in self.ignore_links))
-        if self.spheres_file is not None:
-            object.__setattr__(self, "spheres_file", str(self.spheres_file))
+
+    def bind(self, robot: Robot) -> "LinkSphereCost":
+        """This term with the robot's spheres (see SelfCollisionCost.bind) and, for ignore_links
+        None, the robot's static links."""
+        bound = bind_spheres(self, robot)
+        if bound.ignore_links is None:
+            bound = dataclasses.replace(bound, ignore_links=robot.static_links)
+        return bound
 
     def sphere_cost(self, rollout: Rollout, chain, penetration_of) -> jnp.ndarray:
         """penetration_of(x, y, z, radii) -> [H, k]: penetration (positive inside an obstacle) of k
         spheres given as coordinate planes [H, k] and radii [k]; called once per link."""
-        ignored = default_static_links(chain) if self.ignore_links is None else self.ignore_links
-        spheres = moving_spheres(chain, self.spheres_file, ignored)
+        spheres = moving_spheres(chain, bound_model(self, chain), self.ignore_links or ())
         radii = np.asarray(spheres.radii, np.float32)
         total = 0.0
         for group in posed_sphere_groups(spheres, rollout.link_positions, rollout.link_rotations):
@@ -322,9 +262,9 @@ class WorldCollisionCost(LinkSphereCost):
         return self.sphere_cost(rollout, chain, lambda x, y, z, radii: radii - world_signed_distance_xyz(world, x, y, z))
 
 
-def moving_spheres(chain: KinematicChain, spheres_file=None, ignore_links=()) -> LinkSpheres:
-    """The chain's spheres without those of `ignore_links` (names; unknown names are ignored)."""
-    spheres = robot_collision_model(chain, spheres_file).spheres
+def moving_spheres(chain: KinematicChain, model: RobotCollisionModel, ignore_links=()) -> LinkSpheres:
+    """The model's spheres without those of `ignore_links` (link names of `chain`; unknown names are ignored)."""
+    spheres = model.spheres
     ignored = [chain.link_index(n) for n in ignore_links if n in chain.link_names]
     keep = ~np.isin(np.asarray(spheres.link_indices), ignored)
     if not keep.any():

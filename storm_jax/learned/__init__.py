@@ -11,8 +11,8 @@ from storm_jax.learned.scene_collision import (
     load_scene_collision_net,
     save_scene_collision_net,
 )
-from storm_jax.learned.self_collision import (
-    LearnedSelfCollisionCost,
+from storm_jax.learned.self_collision import LearnedSelfCollisionCost
+from storm_jax.robot.self_collision_net import (
     SelfCollisionMLP,
     SelfCollisionNet,
     encode,

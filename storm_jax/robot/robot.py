@@ -2,6 +2,8 @@
 
     robot = load_robot("franka_panda")        # a shipped name, a folder, a robot .json or a .urdf
     robot.chain                                # KinematicChain: the controller's kinematic model
+    robot.collision_model                      # its link spheres and self-collision pairs (or None)
+    robot.self_collision_net                   # its learned self-distance net (or None)
     q0 = robot.configuration("start")          # [dof] float32, a named configuration
     plant = make_plant(robot, control_dt=0.02) # MuJoCo scene of robot.urdf_path, robot's gains
 
@@ -31,7 +33,6 @@ does for its limits; static links that are not in the chain are left out too.
 
 from __future__ import annotations
 
-import functools
 import math
 from pathlib import Path
 from typing import Mapping
@@ -41,6 +42,8 @@ from flax import struct
 
 from storm_jax.robot.assets import robot_file
 from storm_jax.robot.chain import KinematicChain, load_chain, read_robot_json, robot_json_for
+from storm_jax.robot.collision_model import RobotCollisionModel, robot_collision_model
+from storm_jax.robot.self_collision_net import SelfCollisionNet, load_self_collision_net
 
 # Robots shipped in the package's robots/ folder: name -> description file (relative to it).
 SHIPPED_ROBOTS: dict[str, tuple[str, ...]] = {
@@ -93,7 +96,7 @@ def _configurations(value, dof: int | None) -> Configurations:
 
 @struct.dataclass
 class Robot:
-    """A robot: its `KinematicChain` (the only pytree node) and static, hashable facts about it.
+    """A robot: its `KinematicChain` (the only pytree node) and static, hashable facts and data about it.
 
     Static fields (change them with `robot.replace(...)`; a jitted function that takes the robot
     recompiles when they change):
@@ -101,7 +104,10 @@ class Robot:
         urdf_path: the URDF the chain was built from; the MuJoCo plant builds its scene from it.
             None for a chain without a file (no plant then).
         spheres_file: its collision_spheres.json (per-link spheres, "skip_pairs"), or None.
-        self_collision_net: the learned self-collision weights (.npz), or None.
+        collision_model: the spheres of spheres_file on the chain and their self-collision pairs
+            (`storm_jax.robot.collision_model`), loaded once (`from_chain` / `load_robot`), or None.
+        self_collision_net_file: the learned self-collision weights (.npz), or None.
+        self_collision_net: the net of that file (`SelfCollisionNet`), loaded once, or None.
         configurations: named joint configurations, ((name, (q_1, ..., q_dof)), ...); a dict is
             accepted and converted.
         stiffness, damping: [dof] joint impedance gains of the simulated plant, or None when the
@@ -113,11 +119,14 @@ class Robot:
     name: str = struct.field(pytree_node=False, default="robot")
     urdf_path: str | None = struct.field(pytree_node=False, default=None)
     spheres_file: str | None = struct.field(pytree_node=False, default=None)
-    self_collision_net: str | None = struct.field(pytree_node=False, default=None)
+    self_collision_net_file: str | None = struct.field(pytree_node=False, default=None)
     configurations: Configurations = struct.field(pytree_node=False, default=())
     stiffness: tuple[float, ...] | None = struct.field(pytree_node=False, default=None)
     damping: tuple[float, ...] | None = struct.field(pytree_node=False, default=None)
     static_links: tuple[str, ...] = struct.field(pytree_node=False, default=())
+    # compared by identity (eq=False types): one model / net per load, never rebuilt by a step
+    collision_model: RobotCollisionModel | None = struct.field(pytree_node=False, default=None)
+    self_collision_net: SelfCollisionNet | None = struct.field(pytree_node=False, default=None)
 
     def __post_init__(self):
         # Also runs on every pytree unflatten (jit, vmap): the chain's leaves may be tracers then,
@@ -127,8 +136,13 @@ class Robot:
         links = chain.link_names if isinstance(chain, KinematicChain) else None
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"Robot.name must be a non-empty string, got {self.name!r}")
-        for field in ("urdf_path", "spheres_file", "self_collision_net"):
+        for field in ("urdf_path", "spheres_file", "self_collision_net_file"):
             object.__setattr__(self, field, _optional_path(field, getattr(self, field)))
+        for field, kind in (("collision_model", RobotCollisionModel), ("self_collision_net", SelfCollisionNet)):
+            value = getattr(self, field)
+            if value is not None and not isinstance(value, kind):
+                raise TypeError(f"Robot.{field} must be a {kind.__name__} or None, got {type(value).__name__} "
+                                "(Robot.from_chain loads it from a file)")
         object.__setattr__(self, "configurations", _configurations(self.configurations, dof))
         for field in ("stiffness", "damping"):
             value = getattr(self, field)
@@ -151,11 +165,16 @@ class Robot:
     @classmethod
     def from_chain(cls, chain: KinematicChain, urdf_path: str | Path | None = None, *, name: str | None = None,
                    **facts) -> "Robot":
-        """A robot around a bare chain: no spheres, gains or configurations unless given in `facts`
-        (any other field: spheres_file, configurations, stiffness, ...). urdf_path: the chain's
-        URDF, needed only for the MuJoCo plant."""
+        """A robot around a bare chain: no spheres, net, gains or configurations unless given in
+        `facts` (any other field: spheres_file, self_collision_net_file, configurations, stiffness,
+        ...). The collision model of a spheres_file and the net of a self_collision_net_file are
+        loaded here, once. urdf_path: the chain's URDF, needed only for the MuJoCo plant."""
         if not isinstance(chain, KinematicChain):
             raise TypeError(f"chain must be a KinematicChain, got {type(chain).__name__}")
+        if facts.get("spheres_file") is not None and facts.get("collision_model") is None:
+            facts["collision_model"] = robot_collision_model(chain, facts["spheres_file"])
+        if facts.get("self_collision_net_file") is not None and facts.get("self_collision_net") is None:
+            facts["self_collision_net"] = load_self_collision_net(facts["self_collision_net_file"])
         return cls(chain=chain, name=chain.name if name is None else name, urdf_path=urdf_path, **facts)
 
     @property
@@ -286,12 +305,12 @@ def load_robot(name_or_path: str | Path, *, end_effector_link: str | None = None
     if "collision_spheres" not in meta and (urdf.parent / "collision_spheres.json").is_file():
         spheres = str(urdf.parent / "collision_spheres.json")
     configurations = {name: q for name, q in (meta.get("configurations") or {}).items() if len(q) == chain.dof}
-    return Robot(
-        chain=chain,
+    return Robot.from_chain(
+        chain,
+        str(urdf),
         name=str(meta.get("name") or chain.name),
-        urdf_path=str(urdf),
         spheres_file=spheres,
-        self_collision_net=_file_of(description, meta, "self_collision_net"),
+        self_collision_net_file=_file_of(description, meta, "self_collision_net"),
         configurations=configurations,
         stiffness=per_joint("stiffness"),
         damping=per_joint("damping"),
@@ -299,21 +318,14 @@ def load_robot(name_or_path: str | Path, *, end_effector_link: str | None = None
     )
 
 
-@functools.lru_cache(maxsize=8)
-def _shipped(name: str) -> Robot:
-    return load_robot(name)
-
-
-def shipped_robot_for(chain: KinematicChain) -> Robot | None:
-    """The shipped robot a chain was loaded from (same name and a subset of its links), or None.
-
-    Lets cost terms built without a robot (e.g. `SelfCollisionCost()`) find that robot's collision
-    spheres, static links and learned weights by the chain they are evaluated on.
-    """
-    if chain.name not in SHIPPED_ROBOTS:
-        return None
-    robot = _shipped(chain.name)
-    return robot if set(chain.link_names) <= set(robot.chain.link_names) else None
+def as_robot(robot, owner: str) -> Robot:
+    """`robot` as a Robot: a Robot as it is, a bare KinematicChain through `Robot.from_chain` (no
+    spheres, net or gains); anything else a TypeError naming `owner` (the function it was given to)."""
+    if isinstance(robot, Robot):
+        return robot
+    if isinstance(robot, KinematicChain):
+        return Robot.from_chain(robot)
+    raise TypeError(f"{owner} takes a Robot (load_robot(...)) or a KinematicChain, got {type(robot).__name__}")
 
 
 def _shipped_chain(name: str, end_effector_link: str | None = None, **kwargs) -> KinematicChain:
@@ -335,5 +347,4 @@ def load_planar_arm(**kwargs) -> KinematicChain:
     return _shipped_chain("planar_arm", **kwargs)
 
 
-__all__ = ["Robot", "SHIPPED_ROBOTS", "load_planar_arm", "load_panda", "load_point_robot", "load_robot",
-           "shipped_robot_for"]
+__all__ = ["Robot", "SHIPPED_ROBOTS", "as_robot", "load_planar_arm", "load_panda", "load_point_robot", "load_robot"]

@@ -14,6 +14,7 @@ target, a new perceived world) without a recompile as long as their shapes and d
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import jax
@@ -54,6 +55,14 @@ class Task:
         if not any(term.active for term in self.costs + self.terminal_costs):
             raise ValueError(f"{type(self).__name__}.costs (with terminal_costs) needs at least one term with a "
                              "weight > 0")
+
+    def bind(self, robot) -> "Task":
+        """This task with every cost term bound to `robot` (`CostTerm.bind`: the spheres and nets
+        its terms read, taken in once); make_mpc calls it. A copy: the fields stay as they are."""
+        bound = copy.copy(self)  # not dataclasses.replace: a subclass's __post_init__ may rebuild costs
+        for name in ("costs", "terminal_costs"):
+            object.__setattr__(bound, name, tuple(term.bind(robot) for term in getattr(self, name)))
+        return bound
 
     def weighted_terms(self) -> dict[str, CostTerm]:
         """{name in the weights pytree: term} for every active term (terminal ones prefixed)."""

@@ -21,6 +21,7 @@ from flax import struct
 from storm_jax.costs.base import CostTerm
 from storm_jax.costs.terms import PostureCost, default_min_manipulability, reacher_costs
 from storm_jax.robot.chain import KinematicChain
+from storm_jax.robot.robot import as_robot
 from storm_jax.tasks.base import Task, concrete
 from storm_jax.tasks.metrics import episode_metrics
 from storm_jax.world.primitives import PrimitiveWorld
@@ -53,11 +54,12 @@ class Goal:
     scene_code: object = None  # a storm_jax.learned.SceneCode (LearnedSceneCollisionCost) or None
 
 
-def make_goal(chain: KinematicChain, position, quaternion=None, posture=None, world=None, voxel_sdf=None,
+def make_goal(robot, position, quaternion=None, posture=None, world=None, voxel_sdf=None,
               velocity=None, *, scene_code=None, posture_near=None, ik_key=None, ik_config=None) -> Goal:
     """A checked Goal: finite position [3], unit quaternion (w, x, y, z) [4], posture [dof],
     optionally a target velocity [3] (m/s) and a `scene_code` (storm_jax.learned.SceneCode, e.g.
     `net.encode(cloud.points, cloud.valid)` or `net.empty_code()` to be filled in by the loop).
+    robot: a Robot or a bare KinematicChain (its collision spheres, if any, check the IK posture's path).
 
     posture_near [dof] (e.g. the robot's current joint positions): the posture becomes the inverse
     kinematics solution of the pose nearest to it (storm_jax.ik.solve_ik, with `ik_key` (default
@@ -66,6 +68,7 @@ def make_goal(chain: KinematicChain, position, quaternion=None, posture=None, wo
     posture_near the posture is the middle of the joint ranges and counts nothing
     (posture_weight 0).
     """
+    chain = as_robot(robot, "make_goal").chain
     position = np.asarray(position, dtype=np.float64) if concrete(position) else position
     quaternion = np.array([1.0, 0.0, 0.0, 0.0]) if quaternion is None else quaternion
     quaternion = np.asarray(quaternion, dtype=np.float64) if concrete(quaternion) else quaternion
@@ -80,33 +83,32 @@ def make_goal(chain: KinematicChain, position, quaternion=None, posture=None, wo
                                   voxel_sdf=voxel_sdf, velocity=velocity, posture_weight=posture_weight,
                                   scene_code=scene_code))
     if posture_near is not None:
-        goal = ik_posture(chain, goal, posture_near, ik_key, ik_config)
+        goal = ik_posture(robot, goal, posture_near, ik_key, ik_config)
     return goal
 
 
-def ik_posture(chain: KinematicChain, goal: Goal, near, key=None, config=None) -> Goal:
+def ik_posture(robot, goal: Goal, near, key=None, config=None) -> Goal:
     """`goal` with its posture set to the IK solution of its pose nearest to `near` [dof] and
-    posture_weight 1 (the solution's errors: `storm_jax.ik.solve_ik`).
+    posture_weight 1 (the solution's errors: `storm_jax.ik.solve_ik`). robot: a Robot or a bare
+    KinematicChain.
 
     config: an IKConfig; default IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN x the default
     ManipulabilityCost threshold, path_samples=IK_PATH_SAMPLES where the robot has collision
-    spheres): of the solutions, those the manipulability cost would push away from come last, and
+    spheres, robot.spheres_file): of the solutions, those the manipulability cost would push away from come last, and
     before them those whose straight joint path from `near` runs through the arm itself. A pose out
     of reach gets the closest configuration found.
     """
     import jax
 
-    from storm_jax.costs.collision import default_spheres_file
     from storm_jax.ik import IKConfig, solve_ik
 
+    robot = as_robot(robot, "ik_posture")
+    chain = robot.chain
     if config is None:
-        try:
-            default_spheres_file(chain)
-            path_samples = IK_PATH_SAMPLES
-        except ValueError:  # a chain without collision spheres: no path check
-            path_samples = 0
+        # a robot without collision spheres: no path check
+        path_samples = 0 if robot.spheres_file is None else IK_PATH_SAMPLES
         config = IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN * default_min_manipulability(reacher_costs()),
-                          path_samples=path_samples)
+                          path_samples=path_samples, spheres_file=robot.spheres_file)
     key = jax.random.key(0) if key is None else key
     solution = solve_ik(chain, np.asarray(goal.position), np.asarray(goal.quaternion), near, key, config)
     return goal.replace(posture=solution.joint_positions, posture_weight=jnp.float32(1.0))
@@ -123,9 +125,10 @@ def reach_costs() -> tuple[CostTerm, ...]:
     return reacher_costs() + (PostureCost(weight=300.0),)
 
 
-def ik_postures(chain: KinematicChain, goals, near, seed: int = 0, config=None) -> list[Goal]:
+def ik_postures(robot, goals, near, seed: int = 0, config=None) -> list[Goal]:
     """`ik_posture` of each goal of a list, all near the same joints [dof] (or one row of
-    `near` [len(goals), dof] each), goal i with key fold_in(key(seed), i)."""
+    `near` [len(goals), dof] each), goal i with key fold_in(key(seed), i); robot: a Robot or a
+    bare KinematicChain."""
     import jax
 
     near = np.asarray(near, np.float32)
@@ -133,7 +136,8 @@ def ik_postures(chain: KinematicChain, goals, near, seed: int = 0, config=None) 
     if len(rows) != len(goals):
         raise ValueError(f"near must be [dof] or [{len(goals)}, dof], got {near.shape}")
     base = jax.random.key(seed)
-    return [ik_posture(chain, goal, row, jax.random.fold_in(base, i), config)
+    robot = as_robot(robot, "ik_postures")
+    return [ik_posture(robot, goal, row, jax.random.fold_in(base, i), config)
             for i, (goal, row) in enumerate(zip(goals, rows))]
 
 
