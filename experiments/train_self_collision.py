@@ -13,7 +13,7 @@ The ablation trains the same net without the positional encoding (q scaled to [-
 Writes DIR/self_collision_net.npz, self_collision_report.json and self_collision_report.png, DIR
 being --output (default results/self_collision/<robot>, so a trial run never overwrites the net the
 package ships). To replace a shipped net: --output robots/<robot> (e.g. robots/franka_panda). The
-robot's robot.json names the net ("self_collision_net") for `Robot.self_collision_net`.
+robot's robot.json names the net ("self_collision_net") for `Robot.self_collision_net` (loaded by load_robot).
 """
 
 from __future__ import annotations
@@ -63,8 +63,9 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.costs.collision import configuration_self_distance  # noqa: E402
-from storm_jax.learned.self_collision import (  # noqa: E402
+from storm_jax.costs.collision import chain_self_distance  # noqa: E402
+from storm_jax.robot.collision_model import robot_collision_model  # noqa: E402
+from storm_jax.robot.self_collision_net import (  # noqa: E402
     SelfCollisionMLP,
     SelfCollisionNet,
     encode,
@@ -76,12 +77,13 @@ TARGET_SCALE = 10.0  # the net predicts decimetres: unit-scale targets for Adam
 NEAR_BAND = 0.02  # |d| < 2 cm is "near contact" for the report
 
 
-def sample_dataset(chain, uniform: int, halton_count: int, near: int, seed: int, spheres_file=None):
+def sample_dataset(chain, uniform: int, halton_count: int, near: int, seed: int, spheres_file):
     """(q [N, dof] float32, d [N] metres): uniform + Halton + near-contact configurations.
-    spheres_file: the robot's collision spheres (None: those of the shipped robot of `chain`)."""
+    spheres_file: the robot's collision spheres."""
     lower, upper = np.asarray(chain.lower_limits, np.float64), np.asarray(chain.upper_limits, np.float64)
     rng = np.random.default_rng(seed)
-    distance = jax.jit(lambda q: configuration_self_distance(chain, q, spheres_file))
+    model = robot_collision_model(chain, spheres_file)
+    distance = jax.jit(lambda q: chain_self_distance(chain, model, q))
 
     def exact(q):
         return np.concatenate([np.asarray(distance(q[i:i + 8192])) for i in range(0, len(q), 8192)])

@@ -202,7 +202,10 @@ def test_sphere_terms_take_the_robots_spheres_when_bound(robot, chain):
         WorldCollisionCost().bind(bare)
     own = SelfCollisionCost(spheres_file=robot.spheres_file)
     bound = own.bind(bare)
-    assert bound.model is not robot.collision_model
+    assert bound.model is not robot.collision_model and bound.model == robot.collision_model  # by content
+    # two loads of one robot bind equal terms (static config: the same compiled step)
+    again = SelfCollisionCost().bind(sj.load_robot("franka_panda", end_effector_link="panda_tcp"))
+    assert again == SelfCollisionCost().bind(robot) and hash(again) == hash(SelfCollisionCost().bind(robot))
     np.testing.assert_array_equal(np.asarray(bound(rollout, None, chain)),
                                   np.asarray(SelfCollisionCost().bind(robot)(rollout, None, chain)))
     np.testing.assert_array_equal(np.asarray(own(rollout, None, chain)), np.asarray(bound(rollout, None, chain)))

@@ -15,12 +15,13 @@ from storm_jax.learned import LearnedSelfCollisionCost, load_self_collision_net,
 # Fresh samples differ from the report's test set: allow 1 point of accuracy, 30% (+0.5 mm) of MAE.
 ACCURACY_TOLERANCE = 0.01
 MAE_FACTOR, MAE_SLACK = 1.3, 5e-4
-PANDA_NET = sj.load_robot("franka_panda").self_collision_net
+PANDA = sj.load_robot("franka_panda", end_effector_link="panda_tcp")
+PANDA_NET = PANDA.self_collision_net_file
 
 
 @pytest.fixture(scope="module")
 def chain():
-    return sj.load_panda()
+    return PANDA.chain
 
 
 @pytest.mark.parametrize("name", ["franka_panda", "ur5e"])
@@ -28,11 +29,11 @@ def test_committed_net_meets_its_report(name):
     robot = sj.load_robot(name)
     chain = robot.chain
     report = json.loads(sj.robot_file(name, "self_collision_report.json").read_text())
-    net = load_self_collision_net(robot.self_collision_net)
+    net = robot.self_collision_net
     expected = report["models"][net.encoding]["test_uniform"]
     rng = np.random.default_rng(12345)
     q = rng.uniform(np.asarray(chain.lower_limits), np.asarray(chain.upper_limits), (4000, chain.dof)).astype(np.float32)
-    exact = np.asarray(jax.jit(lambda x: configuration_self_distance(chain, x, robot.spheres_file))(q))
+    exact = np.asarray(jax.jit(lambda x: configuration_self_distance(robot, x))(q))
     predicted = np.asarray(jax.jit(net.__call__)(q))
     accuracy = ((predicted > 0) == (exact > 0)).mean()
     mae = np.abs(predicted - exact).mean()
@@ -41,14 +42,26 @@ def test_committed_net_meets_its_report(name):
 
 
 def test_learned_cost_on_a_rollout(chain):
-    net = load_self_collision_net(PANDA_NET)
+    net = PANDA.self_collision_net
     controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=16, horizon=4))
     start = np.asarray([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8], np.float32)
     rollout = stage_rollout(controller.setup, sj.make_state(start), jnp.zeros((4, chain.dof)))
-    cost = np.asarray(LearnedSelfCollisionCost(margin=0.5)(rollout, None, chain))
+    term = LearnedSelfCollisionCost(margin=0.5)
+    cost = np.asarray(term.bind(PANDA)(rollout, None, chain))
     expected = 5000 * np.maximum(np.asarray(net(rollout.joint_positions)) + 0.5, 0)
     assert cost.shape == (4,)
     np.testing.assert_allclose(cost, expected, rtol=1e-5)
+    # the net is the robot's (bound, no lookup); a file given to the term is that file's net
+    assert term.bind(PANDA).net is PANDA.self_collision_net
+    own = LearnedSelfCollisionCost(margin=0.5, weights_file=PANDA_NET)
+    np.testing.assert_array_equal(np.asarray(own(rollout, None, chain)), cost)
+    assert own.bind(PANDA) is own
+    with pytest.raises(ValueError, match="bind it to a robot"):
+        term(rollout, None, chain)
+    bare = sj.Robot.from_chain(chain)
+    with pytest.raises(ValueError, match=f"LearnedSelfCollisionCost needs a learned self-collision net, and robot "
+                                         f"'{bare.name}' has none"):
+        sj.make_mpc(bare, sj.MPCConfig(num_particles=16, horizon=4), sj.ReachTask(costs=sj.reacher_costs() + (term,)))
 
 
 def test_save_load_roundtrip_and_errors(tmp_path):

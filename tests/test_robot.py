@@ -496,7 +496,12 @@ def test_panda_robot_carries_its_robot_json(panda):
     assert (robot.base_link, robot.end_effector_link) == ("panda_link0", "panda_tcp")
     assert robot.urdf_path == str(robot_file(*PANDA_URDF))
     assert robot.spheres_file == str(robot_file("franka_panda", "collision_spheres.json"))
-    assert robot.self_collision_net == str(robot_file("franka_panda", "self_collision_net.npz"))
+    assert robot.self_collision_net_file == str(robot_file("franka_panda", "self_collision_net.npz"))
+    # the data of those files, loaded once: the spheres and their pairs, the learned net
+    per_link = json.loads(Path(robot.spheres_file).read_text())["spheres"]
+    assert len(robot.collision_model.spheres.radii) == sum(len(spheres) for spheres in per_link.values())
+    assert len(robot.collision_model.pair_first) == 2081
+    assert robot.self_collision_net.lower.shape == (7,)
     assert robot.static_links == ("panda_link0",)
     # Franka's joint impedance example gains (libfranka), now data in robot.json
     assert robot.stiffness == (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0) == tuple(meta["stiffness"])
@@ -542,7 +547,8 @@ def test_planar_robots_load_by_name(planar, point):
     assert (dot.base_link, dot.end_effector_link) == ("world_base", "point")
     for robot in (arm, dot):
         assert robot.stiffness is None and robot.damping is None and robot.spheres_file is None
-        assert robot.self_collision_net is None and robot.configurations == () and robot.static_links == ()
+        assert robot.self_collision_net_file is None and robot.configurations == () and robot.static_links == ()
+        assert robot.collision_model is None and robot.self_collision_net is None
     with pytest.raises(KeyError, match=r"robot 'planar_arm' has no configuration 'start'; known configurations: none"):
         arm.configuration("start")
 

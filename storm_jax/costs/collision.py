@@ -155,7 +155,7 @@ class SelfCollisionCost(CostTerm):
     spheres_file: None = the spheres of the robot the term is bound to (`bind`, which make_mpc
     calls: `Robot.collision_model`); a file: those spheres (its "skip_pairs" honoured), built
     into a model for the chain at `bind`.
-    model: the collision model in use (set by `bind`; compared by identity).
+    model: the collision model in use (set by `bind`; compared by content).
     """
 
     name: ClassVar[str] = "self_collision"

@@ -26,7 +26,7 @@ class LearnedSelfCollisionCost(CostTerm):
     weights_file: None = the learned net of the robot the term is bound to (`bind`, which
     make_mpc calls: `Robot.self_collision_net`, e.g. robots/franka_panda/self_collision_net.npz);
     a file: that net, loaded when the term is built.
-    net: the net in use (set by `weights_file` or `bind`; compared by identity).
+    net: the net in use (set by `weights_file` or `bind`; compared by content).
     """
 
     name: ClassVar[str] = "learned_self_collision"

@@ -15,6 +15,7 @@ import jax
 import numpy as np
 
 from storm_jax.robot.chain import KinematicChain
+from storm_jax.robot.constant import ConstantData
 from storm_jax.robot.spheres import LinkSpheres, load_skip_pairs, load_spheres
 
 __all__ = ["RobotCollisionModel", "robot_collision_model", "self_collision_pairs"]
@@ -23,11 +24,11 @@ FAR = 1.0e3  # "no pair" offset: large and finite (no inf in gradients)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class RobotCollisionModel:
+class RobotCollisionModel(ConstantData):
     """The robot's spheres and the static list of sphere pairs checked for self-collision.
 
-    All numpy (constants under jit). `eq=False`: compared and hashed by identity, so a cost term or
-    a Robot holding it stays hashable static config (one model per `load_robot`).
+    All numpy (constants under jit); compared and hashed by content (`ConstantData`), so a cost
+    term or a Robot holding it stays hashable static config.
     """
 
     spheres: LinkSpheres

@@ -124,7 +124,7 @@ class Robot:
     stiffness: tuple[float, ...] | None = struct.field(pytree_node=False, default=None)
     damping: tuple[float, ...] | None = struct.field(pytree_node=False, default=None)
     static_links: tuple[str, ...] = struct.field(pytree_node=False, default=())
-    # compared by identity (eq=False types): one model / net per load, never rebuilt by a step
+    # numpy data, hashed and compared by content (ConstantData): loaded once, never rebuilt by a step
     collision_model: RobotCollisionModel | None = struct.field(pytree_node=False, default=None)
     self_collision_net: SelfCollisionNet | None = struct.field(pytree_node=False, default=None)
 

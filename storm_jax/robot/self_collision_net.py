@@ -20,6 +20,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
+from storm_jax.robot.constant import ConstantData
+
 __all__ = ["ENCODINGS", "SelfCollisionMLP", "SelfCollisionNet", "encode", "load_self_collision_net",
            "save_self_collision_net"]
 
@@ -49,11 +51,11 @@ class SelfCollisionMLP(nn.Module):
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class SelfCollisionNet:
+class SelfCollisionNet(ConstantData):
     """A loaded net: call it on joint positions [..., dof] -> signed self-distance [...] (metres).
 
-    Its weights are numpy (constants under jit). `eq=False`: compared and hashed by identity, so a
-    Robot or a cost term holding it stays hashable static config (one net per `load_robot`).
+    Its weights are numpy (constants under jit); compared and hashed by content (`ConstantData`),
+    so a Robot or a cost term holding it stays hashable static config.
     """
 
     params: dict
