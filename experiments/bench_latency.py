@@ -303,7 +303,7 @@ class FeedbackLoop:
                  refine):
         self.config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info,
                                    refine=refine)
-        self.controller = sj.make_mpc(chain, self.config, sj.ReachTask(costs=cost_stack(stack)))
+        self.controller = sj.make_mpc(sj.load_robot("franka_panda"), self.config, sj.ReachTask(costs=cost_stack(stack)))
         self.step = self.controller.mpc_step if batch == 1 else jax.jit(jax.vmap(self.controller.mpc_step))
         self.goals = goal_sequence(chain, start, batch, num_goals, goal_seed)
         self.state, self.params = initial_problem(self.controller, start, self.goals[0], batch, seed)
@@ -513,7 +513,7 @@ def run_stages(args, chain, start, meta):
     # the controller's own stages (storm_jax.controller), each on its setup
     from storm_jax.controller import (discounted, discounted_costs, mppi_update, particle_controls, particle_noise,
                                       rollout, shift, step_outputs, trajectory_costs)
-    controller = sj.make_mpc(chain, config, sj.ReachTask(costs=cost_stack(stack)))
+    controller = sj.make_mpc(sj.load_robot("franka_panda"), config, sj.ReachTask(costs=cost_stack(stack)))
     setup, dof, sampled = controller.setup, chain.dof, config.num_sampled_particles
     dt, discount = jnp.asarray(setup.dt), setup.discount
     print(f"stages of one step: {particles} particles x horizon {horizon}, {iterations} iteration(s), "
@@ -639,7 +639,7 @@ def run_closed_loop(args, chain, start, meta):
     repeats = args.calls if args.calls is not None else (1 if args.tiny else 3)
     info = (args.info or ["full"])[0]
     config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info)
-    controller = sj.make_mpc(chain, config, sj.ReachTask(costs=cost_stack(stack)))
+    controller = sj.make_mpc(sj.load_robot("franka_panda"), config, sj.ReachTask(costs=cost_stack(stack)))
     plant = make_plant(sj.load_robot("franka_panda"), config.control_dt)
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps))
     print(f"MJX closed loop: {particles} particles x horizon {horizon}, {iterations} iteration(s), costs {stack}; "

@@ -133,7 +133,7 @@ def make_controller(name: str, robot, mpc_config, task, baseline_config, plant):
     from storm_jax import sim
 
     if name == "mpc":
-        return sj.make_mpc(robot.chain, mpc_config, task)
+        return sj.make_mpc(robot, mpc_config, task)
     if name == "resolved_rate":
         return sj.make_resolved_rate(robot, baseline_config, task)
     return sj.make_osc(robot, baseline_config, task, plant=plant if isinstance(plant, sim.Plant) else None)
@@ -198,7 +198,7 @@ def main(argv=None) -> int:
     goal_sets = {name: sample_goal_set(robot, name, args.episodes, args.seed, start, min_manipulability=threshold)
                  for name in args.sets}
     posture = args.posture or ("none" if args.preset == "previous" else "ik")
-    goals = {name: list(goal_set.goals) if posture == "none" else sj.ik_postures(chain, goal_set.goals, start, args.seed)
+    goals = {name: list(goal_set.goals) if posture == "none" else sj.ik_postures(robot, goal_set.goals, start, args.seed)
              for name, goal_set in goal_sets.items()}
     for name, goal_set in goal_sets.items():
         rejected = ", ".join(f"{reason} {n}" for reason, n in goal_set.rejected.items() if n)

@@ -152,7 +152,7 @@ def scene_controller(args, robot, variant: str, obstacle_world, config, plant):
     if args.controller == "osc":
         return sj.make_osc(robot, sj.OSCConfig(control_dt=config.control_dt), plant=plant)
     costs = scene_costs(variant, obstacle_world, args.self_collision)
-    return sj.make_mpc(robot.chain, config, sj.ReachTask(costs=costs))
+    return sj.make_mpc(robot, config, sj.ReachTask(costs=costs))
 
 
 def scene_costs(cost_name: str, obstacle_world, self_collision: str):
@@ -238,7 +238,7 @@ def run_moving_target(args, robot) -> int:
                                                               log_top_paths=args.rerun and args.controller == "mpc"))
         log = loop.run(starts, first, args.seed, schedule=schedule)
         metrics = episode_metrics(log, chain)
-        clearance = np.asarray(jax.jit(lambda q: world_clearance(chain, world, q))(log.joint_positions))  # [W, T]
+        clearance = np.asarray(jax.jit(lambda q: world_clearance(robot, world, q))(log.joint_positions))  # [W, T]
         distance = np.linalg.norm(np.asarray(log.ee_positions) - paths[:, 1:steps + 1], axis=-1)  # [W, T]
         approach = distance[:, hidden[1:steps + 1]].min(-1)
         # after the target is back at A: the errors against the schedule's (current) goal
@@ -317,7 +317,7 @@ def main(argv=None) -> int:
             loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps, log_top_paths=paths))
             log = run_episodes(loop, starts, goals, args.seed, chunk_size=args.episodes, progress=not args.no_progress)
             metrics = episode_metrics(log, chain)
-            clearance = np.asarray(jax.jit(lambda q: world_clearance(chain, world, q))(log.joint_positions))  # [W, T]
+            clearance = np.asarray(jax.jit(lambda q: world_clearance(robot, world, q))(log.joint_positions))  # [W, T]
             closest = clearance.min(-1)  # per episode: the closest approach over all steps
             clearance_curves[f"{scene_name}, {cost_name}"] = clearance.min(0)  # per step: the closest episode
             if args.rerun:

@@ -136,25 +136,25 @@ def goals_for(name: str, robot, count: int, seed: int, grid, scene, scene_code=N
     world = scene.obstacle_world(moving=True).arrays()
     rng = np.random.default_rng(seed)
     if name == "crossing":  # hold a target near the start hand (the ball's path runs through the start hand)
-        return [sj.make_goal(chain, np.asarray(position) + rng.uniform(-1, 1, 3) * HOLD_SPREAD, quaternion,
+        return [sj.make_goal(robot, np.asarray(position) + rng.uniform(-1, 1, 3) * HOLD_SPREAD, quaternion,
                              world=world, voxel_sdf=grid.empty_sdf(), scene_code=scene_code, posture_near=start)
                 for _ in range(count)]
-    return [sj.make_goal(chain, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion, world=world,
+    return [sj.make_goal(robot, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion, world=world,
                          voxel_sdf=grid.empty_sdf(), scene_code=scene_code, posture_near=start) for _ in range(count)]
 
 
-def true_clearance(chain, scene, joint_positions, times):
+def true_clearance(robot, scene, joint_positions, times):
     """[W, T] closest approach of the link spheres to the obstacles (floor excluded), the moving
     one where its path has it at each time [T]."""
     from storm_jax.sim import moving_obstacle_path
 
     base = scene.obstacle_world(floor=False, moving=True).arrays()
     if scene.moving_obstacle is None:
-        return np.asarray(jax.jit(lambda q: world_clearance(chain, base, q))(joint_positions))
+        return np.asarray(jax.jit(lambda q: world_clearance(robot, base, q))(joint_positions))
     centres = jnp.asarray(moving_obstacle_path(scene, times), jnp.float32)
 
     def one(q, centre):
-        return world_clearance(chain, base.replace(sphere_centres=base.sphere_centres.at[-1].set(centre)), q)
+        return world_clearance(robot, base.replace(sphere_centres=base.sphere_centres.at[-1].set(centre)), q)
 
     return np.asarray(jax.jit(jax.vmap(jax.vmap(one), in_axes=(0, None)))(joint_positions, centres))
 
@@ -166,7 +166,7 @@ def perceive_function(robot, plant, grid):
     @jax.jit
     def perceive(data, q, key):
         raw = camera_cloud(plant, data, key)
-        cloud = sj.filter_robot_points(robot.chain, q, raw)
+        cloud = sj.filter_robot_points(robot.chain, q, raw, spheres_file=robot.spheres_file)
         return raw, cloud, sj.voxel_sdf_from_cloud(cloud.points, cloud.valid, grid)
 
     return perceive
@@ -338,8 +338,8 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
     costs = (LearnedSelfCollisionCost(),) + tuple(model_costs[m] for m in models)
     controller = sj.make_mpc(robot, config, sj.ReachTask(costs=sj.reach_costs() + costs))
     plant = make_plant(robot, config.control_dt, scene)
-    updates = ([perception_update(chain, grid, plant)] if "voxel" in models else []) + \
-        ([learned_perception_update(chain, net, plant)] if "learned" in models else [])
+    updates = ([perception_update(chain, grid, plant, spheres_file=robot.spheres_file)] if "voxel" in models else []) + \
+        ([learned_perception_update(chain, net, plant, spheres_file=robot.spheres_file)] if "learned" in models else [])
     if scene.moving_obstacle is not None:
         updates.insert(0, tracked_obstacle_update(scene))
     steps = int(round(args.duration / config.control_dt))
@@ -357,7 +357,7 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
                         weights=weights)
     loop_s = time.perf_counter() - began
     metrics = episode_metrics(log, chain)
-    clearance = true_clearance(chain, scene, log.joint_positions, log.time)
+    clearance = true_clearance(robot, scene, log.joint_positions, log.time)
     timing_goal = goals[0]
     timings = {model: step_times(robot, config, (LearnedSelfCollisionCost(), model_costs[model]), timing_goal,
                                  args.bench_calls) for model in models}

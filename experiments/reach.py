@@ -119,7 +119,7 @@ def main(argv=None) -> int:
                                min_manipulability=args.min_manipulability)
     goals, goal_configurations = list(goal_set.goals), goal_set.configurations
     if not args.no_ik_posture:  # what a user's make_goal(..., posture_near=current joints) does
-        goals = sj.ik_postures(chain, goals, start, args.seed)
+        goals = sj.ik_postures(robot, goals, start, args.seed)
 
     from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_plant, summarize
     from storm_jax.sim.episodes import run_episodes

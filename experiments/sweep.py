@@ -243,7 +243,7 @@ def main(argv=None) -> int:
         goals = list(sample_goal_set(robot, args.goal_set, args.episodes, args.seed, start,
                                      min_manipulability=args.min_manipulability).goals)
     if not args.no_ik_posture:
-        goals = sj.ik_postures(chain, goals, start, args.seed)
+        goals = sj.ik_postures(robot, goals, start, args.seed)
     configs = [build_config(base, s) for s in settings]  # all validated before anything runs
 
     from tqdm import tqdm
@@ -276,7 +276,7 @@ def main(argv=None) -> int:
     rows, compiles = [], 0
     for config, group_task, members, runtime in tqdm(groups, desc="compiled loops", unit="loop"):
         started = time.perf_counter()
-        loop = make_closed_loop(sj.make_mpc(chain, config, group_task), plant, LoopConfig(num_steps=steps))
+        loop = make_closed_loop(sj.make_mpc(robot, config, group_task), plant, LoopConfig(num_steps=steps))
         weights = []
         for setting in members:
             values, temperature = runtime_weights(setting) if runtime else ({}, None)

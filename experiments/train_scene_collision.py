@@ -211,7 +211,7 @@ def camera_test_set(args, scenes: int, queries: int, seed: int):
         data.qpos[: robot.chain.dof] = q_start
         mujoco.mj_forward(plant.model, data)
         cloud = jax.jit(lambda d, k: camera_cloud(plant, d, k))(_import_mjx().put_data(plant.model, data), cloud_key)
-        cloud = sj.filter_robot_points(robot.chain, jnp.asarray(q_start), cloud)
+        cloud = sj.filter_robot_points(robot.chain, jnp.asarray(q_start), cloud, spheres_file=robot.spheres_file)
         q, d = query_points(query_key, arrays, queries)
         clouds.append(np.asarray(cloud.points))
         valids.append(np.asarray(cloud.valid))

@@ -34,7 +34,7 @@ def near_goal(offset, posture=True):
     position, rotation = sj.link_pose(CHAIN, START)
     quaternion = np.asarray(sj.matrix_to_quaternion(rotation), np.float64)
     quaternion /= np.linalg.norm(quaternion)
-    return sj.make_goal(CHAIN, np.asarray(position) + np.asarray(offset), quaternion,
+    return sj.make_goal(ROBOT, np.asarray(position) + np.asarray(offset), quaternion,
                         posture_near=START if posture else None)
 
 

@@ -238,7 +238,7 @@ def test_goal_carrying_a_world_changes_every_call_without_recompiling(panda):
     from storm_jax.world import make_world
 
     config = sj.MPCConfig(num_particles=32, horizon=8)
-    controller = sj.make_mpc(panda, config, sj.ReachTask(costs=sj.reacher_costs() + (WorldCollisionCost(),)))
+    controller = sj.make_mpc(ROBOT, config, sj.ReachTask(costs=sj.reacher_costs() + (WorldCollisionCost(),)))
     state = sj.make_state(START)
     goal = reachable_goals(panda, 1, seed=4, min_manipulability=0.0)[0]
     params = controller.init(state, goal.replace(world=make_world(spheres=[(0.5, 0.0, 0.5, 0.1)])),

@@ -14,7 +14,7 @@ import pytest
 
 import storm_jax
 from storm_jax.bench import goals as goal_sets
-from storm_jax.costs.collision import configuration_self_distance, default_spheres_file, world_clearance
+from storm_jax.costs.collision import configuration_self_distance, world_clearance
 from storm_jax.geometry import quaternion_to_matrix, rotation_angle
 from storm_jax.robot.kinematics import forward_kinematics
 from storm_jax.robot.spheres import load_spheres, sphere_centres
@@ -77,7 +77,7 @@ def test_checker_finds_no_collision_at_the_start_and_ready_configurations(robot,
         assert not checker.in_collision(q) and checker.penetrating_contacts(q) == []
     # The closest pair of spheres checked for self-collision (one of link3, one of link5) is 3.39 cm
     # apart at the start (and at ready): not a contact.
-    assert float(configuration_self_distance(chain, start)) == pytest.approx(-0.0339, abs=1e-4)
+    assert float(configuration_self_distance(robot, start)) == pytest.approx(-0.0339, abs=1e-4)
 
 
 def test_checker_detects_the_floor(robot, chain, checker, random_configurations):
@@ -98,7 +98,7 @@ def test_checker_scene_depth_is_the_exact_sphere_penetration(robot, chain, rando
     scene = SceneConfig(table=Box(center=(0.55, 0.0, 0.15), half_size=(0.2, 0.4, 0.15)),
                         obstacles=World(spheres=(Sphere(center=(0.3, 0.3, 0.5), radius=0.1),)))
     depths = ConfigurationChecker(robot, scene).penetrations(random_configurations)
-    clearance = np.asarray(world_clearance(chain, scene.obstacle_world().arrays(), random_configurations), np.float64)
+    clearance = np.asarray(world_clearance(robot, scene.obstacle_world().arrays(), random_configurations), np.float64)
     np.testing.assert_allclose(depths.scene_penetration, np.maximum(-clearance, 0.0), atol=1e-5)
     assert (depths.scene_penetration > 1e-3).sum() > 30  # measured 66 of 300
 
@@ -106,7 +106,7 @@ def test_checker_scene_depth_is_the_exact_sphere_penetration(robot, chain, rando
 def test_checker_detects_self_collision(robot, chain, checker, random_configurations):
     depths = checker.penetrations(random_configurations)
     # The scene's contact filter and the cost's pair list agree: same depth everywhere.
-    exact = np.asarray(configuration_self_distance(chain, random_configurations), np.float64)
+    exact = np.asarray(configuration_self_distance(robot, random_configurations), np.float64)
     np.testing.assert_allclose(depths.self_penetration, np.maximum(exact, 0.0), atol=1e-5)
     colliding = np.flatnonzero(depths.self_penetration > checker.tolerance)
     assert colliding.size >= 10  # measured 27 of 300
@@ -115,7 +115,7 @@ def test_checker_detects_self_collision(robot, chain, checker, random_configurat
     first, second, depth = next(c for c in checker.penetrating_contacts(q) if c[0] != "world")
     assert depth == pytest.approx(float(depths.self_penetration[colliding[0]]))
     # Independently: the two bodies' spheres from collision_spheres.json, posed by the chain's FK.
-    spheres = load_spheres(chain, default_spheres_file(chain))
+    spheres = load_spheres(chain, robot.spheres_file)
     poses = forward_kinematics(chain, q)
     centres = np.asarray(sphere_centres(spheres, poses.positions, poses.rotations), np.float64)
     radii = np.asarray(spheres.radii, np.float64)

@@ -140,7 +140,7 @@ def test_make_goal_posture_near_solves_ik(panda):
     plain = sj.make_goal(chain, position, quaternion)
     assert float(plain.posture_weight) == 0.0  # the joint-range middle is no target
     assert float(sj.make_goal(chain, position, quaternion, posture=target).posture_weight) == 1.0
-    goal = sj.make_goal(chain, position, quaternion, posture_near=start)
+    goal = sj.make_goal(robot, position, quaternion, posture_near=start)
     assert float(goal.posture_weight) == 1.0
     positions, _ = oracle.poses(np.asarray(goal.posture))
     assert np.linalg.norm(positions[chain.end_effector] - position) < 2e-3
@@ -163,11 +163,11 @@ def test_path_check_prefers_a_solution_whose_path_clears_the_arm(panda):
     fractions = np.linspace(0.0, 1.0, 41)[1:, None]
 
     def worst_on_path(q):
-        return float(np.max(np.asarray(configuration_self_distance(chain, start + fractions * (np.asarray(q) - start)))))
+        return float(np.max(np.asarray(configuration_self_distance(robot, start + fractions * (np.asarray(q) - start)))))
 
     config = IKConfig()  # the default seeds, as make_goal uses
     plain = solve_ik(chain, position, quaternion, start, jax.random.key(0), config)
-    checked = solve_ik(chain, position, quaternion, start, jax.random.key(0), IKConfig(path_samples=16))
+    checked = solve_ik(chain, position, quaternion, start, jax.random.key(0), IKConfig(path_samples=16, spheres_file=robot.spheres_file))
     assert bool(plain.converged) and bool(checked.converged)
     assert float(plain.path_self_distance) == -np.inf  # not checked
     assert worst_on_path(plain.joint_positions) > 0.0  # the nearest solution's path penetrates
@@ -175,3 +175,5 @@ def test_path_check_prefers_a_solution_whose_path_clears_the_arm(panda):
     assert float(checked.path_self_distance) < 0.0
     with pytest.raises(ValueError, match="path_samples"):
         IKConfig(path_samples=-1)
+    with pytest.raises(ValueError, match="give spheres_file"):
+        IKConfig(path_samples=16)

@@ -171,10 +171,11 @@ def test_committed_weights_beat_the_mean_on_fresh_scenes():
 
 
 def test_cost_compiles_once_across_scene_updates():
-    chain = sj.load_robot("franka_panda").chain
-    cost = LearnedSceneCollisionCost(margin=0.02)
+    robot = sj.load_robot("franka_panda")
+    chain = robot.chain
+    cost = LearnedSceneCollisionCost(margin=0.02).bind(robot)
     net = load_scene_collision_net()
-    horizon, q = 3, np.asarray(sj.load_robot("franka_panda").configuration("start"), np.float32)
+    horizon, q = 3, np.asarray(robot.configuration("start"), np.float32)
     poses = jax.vmap(lambda q: sj.forward_kinematics(chain, q))(jnp.asarray(np.repeat(q[None], horizon, 0)))
     rollout = Rollout(joint_positions=jnp.zeros((horizon, chain.dof)), joint_velocities=jnp.zeros((horizon, chain.dof)),
                       joint_accelerations=jnp.zeros((horizon, chain.dof)), dt=jnp.full(horizon, 0.02),

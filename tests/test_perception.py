@@ -17,7 +17,6 @@ import pytest
 
 import storm_jax as sj
 from storm_jax import sim
-from storm_jax.costs.collision import robot_collision_model
 from storm_jax.robot.kinematics import frames as frames_of
 from storm_jax.robot.spheres import posed_spheres
 from storm_jax.sim.plant import _import_mjx
@@ -139,11 +138,12 @@ def test_self_filter_removes_the_robot_and_keeps_the_rest(robot, plant, pose, ca
     geoms = np.asarray(cast[1])
     on_robot = (geoms >= 0) & np.asarray(plant.robot_geoms)[np.maximum(geoms, 0)]
     margin = 0.02
-    filtered = jax.jit(lambda q, c: filter_robot_points(robot.chain, q, c, margin=margin))(pose, cloud)
+    filtered = jax.jit(lambda q, c: filter_robot_points(robot.chain, q, c, margin=margin,
+                                                                         spheres_file=robot.spheres_file))(pose, cloud)
     valid = np.asarray(filtered.valid)
     assert on_robot.sum() >= 5 and not valid[on_robot].any()  # every point on the arm is gone
     # everything else farther than the margin from every sphere stays
-    model = robot_collision_model(robot.chain)
+    model = robot.collision_model
     poses = sj.forward_kinematics(robot.chain, pose)
     centres = np.asarray(posed_spheres(model.spheres, poses.positions, poses.rotations))
     points = np.asarray(cloud.points)
@@ -152,7 +152,7 @@ def test_self_filter_removes_the_robot_and_keeps_the_rest(robot, plant, pose, ca
     np.testing.assert_array_equal(valid[others], clearance[others] > margin)
     assert valid[others].sum() > 50
     # the mask alone is "within the margin of a sphere", for every point; jitted, new joints are new data
-    mask = jax.jit(lambda q, p: robot_point_mask(robot.chain, q, p, margin))
+    mask = jax.jit(lambda q, p: robot_point_mask(robot.chain, q, p, margin, robot.spheres_file))
     np.testing.assert_array_equal(np.asarray(mask(pose, cloud.points)), clearance <= margin)
     mask(np.asarray(robot.configuration("start"), np.float32), cloud.points)
     assert mask._cache_size() == 1
@@ -191,7 +191,7 @@ def test_perception_pipeline_is_one_compile_across_updates(robot, plant, data, p
     """Ray cast -> self-filter -> SDF, jitted: new joints, a new key and a moved ball are new data."""
     @jax.jit
     def perceive(data, q, key):
-        cloud = filter_robot_points(robot.chain, q, sim.camera_cloud(plant, data, key))
+        cloud = filter_robot_points(robot.chain, q, sim.camera_cloud(plant, data, key), spheres_file=robot.spheres_file)
         return voxel_sdf_from_cloud(cloud.points, cloud.valid, GRID)
 
     first = perceive(data, pose, jax.random.key(0))
@@ -323,11 +323,11 @@ def sphere_hits(origin, directions, centres, radii):
     return jnp.minimum(sphere, floor)
 
 
-def scripted_camera(chain, camera, ball: Sphere, path: sim.MovingObstacle, control_dt: float):
+def scripted_camera(robot, camera, ball: Sphere, path: sim.MovingObstacle, control_dt: float):
     """A kinematic plant's sensors: the camera's noisy cloud of the floor, the moving ball (on
     `path` at step x control_dt) and the robot (its collision spheres at the joints), cast
     analytically on frame steps (all invalid between frames), and the ball's position."""
-    model = robot_collision_model(chain)
+    chain, model = robot.chain, robot.collision_model
     origin, directions = (jnp.asarray(a) for a in camera.rays())
 
     def sensors(q, step, key):
@@ -371,12 +371,13 @@ def test_closed_loop_rebuilds_the_world_model_at_the_camera_rate(robot):
     # finer than CAMERA (whose 16 x 12 pixels put 1-2 on the ball): the cast is analytic, cheap
     camera = dataclasses.replace(CAMERA, width=48, height=36, depth_noise_std=0.004, dropout=0.1)
     scene = sim.SceneConfig(obstacles=STATIC, moving_obstacle=MOVING)
-    sensors = scripted_camera(chain, camera, BALL, MOVING, dt)
+    sensors = scripted_camera(robot, camera, BALL, MOVING, dt)
     plant = sim.make_kinematic_plant(chain, dt, sensors=sensors)
     task = LoggedReach(costs=(VoxelCollisionCost(),))  # the world term alone: a smaller step to compile
     controller = sj.make_mpc(robot, sj.MPCConfig(num_particles=16, horizon=5, iterations=1), task)
     update = sim.compose_updates(sim.tracked_obstacle_update(scene),
-                                 sim.perception_update(chain, GRID, plant, rate_hz=camera.rate_hz))
+                                 sim.perception_update(chain, GRID, plant, spheres_file=robot.spheres_file,
+                                                       rate_hz=camera.rate_hz))
     loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps), task_update=update)
     start = np.asarray(robot.configuration("start"), np.float32)
     position, rotation = sj.link_pose(chain, start)
@@ -393,7 +394,7 @@ def test_closed_loop_rebuilds_the_world_model_at_the_camera_rate(robot):
     measured = np.concatenate([start[None] + 0.01, log.joint_positions[0][:-1]], 0)
     ball = sim.moving_obstacle_path(scene, np.arange(steps) * dt)
     np.testing.assert_allclose(log.task_log["ball"][0], ball, atol=1e-5)
-    model = robot_collision_model(chain)
+    model = robot.collision_model
 
     @jax.jit
     def arm_spheres(q):  # [S, 3] sphere centres at joints q
@@ -403,7 +404,7 @@ def test_closed_loop_rebuilds_the_world_model_at_the_camera_rate(robot):
     query = jax.jit(query_sdf)
     # the camera sees the arm: without the filter its points would be obstacles
     raw = jax.jit(sensors)(jnp.asarray(measured[0]), jnp.int32(0), jax.random.key(0))
-    on_arm = jax.jit(lambda q, p: robot_point_mask(chain, q, p))(jnp.asarray(measured[0]), raw["points"])
+    on_arm = jax.jit(lambda q, p: robot_point_mask(chain, q, p, spheres_file=robot.spheres_file))(jnp.asarray(measured[0]), raw["points"])
     assert np.asarray(on_arm & raw["point_valid"]).sum() >= 5
     for step in np.flatnonzero(frames):
         grid_sdf = VoxelSDF(values=jnp.asarray(sdf[step]), origin=jnp.asarray(GRID.origin, jnp.float32),

@@ -149,7 +149,7 @@ def test_mpc_config_checks_the_refine_type():
 @pytest.fixture(scope="module")
 def refined_steps():
     """One step of a small controller with and without refinement, same key and state."""
-    goal = sj.make_goal(ROBOT.chain, [0.45, 0.25, 0.45], [0.0, 1.0, 0.0, 0.0], posture_near=START)
+    goal = sj.make_goal(ROBOT, [0.45, 0.25, 0.45], [0.0, 1.0, 0.0, 0.0], posture_near=START)
     state = sj.make_state(START)
     results = {}
     for steps in (0, 5):

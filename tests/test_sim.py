@@ -253,7 +253,7 @@ def test_scene_obstacles_match_the_controller_world(robot, chain):
         data.qpos[:] = q
         mujoco.mj_forward(model, data)
         reference = data.contact.dist[: data.ncon].min()
-        ours = float(world_clearance(chain, world, q))
+        ours = float(world_clearance(robot, world, q))
         assert abs(reference - ours) < 2e-4, (q, reference, ours)
         penetrating += ours < 0
     assert penetrating >= 2  # some samples are inside an obstacle (checks the sign there too)
@@ -557,7 +557,7 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(robot, 
 
     @jax.jit
     def clearance(q):  # [worlds, steps, dof] -> [worlds]: closest approach over the episode
-        return world_clearance(chain, world, q).min(-1)
+        return world_clearance(robot, world, q).min(-1)
 
 
     config = storm_jax.MPCConfig(num_particles=200)
@@ -572,7 +572,7 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(robot, 
         np.repeat(start[None], len(goals), 0), goals, [jax.random.key(i) for i in range(len(goals))])
     assert np.asarray(clearance(jnp.asarray(visited.joint_positions))).min() < -0.005  # the blocks are in the way
 
-    controller = storm_jax.make_mpc(chain, config, task((WorldCollisionCost(world=scene_world),)))
+    controller = storm_jax.make_mpc(robot, config, task((WorldCollisionCost(world=scene_world),)))
     plant = sim.make_plant(robot, controller.config.control_dt, scene)
     loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=STEPS))
     log = loop.run(np.repeat(start[None], len(goals), 0), sim.stack_goals(goals),

@@ -101,16 +101,21 @@ class WorldGoal:
 
 
 @pytest.fixture(scope="module")
-def panda_rollout():
-    chain = sj.load_panda()
+def panda():
+    return sj.load_robot("franka_panda", end_effector_link="panda_tcp")
+
+
+@pytest.fixture(scope="module")
+def panda_rollout(panda):
+    chain = panda.chain
     controller = sj.make_mpc(chain, sj.MPCConfig(num_particles=16, horizon=4))
     start = np.asarray([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8], np.float32)
     return chain, stage_rollout(controller.setup, sj.make_state(start), jnp.zeros((4, chain.dof)))
 
 
-def test_world_cost_from_goal_does_not_recompile(panda_rollout):
+def test_world_cost_from_goal_does_not_recompile(panda, panda_rollout):
     chain, rollout = panda_rollout
-    term = WorldCollisionCost(margin=0.02)
+    term = WorldCollisionCost(margin=0.02).bind(panda)
     traces = []
 
     @jax.jit
@@ -126,16 +131,18 @@ def test_world_cost_from_goal_does_not_recompile(panda_rollout):
     assert len(traces) == 1
     assert hit.shape == (4,) and np.all(hit > 0) and np.all(miss == 0)
     # The static fallback (a World in the term) gives the same cost as the same world in the goal.
-    static = WorldCollisionCost(margin=0.02, world=World(spheres=(Sphere(tuple(ee), 0.05),)))
+    static = WorldCollisionCost(margin=0.02, world=World(spheres=(Sphere(tuple(ee), 0.05),))).bind(panda)
     np.testing.assert_allclose(np.asarray(static(rollout, None, chain)), hit, rtol=1e-5)
 
 
-def test_world_cost_table_ignores_the_base(panda_rollout):
+def test_world_cost_table_ignores_the_base(panda, panda_rollout):
     chain, rollout = panda_rollout
-    # Base spheres reach below z = 0; they are ignored, the raised arm is clear of a z = 0 table.
+    # Base spheres reach below z = 0; they are ignored (the robot's static links, taken at bind), the
+    # raised arm is clear of a z = 0 table.
     table = World(table_height=0.0)
-    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, world=table)(rollout, None, chain)) == 0)
-    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, world=table, ignore_links=())(rollout, None, chain)) > 0)
+    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, world=table).bind(panda)(rollout, None, chain)) == 0)
+    kept = WorldCollisionCost(margin=0.0, world=table, ignore_links=()).bind(panda)
+    assert np.all(np.asarray(kept(rollout, None, chain)) > 0)
 
 
 def test_voxel_sdf_of_a_sphere_cloud():
@@ -187,12 +194,12 @@ def test_query_sdf_is_trilinear_interpolation_with_or_without_the_corner_table()
         query_sdf(sdf, points, corners[:-1])
 
 
-def test_voxel_cost(panda_rollout):
+def test_voxel_cost(panda, panda_rollout):
     chain, rollout = panda_rollout
     ee = np.asarray(rollout.ee_positions[0])
     cloud = ee + np.random.default_rng(0).uniform(-0.05, 0.05, (2000, 3))
     sdf = voxel_sdf_from_points(cloud, ee - 0.3, (31, 31, 31), 0.02)
-    cost = np.asarray(VoxelCollisionCost(sdf=sdf)(rollout, None, chain))
+    cost = np.asarray(VoxelCollisionCost(sdf=sdf).bind(panda)(rollout, None, chain))
     assert cost.shape == (4,) and np.all(cost > 0)
     assert VoxelCollisionCost(sdf=sdf) == VoxelCollisionCost(sdf=sdf)  # same object: same config
     assert hash(VoxelCollisionCost(sdf=sdf))  # hashable (a static jit argument)

@@ -37,7 +37,7 @@ def goal_set_problem(name: str = "global", num_episodes: int = 16, seed: int = 0
     start = robot.configuration("start")
     goal_set = sample_goal_set(robot, name, num_episodes, seed, start,
                                min_manipulability=default_min_manipulability(ReachTask().costs))
-    goals = ik_postures(robot.chain, goal_set.goals, start, seed)
+    goals = ik_postures(robot, goal_set.goals, start, seed)
     return PandaReachingProblem(robot, start, np.repeat(start[None], num_episodes, 0), goals, seed)
 
 

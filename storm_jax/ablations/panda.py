@@ -43,7 +43,7 @@ def panda_reaching_problem(num_episodes: int = 16, seed: int = 0, spread: float 
     robot = load_robot("franka_panda")
     start = robot.configuration("start")
     goals, _ = sample_reaching_goals(robot.chain, num_episodes, seed, start, spread=spread)
-    goals = ik_postures(robot.chain, goals, start, seed)
+    goals = ik_postures(robot, goals, start, seed)
     return PandaReachingProblem(robot, start, np.repeat(start[None], num_episodes, 0), goals, seed)
 
 

@@ -20,8 +20,8 @@ relative to the JSON file:
     jerk_limits          [dof]
     configurations       {name: [dof]}   named joint configurations (e.g. "start", "ready")
     collision_spheres    path       per-link spheres (default: collision_spheres.json beside the
-                                    URDF when there is one)
-    self_collision_net   path       learned self-collision weights (storm_jax.learned)
+                                    URDF when there is one); loaded into Robot.collision_model
+    self_collision_net   path       learned self-collision weights; loaded into Robot.self_collision_net
     stiffness, damping   [dof]      the simulated joint impedance gains (Nm/rad, Nm s/rad)
     static_links         [str]      links whose collision spheres never move (the bolted base)
 
