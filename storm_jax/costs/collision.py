@@ -193,7 +193,7 @@ class LinkSphereCost(CostTerm):
     weight: float = 5000.0
     margin: float = 0.02
     # The base cannot move: its spheres (on the table / floor) would only add a constant. None: the
-    # robot's static links (Robot.static_links, e.g. the Panda's link0).
+    # bound robot's static links (Robot.static_links, e.g. the Panda's link0; unbound: none).
     ignore_links: tuple[str, ...] | None = None
     spheres_file: str | None = None  # None: the bound robot's spheres (as SelfCollisionCost's)
     model: RobotCollisionModel | None = dataclasses.field(default=None, repr=False)
