@@ -70,7 +70,7 @@ def run_closed_loop(args, chain, start, meta):
     repeats = args.calls if args.calls is not None else (1 if args.tiny else 3)
     info = (args.info or ["full"])[0]
     config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info)
-    controller = sj.make_mpc(chain, config, sj.ReachTask(costs=cost_stack(stack)))
+    controller = sj.make_mpc(sj.load_robot("franka_panda"), config, sj.ReachTask(costs=cost_stack(stack)))
     plant = make_plant(sj.load_robot("franka_panda"), config.control_dt)
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps))
     print(f"MJX closed loop: {particles} particles x horizon {horizon}, {iterations} iteration(s), costs {stack}; "

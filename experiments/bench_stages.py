@@ -57,7 +57,7 @@ def run_stages(args, chain, start, meta):
     warmup = args.warmup if args.warmup is not None else (1 if args.tiny else 5)
     info = (args.info or ["full"])[0]
     config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info)
-    controller = sj.make_mpc(chain, config, sj.ReachTask(costs=cost_stack(stack)))
+    controller = sj.make_mpc(sj.load_robot("franka_panda"), config, sj.ReachTask(costs=cost_stack(stack)))
     setup, dof, sampled = controller.setup, chain.dof, config.num_sampled_particles
     dt, discount = jnp.asarray(setup.dt), setup.discount
     print(f"stages of one step: {particles} particles x horizon {horizon}, {iterations} iteration(s), "

@@ -134,7 +134,7 @@ class FeedbackLoop:
                  refine, base=None):
         self.config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info,
                                    refine=refine)
-        self.controller = sj.make_mpc(chain, self.config, sj.ReachTask(costs=cost_stack(stack)))
+        self.controller = sj.make_mpc(sj.load_robot("franka_panda"), self.config, sj.ReachTask(costs=cost_stack(stack)))
         self.step = self.controller.mpc_step if batch == 1 else jax.jit(jax.vmap(self.controller.mpc_step))
         self.goals = goal_sequence(chain, start, batch, num_goals, goal_seed, base)
         self.state, self.params = initial_problem(self.controller, start, self.goals[0], batch, seed)
