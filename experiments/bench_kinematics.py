@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 from storm_jax.bench.runner import metadata_line, run_metadata, write_json  # noqa: E402
 from storm_jax.bench.timing import time_calls  # noqa: E402
 from storm_jax.robot import kinematics as K  # noqa: E402
-from storm_jax.robot.robot import load_panda  # noqa: E402
+from storm_jax.robot.robot import load_robot  # noqa: E402
 
 
 def matmul3_at(a, b):
@@ -66,7 +66,7 @@ def matmul_products():
 def main(argv=None):
     args = parse_args(argv)
 
-    chain = load_panda()
+    chain = load_robot("franka_panda").chain
     rng = np.random.default_rng(args.seed)
     lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
     qs = jnp.asarray(rng.uniform(lower, upper, size=(args.particles, args.horizon, chain.dof)), jnp.float32)

@@ -136,7 +136,7 @@ def run_plant(args, robot, start, meta):
     omega = 2 * np.pi / PLANT_PERIOD
 
     def command_at(time_s, starts, amplitude):
-        return sj.JointCommand(starts + amplitude * (1 - jnp.cos(omega * time_s)), amplitude * omega * jnp.sin(omega * time_s),
+        return sj.JointState(starts + amplitude * (1 - jnp.cos(omega * time_s)), amplitude * omega * jnp.sin(omega * time_s),
                                amplitude * omega ** 2 * jnp.cos(omega * time_s))
 
     @jax.jit

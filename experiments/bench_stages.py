@@ -68,7 +68,7 @@ def run_stages(args, chain, start, meta):
     state, params = initial_problem(controller, start, goals[0], 1, args.seed)
     for goal in goals[:10]:
         command, params, _ = controller.mpc_step(state, params.replace(task_params=goal))
-        state = sj.RobotState(*command)
+        state = sj.JointState(*command)
     policy, goal, weights, temperature = params.policy, params.task_params, params.weights, params.temperature
     keys = list(jax.random.split(jax.random.key(args.seed), 8))
 
@@ -142,7 +142,7 @@ def run_stages(args, chain, start, meta):
         jax.block_until_ready((command, loop_params, step_info))
         if k > warmup:
             times.append(time.perf_counter() - begin)
-        loop_state = sj.RobotState(*command)
+        loop_state = sj.JointState(*command)
     full.update(summarize_ms(times), calls=len(times), compile_s=None)
     stages.append(full)
     print(f"  {full['stage']:44s} {full['median_ms']:9.3f} ms  (p10 {full['p10_ms']:.3f}, p90 {full['p90_ms']:.3f})")

@@ -189,7 +189,7 @@ def main(argv=None) -> int:
     task = sj.ReachTask()
     if args.preset == "previous":
         task = sj.ReachTask(costs=tuple(sj.StopCost(max_acceleration=1.0) if isinstance(term, sj.StopCost) else term
-                                        for term in sj.reacher_costs()))
+                                        for term in sj.storm_reacher_costs()))
         overrides = dict(PREVIOUS_DEFAULTS, **overrides)
     config = sj.MPCConfig(**overrides)
     baseline_config = None if args.controller == "mpc" else make_baseline_config(args.controller, args.gains)

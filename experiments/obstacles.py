@@ -146,9 +146,9 @@ def scene_controller(args, robot, variant: str, obstacle_world, config, plant):
 def scene_costs(cost_name: str, obstacle_world, self_collision: str):
     """The cost terms of one of COST_SETS for a scene's World (floor included)."""
     if cost_name == "reacher":
-        return sj.reacher_costs()
+        return sj.storm_reacher_costs()
     self_term = SelfCollisionCost() if self_collision == "exact" else LearnedSelfCollisionCost()
-    return sj.reacher_costs() + (self_term, WorldCollisionCost(world=obstacle_world))
+    return sj.storm_reacher_costs() + (self_term, WorldCollisionCost(world=obstacle_world))
 
 
 def write_outputs(args, robot, recorded: list, control_dt: float, written: list) -> None:

@@ -22,7 +22,7 @@ from storm_jax.costs import (
     StopCost,
     ToolAxisCost,
     costs_from_dict,
-    reacher_costs,
+    storm_reacher_costs,
 )
 from storm_jax.bench.goals import GOAL_SETS, GoalSet, sample_goal_set, sample_reaching_goals
 from storm_jax.geometry import matrix_to_quaternion, quaternion_to_matrix, rotation_angle
@@ -30,7 +30,7 @@ from storm_jax.integrate import dt_schedule, integrate
 from storm_jax.policy import GaussianPolicy, mppi_weights, shift_policy, update_policy
 from storm_jax.robot.chain import KinematicChain, load_chain
 from storm_jax.robot.assets import robot_file, robots_dir
-from storm_jax.robot.robot import SHIPPED_ROBOTS, Robot, load_panda, load_planar_arm, load_point_robot, load_robot
+from storm_jax.robot.robot import SHIPPED_ROBOTS, Robot, load_robot
 from storm_jax.robot.kinematics import (
     LinkPoses,
     forward_kinematics,
@@ -48,7 +48,27 @@ from storm_jax.learned.scene_collision import (LearnedSceneCollisionCost, SceneC
                                                SceneCollisionNet, load_scene_collision_net)
 from storm_jax.perception import DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points
 from storm_jax.tasks import Goal, ReachTask, Task, check_goal, ik_posture, ik_postures, make_goal, reach_costs
-from storm_jax.types import JointCommand, JointState, JointTrajectory, RobotState
+from storm_jax.types import JointState
 from storm_jax.world.voxel import VoxelGrid, voxel_sdf_from_cloud
+
+# The public API: one name per idea (tests/test_package.py checks every name resolves and no two
+# name the same object). Everything else is reached through its module.
+__all__ = [
+    "BaselineController", "BaselineParams", "bspline_basis", "BUILTIN_COSTS", "check_batch", "check_goal",
+    "check_state", "cloud_from_ranges", "Controller", "costs_from_dict", "CostTerm", "DepthCamera",
+    "dt_schedule", "EndEffectorVelocityCost", "filter_robot_points", "forward_kinematics", "GaussianPolicy",
+    "Goal", "GOAL_SETS", "GoalPoseCost", "GoalSet", "halton", "ik_posture", "ik_postures", "IKConfig",
+    "IKSolution", "integrate", "jacobian", "JointBoundsCost", "JointState", "JointVelocityCost",
+    "KinematicChain", "LearnedSceneCollisionCost", "link_acceleration", "link_pose", "link_velocity",
+    "LinkPoses", "load_chain", "load_robot", "load_scene_collision_net", "make_goal", "make_mpc",
+    "make_noise_bank", "make_osc", "make_resolved_rate", "make_state", "ManipulabilityCost",
+    "matrix_to_quaternion", "MPCConfig", "MPCParams", "mppi_weights", "OSCConfig", "OSCGains", "PointCloud",
+    "pose_and_jacobian", "PostureCost", "quaternion_to_matrix", "reach_costs", "reach_sphere", "ReachTask",
+    "refine_plan", "RefineConfig", "Refined", "ResolvedRateConfig", "ResolvedRateGains", "Robot",
+    "robot_file", "robots_dir", "Rollout", "rotation_angle", "sample_goal_set", "sample_noise",
+    "sample_reaching_goals", "SamplerConfig", "SceneCode", "SceneCollisionConfig", "SceneCollisionNet",
+    "shift_policy", "SHIPPED_ROBOTS", "SmoothnessCost", "solve_ik", "stack_problems", "StepInfo", "StopCost",
+    "storm_reacher_costs", "Task", "ToolAxisCost", "update_policy", "voxel_sdf_from_cloud", "VoxelGrid",
+]
 
 __version__ = "0.1.0"

@@ -59,14 +59,14 @@ from storm_jax.robot.robot import Robot, as_robot
 from storm_jax.sampling import make_noise_bank, sample_noise
 from storm_jax.tasks.base import TERMINAL_PREFIX, Task, concrete
 from storm_jax.tasks.reach import ReachTask
-from storm_jax.types import JointCommand, JointTrajectory, RobotState
+from storm_jax.types import JointState
 
 @struct.dataclass
 class MPCParams:
     """What one step carries to the next (all data: none of it recompiles when it changes).
 
     policy: the Gaussian policy (mean [horizon, dof], covariance [dof]); task_params: the task's
-    parameter pytree (for ReachTask a Goal); key: the PRNG key; command: the JointCommand the
+    parameter pytree (for ReachTask a Goal); key: the PRNG key; command: the JointState the
     previous step issued (after `init`: the initial state); the step plans from it blended with the
     measurement (MPCConfig.feedback_position / feedback_velocity), so a plant that executes commands
     imperfectly does not feed its error back into the next command. weights: {term name: {weight
@@ -77,7 +77,7 @@ class MPCParams:
     policy: GaussianPolicy
     task_params: Any
     key: jax.Array
-    command: JointCommand
+    command: JointState
     weights: dict
     temperature: jnp.ndarray
 
@@ -96,8 +96,8 @@ class StepInfo:
     total_cost: jnp.ndarray | None = None  # [] discounted cost of the mean trajectory
     best_cost: jnp.ndarray | None = None  # [] lowest discounted cost among the sampled particles
     term_costs: dict | None = None  # {name: [] discounted cost of the mean trajectory}
-    mean_trajectory: JointTrajectory | None = None  # [horizon, dof] each
-    best_trajectory: JointTrajectory | None = None
+    mean_trajectory: JointState | None = None  # [horizon, dof] each
+    best_trajectory: JointState | None = None
     mean_ee_path: jnp.ndarray | None = None  # [horizon, 3]
     top_ee_paths: jnp.ndarray | None = None  # [num_top_paths, horizon, 3]
     covariance: jnp.ndarray | None = None  # [dof]
@@ -107,8 +107,8 @@ class StepInfo:
     level: str = struct.field(pytree_node=False, default="full")  # MPCConfig.info of the step
 
 
-def make_state(joint_positions, joint_velocities=None, joint_accelerations=None, robot=None) -> RobotState:
-    """A RobotState from positions [dof] (velocities and accelerations default to zero), float32.
+def make_state(joint_positions, joint_velocities=None, joint_accelerations=None, robot=None) -> JointState:
+    """A JointState from positions [dof] (velocities and accelerations default to zero), float32.
 
     The three vectors must have one shape; with `robot` (a Robot or a KinematicChain) the state
     is also checked against it as `controller.step` would (dof, finite values, limits).
@@ -123,7 +123,7 @@ def make_state(joint_positions, joint_velocities=None, joint_accelerations=None,
     for name, value in (("joint_velocities", qd), ("joint_accelerations", qdd)):
         if value.shape != q.shape:
             raise ValueError(f"{name} must have the shape of joint_positions {q.shape}, got {value.shape}")
-    state = RobotState(q, qd, qdd)
+    state = JointState(q, qd, qdd)
     if robot is not None:
         state = check_state(as_robot(robot, "make_state").chain, state)
     return state
@@ -194,26 +194,26 @@ def brake_profile(dt, brake_times) -> np.ndarray:
 VELOCITY_LIMIT_FACTOR = 1.5
 
 
-def traced_inputs(state, params, params_type: type) -> RobotState:
+def traced_inputs(state, params, params_type: type) -> JointState:
     """The structure checks of a jitted step's inputs (this runs while tracing: the values are the
     checked `step`'s business): `state` a (q, qd, qdd) triple, `params` of `params_type` (what the
-    controller's init returns). Returns the state as a float32 RobotState."""
+    controller's init returns). Returns the state as a float32 JointState."""
     if not (isinstance(state, tuple) and len(state) == 3):
-        raise TypeError(f"state must be a RobotState(joint_positions, joint_velocities, joint_accelerations) "
+        raise TypeError(f"state must be a JointState(joint_positions, joint_velocities, joint_accelerations) "
                         f"(e.g. make_state(q)), got {type(state).__name__} {getattr(state, 'shape', '')}")
     if not isinstance(params, params_type):
         raise TypeError(f"params must be the {params_type.__name__} returned by init, got {type(params).__name__}")
-    return RobotState(*(jnp.asarray(x, jnp.float32) for x in state))
+    return JointState(*(jnp.asarray(x, jnp.float32) for x in state))
 
 
-def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> RobotState:
-    """Shape/dtype/finite checks of a RobotState, that it lies within the joint limits (by
+def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> JointState:
+    """Shape/dtype/finite checks of a JointState, that it lies within the joint limits (by
     `tolerance`, rad or m) and that no velocity exceeds VELOCITY_LIMIT_FACTOR x its limit."""
-    if not isinstance(state, RobotState):
+    if not isinstance(state, JointState):
         if isinstance(state, (tuple, list)) and len(state) == 3:
-            state = RobotState(*state)
+            state = JointState(*state)
         else:
-            raise TypeError(f"state must be a RobotState(joint_positions, joint_velocities, joint_accelerations), "
+            raise TypeError(f"state must be a JointState(joint_positions, joint_velocities, joint_accelerations), "
                             f"got {type(state).__name__}")
     q = check_joint_vector(chain, state.joint_positions, "state.joint_positions")
     qd = check_joint_vector(chain, state.joint_velocities, "state.joint_velocities")
@@ -235,7 +235,7 @@ def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> RobotS
                    for i in np.flatnonzero(fast)]
             raise ValueError(f"state.joint_velocities beyond {VELOCITY_LIMIT_FACTOR:g} x the velocity limits: "
                              f"{'; '.join(bad)} (units rad/s or m/s, joints in the chain's order)")
-    return RobotState(q, qd, qdd)
+    return JointState(q, qd, qdd)
 
 
 def check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, Any]:
@@ -372,13 +372,13 @@ def make_setup(robot: Robot, config: MPCConfig, task: Task) -> MPCSetup:
 # ---------------------------------------------------------------------------------------------
 
 
-def start_state(setup: MPCSetup, measured: RobotState, last: JointCommand) -> RobotState:
+def start_state(setup: MPCSetup, measured: JointState, last: JointState) -> JointState:
     """The state the step plans from: the last command [dof] each corrected toward the measurement
     [dof] by MPCConfig.feedback_position / feedback_velocity (the measured accelerations as they are)."""
     config = setup.config
     q = last.joint_positions + config.feedback_position * (measured.joint_positions - last.joint_positions)
     qd = last.joint_velocities + config.feedback_velocity * (measured.joint_velocities - last.joint_velocities)
-    return RobotState(q, qd, measured.joint_accelerations)
+    return JointState(q, qd, measured.joint_accelerations)
 
 
 def particle_noise(setup: MPCSetup, key: jax.Array) -> jnp.ndarray:
@@ -408,7 +408,7 @@ def particle_controls(setup: MPCSetup, policy: GaussianPolicy, noise: jnp.ndarra
     return jnp.clip(controls, -setup.acceleration_limit, setup.acceleration_limit)
 
 
-def rollout(setup: MPCSetup, state: RobotState, controls: jnp.ndarray) -> Rollout:
+def rollout(setup: MPCSetup, state: JointState, controls: jnp.ndarray) -> Rollout:
     """One particle: controls [H, dof] integrated from `state` ([dof] each), with the FK of every
     link ([H, links, 3], [H, links, 3, 3]) and the end-effector Jacobian [H, 6, dof]."""
     chain, dt = setup.chain, setup.dt
@@ -461,7 +461,7 @@ def discounted(setup: MPCSetup, per_step: jnp.ndarray) -> jnp.ndarray:
     return (per_step * setup.discount).sum(-1)
 
 
-def discounted_costs(setup: MPCSetup, state: RobotState, task_params, weights: dict, controls: jnp.ndarray):
+def discounted_costs(setup: MPCSetup, state: JointState, task_params, weights: dict, controls: jnp.ndarray):
     """(rollouts [P, ...], discounted total costs [P]) of controls [P, H, dof] from `state`."""
     rollouts = jax.vmap(functools.partial(rollout, setup), in_axes=(None, 0))(state, controls)
     _, per_step = jax.vmap(functools.partial(trajectory_costs, setup), in_axes=(0, None, None))(
@@ -489,7 +489,7 @@ def shift(setup: MPCSetup, policy: GaussianPolicy) -> GaussianPolicy:
     return shift_policy(policy, config.shift_steps, config.shift_fill)
 
 
-def mppi_iteration(setup: MPCSetup, state: RobotState, params: MPCParams, carry: tuple) -> tuple:
+def mppi_iteration(setup: MPCSetup, state: JointState, params: MPCParams, carry: tuple) -> tuple:
     """One iteration of Algorithm 1: sample, roll out, cost, update.
 
     carry: (policy, key) and, when `setup.keeps_particles`, the last iteration's controls
@@ -503,7 +503,7 @@ def mppi_iteration(setup: MPCSetup, state: RobotState, params: MPCParams, carry:
     return (policy, key, controls, totals) if setup.keeps_particles else (policy, key)
 
 
-def optimise(setup: MPCSetup, state: RobotState, params: MPCParams):
+def optimise(setup: MPCSetup, state: JointState, params: MPCParams):
     """MPCConfig.iterations MPPI iterations from the shifted plan: (policy, key, controls
     [P, H, dof], costs [P]) of the last iteration (controls and costs None unless kept)."""
     config = setup.config
@@ -516,7 +516,7 @@ def optimise(setup: MPCSetup, state: RobotState, params: MPCParams):
     return jax.lax.fori_loop(0, config.iterations, iteration, start + empty)
 
 
-def refine(setup: MPCSetup, state: RobotState, policy: GaussianPolicy, params: MPCParams) -> GaussianPolicy:
+def refine(setup: MPCSetup, state: JointState, policy: GaussianPolicy, params: MPCParams) -> GaussianPolicy:
     """The sampled mean [H, dof] after MPCConfig.refine's gradient steps (storm_jax.refine): the
     gradient of the differentiable terms not in `exclude_from_gradient`; with terms left out,
     the full cost judges the steps (and the result is never worse by it than the sampled plan)."""
@@ -545,7 +545,7 @@ def beyond_reach(setup: MPCSetup, task_params) -> jnp.ndarray:
     return jnp.maximum(distance - setup.reach_radius, 0.0)
 
 
-def step_outputs(setup: MPCSetup, state: RobotState, policy: GaussianPolicy, key, controls, totals,
+def step_outputs(setup: MPCSetup, state: JointState, policy: GaussianPolicy, key, controls, totals,
                  params: MPCParams):
     """The end of a step: (command, carried params, StepInfo with as much as MPCConfig.info asks
     for), from the last iteration's policy, particle controls [particles, H, dof] and discounted
@@ -564,7 +564,7 @@ def step_outputs(setup: MPCSetup, state: RobotState, policy: GaussianPolicy, key
     else:
         first = controls[best, 0]
     velocity = state.joint_velocities + config.control_dt * first
-    command = JointCommand(state.joint_positions + config.control_dt * velocity, velocity, first)
+    command = JointState(state.joint_positions + config.control_dt * velocity, velocity, first)
     carried = params.replace(policy=policy, key=key, command=command)
     if config.info == "none":
         return command, carried, StepInfo(level="none")
@@ -592,9 +592,9 @@ def step_outputs(setup: MPCSetup, state: RobotState, policy: GaussianPolicy, key
     if shown_rollouts is not None:
         best_rollout = jax.tree_util.tree_map(lambda x: x[1], shown_rollouts)
         info = info.replace(
-            mean_trajectory=JointTrajectory(mean_rollout.joint_positions, mean_rollout.joint_velocities,
+            mean_trajectory=JointState(mean_rollout.joint_positions, mean_rollout.joint_velocities,
                                             mean_rollout.joint_accelerations),
-            best_trajectory=JointTrajectory(best_rollout.joint_positions, best_rollout.joint_velocities,
+            best_trajectory=JointState(best_rollout.joint_positions, best_rollout.joint_velocities,
                                             best_rollout.joint_accelerations),
             mean_ee_path=mean_rollout.ee_positions,
             top_ee_paths=shown_rollouts.ee_positions[2:],
@@ -602,8 +602,8 @@ def step_outputs(setup: MPCSetup, state: RobotState, policy: GaussianPolicy, key
     return command, carried, info
 
 
-def mpc_step(setup: MPCSetup, state: RobotState, params: MPCParams):
-    """One control step, unchecked (traceable): (state [dof] each, params) -> (JointCommand,
+def mpc_step(setup: MPCSetup, state: JointState, params: MPCParams):
+    """One control step, unchecked (traceable): (state [dof] each, params) -> (JointState,
     MPCParams, StepInfo). `make_mpc` jits it with the setup bound."""
     state = start_state(setup, traced_inputs(state, params, MPCParams), params.command)
     policy, key, controls, totals = optimise(setup, state, params)
@@ -647,7 +647,7 @@ def init_params(setup: MPCSetup, state, task_params, key, weights: dict | None =
     policy = GaussianPolicy(mean=jnp.zeros((setup.horizon, setup.dof), jnp.float32),
                             covariance=jnp.full((setup.dof,), config.initial_covariance, jnp.float32))
     # the command is a copy: params sharing a buffer with the state could not be donated with it
-    command = JointCommand(*(jnp.array(x, copy=True) for x in state))
+    command = JointState(*(jnp.array(x, copy=True) for x in state))
     params = MPCParams(policy=policy, task_params=task_params, key=key, command=command,
                        weights=default_weights(task), temperature=jnp.asarray(config.beta, jnp.float32))
     return with_weights(task, params, weights, temperature)
@@ -662,8 +662,8 @@ def check_inputs(setup: MPCSetup, state, params: MPCParams):
     params = params.replace(task_params=task.check_params(chain, params.task_params))
     if params.policy.mean.shape != shape:
         raise ValueError(f"params.policy.mean must have shape {shape}, got {params.policy.mean.shape}")
-    if not isinstance(params.command, JointCommand):
-        raise TypeError("params.command must be the JointCommand of the last step (use the params init returns)")
+    if not isinstance(params.command, JointState):
+        raise TypeError("params.command must be the JointState of the last step (use the params init returns)")
     expected = {name: set(term.weight_fields()) for name, term in task.weighted_terms().items()}
     if not isinstance(params.weights, dict) or {n: set(f) for n, f in params.weights.items()} != expected:
         raise ValueError("params.weights must hold every active term's weights (use init / with_weights)")
@@ -674,16 +674,16 @@ def check_inputs(setup: MPCSetup, state, params: MPCParams):
 def check_batch_inputs(setup: MPCSetup, states, params: MPCParams):
     """`step_batch`'s checks: the batch axis of every leaf, each problem's state, the params' structure."""
     if not (isinstance(states, tuple) and len(states) == 3):
-        raise TypeError(f"states must be RobotStates stacked with stack_problems, got {type(states).__name__}")
+        raise TypeError(f"states must be JointStates stacked with stack_problems, got {type(states).__name__}")
     if not isinstance(params, MPCParams):
         raise TypeError(f"params must be MPCParams stacked with stack_problems, got {type(params).__name__}")
     batch = check_batch(states, params)
     for index in range(batch):
-        check_state(setup.chain, RobotState(*(x[index] for x in states)), setup.config.state_limit_tolerance)
+        check_state(setup.chain, JointState(*(x[index] for x in states)), setup.config.state_limit_tolerance)
     if params.policy.mean.shape[1:] != (setup.horizon, setup.dof):
         raise ValueError(f"params.policy.mean must have shape [B, {setup.horizon}, {setup.dof}], "
                          f"got {params.policy.mean.shape}")
-    return RobotState(*states), params
+    return JointState(*states), params
 
 
 def beyond_reach_warning(setup: MPCSetup, task_params) -> str | None:
@@ -710,7 +710,7 @@ class Controller(NamedTuple):
     """A built controller: its setup and the functions bound to it (make_mpc)."""
 
     init: Callable  # (state, task_params, key, weights=None, temperature=None) -> MPCParams (checked)
-    step: Callable  # (state, params) -> (JointCommand, MPCParams, StepInfo): checks inputs, then mpc_step
+    step: Callable  # (state, params) -> (JointState, MPCParams, StepInfo): checks inputs, then mpc_step
     mpc_step: Callable  # the same, jitted, no checks
     step_batch: Callable  # (states, params) stacked [B, ...]: checks the batch, then jax.vmap(mpc_step), jitted
     # (state, params, batch=False, donate_params=False) -> the step compiled ahead of time for these

@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from storm_jax.types import JointTrajectory  # re-exported here: fields [horizon, dof]
+from storm_jax.types import JointState
 
 
 def dt_schedule(horizon: int, dt: float = 0.02, max_dt: float = 0.2, fixed_steps: int | None = None) -> np.ndarray:
@@ -31,7 +31,7 @@ def dt_schedule(horizon: int, dt: float = 0.02, max_dt: float = 0.2, fixed_steps
     return np.concatenate([np.full(fixed, dt), rising]).astype(np.float32)
 
 
-def integrate(joint_positions, joint_velocities, joint_accelerations, dt) -> JointTrajectory:
+def integrate(joint_positions, joint_velocities, joint_accelerations, dt) -> JointState:
     """Integrates accelerations [..., horizon, dof] from the state (q, qd) [..., dof].
 
     qd_h = qd_0 + sum_{k<=h} dt_k qdd_k,  q_h = q_0 + sum_{k<=h} dt_k qd_k  (eq. 7);
@@ -40,4 +40,4 @@ def integrate(joint_positions, joint_velocities, joint_accelerations, dt) -> Joi
     dt = jnp.asarray(dt, dtype=joint_accelerations.dtype)[:, None]
     velocities = joint_velocities[..., None, :] + jnp.cumsum(dt * joint_accelerations, axis=-2)
     positions = joint_positions[..., None, :] + jnp.cumsum(dt * velocities, axis=-2)
-    return JointTrajectory(positions, velocities, joint_accelerations)
+    return JointState(positions, velocities, joint_accelerations)

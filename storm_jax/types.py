@@ -1,13 +1,7 @@
-"""The joint-space types every stage shares, in one place.
-
-A state, a command and a planned trajectory all carry the same three arrays; they are one
-NamedTuple, `JointState`, under the names that say which role a value plays:
-
-    RobotState       the measured state,          fields [dof]
-    JointCommand     the next command to execute,  fields [dof]
-    JointTrajectory  a state along the horizon,    fields [horizon, dof]
-
-(each may carry leading batch axes: [worlds, ...] under vmap, [particles, ...] in the rollouts).
+"""The joint-space type every stage shares: `JointState`, joint positions, velocities and
+accelerations. One type for every role: the measured state and the next command (fields [dof]),
+a planned trajectory (fields [horizon, dof]); each may carry leading batch axes ([worlds, ...]
+under vmap, [particles, ...] in the rollouts). Variable names say which role a value plays.
 """
 
 from __future__ import annotations
@@ -29,7 +23,3 @@ class JointState(NamedTuple):
     joint_velocities: jnp.ndarray
     joint_accelerations: jnp.ndarray
 
-
-RobotState = JointState
-JointCommand = JointState
-JointTrajectory = JointState

@@ -277,7 +277,7 @@ def test_bad_inputs_raise_before_tracing():
     with pytest.raises(ValueError, match="shape"):
         controller.init(state, goal.replace(posture=np.zeros(6, np.float32)), key)
     with pytest.raises(ValueError, match="shape"):
-        controller.init(sj.RobotState(np.zeros(6, np.float32), np.zeros(6, np.float32), np.zeros(6, np.float32)),
+        controller.init(sj.JointState(np.zeros(6, np.float32), np.zeros(6, np.float32), np.zeros(6, np.float32)),
                         goal, key)
     with pytest.raises(ValueError, match="position_gain must be >= 0"):
         controller.init(state, goal, key, weights={"position_gain": -1.0})
@@ -330,7 +330,7 @@ def test_new_goals_and_gains_do_not_recompile():
         goal = near_goal(rng.uniform(-0.1, 0.1, 3), posture=False)
         params = controller.with_gains(params.replace(task_params=goal), {"position_gain": 1.0 + k})
         command, params, info = controller.step(state, params)
-        state = sj.RobotState(*command)
+        state = sj.JointState(*command)
     assert controller.mpc_step._cache_size() == 1
     assert info.total_cost is None
 

@@ -195,7 +195,7 @@ def test_sphere_terms_take_the_robots_spheres_when_bound(robot, chain):
     with pytest.raises(ValueError, match="bind it to a robot"):
         WorldCollisionCost(world=world)(rollout, None, chain)
     bare = Robot.from_chain(chain)
-    task = sj.ReachTask(costs=sj.reacher_costs() + (SelfCollisionCost(),))
+    task = sj.ReachTask(costs=sj.storm_reacher_costs() + (SelfCollisionCost(),))
     with pytest.raises(ValueError, match=f"SelfCollisionCost needs collision spheres, and robot '{bare.name}'"):
         sj.make_mpc(bare, sj.MPCConfig(num_particles=16, horizon=4), task)
     with pytest.raises(ValueError, match="WorldCollisionCost needs collision spheres"):

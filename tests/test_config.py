@@ -8,7 +8,7 @@ import dataclasses
 import pytest
 
 import storm_jax as sj
-from storm_jax import MPCConfig, SamplerConfig, reacher_costs
+from storm_jax import MPCConfig, SamplerConfig, storm_reacher_costs
 
 
 def test_defaults_are_storms_franka_values_and_the_measured_changes():
@@ -101,9 +101,9 @@ def test_config_is_frozen():
 
 
 def test_reacher_costs_match_storm_weights():
-    """The reacher weights as stated in reacher_costs' docstring: pose 100 / 25 (STORM ships 15; the
+    """The reacher weights as stated in storm_reacher_costs' docstring: pose 100 / 25 (STORM ships 15; the
     change is measured in GoalPoseCost's comment), stop 100, bounds 1000, manipulability 30."""
-    pose, stop, bounds, manip = reacher_costs()
+    pose, stop, bounds, manip = storm_reacher_costs()
     assert (pose.position_weight, pose.orientation_weight) == (100.0, 25.0)
     assert stop.weight == 100.0 and bounds.weight == 1000.0 and manip.weight == 30.0
 

@@ -99,7 +99,7 @@ def test_no_recompilation_over_100_calls_with_changing_goal(panda):
     for goal in goals:
         params = params.replace(task_params=goal)
         command, params, _ = controller.step(state, params)
-        state = sj.RobotState(*command)
+        state = sj.JointState(*command)
     assert controller.mpc_step._cache_size() == 1
 
 
@@ -148,7 +148,7 @@ def test_command_integrates_first_mean_action(panda):
 
 
 def test_planar_point_robot_uses_the_same_controller():
-    chain = sj.load_point_robot()
+    chain = sj.load_robot("point_robot").chain
     config = sj.MPCConfig(num_particles=100, horizon=20, max_acceleration=2.0)
     task = sj.ReachTask(costs=(sj.GoalPoseCost(orientation_weight=0.0), sj.StopCost(), sj.JointBoundsCost()))
     controller = sj.make_mpc(chain, config, task)
@@ -178,8 +178,8 @@ def test_bad_inputs_raise_before_tracing(panda):
     with pytest.raises(ValueError, match="unknown cost 'goal_position'"):
         sj.costs_from_dict({"goal_position": {"weight": 1.0}})
     with pytest.raises(TypeError, match="floating"):
-        controller.step(sj.RobotState(np.zeros(7, np.int32), np.zeros(7), np.zeros(7)), params)
-    with pytest.raises(TypeError, match="RobotState"):
+        controller.step(sj.JointState(np.zeros(7, np.int32), np.zeros(7), np.zeros(7)), params)
+    with pytest.raises(TypeError, match="JointState"):
         controller.step(np.zeros(7), params)
     assert controller.mpc_step._cache_size() == 0  # nothing above reached the compiler
 
@@ -210,7 +210,7 @@ def test_the_inputs_a_new_user_gets_wrong_raise_clear_errors(panda):
     with pytest.raises(ValueError, match=r"\.position.*float32\[3\] in problem 0 but float32\[2\] in problem 1"):
         sj.stack_problems([goals[0], goals[1].replace(position=goals[1].position[:2])])
     assert controller.mpc_step._cache_size() == 0  # nothing above reached the compiler
-    with pytest.raises(TypeError, match=r"RobotState.*make_state"):  # the bare step: while tracing, before XLA
+    with pytest.raises(TypeError, match=r"JointState.*make_state"):  # the bare step: while tracing, before XLA
         controller.mpc_step(np.asarray(START), params)
     assert sj.check_batch(states, batched) == 2  # a correct batch (tests/test_experiments.py runs the README's)
 
@@ -226,7 +226,7 @@ def test_a_goal_out_of_reach_is_reported_and_warned_about_once(panda):
     with pytest.warns(UserWarning, match="beyond the reach") as caught:
         for _ in range(3):
             command, params, info = controller.step(state, params)
-            state = sj.RobotState(*command)
+            state = sj.JointState(*command)
     assert len([w for w in caught if "beyond the reach" in str(w.message)]) == 1
     expected = np.linalg.norm(np.array([5.0, 0.0, 0.5]) - centre) - radius
     assert float(info.goal_beyond_reach) == pytest.approx(expected, rel=1e-5)
@@ -238,7 +238,7 @@ def test_goal_carrying_a_world_changes_every_call_without_recompiling(panda):
     from storm_jax.world import make_world
 
     config = sj.MPCConfig(num_particles=32, horizon=8)
-    controller = sj.make_mpc(ROBOT, config, sj.ReachTask(costs=sj.reacher_costs() + (WorldCollisionCost(),)))
+    controller = sj.make_mpc(ROBOT, config, sj.ReachTask(costs=sj.storm_reacher_costs() + (WorldCollisionCost(),)))
     state = sj.make_state(START)
     goal = reachable_goals(panda, 1, seed=4, min_manipulability=0.0)[0]
     params = controller.init(state, goal.replace(world=make_world(spheres=[(0.5, 0.0, 0.5, 0.1)])),
@@ -339,7 +339,7 @@ def test_info_levels_change_the_diagnostics_not_the_command(panda):
         for _ in range(2):  # the second step starts from a shifted, nonzero mean
             command, p, info = compiled(s, p)
             outputs.append((command, p))
-            s = sj.RobotState(*command)
+            s = sj.JointState(*command)
         command, p, info = controller.mpc_step(s, p)
         assert controller.mpc_step._cache_size() == 1  # compile() was the only compile
         runs[level] = (outputs, info)
@@ -376,10 +376,10 @@ def test_compiled_step_rejects_other_shapes_and_donation_consumes_params(panda):
     donating = controller.compile(state, params, donate_params=True)
     command, new_params, _ = donating(state, params)
     assert params.policy.mean.is_deleted() and params.task_params.position.is_deleted()
-    command, _, _ = donating(sj.RobotState(*command), new_params)  # carry on with the returned params
+    command, _, _ = donating(sj.JointState(*command), new_params)  # carry on with the returned params
     assert np.all(np.isfinite(np.asarray(command.joint_positions)))
     with pytest.raises(Exception):  # the compiled step takes only the shapes it was compiled for
-        donating(sj.RobotState(*(x[None] for x in state)), new_params)
+        donating(sj.JointState(*(x[None] for x in state)), new_params)
 
 
 def test_closed_loop_refuses_to_log_paths_the_controller_does_not_compute(panda):

@@ -38,7 +38,7 @@ from storm_jax import (
     make_goal,
     make_mpc,
     make_state,
-    reacher_costs,
+    storm_reacher_costs,
 )
 from storm_jax.costs import evaluate_terms
 
@@ -47,17 +47,17 @@ RTOL = 1e-5
 
 @pytest.fixture(scope="module")
 def panda():
-    return storm_jax.load_panda()
+    return storm_jax.load_robot("franka_panda").chain
 
 
 @pytest.fixture(scope="module")
 def planar():
-    return storm_jax.load_planar_arm()
+    return storm_jax.load_robot("planar_arm").chain
 
 
 @pytest.fixture(scope="module")
 def point():
-    return storm_jax.load_point_robot()
+    return storm_jax.load_robot("point_robot").chain
 
 
 def make_rollout(horizon=5, dof=7, links=2, **fields):
@@ -540,13 +540,13 @@ def test_costs_from_dict_extra():
 
 def test_user_defined_cost_in_controller(panda):
     config = MPCConfig(num_particles=32, horizon=8)
-    controller = make_mpc(panda, config, storm_jax.ReachTask(costs=reacher_costs() + (EndEffectorHeightCost(),)))
+    controller = make_mpc(panda, config, storm_jax.ReachTask(costs=storm_reacher_costs() + (EndEffectorHeightCost(),)))
     q0 = [0.8, 0.3, 0.0, -1.57, 0.0, 1.86, 0.0]
     state = make_state(q0)
     goal = make_goal(panda, [0.4, 0.2, 0.4], [0.0, 1.0, 0.0, 0.0])
     params = controller.init(state, goal, jax.random.key(0))
     command, params, info = controller.mpc_step(state, params)
-    names = {term.name for term in reacher_costs()}
+    names = {term.name for term in storm_reacher_costs()}
     assert set(info.term_costs) == names | {"ee_height"}
     # the controller reports the discounted sum of our term along the mean trajectory's ee path
     z = np.asarray(info.mean_ee_path, np.float64)[:, 2]

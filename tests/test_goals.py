@@ -19,8 +19,8 @@ from storm_jax.geometry import quaternion_to_matrix, rotation_angle
 from storm_jax.robot.kinematics import forward_kinematics
 from storm_jax.robot.spheres import load_spheres, sphere_centres
 from storm_jax.sim.checks import ConfigurationChecker
-from storm_jax.sim.scene import Box, SceneConfig, Sphere
-from storm_jax.world import World
+from storm_jax.sim.scene import SceneConfig
+from storm_jax.world import Box, Sphere, World
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +145,7 @@ def test_checker_rejects_bad_input(robot, chain, checker):
     with pytest.raises(TypeError, match="SceneConfig"):
         ConfigurationChecker(robot, scene="floor")
     with pytest.raises(ValueError, match=r"joints \[.shoulder.*not in .*panda.urdf"):
-        ConfigurationChecker(storm_jax.Robot.from_chain(storm_jax.load_planar_arm(), robot.urdf_path))
+        ConfigurationChecker(storm_jax.Robot.from_chain(storm_jax.load_robot("planar_arm").chain, robot.urdf_path))
 
 
 # --- goal sets -----------------------------------------------------------------------------------

@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from storm_jax.integrate import JointTrajectory, dt_schedule, integrate
+from storm_jax.integrate import dt_schedule, integrate
+from storm_jax.types import JointState
 
 ATOL = 1e-4
 RTOL = 1e-5
@@ -38,7 +39,7 @@ def test_integrate_matches_numpy_loop(horizon, dof, schedule):
     qd0 = rng.uniform(-0.5, 0.5, dof).astype(np.float32)
     qdd = rng.normal(0, 2.0, (horizon, dof)).astype(np.float32)
     traj = integrate(jnp.asarray(q0), jnp.asarray(qd0), jnp.asarray(qdd), dt)
-    assert isinstance(traj, JointTrajectory)
+    assert isinstance(traj, JointState)
     ref_q, ref_qd = euler_loop(q0, qd0, qdd, np.asarray(dt, np.float64))
     assert traj.joint_positions.shape == (horizon, dof)
     assert traj.joint_positions.dtype == jnp.float32

@@ -61,7 +61,7 @@ def test_learned_cost_on_a_rollout(chain):
     bare = sj.Robot.from_chain(chain)
     with pytest.raises(ValueError, match=f"LearnedSelfCollisionCost needs a learned self-collision net, and robot "
                                          f"'{bare.name}' has none"):
-        sj.make_mpc(bare, sj.MPCConfig(num_particles=16, horizon=4), sj.ReachTask(costs=sj.reacher_costs() + (term,)))
+        sj.make_mpc(bare, sj.MPCConfig(num_particles=16, horizon=4), sj.ReachTask(costs=sj.storm_reacher_costs() + (term,)))
 
 
 def test_save_load_roundtrip_and_errors(tmp_path):

@@ -203,7 +203,7 @@ def synthetic_log(chain, position_errors):
 
 
 def test_episode_metrics_success_is_held_to_the_end_and_summary():
-    chain = storm_jax.load_panda()
+    chain = storm_jax.load_robot("franka_panda").chain
     drift = trace((5, 25))
     drift[25:] = np.linspace(0.011, 0.04, STEPS - 25)
     excursion = trace((5, 21), (25, STEPS))
@@ -228,7 +228,7 @@ def test_episode_metrics_success_is_held_to_the_end_and_summary():
 
 
 def test_summary_when_nothing_is_reached():
-    chain = storm_jax.load_panda()
+    chain = storm_jax.load_robot("franka_panda").chain
     summary = summarize(episode_metrics(synthetic_log(chain, np.stack([trace(), trace()])), chain))
     assert summary["success_rate"] == 0.0 and summary["reach_rate"] == 0.0 and summary["num_left_after_reach"] == 0
     for name in ("median_time_to_reach", "median_settling_time", "median_overshoot", "max_overshoot"):

@@ -37,3 +37,25 @@ def test_the_mjx_plant_does_not_print_the_missing_warp_lines():
     if "Failed to import warp" not in raw.stdout:
         pytest.skip("this mujoco-mjx prints no warp message (Warp installed, or a newer mjx)")
     assert ours.stdout == "imported\n" and "warp" not in ours.stderr
+
+
+def test_the_public_api_is_declared_and_has_one_name_per_idea():
+    import ast
+    from pathlib import Path
+
+    import storm_jax
+
+    # every name the package root imports is declared, and every declared name resolves
+    tree = ast.parse(Path(storm_jax.__file__).read_text())
+    imported = {alias.asname or alias.name for node in tree.body if isinstance(node, ast.ImportFrom)
+                for alias in node.names}
+    assert set(storm_jax.__all__) == imported
+    assert len(storm_jax.__all__) == len(set(storm_jax.__all__))
+    objects = {}
+    for name in storm_jax.__all__:
+        objects.setdefault(id(getattr(storm_jax, name)), []).append(name)
+    assert [names for names in objects.values() if len(names) > 1] == []  # no aliases
+    # the spellings the API had before it declared one name per idea are gone
+    for removed in ("RobotState", "JointCommand", "JointTrajectory", "load_panda", "load_planar_arm",
+                    "load_point_robot", "reacher_costs"):
+        assert not hasattr(storm_jax, removed), removed

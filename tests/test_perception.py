@@ -210,7 +210,7 @@ def test_moving_obstacle_follows_its_path(plant, pose):
     """The mocap ball is where MovingObstacle.position says at the start of each simulator step
     (C MuJoCo here; the closed-loop test below checks the MJX plant's observation)."""
     data = sim.reset_mujoco(plant, pose)
-    command = sj.JointCommand(pose, np.zeros(7), np.zeros(7))
+    command = sj.JointState(pose, np.zeros(7), np.zeros(7))
     times, positions = [], []
     for _ in range(10):
         sim.advance_mujoco(plant, data, command, command)

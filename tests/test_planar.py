@@ -65,7 +65,7 @@ def _rollout(xy):
 
 
 def test_obstacle_cost_is_a_hinge_on_the_signed_distance_plus_an_indicator():
-    chain = sj.load_point_robot()
+    chain = sj.load_robot("point_robot").chain
     world = PlanarTask(boxes=((0.0, 0.0, 0.2, 0.1),), circles=((1.0, 1.0, 0.5),)).world()
     term = EndEffectorObstacleCost(weight=10.0, world=world, margin=0.1, collision_weight=7.0)
     points = [(0.0, 0.0), (0.25, 0.0), (0.5, 0.0), (1.0, 1.0)]  # sd: -0.1, 0.05, 0.3, -0.5

@@ -21,7 +21,7 @@ import pytest
 import yourdfpy
 
 from storm_jax.robot.assets import PANDA_URDF, PLANAR_ARM_URDF, robot_file
-from storm_jax.robot.robot import load_panda, load_planar_arm, load_point_robot
+from storm_jax.robot.robot import load_robot
 from storm_jax.robot import kinematics as K
 from storm_jax.robot import load_robot
 from storm_jax.robot.chain import load_chain
@@ -125,17 +125,17 @@ def batched(fn):
 
 @pytest.fixture(scope="module")
 def panda():
-    return load_panda()
+    return load_robot("franka_panda").chain
 
 
 @pytest.fixture(scope="module")
 def planar():
-    return load_planar_arm()
+    return load_robot("planar_arm").chain
 
 
 @pytest.fixture(scope="module")
 def point():
-    return load_point_robot()
+    return load_robot("point_robot").chain
 
 
 @pytest.fixture(scope="module")
@@ -513,7 +513,7 @@ def test_panda_robot_carries_its_robot_json(panda):
         np.testing.assert_array_equal(got, np.asarray(q, np.float32))
     got[0] = 99.0  # a fresh copy each call
     assert robot.configuration("ready")[0] == np.float32(meta["configurations"]["ready"][0])
-    # the same chain as load_panda's, leaf for leaf
+    # the same chain as load_robot's, leaf for leaf
     for ours, theirs in zip(jax.tree.leaves(robot.chain), jax.tree.leaves(panda)):
         np.testing.assert_array_equal(ours, theirs)
     assert jax.tree.structure(robot.chain) == jax.tree.structure(panda)

@@ -13,10 +13,10 @@ import pytest
 
 import storm_jax
 from storm_jax import sim
-from storm_jax.types import JointCommand
+from storm_jax.types import JointState
 from storm_jax.geometry import matrix_to_quaternion
 from storm_jax.robot import Robot, load_robot
-from storm_jax.world import Capsule, World
+from storm_jax.world import Box, Capsule, Sphere, World
 
 WORLDS = 4
 STEPS = 150  # 3 s at control_dt 0.02
@@ -65,7 +65,7 @@ def loop(controller, plant):
 
 @pytest.fixture(scope="module")
 def open_loop(plant):
-    """jit(simulate_commands): (start [dof], JointCommand of [steps, dof]) -> (q, qd, contacts)."""
+    """jit(simulate_commands): (start [dof], JointState of [steps, dof]) -> (q, qd, contacts)."""
     return jax.jit(lambda q0, commands: sim.simulate_commands(plant, q0, commands))
 
 
@@ -102,7 +102,7 @@ def sinusoid(start, steps, dt=0.02):
     q = start + 0.5 * amplitude * (1 - np.cos(omega * t))
     qd = 0.5 * amplitude * omega * np.sin(omega * t)
     qdd = 0.5 * amplitude * omega**2 * np.cos(omega * t)
-    return JointCommand(*(x.astype(np.float32) for x in (q, qd, qdd)))
+    return JointState(*(x.astype(np.float32) for x in (q, qd, qdd)))
 
 
 def ramp(start, goal, steps, ramp_steps=50):
@@ -110,15 +110,15 @@ def ramp(start, goal, steps, ramp_steps=50):
     s = np.minimum(1.0, (np.arange(steps) + 1) / ramp_steps)[:, None]
     q = start + (3 * s**2 - 2 * s**3) * (goal - start)
     zeros = np.zeros_like(q)
-    return JointCommand(*(x.astype(np.float32) for x in (q, zeros, zeros)))
+    return JointState(*(x.astype(np.float32) for x in (q, zeros, zeros)))
 
 
 def run_mujoco_commands(plant, start, commands):
     data = sim.reset_mujoco(plant, start)
-    previous = JointCommand(np.asarray(start, np.float32), np.zeros(plant.dof), np.zeros(plant.dof))
+    previous = JointState(np.asarray(start, np.float32), np.zeros(plant.dof), np.zeros(plant.dof))
     positions, contacts = [], []
     for k in range(commands.joint_positions.shape[0]):
-        command = JointCommand(*(x[k] for x in commands))
+        command = JointState(*(x[k] for x in commands))
         contacts.append(sim.advance_mujoco(plant, data, previous, command))
         positions.append(data.qpos.copy())
         previous = command
@@ -175,7 +175,7 @@ def test_scene_filters_contacts(plant):
 
 
 def test_scene_options_and_errors(robot, chain):
-    table = sim.Box(center=(0.5, 0.0, 0.1), half_size=(0.2, 0.3, 0.1))
+    table = Box(center=(0.5, 0.0, 0.1), half_size=(0.2, 0.3, 0.1))
     model = sim.build_model(robot, sim.SceneConfig(table=table, floor=False, self_collision=False))
     assert model.geom("table").type == mujoco.mjtGeom.mjGEOM_BOX and model.ngeom == 82 + 1  # 82 URDF spheres, no floor
     xml = sim.scene_xml(robot)  # MJCF text that compiles back to the same scene
@@ -185,23 +185,23 @@ def test_scene_options_and_errors(robot, chain):
     with pytest.raises(ValueError, match="stiffness has 3 values"):
         sim.build_model(robot, sim.SceneConfig(stiffness=(1.0, 2.0, 3.0)))
     with pytest.raises(ValueError, match=r"joints \['shoulder'.*not in .*panda.urdf"):
-        sim.build_model(Robot.from_chain(storm_jax.load_planar_arm(), robot.urdf_path), sim.SceneConfig(
+        sim.build_model(Robot.from_chain(storm_jax.load_robot("planar_arm").chain, robot.urdf_path), sim.SceneConfig(
             stiffness=(1.0,) * 4, damping=(1.0,) * 4))
     with pytest.raises(ValueError, match=r"no stiffness for robot 'planar_arm'.*SceneConfig\(stiffness=\.\.\.\)"):
         sim.build_model(load_robot("planar_arm"))
     with pytest.raises(TypeError, match="not a bare KinematicChain"):
         sim.make_plant(chain, 0.02)
     with pytest.raises(ValueError, match="half_size"):
-        sim.Box(center=(0, 0, 0), half_size=(0.1, -1, 0.1))
+        Box(center=(0, 0, 0), half_size=(0.1, -1, 0.1))
 
 
 def test_scene_obstacles_build_and_reject_bad_input(robot):
     turn = (np.cos(0.3), 0.0, 0.0, np.sin(0.3))  # 0.6 rad about z
-    scene = sim.SceneConfig(obstacles=World(boxes=(sim.Box(center=(0.5, 0.0, 0.2), half_size=(0.05, 0.2, 0.2),
+    scene = sim.SceneConfig(obstacles=World(boxes=(Box(center=(0.5, 0.0, 0.2), half_size=(0.05, 0.2, 0.2),
                                                            quaternion=turn),),
-                                            spheres=(sim.Sphere(center=(0.3, 0.4, 0.5), radius=0.08),),
+                                            spheres=(Sphere(center=(0.3, 0.4, 0.5), radius=0.08),),
                                             capsules=(Capsule((-0.5, 0.5, 0.1), (-0.5, 0.5, 0.6), 0.05),)),
-                            table=sim.Box(center=(0.6, 0.0, 0.05), half_size=(0.3, 0.5, 0.05)))
+                            table=Box(center=(0.6, 0.0, 0.05), half_size=(0.3, 0.5, 0.05)))
     model = sim.build_model(robot, scene)
     box, ball, rod = model.geom("obstacle_0"), model.geom("obstacle_1"), model.geom("obstacle_2")
     assert box.type == mujoco.mjtGeom.mjGEOM_BOX and ball.type == mujoco.mjtGeom.mjGEOM_SPHERE
@@ -216,15 +216,15 @@ def test_scene_obstacles_build_and_reject_bad_input(robot):
     assert int(world.box_mask.sum()) == 2 and int(world.sphere_mask.sum()) == 1 and bool(world.table_enabled)
     assert int(world.capsule_mask.sum()) == 1
     with pytest.raises(TypeError, match="World"):
-        sim.SceneConfig(obstacles=(sim.Sphere(center=(0, 0, 1), radius=0.1),))
+        sim.SceneConfig(obstacles=(Sphere(center=(0, 0, 1), radius=0.1),))
     with pytest.raises(ValueError, match="table_height"):
         sim.SceneConfig(obstacles=World(table_height=0.1))
     with pytest.raises(ValueError, match="unit quaternion"):
-        sim.Box(center=(0, 0, 0), half_size=(0.1, 0.1, 0.1), quaternion=(1, 1, 0, 0))
+        Box(center=(0, 0, 0), half_size=(0.1, 0.1, 0.1), quaternion=(1, 1, 0, 0))
     with pytest.raises(ValueError, match="radius"):
-        sim.Sphere(center=(0, 0, 0), radius=0.0)
+        Sphere(center=(0, 0, 0), radius=0.0)
     with pytest.raises(ValueError, match="center must be 3 finite"):
-        sim.Sphere(center=(0, np.nan, 0), radius=0.1)
+        Sphere(center=(0, np.nan, 0), radius=0.1)
 
 
 def test_scene_obstacles_match_the_controller_world(robot, chain):
@@ -237,9 +237,9 @@ def test_scene_obstacles_match_the_controller_world(robot, chain):
 
     turn = (np.cos(0.4), 0.2 * np.sin(0.4), 0.0, np.sqrt(0.96) * np.sin(0.4))  # 0.8 rad about a tilted axis
     scene = sim.SceneConfig(floor=False, self_collision=False,
-                            obstacles=World(boxes=(sim.Box(center=(0.45, 0.1, 0.35), half_size=(0.04, 0.25, 0.3),
+                            obstacles=World(boxes=(Box(center=(0.45, 0.1, 0.35), half_size=(0.04, 0.25, 0.3),
                                                            quaternion=turn),),
-                                            spheres=(sim.Sphere(center=(0.3, -0.35, 0.45), radius=0.1),)))
+                                            spheres=(Sphere(center=(0.3, -0.35, 0.45), radius=0.1),)))
     spec = sim.build_spec(robot, scene)
     for geom in spec.geoms:
         geom.margin = 2.0
@@ -282,9 +282,9 @@ def test_plant_tracks_a_constant_velocity_stream_without_drift(plant, start):
     # The reference is compared with the state at each substep's start; a reference one substep
     # ahead made the plant run ahead of it (measured then: velocity error ~1.5 % per period).
     data = sim.reset_mujoco(plant, start, VELOCITY)
-    previous = JointCommand(start, VELOCITY, np.zeros(7))
+    previous = JointState(start, VELOCITY, np.zeros(7))
     for k in range(1, 51):
-        command = JointCommand(start + VELOCITY * 0.02 * k, VELOCITY, np.zeros(7))
+        command = JointState(start + VELOCITY * 0.02 * k, VELOCITY, np.zeros(7))
         sim.advance_mujoco(plant, data, previous, command)
         previous = command
     np.testing.assert_allclose(data.qvel, VELOCITY, atol=2e-3)  # measured 2.7e-4 rad/s
@@ -296,9 +296,9 @@ def test_zero_acceleration_commands_from_the_measured_state_do_not_grow(plant, s
     # any excess the plant adds per period compounds. With the reference one substep ahead, |qd|
     # grew from 0.38 to 2.2 rad/s in 2 s; at the substep start it stays at 0.378 (measured).
     data = sim.reset_mujoco(plant, start, VELOCITY)
-    previous = JointCommand(start, VELOCITY, np.zeros(7))
+    previous = JointState(start, VELOCITY, np.zeros(7))
     for _ in range(100):
-        command = JointCommand(data.qpos + 0.02 * data.qvel, data.qvel.copy(), np.zeros(7))
+        command = JointState(data.qpos + 0.02 * data.qvel, data.qvel.copy(), np.zeros(7))
         sim.advance_mujoco(plant, data, previous, command)
         previous = command
     assert abs(np.linalg.norm(data.qvel) / np.linalg.norm(VELOCITY) - 1.0) < 0.01
@@ -339,7 +339,7 @@ def test_table_contact_in_mjx_matches_mujoco(robot):
     # own compile (~20 s). Measured: penetration MJX 4.2 mm, C 3.6 mm; max |dq| 0.012 rad after
     # the impact (contact dynamics amplify float32 vs float64; with the old 16-pair budget the
     # pairs touching the box were culled and |dq| reached 0.14 rad).
-    scene = sim.SceneConfig(table=sim.Box(center=(0.55, 0.0, 0.15), half_size=(0.2, 0.4, 0.15)))
+    scene = sim.SceneConfig(table=Box(center=(0.55, 0.0, 0.15), half_size=(0.2, 0.4, 0.15)))
     plant = sim.make_plant(robot, 0.02, scene)
     goal = READY + np.array([0, 1.0, 0, 0, 0, 0, 0])
     commands = ramp(READY, goal, OPEN_LOOP_STEPS)
@@ -546,8 +546,8 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(robot, 
     from storm_jax.costs.collision import WorldCollisionCost, world_clearance
     from storm_jax.robot.kinematics import forward_kinematics
 
-    scene = sim.SceneConfig(obstacles=World(boxes=(sim.Box(center=(0.45, 0.05, 0.2), half_size=(0.07, 0.07, 0.2)),
-                                                   sim.Box(center=(0.62, -0.12, 0.15), half_size=(0.06, 0.06, 0.15)))))
+    scene = sim.SceneConfig(obstacles=World(boxes=(Box(center=(0.45, 0.05, 0.2), half_size=(0.07, 0.07, 0.2)),
+                                                   Box(center=(0.62, -0.12, 0.15), half_size=(0.06, 0.06, 0.15)))))
     scene_world = scene.obstacle_world()  # the blocks and the floor, for the cost and for the check
     world = scene_world.arrays()
     start_pose = forward_kinematics(chain, start)
@@ -563,7 +563,7 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(robot, 
     config = storm_jax.MPCConfig(num_particles=200)
 
     def task(extra=()):
-        return storm_jax.ReachTask(costs=storm_jax.reacher_costs() + extra)
+        return storm_jax.ReachTask(costs=storm_jax.storm_reacher_costs() + extra)
 
     # Control case: no collision cost, the model as its own plant (the same loop, kinematic plant).
     blind = storm_jax.make_mpc(chain, config, task())
@@ -599,7 +599,7 @@ def test_a_hand_written_loop_over_the_plant_interface_is_the_closed_loop(which, 
     positions, commands = [], []
     for _ in range(steps):
         seen = observe(state)
-        measured = storm_jax.RobotState(seen.joint_positions, seen.joint_velocities, seen.joint_accelerations)
+        measured = storm_jax.JointState(seen.joint_positions, seen.joint_velocities, seen.joint_accelerations)
         command, params, _ = controller.step(measured, params)
         state = step(state, command)
         positions.append(observe(state).joint_positions)
@@ -622,7 +622,7 @@ def test_perturbed_plant_delays_scales_and_blurs_any_plant(chain):
     perturbed = sim.PerturbedPlant(plant, errors)
     starts = np.stack([READY, READY + 0.1]).astype(np.float32)
     velocity = np.linspace(-0.3, 0.3, 7, dtype=np.float32)
-    command = JointCommand(starts + 0.02 * velocity, np.tile(velocity, (2, 1)), np.ones((2, 7), np.float32))
+    command = JointState(starts + 0.02 * velocity, np.tile(velocity, (2, 1)), np.ones((2, 7), np.float32))
     states = perturbed.reset_batch(starts, keys=jax.random.split(jax.random.key(1), 2))
     held = perturbed.step_batch(states, command)  # one period late: the start is held
     np.testing.assert_allclose(plant.observe_batch(held.plant).joint_positions, starts, atol=1e-7)
@@ -635,7 +635,7 @@ def test_perturbed_plant_delays_scales_and_blurs_any_plant(chain):
     np.testing.assert_array_equal(seen.joint_accelerations, 0.0)  # not measured
     np.testing.assert_array_equal(seen.command.joint_velocities, command.joint_velocities)  # logged before the gain
     one = sim.PerturbedPlant(plant, sim.Perturbations.same(1, latency_steps=1))  # the one-world form: a batch of one
-    np.testing.assert_allclose(one.observe(one.step(one.reset(READY), JointCommand(*(x[0] for x in command)))
+    np.testing.assert_allclose(one.observe(one.step(one.reset(READY), JointState(*(x[0] for x in command)))
                                            ).joint_positions, READY, atol=1e-6)
 
 
@@ -643,7 +643,7 @@ def test_kinematic_plant_executes_the_commanded_velocity_with_its_gain(chain):
     plant = sim.make_kinematic_plant(chain, 0.02, velocity_gain=1.05)
     state = plant.reset(READY)
     velocity = np.linspace(-0.3, 0.3, 7)
-    command = JointCommand(READY + 0.02 * velocity, velocity, np.zeros(7))
+    command = JointState(READY + 0.02 * velocity, velocity, np.zeros(7))
     after = plant.step(state, command)
     np.testing.assert_allclose(after.qvel, 1.05 * velocity, rtol=1e-6)
     np.testing.assert_allclose(after.qpos, READY + 0.02 * 1.05 * velocity, atol=1e-6)
@@ -756,7 +756,7 @@ def test_ur5e_plant_tracks_a_sinusoid_from_its_collision_free_start():
     np.testing.assert_allclose(plant.torque_limits, [150, 150, 150, 28, 28, 28])
     start = robot.configuration("start").astype(np.float64)
     commands = sinusoid(np.append(start, 0.0), 50)  # 1 s; the helper's seventh joint is dropped
-    commands = JointCommand(*(x[:, :6] for x in commands))
+    commands = JointState(*(x[:, :6] for x in commands))
     positions, contacts = run_mujoco_commands(plant, start, commands)
     # measured: max error 4.3e-4 rad (wrist 2); the Panda's bound in test_plant_tracks_a_joint_sinusoid
     assert np.abs(positions - commands.joint_positions).max() < 5e-3

@@ -71,7 +71,7 @@ def height_params(height, lean=0.8):
 
 @pytest.fixture(scope="module")
 def panda():
-    return sj.load_panda()
+    return sj.load_robot("franka_panda").chain
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +160,7 @@ def test_weight_sweep_of_16_settings_compiles_once_and_matches_separate_runs(pan
 
 
 def test_weights_are_checked_before_tracing(panda):
-    task = sj.ReachTask(costs=sj.reacher_costs() + (sj.PostureCost(weight=0.0),))
+    task = sj.ReachTask(costs=sj.storm_reacher_costs() + (sj.PostureCost(weight=0.0),))
     controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=16, horizon=5), task)
     params = controller.init(sj.make_state(START), sj.make_goal(panda, [0.4, 0.0, 0.5]), jax.random.key(0))
     assert params.temperature == 1.0 and float(params.weights["goal_pose"]["orientation_weight"]) == 25.0
@@ -210,4 +210,4 @@ def test_task_validation():
     assert [type(t) for t in sj.ReachTask().costs] == [sj.GoalPoseCost, sj.StopCost, sj.JointBoundsCost,
                                                         sj.ManipulabilityCost, sj.PostureCost]
     with pytest.raises(TypeError, match="Task"):
-        sj.make_mpc(sj.load_point_robot(), sj.MPCConfig(num_particles=16, horizon=4), task=sj.reacher_costs())
+        sj.make_mpc(sj.load_robot("point_robot").chain, sj.MPCConfig(num_particles=16, horizon=4), task=sj.storm_reacher_costs())

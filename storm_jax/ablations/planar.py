@@ -5,7 +5,7 @@
     episodes = run_planar(config, seeds=range(20))              # kinematic closed loop, batched
     print(planar_summary(episodes))                             # success, time, length, jerk
 
-The robot is `storm_jax.load_point_robot()`: two perpendicular slides x, y in [-1, 1] m, whose
+The robot is `storm_jax.load_robot("point_robot").chain`: two perpendicular slides x, y in [-1, 1] m, whose
 end-effector "point" is at (x, y, 0). It is acceleration controlled through the same `make_mpc` /
 `mpc_step` as the Panda, with the goal cost `GoalPoseCost(orientation_weight=0)` (goal position
 [x, y, 0]) and an `EndEffectorObstacleCost` on the exact signed distance to the obstacles (discs and
@@ -29,7 +29,7 @@ from storm_jax.config import MPCConfig
 from storm_jax.controller import make_mpc
 from storm_jax.costs.obstacles import EndEffectorObstacleCost
 from storm_jax.costs.terms import GoalPoseCost, JointBoundsCost, StopCost
-from storm_jax.robot.robot import load_point_robot
+from storm_jax.robot.robot import load_robot
 from storm_jax.sampling import SamplerConfig
 from storm_jax.tasks.reach import ReachTask, make_goal
 from storm_jax.world import Box, Sphere, World, world_signed_distance
@@ -191,7 +191,7 @@ def planar_loop(config: MPCConfig, reach_task: ReachTask, num_steps: int, keep_p
     reuses the compiled loop."""
     from storm_jax.sim import LoopConfig, make_closed_loop, make_kinematic_plant
 
-    chain = load_point_robot()
+    chain = load_robot("point_robot").chain
     controller = make_mpc(chain, config, reach_task)
     plant = make_kinematic_plant(chain, config.control_dt)
     return make_closed_loop(controller, plant, LoopConfig(num_steps=num_steps, log_top_paths=keep_paths))

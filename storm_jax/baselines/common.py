@@ -8,7 +8,7 @@ vmaps the controller's step over worlds. All arrays are float32.
 The controller object (`BaselineController`) has the fields `storm_jax.sim.make_closed_loop` reads
 of a controller: `chain`, `task`, `config` (with `control_dt` and `info`), `init(state,
 task_params, key, weights=None, temperature=None)` and the jitted `mpc_step(state, params) ->
-(JointCommand, params, StepInfo)` (the name is the loop's; a baseline plans nothing). Its params
+(JointState, params, StepInfo)` (the name is the loop's; a baseline plans nothing). Its params
 (`BaselineParams`) hold the goal and the gains as data, so a new goal or new gains never
 recompile.
 """
@@ -52,7 +52,7 @@ class BaselineController(NamedTuple):
     """
 
     init: Callable  # (state, goal, key, weights=None, temperature=None) -> BaselineParams (checked)
-    step: Callable  # (state, params) -> (JointCommand, BaselineParams, StepInfo): checks, then mpc_step
+    step: Callable  # (state, params) -> (JointState, BaselineParams, StepInfo): checks, then mpc_step
     mpc_step: Callable  # the same, jitted, no checks (vmap it over worlds)
     with_gains: Callable  # (params, gains={name: value} or a gains pytree) -> BaselineParams (checked)
     default_gains: Callable  # () -> the config's gains as a float32 pytree
@@ -304,7 +304,7 @@ def check_key(key) -> jax.Array:
 def make_entry_points(name: str, chain: KinematicChain, task: ReachTask, config, default_gains_object,
                       positive_gains: tuple[str, ...], raw_step: Callable) -> BaselineController:
     """The BaselineController around a controller's unchecked per-world step
-    `raw_step(state, goal, gains) -> (JointCommand)`: init / with_gains / step with their checks,
+    `raw_step(state, goal, gains) -> (JointState)`: init / with_gains / step with their checks,
     and the jitted mpc_step."""
     from storm_jax.controller import StepInfo, check_state, traced_inputs
 

@@ -22,12 +22,12 @@ geometric Jacobian [6, dof] (storm_jax.robot.kinematics), M(q) the MJX mass matr
                                                            inverse: tau_posture adds no task acceleration
     qdd = M^-1 tau                                         (gravity and Coriolis c(q, qd) are compensated: below)
 
-**What the plant applies.** The OSC is torque-level, the plant's interface is a JointCommand, so
+**What the plant applies.** The OSC is torque-level, the plant's interface is a JointState, so
 the controller hands over the joint acceleration its torque produces, qdd = M^-1 tau, after the
 limits of `common.limited_velocity` (by one factor for all joints, direction kept: the next
 velocity within velocity_fraction x the velocity limits, no joint accelerating faster than
 max_acceleration; per joint: a joint that has to brake to stop before its position limit), as
-JointCommand(q + qd dt + qdd dt^2 / 2, qd + qdd dt, qdd): the exact constant-acceleration motion
+JointState(q + qd dt + qdd dt^2 / 2, qd + qdd dt, qdd): the exact constant-acceleration motion
 over the period. The MJX plant with its computed-torque feedforward (TrackingConfig.feedforward=
 True, the default) then applies, at every 2 ms simulator step,
 
@@ -76,7 +76,7 @@ from storm_jax.baselines.common import (
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.kinematics import frames, jacobian_from_frames
 from storm_jax.tasks.reach import ReachTask
-from storm_jax.types import JointCommand, RobotState
+from storm_jax.types import JointState
 
 
 @struct.dataclass
@@ -205,13 +205,13 @@ def make_osc(robot, config: OSCConfig = OSCConfig(), task: ReachTask | None = No
     velocity_limits = config.velocity_fraction * np.asarray(chain.velocity_limits, np.float32)
     accelerations = acceleration_limits(chain, config.max_acceleration)
 
-    def raw_step(state: RobotState, goal, gains: OSCGains) -> JointCommand:
+    def raw_step(state: JointState, goal, gains: OSCGains) -> JointState:
         q, qd = state.joint_positions, state.joint_velocities
         _, acceleration = osc_torque(chain, mass_matrix(q), q, qd, goal, gains, config.limit_margin)
         box = position_limit_box(q, chain.lower_limits, chain.upper_limits, accelerations, dt)
         velocity = limited_velocity(qd, qd + dt * acceleration, box, velocity_limits, accelerations * dt)
         acceleration = (velocity - qd) / dt
-        return JointCommand(q + dt * qd + 0.5 * dt * dt * acceleration, velocity, acceleration)
+        return JointState(q + dt * qd + 0.5 * dt * dt * acceleration, velocity, acceleration)
 
     controller = make_entry_points("osc", chain, task, config, config.gains, POSITIVE_GAINS, raw_step)
     return controller._replace(mass_matrix=mass_matrix)

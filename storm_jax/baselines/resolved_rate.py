@@ -24,7 +24,7 @@ Each control step, from the measured state (q, qd) only (no plan, no memory):
    then the change from the measured velocity to max acceleration x control_dt (the chain's
    acceleration limits, capped at `max_acceleration`, 5 rad/s^2 like MPCConfig's).
 
-The command is the MPC's form: JointCommand(q + control_dt qd_next, qd_next, (qd_next - qd) /
+The command is the MPC's form: JointState(q + control_dt qd_next, qd_next, (qd_next - qd) /
 control_dt). The kinematic plant executes qd_next for a period (the command becomes the state);
 the MJX plant's joint impedance tracks the reference interpolated from the previous command to
 this one, with M(q) qdd as feedforward (storm_jax.sim.plant), exactly as it tracks the MPC.
@@ -60,7 +60,7 @@ from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.kinematics import pose_and_jacobian
 from storm_jax.robot.robot import as_robot
 from storm_jax.tasks.reach import ReachTask
-from storm_jax.types import JointCommand, RobotState
+from storm_jax.types import JointState
 
 
 @struct.dataclass
@@ -153,11 +153,11 @@ def make_resolved_rate(robot, config: ResolvedRateConfig = ResolvedRateConfig(),
     velocity_limits = config.velocity_fraction * np.asarray(chain.velocity_limits, np.float32)
     accelerations = acceleration_limits(chain, config.max_acceleration)
 
-    def raw_step(state: RobotState, goal, gains: ResolvedRateGains) -> JointCommand:
+    def raw_step(state: JointState, goal, gains: ResolvedRateGains) -> JointState:
         q, qd = state.joint_positions, state.joint_velocities
         box = position_limit_box(q, chain.lower_limits, chain.upper_limits, accelerations, dt)
         desired = resolved_rate_velocity(chain, q, goal, gains, config.limit_margin, box)
         velocity = limited_velocity(qd, desired, box, velocity_limits, accelerations * dt)
-        return JointCommand(q + dt * velocity, velocity, (velocity - qd) / dt)
+        return JointState(q + dt * velocity, velocity, (velocity - qd) / dt)
 
     return make_entry_points("resolved_rate", chain, task, config, config.gains, POSITIVE_GAINS, raw_step)

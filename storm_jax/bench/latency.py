@@ -28,7 +28,7 @@ from storm_jax.costs.terms import (
     PostureCost,
     SmoothnessCost,
     StopCost,
-    reacher_costs,
+    storm_reacher_costs,
 )
 from storm_jax.sim.kinematic import make_kinematic_plant
 
@@ -50,7 +50,7 @@ def cost_stack(name: str) -> tuple:
         return (GoalPoseCost(), StopCost(), JointBoundsCost(), ManipulabilityCost(), PostureCost(weight=1.0),
                 SmoothnessCost(weight=0.01), EndEffectorVelocityCost(weight=1.0))
     if name == "reacher":
-        return reacher_costs()
+        return storm_reacher_costs()
     if name in ("collision", "collision_exact", "all"):
         # Self-collision (the learned net, or the exact sphere check) and the table-top scene of
         # experiments/obstacles.py as a primitive world, on top of STORM's set ("collision*") or of
@@ -64,7 +64,7 @@ def cost_stack(name: str) -> tuple:
         world = WorldCollisionCost(world=World(boxes=(Box((0.45, -0.25, 0.15), (0.08, 0.08, 0.15)),
                                                       Box((0.45, 0.25, 0.15), (0.08, 0.08, 0.15))),
                                                table_height=0.0))
-        base = cost_stack("full") if name == "all" else reacher_costs()
+        base = cost_stack("full") if name == "all" else storm_reacher_costs()
         return base + (self_collision, world)
     raise ValueError(f"unknown cost stack {name!r}: pose, full, reacher, collision, collision_exact or all")
 
@@ -122,7 +122,7 @@ def initial_problem(controller, start, goal, batch, seed):
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), state)
     params = sj.stack_problems([params] * batch)
     keys = jax.random.split(jax.random.key(seed), batch)
-    return sj.RobotState(*states), params.replace(task_params=goal, key=keys)
+    return sj.JointState(*states), params.replace(task_params=goal, key=keys)
 
 
 class FeedbackLoop:
@@ -158,7 +158,7 @@ class FeedbackLoop:
 
     def _execute(self, command):
         self.plant_state = self.advance(self.plant_state, command)
-        self.state = sj.RobotState(self.plant_state.qpos, self.plant_state.qvel, command.joint_accelerations)
+        self.state = sj.JointState(self.plant_state.qpos, self.plant_state.qvel, command.joint_accelerations)
 
     def call(self, k: int) -> float:
         """Step k of the loop (goal k); returns its wall time [s] (the step and the wait only)."""

@@ -13,7 +13,7 @@ from storm_jax.costs.terms import (
     StopCost,
     ToolAxisCost,
     costs_from_dict,
-    reacher_costs,
+    storm_reacher_costs,
 )
 from storm_jax.costs.obstacles import EndEffectorObstacleCost
 from storm_jax.costs.collision import (

@@ -287,7 +287,7 @@ BUILTIN_COSTS = {cls.name: cls for cls in (GoalPoseCost, StopCost, JointBoundsCo
                                            ToolAxisCost)}
 
 
-def reacher_costs() -> tuple[CostTerm, ...]:
+def storm_reacher_costs() -> tuple[CostTerm, ...]:
     """STORM's Franka reacher terms: pose 100 / 25 (STORM: 15), stop 100, bounds 1000, manipulability 30."""
     return (GoalPoseCost(), StopCost(), JointBoundsCost(), ManipulabilityCost())
 

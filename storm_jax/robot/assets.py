@@ -1,5 +1,5 @@
 """Where the robot descriptions shipped with storm_jax live (the shortcuts that load them,
-`load_panda` and its kind, are in `storm_jax.robot.robot`).
+`load_robot` and its kind, are in `storm_jax.robot.robot`).
 
 The repository keeps them in its top-level `robots/` folder; an installed wheel carries the same
 files as `storm_jax/robots/` (pyproject.toml maps one onto the other), so `robots_dir()` finds

@@ -328,23 +328,4 @@ def as_robot(robot, owner: str) -> Robot:
     raise TypeError(f"{owner} takes a Robot (load_robot(...)) or a KinematicChain, got {type(robot).__name__}")
 
 
-def _shipped_chain(name: str, end_effector_link: str | None = None, **kwargs) -> KinematicChain:
-    return load_robot(name, end_effector_link=end_effector_link, **kwargs).chain
-
-
-def load_panda(end_effector_link: str = "panda_tcp", **kwargs) -> KinematicChain:
-    """The Franka Panda arm's chain (7 joints); `load_robot("franka_panda")` gives the whole robot."""
-    return _shipped_chain("franka_panda", end_effector_link, **kwargs)
-
-
-def load_point_robot(**kwargs) -> KinematicChain:
-    """The 2-D holonomic point robot's chain (two slides) of the paper's Fig. 3."""
-    return _shipped_chain("point_robot", **kwargs)
-
-
-def load_planar_arm(**kwargs) -> KinematicChain:
-    """A 3-link planar arm with a slide, used by the tests to show nothing is Panda-specific."""
-    return _shipped_chain("planar_arm", **kwargs)
-
-
-__all__ = ["Robot", "SHIPPED_ROBOTS", "as_robot", "load_planar_arm", "load_panda", "load_point_robot", "load_robot"]
+__all__ = ["Robot", "SHIPPED_ROBOTS", "as_robot", "load_robot"]

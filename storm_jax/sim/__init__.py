@@ -15,7 +15,7 @@ step_batch / observe_batch for a leading world axis); the loop above is this, st
     params = controller.init(storm_jax.make_state(q0), goal, jax.random.key(0))
     for _ in range(100):
         seen = plant.observe(state)                             # Observation: joints, torques, contacts, sensors
-        measured = RobotState(seen.joint_positions, seen.joint_velocities, seen.joint_accelerations)
+        measured = JointState(seen.joint_positions, seen.joint_velocities, seen.joint_accelerations)
         command, params, info = controller.step(measured, params)
         state = plant.step(state, command)                      # one control period
     # jit the two calls (jax.jit(plant.step)) for speed; PerturbedPlant(plant, errors) adds latency / noise
@@ -67,20 +67,18 @@ from storm_jax.sim.perception import (
     tracked_obstacle_update,
 )
 from storm_jax.sim.scene import (
-    Box,
     MovingObstacle,
     SceneConfig,
-    Sphere,
     build_model,
     build_spec,
     scene_xml,
 )
 
 __all__ = [
-    "Box", "ClosedLoop", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog",
+    "ClosedLoop", "CollisionDepths", "ConfigurationChecker", "ContactSummary", "EpisodeLog",
     "KinematicPlant", "KinematicState", "LoopConfig", "MjxPlant", "MjxState", "MovingObstacle", "MujocoPlant",
     "MujocoState", "Observation", "PERTURBATION_FIELDS", "Perturbations", "PerturbedPlant", "PerturbedState", "Plant",
-    "SceneConfig", "Sphere", "TrackingConfig", "advance_mujoco", "ball_observation", "build_model", "build_spec",
+    "SceneConfig", "TrackingConfig", "advance_mujoco", "ball_observation", "build_model", "build_spec",
     "camera_cloud", "compose_updates", "episode_metrics", "finite_difference_jerk", "joint_reference",
     "learned_perception_update", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant",
     "moving_obstacle_path", "path_length", "perception_update", "plant_sensors", "pose_errors", "ray_cast",

@@ -42,7 +42,7 @@ from storm_jax.sim.interface import Plant
 from storm_jax.sim.kinematic import KinematicPlant
 from storm_jax.sim.perturbed import ACCELERATION_ESTIMATES, PERTURBATION_FIELDS, Perturbations, PerturbedPlant
 from storm_jax.sim.plant import check_joint_array
-from storm_jax.types import Array, RobotState
+from storm_jax.types import Array, JointState
 from storm_jax.validation import check_int
 
 
@@ -187,7 +187,7 @@ CONTROLLER_CONFIG_FIELDS = ("control_dt", "info")
 def check_controller(controller) -> None:
     """A TypeError unless `controller` is a Controller (make_mpc) or an object with what the loop
     uses: `chain`, `task`, `config.control_dt`, `config.info`, `init(state, task_params, key,
-    weights=None, temperature=None)` and `mpc_step(state, params) -> (JointCommand, params,
+    weights=None, temperature=None)` and `mpc_step(state, params) -> (JointState, params,
     StepInfo)` (vmapped over worlds; the log's cost is `info.total_cost`, None allowed)."""
     if isinstance(controller, Controller):
         return
@@ -212,7 +212,7 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
 
     task_update: optional `(step, state, task_params) -> task_params`, traced into the loop and
         applied before every controller call (step: [] int32 control step; state: the measured
-        RobotState of one world): task parameters that follow the plant, e.g. a perceived target.
+        JointState of one world): task parameters that follow the plant, e.g. a perceived target.
         A plant that measures more than the joints (a tray scene's ball, a moving obstacle, camera
         clouds: `storm_jax.sim.plant.plant_sensors`) calls it as `(step, state, task_params,
         observation)`; the cameras cast only then, and only on their frame steps.
@@ -253,7 +253,7 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
             plant_state, params = carry
             index, step_params = inputs
             seen = perturbed.observe_batch(plant_state)
-            state = RobotState(seen.joint_positions, seen.joint_velocities, seen.joint_accelerations)
+            state = JointState(seen.joint_positions, seen.joint_velocities, seen.joint_accelerations)
             if step_params is not None:
                 params = params.replace(task_params=step_params)
             if task_update is not None:

@@ -3,7 +3,7 @@
     plant = make_kinematic_plant(chain, control_dt)         # or make_plant(robot, dt), MujocoPlant(...)
     state = plant.reset(q0)                                   # q0 [dof]
     seen = plant.observe(state)                               # Observation of [dof] arrays
-    state = plant.step(state, command)                        # one control period, a JointCommand [dof]
+    state = plant.step(state, command)                        # one control period, a JointState [dof]
     states = plant.reset_batch(starts)                        # the same with a leading world axis
     states = plant.step_batch(states, commands)               # [worlds, dof] ...
 
@@ -22,7 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from storm_jax.types import Array, JointCommand
+from storm_jax.types import Array, JointState
 
 
 class ContactSummary(NamedTuple):
@@ -59,18 +59,18 @@ class Observation(NamedTuple):
     joint_positions: Array  # [dof]
     joint_velocities: Array  # [dof]
     joint_accelerations: Array  # [dof]
-    command: JointCommand  # [dof] each
+    command: JointState  # [dof] each
     torques: Array  # [dof]
     contacts: ContactSummary  # [] each
     sensors: dict | None = None
 
 
-def at_rest(joint_positions, joint_velocities=None) -> JointCommand:
+def at_rest(joint_positions, joint_velocities=None) -> JointState:
     """The command that holds q [..., dof] (with qd, default 0, and no acceleration): what a plant
     has 'executed' at reset, the start of its first period's reference."""
     q = jnp.asarray(joint_positions, jnp.float32)
     qd = jnp.zeros_like(q) if joint_velocities is None else jnp.asarray(joint_velocities, jnp.float32)
-    return JointCommand(q, qd, jnp.zeros_like(q))
+    return JointState(q, qd, jnp.zeros_like(q))
 
 
 def _leading(tree):
@@ -87,7 +87,7 @@ class Plant:
 
     reset(joint_positions [dof], joint_velocities=None [dof], key=None) -> state: the plant at rest
         at q (or moving at qd); key: its sensors' noise (default key(0)).
-    step(state, command: JointCommand of [dof]) -> state: one control period tracking `command`.
+    step(state, command: JointState of [dof]) -> state: one control period tracking `command`.
     observe(state) -> Observation.
     reset_batch / step_batch / observe_batch: the same with a leading [worlds] axis on every
         argument and result (keys: [worlds] PRNG keys or None); the worlds of a batch are stepped
@@ -104,7 +104,7 @@ class Plant:
     def reset(self, joint_positions, joint_velocities=None, key=None):
         return _first(self.reset_batch(_leading(joint_positions), _leading(joint_velocities), _leading(key)))
 
-    def step(self, state, command: JointCommand):
+    def step(self, state, command: JointState):
         return _first(self.step_batch(_leading(state), _leading(command)))
 
     def observe(self, state) -> Observation:
@@ -113,7 +113,7 @@ class Plant:
     def reset_batch(self, joint_positions, joint_velocities=None, keys=None):
         return jax.vmap(self.reset)(joint_positions, joint_velocities, keys)
 
-    def step_batch(self, states, commands: JointCommand):
+    def step_batch(self, states, commands: JointState):
         return jax.vmap(self.step)(states, commands)
 
     def observe_batch(self, states) -> Observation:
@@ -125,10 +125,10 @@ def sensor_key(key):
     return jax.random.key(0) if key is None else key
 
 
-def simulate_commands(plant: Plant, start_positions, commands: JointCommand, start_velocities=None):
+def simulate_commands(plant: Plant, start_positions, commands: JointState, start_velocities=None):
     """Open loop (no controller): one world of a JAX plant tracking a given command sequence.
 
-    commands: JointCommand of [steps, dof] arrays, one per control period. Returns
+    commands: JointState of [steps, dof] arrays, one per control period. Returns
     (joint_positions [steps, dof], joint_velocities [steps, dof], ContactSummary of [steps]) at the
     end of each period. Jit-able (wrap in jax.jit with `plant` closed over).
     """

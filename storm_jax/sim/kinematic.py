@@ -32,7 +32,7 @@ import numpy as np
 
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.sim.interface import Observation, Plant, at_rest, no_contacts, sensor_key
-from storm_jax.types import JointCommand
+from storm_jax.types import JointState
 
 
 class KinematicState(NamedTuple):
@@ -41,7 +41,7 @@ class KinematicState(NamedTuple):
 
     qpos: jnp.ndarray
     qvel: jnp.ndarray
-    command: JointCommand
+    command: JointState
     step: jnp.ndarray
     key: jnp.ndarray
 
@@ -61,8 +61,8 @@ class KinematicPlant(Plant):
         return KinematicState(command.joint_positions, command.joint_velocities, command, jnp.zeros((), jnp.int32),
                               sensor_key(key))
 
-    def step(self, state: KinematicState, command: JointCommand) -> KinematicState:
-        """One control period: the command's velocity (a JointCommand of [dof]) executed with the gain."""
+    def step(self, state: KinematicState, command: JointState) -> KinematicState:
+        """One control period: the command's velocity (a JointState of [dof]) executed with the gain."""
         velocity = self.velocity_gain * command.joint_velocities
         return KinematicState(state.qpos + self.control_dt * velocity, velocity, command, state.step + 1, state.key)
 

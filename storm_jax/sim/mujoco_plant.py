@@ -28,7 +28,7 @@ import numpy as np
 from storm_jax.sim.interface import ContactSummary, Observation, Plant, at_rest
 from storm_jax.sim.plant import (MjxPlant, ball_start_position, check_joint_array, joint_reference,
                                  place_moving_obstacle)
-from storm_jax.types import JointCommand
+from storm_jax.types import JointState
 
 
 class MujocoState(NamedTuple):
@@ -39,7 +39,7 @@ class MujocoState(NamedTuple):
     qvel: jnp.ndarray
     torques: jnp.ndarray
     slot: jnp.ndarray
-    command: JointCommand
+    command: JointState
     contacts: ContactSummary
 
 
@@ -70,8 +70,8 @@ class MujocoPlant(Plant):
         rows = []
         for world, slot in enumerate(np.asarray(slots)):
             data = self._data[int(slot)]
-            contacts = advance_mujoco(self.plant, data, JointCommand(*(x[world] for x in previous)),
-                                      JointCommand(*(x[world] for x in command)))
+            contacts = advance_mujoco(self.plant, data, JointState(*(x[world] for x in previous)),
+                                      JointState(*(x[world] for x in command)))
             rows.append((data.qpos.astype(np.float32), data.qvel.astype(np.float32),
                          data.actuator_force.astype(np.float32), np.float32(contacts.self_penetration),
                          np.float32(contacts.scene_penetration), np.int32(contacts.num_contacts)))
@@ -87,7 +87,7 @@ class MujocoPlant(Plant):
         return MujocoState(q, qd, jnp.zeros_like(q), slots, command,
                            ContactSummary(zero, zero, jnp.zeros(worlds, jnp.int32)))
 
-    def step_batch(self, states: MujocoState, commands: JointCommand) -> MujocoState:
+    def step_batch(self, states: MujocoState, commands: JointState) -> MujocoState:
         worlds, dof = states.qpos.shape
         vectors = jax.ShapeDtypeStruct((worlds, dof), jnp.float32)
         scalars = jax.ShapeDtypeStruct((worlds,), jnp.float32)
@@ -128,11 +128,11 @@ def _contact_summary_mujoco(plant: MjxPlant, data: mujoco.MjData) -> ContactSumm
                           int(np.sum(dist < 0)))
 
 
-def advance_mujoco(plant: MjxPlant, data: mujoco.MjData, previous: JointCommand, command: JointCommand) -> ContactSummary:
+def advance_mujoco(plant: MjxPlant, data: mujoco.MjData, previous: JointState, command: JointState) -> ContactSummary:
     """`MjxPlant.step` in plain MuJoCo (float64, in place on `data`); commands as numpy [dof]."""
     model = plant.model
-    previous = JointCommand(*(np.asarray(x, np.float64) for x in previous))
-    command = JointCommand(*(np.asarray(x, np.float64) for x in command))
+    previous = JointState(*(np.asarray(x, np.float64) for x in previous))
+    command = JointState(*(np.asarray(x, np.float64) for x in command))
     stiffness, damping = plant.stiffness.astype(np.float64), plant.damping.astype(np.float64)
     inertial, padded = np.zeros(model.nv), np.zeros(model.nv)
     dof = plant.dof

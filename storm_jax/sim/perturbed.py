@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from storm_jax.sim.interface import Observation, Plant, at_rest
-from storm_jax.types import Array, JointCommand
+from storm_jax.types import Array, JointState
 
 ACCELERATION_ESTIMATES = ("command", "finite_difference", "zero")
 PERTURBATION_FIELDS = ("velocity_gain", "latency_steps", "velocity_noise", "acceleration_estimate")
@@ -73,8 +73,8 @@ class PerturbedState(NamedTuple):
     """A batch of the wrapper's worlds (leading [worlds] axis on every field)."""
 
     plant: Any  # the wrapped plant's state
-    executed: JointCommand  # [worlds, dof] the command executed in the last period (before the gain)
-    pending: JointCommand  # [worlds, buffer, dof] issued, not yet executed, oldest first
+    executed: JointState  # [worlds, dof] the command executed in the last period (before the gain)
+    pending: JointState  # [worlds, buffer, dof] issued, not yet executed, oldest first
     noise_key: Array  # [worlds] PRNG keys of the velocity noise
     noise: Array  # [worlds, dof] the standard normal draw of the current observation (zeros: no noise)
     last_velocity: Array  # [worlds, dof] the velocity observed one period earlier (finite_difference)
@@ -114,7 +114,7 @@ class PerturbedPlant(Plant):
             return velocity
         return velocity + self.perturbations.velocity_noise[:, None] * noise
 
-    def step_batch(self, states: PerturbedState, commands: JointCommand) -> PerturbedState:
+    def step_batch(self, states: PerturbedState, commands: JointState) -> PerturbedState:
         errors = self.perturbations
         last_velocity = states.last_velocity
         if "finite_difference" in errors.estimates:  # static: only then the velocity before the period

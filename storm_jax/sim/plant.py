@@ -2,7 +2,7 @@
 
     plant = make_plant(robot, control_dt=0.02)          # robot = load_robot("franka_panda")
     state = plant.reset(q0)                             # MjxState (mjx.Data inside), jit/vmap-able
-    state = plant.step(state, command)                  # one control period (a JointCommand [dof])
+    state = plant.step(state, command)                  # one control period (a JointState [dof])
     seen = plant.observe(state)                         # Observation: joints, torques, contacts, sensors
     states = plant.step_batch(states, commands)         # a batch of worlds (storm_jax.sim.Plant)
 
@@ -45,7 +45,7 @@ from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.robot import Robot
 from storm_jax.sim.interface import ContactSummary, Observation, Plant, at_rest, no_contacts, sensor_key
 from storm_jax.sim.scene import BALL_BODY, MOVING_BODY, TRAY_BODY, SceneConfig, build_model
-from storm_jax.types import JointCommand
+from storm_jax.types import JointState
 
 INTERPOLATIONS = ("linear", "hold")
 
@@ -89,7 +89,7 @@ def check_ray_geoms(model: mujoco.MjModel) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class TrackingConfig:
-    """How the plant turns a JointCommand into a joint reference over one control period.
+    """How the plant turns a JointState into a joint reference over one control period.
 
     interpolation: "linear": q_ref and qd_ref move linearly from the previous command to the new
         one over the period, reaching the new one at its end (a continuous reference, like a
@@ -113,7 +113,7 @@ class MjxState(NamedTuple):
     int32 and the sensors' key."""
 
     data: Any  # mjx.Data
-    command: JointCommand
+    command: JointState
     contacts: ContactSummary
     step: jnp.ndarray
     key: jnp.ndarray
@@ -168,7 +168,7 @@ class MjxPlant(Plant):
         data = mjx.forward(self.mjx_model, place_moving_obstacle(self, data))
         return MjxState(data, command, no_contacts(), jnp.zeros((), jnp.int32), sensor_key(key))
 
-    def step(self, state: MjxState, command: JointCommand) -> MjxState:
+    def step(self, state: MjxState, command: JointState) -> MjxState:
         """Runs one control period (`substeps` MJX steps) from the last command to `command`."""
         mjx = _import_mjx()
         model = self.mjx_model
@@ -286,7 +286,7 @@ def check_joint_array(plant: Plant, values, name: str, batched: bool = False) ->
     return array.astype(np.float32)
 
 
-def joint_reference(plant: MjxPlant, previous: JointCommand, command: JointCommand, substep):
+def joint_reference(plant: MjxPlant, previous: JointState, command: JointState, substep):
     """(q_ref, qd_ref, qdd_ref), each [dof], for substep `substep` (0-based) of a control period.
 
     The reference is the one for the substep's start time, `substep / substeps` of the way: the

@@ -3,7 +3,7 @@ and what the closed loop logs and measures of it.
 
     class ReachTask(Task): ...                     # storm_jax/tasks/reach.py
     controller = make_mpc(robot, MPCConfig(), task=ReachTask())
-    params = controller.init(state, task.params(...), key)   # task parameters: data, not config
+    params = controller.init(state, make_goal(robot, ...), key)   # task parameters: data, not config
 
 The controller never looks inside the task parameters: it hands them to the task's cost terms
 (`term(rollout, task_params, chain)`), carries them from call to call in `MPCParams.task_params`,

@@ -1,7 +1,7 @@
 """Reaching: drive the end-effector to a pose (and keep clear of obstacles, when the task's costs say so).
 
     task = ReachTask()                                           # STORM's reacher terms
-    task = ReachTask(costs=reacher_costs() + (WorldCollisionCost(),))   # a collision scene
+    task = ReachTask(costs=storm_reacher_costs() + (WorldCollisionCost(),))   # a collision scene
     goal = make_goal(chain, position=[0.5, 0.0, 0.4], quaternion=[0, 1, 0, 0], world=make_world(...))
     params = make_mpc(robot, config, task).init(state, goal, key)
 
@@ -19,7 +19,7 @@ import numpy as np
 from flax import struct
 
 from storm_jax.costs.base import CostTerm
-from storm_jax.costs.terms import PostureCost, default_min_manipulability, reacher_costs
+from storm_jax.costs.terms import PostureCost, default_min_manipulability, storm_reacher_costs
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.robot import as_robot
 from storm_jax.tasks.base import Task, concrete
@@ -107,7 +107,7 @@ def ik_posture(robot, goal: Goal, near, key=None, config=None) -> Goal:
     if config is None:
         # a robot without collision spheres: no path check
         path_samples = 0 if robot.spheres_file is None else IK_PATH_SAMPLES
-        config = IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN * default_min_manipulability(reacher_costs()),
+        config = IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN * default_min_manipulability(storm_reacher_costs()),
                           path_samples=path_samples, spheres_file=robot.spheres_file)
     key = jax.random.key(0) if key is None else key
     solution = solve_ik(chain, np.asarray(goal.position), np.asarray(goal.quaternion), near, key, config)
@@ -115,14 +115,14 @@ def ik_posture(robot, goal: Goal, near, key=None, config=None) -> Goal:
 
 
 def reach_costs() -> tuple[CostTerm, ...]:
-    """ReachTask's default terms: `reacher_costs()` and PostureCost(weight=300).
+    """ReachTask's default terms: `storm_reacher_costs()` and PostureCost(weight=300).
 
     The posture term pulls toward the goal's IK posture (make_goal(..., posture_near=q)): a strong
     pull to one IK branch keeps the arm out of the local minima where the position is reached with
     the wrist on the wrong side (docs/decisions.md has the weights measured). Goals without a
     posture (posture_weight 0) are unaffected.
     """
-    return reacher_costs() + (PostureCost(weight=300.0),)
+    return storm_reacher_costs() + (PostureCost(weight=300.0),)
 
 
 def ik_postures(robot, goals, near, seed: int = 0, config=None) -> list[Goal]:
@@ -194,11 +194,6 @@ class ReachTask(Task):
 
     def check_params(self, chain: KinematicChain, params) -> Goal:
         return check_goal(chain, params)
-
-    def params(self, chain: KinematicChain, position, quaternion=None, posture=None, world=None,
-               voxel_sdf=None, velocity=None, scene_code=None) -> Goal:
-        """The task parameters (a checked Goal), as `make_goal`."""
-        return make_goal(chain, position, quaternion, posture, world, voxel_sdf, velocity, scene_code=scene_code)
 
     def target_position(self, params: Goal):
         return params.position
