@@ -161,7 +161,10 @@ def test_core_dependencies_are_minimal_and_dev_holds_every_extra():
 
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     names = [requirement.split(">")[0].split("<")[0].split("=")[0] for requirement in project["dependencies"]]
-    assert names == ["numpy", "jax", "jaxlib", "flax", "yourdfpy", "optax"]
+    assert names == ["numpy", "jax", "jaxlib", "flax", "yourdfpy", "optax", "orbax-checkpoint"]
+    # the last is no package the core imports: only a cap on flax's own dependency (an upper bound alone)
+    cap = project["dependencies"][-1]
+    assert cap.startswith("orbax-checkpoint<") and ">" not in cap and "=" not in cap.replace("<=", "<"), cap
     extras = project["optional-dependencies"]
     for extra in ("sim", "experiments", "docs"):
         missing = [requirement for requirement in extras[extra] if requirement not in extras["dev"]]
