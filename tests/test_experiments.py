@@ -62,6 +62,7 @@ def reach_run(tmp_path_factory):
     return out, printed
 
 
+@pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)
 def test_reach_writes_results_plot_and_a_readable_recording(reach_run):
     out, printed = reach_run
     results = json.loads((out / "results.json").read_text())
@@ -83,6 +84,7 @@ def test_reach_writes_results_plot_and_a_readable_recording(reach_run):
     assert check.returncode == 0, check.stdout + check.stderr
 
 
+@pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)
 def test_reach_is_reproducible_from_the_seed(reach_run, tmp_path):
     """The same seed in chunks of 3 instead of 2 (another compile, other padding): the same goals and outcomes."""
     run_in_process("reach.py", *REACH_ARGS, "--chunk-size", "3", "--no-progress", "--output", tmp_path)
@@ -113,6 +115,7 @@ def test_benchmark_writes_goal_sets_and_one_run_per_set_and_plant(tmp_path):
     assert "held to end" in printed
 
 
+@pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)
 def test_sweep_on_two_host_devices_writes_csv_and_plot(tmp_path):
     out = tmp_path / "sweep"
     flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
@@ -289,6 +292,7 @@ def test_every_other_readme_python_block_runs():
             exec(compile(code, f"docs ({section})", "exec"), {})  # each block on its own, as written
 
 
+@pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)
 def test_obstacles_script_writes_its_table_plot_and_recording(tmp_path):
     """One scene, the collision cost set, one short episode: the script runs and records clearance
     and contact for the scene it built (the MJX closed-loop property is tests/test_sim.py's)."""
@@ -326,6 +330,7 @@ def test_obstacles_moving_target_goes_into_a_block_and_out():
     assert len({tuple(np.round(p[0], 4)) for p in paths}) == 3  # a different offset per episode
 
 
+@pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)
 def test_track_script_writes_its_table_plot_and_recording(tmp_path):
     """Two paths x two modes at tiny size through one compiled MJX loop: rows, PNG, recording."""
     printed = run_in_process("track.py", "--paths", "circle", "steps", "--modes", "prediction, noise",
@@ -346,6 +351,7 @@ def test_track_script_writes_its_table_plot_and_recording(tmp_path):
     assert "compiling the closed loop, then running circle, prediction, noise (1 episodes) ..." in printed
 
 
+@pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)
 def test_orient_script_writes_its_table_and_plot(tmp_path):
     printed = run_in_process("orient.py", "--episodes", "1", "--dwell", "0.3", "--particles", "16", "--horizon", "6",
                "--iterations", "1", *SAMPLING_ONLY, "--rerun", "--output", str(tmp_path))

@@ -78,6 +78,7 @@ def test_save_load_roundtrip_and_errors(tmp_path):
         load_self_collision_net(tmp_path / "bad.npz")
 
 
+@pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)
 def test_training_script_quick_run():
     """The training script end to end on a tiny data set (--quick writes no files)."""
     import subprocess

@@ -41,7 +41,7 @@ def test_notebooks_are_committed_without_outputs():
         assert "xla_cpu_use_fusion_emitters" in notebook.cells[1].source
 
 
-@pytest.mark.slow  # ~1-1.5 min each on 2 cores: CI runs the slow tier as its own step (.ci/run)
+@pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)
 @pytest.mark.parametrize("name", list(EXPECTED))
 def test_notebook_runs_at_tiny_size(name, tmp_path, monkeypatch):
     output = tmp_path / "tables"

@@ -533,6 +533,7 @@ def test_episode_metrics_and_summary_on_a_synthetic_log(chain):
     assert summary["max_self_penetration"] == pytest.approx(0.004)
 
 
+@pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)
 def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(robot, chain, start):
     """Two blocks on the table between the start and the goals (the experiments/obstacles.py
     scene). Without a collision cost the controller's own plan runs through them (the control
@@ -587,7 +588,7 @@ def test_closed_loop_never_penetrates_an_obstacle_between_start_and_goal(robot, 
     assert (final < 0.15).sum() >= 2, final  # ... and most went around the blocks, not stopped in front
 
 
-@pytest.mark.parametrize("which", ["kinematic", "mjx"])
+@pytest.mark.parametrize("which", ["kinematic", pytest.param("mjx", marks=pytest.mark.slow)])
 def test_a_hand_written_loop_over_the_plant_interface_is_the_closed_loop(which, controller, plant, start, reach_goals):
     # The loop of storm_jax.sim's docstring, one world and 10 steps by hand: controller.step +
     # plant.step + plant.observe gives the closed loop's log (vmapped there: float32 noise only).

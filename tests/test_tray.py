@@ -175,6 +175,7 @@ def test_task_checks(panda):
     assert schedule.position.shape == (6, 3) and np.allclose(schedule.position[3] - schedule.position[0], [0.1, 0.1, 0])
 
 
+@pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)
 def test_tray_script_end_to_end(tmp_path):
     """The experiment at tiny size, in-process: the four settings through one compiled MJX loop."""
     spec = importlib.util.spec_from_file_location("tray_experiment", ROOT / "experiments" / "tray.py")
