@@ -56,7 +56,7 @@ from storm_jax.bench.runner import peak_memory_bytes, run_benchmark, write_json 
 from storm_jax.bench.timing import cache_size, classify_error, summarize_ms  # noqa: E402
 
 
-def run_closed_loop(args, chain, start, meta):
+def run_closed_loop(args, robot, start, meta):
     try:
         from storm_jax.sim import LoopConfig, make_closed_loop, make_plant
     except ImportError as error:
@@ -70,8 +70,9 @@ def run_closed_loop(args, chain, start, meta):
     repeats = args.calls if args.calls is not None else (1 if args.tiny else 3)
     info = (args.info or ["full"])[0]
     config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info)
-    controller = sj.make_mpc(sj.load_robot("franka_panda"), config, sj.ReachTask(costs=cost_stack(stack)))
-    plant = make_plant(sj.load_robot("franka_panda"), config.control_dt)
+    chain = robot.chain
+    controller = sj.make_mpc(robot, config, sj.ReachTask(costs=cost_stack(stack)))
+    plant = make_plant(robot, config.control_dt)
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps))
     print(f"MJX closed loop: {particles} particles x horizon {horizon}, {iterations} iteration(s), costs {stack}; "
           f"{steps} control steps x {plant.substeps} substeps of {plant.timestep * 1e3:.1f} ms; {repeats} timed runs")
@@ -193,7 +194,7 @@ def main(argv=None) -> int:
 
     def measure(robot, meta):
         start = robot.configuration("start")
-        return run_plant(args, robot, start, meta) if args.plant else run_closed_loop(args, robot.chain, start, meta)
+        return run_plant(args, robot, start, meta) if args.plant else run_closed_loop(args, robot, start, meta)
 
     rows = run_benchmark(args, measure)
     return 1 if any(row["status"] == "error" for row in rows) else 0
