@@ -393,26 +393,28 @@ def test_closed_loop_stays_at_its_goals(default_reach):
     assert metrics["final_orientation_error"].max() < 0.1, metrics["final_orientation_error"]
 
 
-def test_mjx_and_mujoco_closed_loops_agree(controller, plant, start, reach_goals):
+def test_mjx_and_mujoco_closed_loops_agree(loop, controller, plant, start, reach_goals, reach_log):
     # Same start, goal and key, the same loop function with the C MuJoCo plant. Measured max |dq|
     # 2e-6 rad after 1 s and 1e-5 rad after 2 s (float32 MJX vs float64 C plant). This compares the
-    # plants, so the controller samples only: the default L-BFGS refinement amplifies 1e-6 rad of
-    # plant difference into different (equally good) plans within a few steps.
-    sampling = storm_jax.make_mpc(controller.chain, controller.config.replace(refine=storm_jax.RefineConfig(steps=0)))
+    # plants, so the controller samples only (the `controller` fixture): the default L-BFGS
+    # refinement amplifies 1e-6 rad of plant difference into different (equally good) plans within
+    # a few steps. The MJX side is world 0 of the module's reach run (the same loop compiled once;
+    # a world of a batch equals it run alone to float32 round-off, test_controller.py); the first
+    # second is compared.
+    assert controller.config.refine.steps == 0
     one_second = 50
-    config = sim.LoopConfig(num_steps=one_second)
-    log = sim.make_closed_loop(sampling, plant, config).run(start[None], reach_goals[:1], [KEYS[0]])
-    log_c = sim.make_closed_loop(sampling, sim.MujocoPlant(plant), config).run(start[None], reach_goals[:1], [KEYS[0]])
-    assert log_c.joint_positions.shape == (1, one_second, 7)
-    difference = np.abs(log_c.joint_positions[0] - log.joint_positions[0])
+    log = jax.tree.map(lambda x: x[:1, :one_second], reach_log)
+    log_c = sim.make_closed_loop(controller, sim.MujocoPlant(plant), loop.config).run(start[None], reach_goals[:1], [KEYS[0]])
+    assert log_c.joint_positions.shape == (1, STEPS, 7)
+    difference = np.abs(log_c.joint_positions[0, :one_second] - log.joint_positions[0])
     assert difference.max() < 1e-3, difference.max()
-    np.testing.assert_allclose(log_c.ee_positions[0], log.ee_positions[0], atol=1e-3)
+    np.testing.assert_allclose(log_c.ee_positions[0, :one_second], log.ee_positions[0], atol=1e-3)
     # The controller's own model through the same loop: it differs from the simulated arm by the
     # impedance tracking error only (measured max |dq| 3.1e-4 rad over the 3 s episode).
     kinematic = sim.make_kinematic_plant(controller.chain, controller.config.control_dt)
-    log_k = sim.make_closed_loop(sampling, kinematic, config).run(start[None], reach_goals[:1], [KEYS[0]])
-    assert np.abs(log_k.joint_positions[0] - log.joint_positions[0]).max() < 2e-3
-    assert np.abs(log_k.joint_positions[0] - log_c.joint_positions[0]).max() < 2e-3
+    log_k = sim.make_closed_loop(controller, kinematic, loop.config).run(start[None], reach_goals[:1], [KEYS[0]])
+    assert np.abs(log_k.joint_positions[0, :one_second] - log.joint_positions[0]).max() < 2e-3
+    assert np.abs(log_k.joint_positions[0, :one_second] - log_c.joint_positions[0, :one_second]).max() < 2e-3
 
 
 def test_goal_outside_the_workspace_fails_safely(loop, chain, start):
