@@ -237,7 +237,10 @@ def test_goal_carrying_a_world_changes_every_call_without_recompiling(panda):
     from storm_jax.costs import WorldCollisionCost
     from storm_jax.world import make_world
 
-    config = sj.MPCConfig(num_particles=32, horizon=8)
+    # sampling only: the property is the world flowing in as data. With the default refinement (its
+    # line search holds several copies of the unrolled world distance) this step compiled in 184 s
+    # against 44 s sampling only (2-core CPU, loaded: 2026-12-20)
+    config = sj.MPCConfig(num_particles=32, horizon=8, refine=SAMPLING_ONLY)
     controller = sj.make_mpc(ROBOT, config, sj.ReachTask(costs=sj.storm_reacher_costs() + (WorldCollisionCost(),)))
     state = sj.make_state(START)
     goal = reachable_goals(panda, 1, seed=4, min_manipulability=0.0)[0]
