@@ -134,13 +134,13 @@ def closed_loop_compile(robot, config, loop_steps: int) -> dict:
 def main(argv=None) -> int:
     args = parse_args(argv)
     robot = sj.load_robot("franka_panda")
-    chain, start = robot.chain, robot.configuration("start")
+    start = robot.configuration("start")
     meta = run_metadata()
     rows = []
     loops = {}
     for name, spec in args.variants.items():
         refine = sj.RefineConfig(**spec)
-        loop = FeedbackLoop(chain, start, args.particles, args.horizon, 1, "reacher", 1, "none",
+        loop = FeedbackLoop(robot, start, args.particles, args.horizon, 1, "reacher", 1, "none",
                             1 + args.warmup + args.calls, args.seed, args.seed + 1, refine)
         split, compiled = loop.compile_split()
         facts = compiled_facts(compiled)
@@ -172,7 +172,7 @@ def main(argv=None) -> int:
         for row in rows:
             if args.batch_variants is not None and row["variant"] not in args.batch_variants:
                 continue
-            loop = FeedbackLoop(chain, start, args.particles, args.horizon, 1, "reacher", args.batch, "none",
+            loop = FeedbackLoop(robot, start, args.particles, args.horizon, 1, "reacher", args.batch, "none",
                                 2 + args.batch_calls, args.seed, args.seed + 1, sj.RefineConfig(**args.variants[row["variant"]]))
             split, _ = loop.compile_split()
             loop.call(1)

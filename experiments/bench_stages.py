@@ -48,7 +48,7 @@ from storm_jax.integrate import integrate  # noqa: E402
 from storm_jax.sampling import sample_noise  # noqa: E402
 
 
-def run_stages(args, chain, start, meta):
+def run_stages(args, robot, start, meta):
     particles = (args.particles or [TINY_SIZES["particles"] if args.tiny else 500])[0]
     horizon = (args.horizon or [TINY_SIZES["horizon"] if args.tiny else 30])[0]
     iterations = (args.iterations or [1])[0]
@@ -57,7 +57,8 @@ def run_stages(args, chain, start, meta):
     warmup = args.warmup if args.warmup is not None else (1 if args.tiny else 5)
     info = (args.info or ["full"])[0]
     config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info)
-    controller = sj.make_mpc(sj.load_robot("franka_panda"), config, sj.ReachTask(costs=cost_stack(stack)))
+    chain = robot.chain
+    controller = sj.make_mpc(robot, config, sj.ReachTask(costs=cost_stack(stack)))
     setup, dof, sampled = controller.setup, chain.dof, config.num_sampled_particles
     dt, discount = jnp.asarray(setup.dt), setup.discount
     print(f"stages of one step: {particles} particles x horizon {horizon}, {iterations} iteration(s), "
@@ -166,7 +167,7 @@ def run_stages(args, chain, start, meta):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    run_benchmark(args, lambda robot, meta: run_stages(args, robot.chain, robot.configuration("start"), meta))
+    run_benchmark(args, lambda robot, meta: run_stages(args, robot, robot.configuration("start"), meta))
     return 0
 
 if __name__ == "__main__":

@@ -118,14 +118,14 @@ TINY_ROWS = (
 TIMINGS = ("median_ms", "p10_ms", "p90_ms", "min_ms", "max_ms", "mean_ms", "per_problem_us")
 
 
-def measure_row(chain, start, particles, horizon, iterations, stack, batch, info, refine, calls, warmup, seed,
+def measure_row(robot, start, particles, horizon, iterations, stack, batch, info, refine, calls, warmup, seed,
                 goal_seed, deadline, base):
     """Times one grid row; returns the row's measurements (status "ok" or "skipped").
 
     seed: the PRNG keys of the controller; goal_seed and base (its `base_goals`): the goals (the
     same in every row of a batch size).
     """
-    loop = FeedbackLoop(chain, start, particles, horizon, iterations, stack, batch, info, 1 + warmup + calls, seed,
+    loop = FeedbackLoop(robot, start, particles, horizon, iterations, stack, batch, info, 1 + warmup + calls, seed,
                         goal_seed, refine, base)
     split, compiled = loop.compile_split()
     facts = compiled_facts(compiled)
@@ -176,7 +176,7 @@ TABLE = [("particles", "particles", ""), ("horizon", "H", ""), ("iterations", "i
          ("xla_compile_s", "xla s", ".2f"), ("hlo_fusions", "fusions", ""), ("peak_memory_bytes", "peak bytes", ",")]
 
 
-def run_grid(args, chain, start, meta, t0):
+def run_grid(args, robot, start, meta, t0):
     calls = args.calls if args.calls is not None else (5 if args.tiny else 200)
     warmup = args.warmup if args.warmup is not None else (1 if args.tiny else 5)
     deadline = None if args.max_seconds is None else t0 + args.max_seconds
@@ -198,8 +198,8 @@ def run_grid(args, chain, start, meta, t0):
                 refine = sj.RefineConfig(steps=refine_steps, method=args.refine_method)
                 row.update(refine_method=args.refine_method if refine_steps else None)
                 if batch not in bases:
-                    bases[batch] = base_goals(chain, start, batch, args.seed)
-                row.update(measure_row(chain, start, particles, horizon, iterations, stack, batch, info, refine,
+                    bases[batch] = base_goals(robot.chain, start, batch, args.seed)
+                row.update(measure_row(robot, start, particles, horizon, iterations, stack, batch, info, refine,
                                        calls, warmup, args.seed + index, args.seed, deadline, bases[batch]))
                 if row["status"] == "skipped":
                     out_of_time = True
@@ -284,7 +284,7 @@ def main(argv=None) -> int:
     failed = []
 
     def measure(robot, meta):
-        rows, failed_rows = run_grid(args, robot.chain, robot.configuration("start"), meta, t0)
+        rows, failed_rows = run_grid(args, robot, robot.configuration("start"), meta, t0)
         failed.append(failed_rows)
         return rows
 

@@ -139,7 +139,8 @@ def make_controller(name: str, robot, mpc_config, task, baseline_config, plant):
         return sj.make_mpc(robot, mpc_config, task)
     if name == "resolved_rate":
         return sj.make_resolved_rate(robot, baseline_config, task)
-    return sj.make_osc(robot, baseline_config, task, plant=plant if isinstance(plant, sim.MjxPlant) else None)
+    model = plant if isinstance(plant, sim.MjxPlant) else sim.make_plant(robot, baseline_config.control_dt)
+    return sj.make_osc(robot, sim.mass_matrix_function(model), baseline_config, task)
 
 
 def make_plant(name: str, robot, control_dt: float):

@@ -138,7 +138,9 @@ def scene_controller(args, robot, variant: str, obstacle_world, config, plant):
     if args.controller == "resolved_rate":
         return sj.make_resolved_rate(robot, sj.ResolvedRateConfig(control_dt=config.control_dt))
     if args.controller == "osc":
-        return sj.make_osc(robot, sj.OSCConfig(control_dt=config.control_dt), plant=plant)
+        from storm_jax import sim
+
+        return sj.make_osc(robot, sim.mass_matrix_function(plant), sj.OSCConfig(control_dt=config.control_dt))
     costs = scene_costs(variant, obstacle_world, args.self_collision)
     return sj.make_mpc(robot, config, sj.ReachTask(costs=costs))
 

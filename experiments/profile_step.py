@@ -57,7 +57,7 @@ from storm_jax.bench.runner import run_benchmark  # noqa: E402
 from storm_jax.bench.timing import compiled_facts, summarize_ms  # noqa: E402
 
 
-def run_profile(args, chain, start, meta):
+def run_profile(args, robot, start, meta):
     folder = args.profile
     particles = (args.particles or [TINY_SIZES["particles"] if args.tiny else 500])[0]
     horizon = (args.horizon or [TINY_SIZES["horizon"] if args.tiny else 30])[0]
@@ -70,7 +70,7 @@ def run_profile(args, chain, start, meta):
     title = (f"{particles} particles x horizon {horizon}, {iterations} iteration(s), costs {stack}, batch {batch}, "
              f"info {info}, {calls} steps on {meta['device']} ({meta['platform']}), jax {meta['jax_version']}")
     print(f"profile: {title}", flush=True)
-    loop = FeedbackLoop(chain, start, particles, horizon, iterations, stack, batch, info, 1 + warmup + calls, args.seed,
+    loop = FeedbackLoop(robot, start, particles, horizon, iterations, stack, batch, info, 1 + warmup + calls, args.seed,
                         args.seed, sj.RefineConfig(steps=(args.refine_steps or [0])[0], method=args.refine_method))
     split, compiled = loop.compile_split()
     text = compiled.as_text()
@@ -137,7 +137,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.reread:
         return reread(args)
-    run_benchmark(args, lambda robot, meta: run_profile(args, robot.chain, robot.configuration("start"), meta))
+    run_benchmark(args, lambda robot, meta: run_profile(args, robot, robot.configuration("start"), meta))
     return 0
 
 if __name__ == "__main__":

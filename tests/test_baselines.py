@@ -191,7 +191,7 @@ def mujoco_oracle(plant, q, qd, goal, gains, margin):
 
 def test_osc_matches_a_numpy_computation_from_mujoco_c(mjx_plant):
     rng = np.random.default_rng(4)
-    controller = sj.make_osc(ROBOT, plant=mjx_plant)
+    controller = sj.make_osc(ROBOT, sim.mass_matrix_function(mjx_plant))
     gains = sj.OSCConfig().gains
     for trial in range(3):
         q = random_configuration(rng, margin=0.05 if trial == 2 else 0.25)  # the last one near limits: the push acts
@@ -215,7 +215,7 @@ def test_osc_matches_a_numpy_computation_from_mujoco_c(mjx_plant):
 def test_osc_null_space_torque_adds_no_task_acceleration(mjx_plant):
     """Dynamic consistency: with the task's stiffness off and the arm at rest, the torque is the
     projected posture torque alone, and J M^-1 tau = 0 (undamped Lambda)."""
-    controller = sj.make_osc(ROBOT, plant=mjx_plant)
+    controller = sj.make_osc(ROBOT, sim.mass_matrix_function(mjx_plant))
     gains = controller.default_gains().replace(position_stiffness=jnp.float32(0.0),
                                                orientation_stiffness=jnp.float32(0.0), damping=jnp.float32(0.0))
     rng = np.random.default_rng(5)
@@ -259,7 +259,7 @@ def test_resolved_rate_reaches_near_goals_on_the_kinematic_plant():
 
 
 def test_osc_reaches_near_goals_on_the_mjx_plant(mjx_plant):
-    controller = sj.make_osc(ROBOT, plant=mjx_plant)
+    controller = sj.make_osc(ROBOT, sim.mass_matrix_function(mjx_plant))
     log, metrics = run_near_goals(controller, mjx_plant, 2.0)
     check_reached_within_limits(log, metrics)
     assert metrics["contact_steps"].max() == 0
@@ -301,8 +301,10 @@ def test_bad_inputs_raise_before_tracing():
         sj.ResolvedRateConfig(velocity_fraction=0.0)
     with pytest.raises(ValueError, match="info must be 'none'"):
         sj.OSCConfig(info="full")
-    with pytest.raises(TypeError, match="Robot"):
-        sj.make_osc(CHAIN)  # no model to take M(q) from
+    with pytest.raises(TypeError, match="mass matrix"):
+        sj.make_osc(CHAIN, None)  # no M(q)
+    with pytest.raises(ValueError, match=r"mass_matrix\(q\) must be \[7, 7\]"):
+        sj.make_osc(CHAIN, lambda q: jnp.eye(6))
     assert controller.mpc_step._cache_size() == 0  # nothing above reached the compiler
 
 
@@ -347,7 +349,7 @@ def test_new_goals_and_gains_do_not_recompile():
 
 
 def test_osc_new_goals_and_gains_do_not_recompile(mjx_plant):
-    controller = sj.make_osc(ROBOT, plant=mjx_plant)
+    controller = sj.make_osc(ROBOT, sim.mass_matrix_function(mjx_plant))
     state = sj.make_state(START)
     params = controller.init(state, near_goal([0.05, 0.0, 0.0], posture=False), jax.random.key(0))
     for k in range(4):

@@ -20,6 +20,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 PACKAGE = "storm_jax"
 ROOT = Path(__file__).resolve().parent.parent / PACKAGE
 
@@ -175,12 +177,14 @@ def test_no_import_cycle():
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
 
-def test_controller_imports_no_plant_viewer_or_mujoco():
+@pytest.mark.parametrize("layer", ["controller", "baselines"])
+def test_controllers_import_no_plant_viewer_or_mujoco(layer):
+    # the MPC and the baselines sit below the plants: the OSC is handed M(q) by the plant layer
     internal, external = import_graph()
-    parent = reachable(internal, f"{PACKAGE}.controller")
+    parent = reachable(internal, f"{PACKAGE}.{layer}")
     upward = [module for module in sorted(parent) if module.split(".")[1:2] in (["sim"], ["viz"])]
-    assert not upward, "storm_jax.controller reaches the plant or viewer layer:\n" + "\n".join(
+    assert not upward, f"storm_jax.{layer} reaches the plant or viewer layer:\n" + "\n".join(
         _chain(parent, module) for module in upward)
     via_mujoco = [module for module in sorted(parent) if "mujoco" in external[module]]
-    assert not via_mujoco, "storm_jax.controller reaches MuJoCo:\n" + "\n".join(
+    assert not via_mujoco, f"storm_jax.{layer} reaches MuJoCo:\n" + "\n".join(
         _chain(parent, module) + " -> mujoco" for module in via_mujoco)

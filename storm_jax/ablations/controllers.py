@@ -44,16 +44,18 @@ def goal_set_problem(name: str = "global", num_episodes: int = 16, seed: int = 0
 def controller_builders(robot: Robot, mpc_config=None, resolved_rate_config=None, osc_config=None) -> dict:
     """{name: plant -> controller} for the MPC (MPCConfig() unless given, the default ReachTask),
     resolved rate and OSC (their default configs unless given; the OSC reads M(q) from an MJX
-    plant's model, on a kinematic plant from the robot's default scene)."""
+    plant's model, on a kinematic plant from the robot's default scene's)."""
     from storm_jax.baselines import OSCConfig, ResolvedRateConfig, make_osc, make_resolved_rate
     from storm_jax.config import MPCConfig
     from storm_jax.controller import make_mpc
     from storm_jax.tasks.reach import ReachTask
 
     def osc(plant):
-        from storm_jax.sim import MjxPlant
+        from storm_jax.sim import MjxPlant, make_plant, mass_matrix_function
 
-        return make_osc(robot, osc_config or OSCConfig(), plant=plant if isinstance(plant, MjxPlant) else None)
+        config = osc_config or OSCConfig()
+        model = plant if isinstance(plant, MjxPlant) else make_plant(robot, config.control_dt)
+        return make_osc(robot, mass_matrix_function(model), config)
 
     return {
         "MPC": lambda plant: make_mpc(robot, mpc_config or MPCConfig(), ReachTask()),

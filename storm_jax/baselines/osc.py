@@ -2,8 +2,7 @@
 joint-space inertia, with a posture in the dynamically consistent null space. A baseline for the
 MPC, run through the same closed loop and the same plant.
 
-    controller = make_osc(robot, OSCConfig())                      # robot: a Robot (its MJX model)
-    controller = make_osc(robot, OSCConfig(), plant=plant)         # or the plant's own MJX model
+    controller = make_osc(robot, sim.mass_matrix_function(plant), OSCConfig())   # M(q) of an MJX plant's model
     params = controller.init(state, goal, jax.random.key(0))
     loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=200))
 
@@ -120,25 +119,6 @@ class OSCConfig(BaselineConfig):
     positive_gains: ClassVar[tuple[str, ...]] = POSITIVE_GAINS
 
 
-def mjx_mass_matrix(mjx_model, dof: int):
-    """A jittable q [dof] -> M(q) [dof, dof] of an MJX model whose first `dof` coordinates are the
-    robot's (a tray scene's free ball after them: its block is cut off, it is decoupled from the
-    arm). Runs only the position stages M needs (kinematics, com_pos, crb), not MJX's collision."""
-    from storm_jax.sim.plant import _import_mjx
-
-    mjx = _import_mjx()
-    if mjx_model.nq < dof or mjx_model.nv < dof:
-        raise ValueError(f"the MJX model has nq={mjx_model.nq}, nv={mjx_model.nv}, fewer than the chain's {dof} joints")
-    rest = mjx.make_data(mjx_model)
-
-    def mass_matrix(q):
-        data = rest.replace(qpos=rest.qpos.at[:dof].set(q))
-        data = mjx.crb(mjx_model, mjx.com_pos(mjx_model, mjx.kinematics(mjx_model, data)))
-        return mjx.full_m(mjx_model, data)[:dof, :dof].astype(jnp.float32)
-
-    return mass_matrix
-
-
 def osc_torque(chain: KinematicChain, mass_matrix: jnp.ndarray, q: jnp.ndarray, qd: jnp.ndarray, goal,
                gains: OSCGains, limit_margin: float) -> tuple[jnp.ndarray, jnp.ndarray]:
     """(tau [dof], qdd = M^-1 tau [dof]) of the law in the module docstring, before the limits, at
@@ -175,32 +155,26 @@ def osc_torque(chain: KinematicChain, mass_matrix: jnp.ndarray, q: jnp.ndarray, 
     return torque, jnp.linalg.solve(mass_matrix, torque)
 
 
-def make_osc(robot, config: OSCConfig = OSCConfig(), task: ReachTask | None = None, plant=None) -> BaselineController:
-    """The OSC of `robot` (a storm_jax Robot) for a ReachTask's goals.
+def make_osc(robot, mass_matrix, config: OSCConfig = OSCConfig(), task: ReachTask | None = None) -> BaselineController:
+    """The OSC of `robot` (a storm_jax Robot or its KinematicChain) for a ReachTask's goals.
 
-    plant: the MJX `Plant` (storm_jax.sim.make_plant) whose model gives M(q); default: the robot's
-    model in the default scene (the same arm; obstacles do not change M). With a plant, `robot` may
-    also be a bare KinematicChain of the same joints.
+    mass_matrix: a jittable q [dof] -> M(q) [dof, dof], the arm's joint-space inertia; for the MJX
+    plant the controller is judged on, `storm_jax.sim.mass_matrix_function(plant)` (its own model:
+    the same M the plant applies; obstacles do not change it). The controller layer builds no
+    physics model itself.
     """
-    from storm_jax.robot.robot import Robot, as_robot
+    from storm_jax.robot.robot import as_robot
 
     chain = as_robot(robot, "make_osc").chain
     if not isinstance(config, OSCConfig):
         raise TypeError(f"config must be an OSCConfig, got {type(config).__name__}")
     task = check_reach_task(ReachTask() if task is None else task)
-    if plant is None:
-        if not isinstance(robot, Robot):
-            raise TypeError("make_osc needs a Robot (load_robot(...)) to build the MJX model of M(q), or plant=")
-        from storm_jax.sim.plant import make_plant
-
-        plant = make_plant(robot, config.control_dt)
-    from storm_jax.sim.plant import MjxPlant
-
-    if not isinstance(plant, MjxPlant):
-        raise TypeError(f"plant must be an MJX Plant (storm_jax.sim.make_plant), got {type(plant).__name__}")
-    if tuple(plant.joint_names) != tuple(chain.joint_names):
-        raise ValueError(f"the plant's joints {plant.joint_names} differ from the chain's {chain.joint_names}")
-    mass_matrix = mjx_mass_matrix(plant.mjx_model, chain.dof)
+    if not callable(mass_matrix):
+        raise TypeError("make_osc needs the arm's mass matrix, a function q [dof] -> M(q) [dof, dof] "
+                        f"(storm_jax.sim.mass_matrix_function(plant)), got {type(mass_matrix).__name__}")
+    shape = jax.eval_shape(mass_matrix, jax.ShapeDtypeStruct((chain.dof,), jnp.float32)).shape
+    if tuple(shape) != (chain.dof, chain.dof):
+        raise ValueError(f"mass_matrix(q) must be [{chain.dof}, {chain.dof}] for the chain's {chain.dof} joints, got {tuple(shape)}")
     dt = np.float32(config.control_dt)
     velocity_limits = config.velocity_fraction * np.asarray(chain.velocity_limits, np.float32)
     accelerations = acceleration_limits(chain, config.max_acceleration)

@@ -1,7 +1,7 @@
 """The MPC step's benchmark problems: named cost stacks, moving goals, and the feedback loop that
 times one controller step after another.
 
-    loop = FeedbackLoop(chain, start, 500, 30, 1, "full", 1, "full", num_goals=206, seed=0, goal_seed=0,
+    loop = FeedbackLoop(robot, start, 500, 30, 1, "full", 1, "full", num_goals=206, seed=0, goal_seed=0,
                         refine=RefineConfig(steps=0))
     split, compiled = loop.compile_split()      # the first call: trace / lower / XLA compile / run
     seconds = [loop.call(k) for k in range(1, 206)]
@@ -128,13 +128,14 @@ def initial_problem(controller, start, goal, batch, seed):
 class FeedbackLoop:
     """One controller in a feedback loop: `call` runs a step on a goal, waits for every output, lets
     the kinematic plant execute the command and returns the step's wall time. base: the base goals
-    of `goal_sequence` (None: drawn from goal_seed)."""
+    of `goal_sequence` (None: drawn from goal_seed). robot: a storm_jax Robot (load_robot)."""
 
-    def __init__(self, chain, start, particles, horizon, iterations, stack, batch, info, num_goals, seed, goal_seed,
+    def __init__(self, robot, start, particles, horizon, iterations, stack, batch, info, num_goals, seed, goal_seed,
                  refine, base=None):
         self.config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info,
                                    refine=refine)
-        self.controller = sj.make_mpc(sj.load_robot("franka_panda"), self.config, sj.ReachTask(costs=cost_stack(stack)))
+        chain = robot.chain
+        self.controller = sj.make_mpc(robot, self.config, sj.ReachTask(costs=cost_stack(stack)))
         self.step = self.controller.mpc_step if batch == 1 else jax.jit(jax.vmap(self.controller.mpc_step))
         self.goals = goal_sequence(chain, start, batch, num_goals, goal_seed, base)
         self.state, self.params = initial_problem(self.controller, start, self.goals[0], batch, seed)

@@ -56,6 +56,7 @@ from storm_jax.sim.plant import (
     camera_cloud,
     joint_reference,
     make_plant,
+    mass_matrix_function,
     plant_sensors,
     ray_cast,
 )
@@ -81,7 +82,8 @@ __all__ = [
     "SceneConfig", "TrackingConfig", "advance_mujoco", "ball_observation", "build_model", "build_spec",
     "camera_cloud", "compose_updates", "episode_metrics", "finite_difference_jerk", "joint_reference",
     "learned_perception_update", "limit_violation", "make_closed_loop", "make_kinematic_plant", "make_plant",
-    "moving_obstacle_path", "path_length", "perception_update", "plant_sensors", "pose_errors", "ray_cast",
+    "mass_matrix_function", "moving_obstacle_path", "path_length", "perception_update", "plant_sensors",
+    "pose_errors", "ray_cast",
     "reach_metrics", "reset_mujoco", "scene_xml", "simulate_commands", "stack_goals", "summarize", "time_to_reach",
     "tracked_obstacle_update", "velocity_violation",
 ]

@@ -270,6 +270,26 @@ def make_plant(robot: Robot, control_dt: float, scene: SceneConfig = SceneConfig
     )
 
 
+def mass_matrix_function(plant: MjxPlant):
+    """A jittable q [dof] -> M(q) [dof, dof] of the plant's MJX model (armature included: the M the
+    plant's feedforward applies), for the OSC baseline (`storm_jax.make_osc(robot,
+    mass_matrix_function(plant))`). The arm's coordinates come first in the model; a tray scene's free
+    ball after them is decoupled from the arm and cut off. Runs only the position stages M needs
+    (kinematics, com_pos, crb), not MJX's collision."""
+    if not isinstance(plant, MjxPlant):
+        raise TypeError(f"mass_matrix_function needs an MJX plant (make_plant), got {type(plant).__name__}")
+    mjx = _import_mjx()
+    model, dof = plant.mjx_model, plant.dof
+    rest = mjx.make_data(model)
+
+    def mass_matrix(q):
+        data = rest.replace(qpos=rest.qpos.at[:dof].set(q))
+        data = mjx.crb(model, mjx.com_pos(model, mjx.kinematics(model, data)))
+        return mjx.full_m(model, data)[:dof, :dof].astype(jnp.float32)
+
+    return mass_matrix
+
+
 def check_joint_array(plant: Plant, values, name: str, batched: bool = False) -> np.ndarray:
     """Checks joint values: [dof], or [worlds, dof] when batched; finite. Returns float32 numpy."""
     array = np.asarray(values, dtype=np.float64)
