@@ -1,0 +1,342 @@
+"""Tune the controller for a latency budget: an Optuna study over static settings (particles,
+horizon, iterations, refinement steps) and runtime ones (the MPPI temperature, cost weights), on
+the Panda's reaching goals, batched and optionally distributed on Ray.
+
+    python experiments/tune.py --trials 64 --batch 16 --output results/tune          # held rate vs ms/step
+    python experiments/tune.py --tiny --trials 16 --batch 8 --ray local --output DIR # minutes on 2 CPUs
+    python experiments/tune.py --objective score --budget-ms 10 --output DIR         # one scalar
+    python experiments/tune.py --ray auto --storage postgresql://host/db --study panda --output DIR
+
+Each round asks the study for --batch trials (`study.ask`); the trials of a group of --group
+share their static settings (the group's first trial samples them, the others are enqueued with
+them fixed and sample only the runtime settings), so a group runs as ONE vmapped batch of worlds
+through one compiled closed loop (storm_jax.bench.tune.evaluate_batch) and costs one compile.
+Groups run in this process or as Ray tasks (--ray local: a Ray instance on this machine; --ray
+ADDRESS: an existing cluster), each group's results told to the study as it finishes.
+
+Objectives (--objectives, default held_rate ms_per_step; multi-objective): held_rate (held to
+the end of the episode, up), median_time_to_reach_s (down; an episode's duration when none
+reached), median_jerk_rms (down), ms_per_step (the median single-world controller step, down).
+--objective score: one scalar, held_rate - 0.1 * time_to_reach / duration - max(0, ms_per_step /
+budget - 1) (--budget-ms, default 20 ms: the control period).
+
+The study lives in a database: DIR/study.db (SQLite) unless --storage gives a SQLAlchemy URL
+(`optuna-dashboard sqlite:///DIR/study.db` shows it); a killed run resumes where it stopped when
+started again with the same DIR (trials left running are marked failed and asked again). The
+run writes DIR/results.json (every trial: params, objectives, state, backend), DIR/best.json
+(the best or Pareto-optimal trials as MPCConfig keyword arguments, weights and temperature, ready
+for make_mpc / Controller.with_weights) and the figures DIR/pareto.png (multi-objective),
+DIR/importances.png and DIR/history.png.
+
+The sampler (TPE, --seed) sees the trials in the same order in process and on Ray, so both give
+the same trials while its proposals depend only on reproducible objectives: held rate, time to
+reach and jerk are (same goals, PRNG keys, program), ms_per_step is a timing. Its first
+--startup trials (default max(10, 2 x batch)) are drawn at random and are identical either way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+OBJECTIVE_NAMES = ("held_rate", "median_time_to_reach_s", "median_jerk_rms", "ms_per_step")
+# the search space: static settings (categorical: each value compiles its own loop) ...
+STATIC_CHOICES = {
+    "full": dict(particles=(64, 128, 256, 500), horizon=(10, 20, 30), iterations=(1, 2), refine_steps=(0, 1, 3)),
+    "tiny": dict(particles=(16, 32), horizon=(4, 6, 8), iterations=(1,), refine_steps=(0, 1)),
+}
+# ... and runtime settings (data: log-uniform ranges), the temperature and ReachTask weights
+RUNTIME_RANGES = {
+    "beta": (0.1, 10.0),
+    "goal_pose.orientation_weight": (5.0, 100.0),
+    "stop.weight": (10.0, 1000.0),
+    "manipulability.weight": (3.0, 300.0),
+}
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trials", type=int, default=32, help="complete trials the study should hold (default 32)")
+    parser.add_argument("--batch", type=int, default=8, help="trials asked per round (default 8)")
+    parser.add_argument("--group", type=int, default=None,
+                        help="trials per static setting within a round, one compiled loop and one task each "
+                             "(default: the batch; 1: every trial its own static setting)")
+    parser.add_argument("--objectives", nargs="+", choices=OBJECTIVE_NAMES, default=["held_rate", "ms_per_step"])
+    parser.add_argument("--objective", choices=("pareto", "score"), default="pareto",
+                        help="pareto (default): the --objectives; score: one scalar (see above)")
+    parser.add_argument("--budget-ms", type=float, default=20.0, help="the latency budget of --objective score [ms]")
+    parser.add_argument("--episodes", type=int, default=None, help="goals per trial (default 8; --tiny 3)")
+    parser.add_argument("--duration", type=float, default=None, help="seconds per episode (default 3; --tiny 1.5)")
+    parser.add_argument("--plant", choices=("kinematic", "mjx"), default="kinematic")
+    parser.add_argument("--tiny", action="store_true",
+                        help="small problems: 16-32 particles, horizons 4-8, 3 goals of 1.5 s, 5 timed steps")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the goals, the controllers' keys and the sampler")
+    parser.add_argument("--startup", type=int, default=None,
+                        help="random trials before TPE models the objectives (default max(10, 2 x batch))")
+    parser.add_argument("--ray", default=None, metavar="local|ADDRESS",
+                        help="run the groups on Ray: 'local' starts an instance here, else a cluster address")
+    parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of --ray local (default: this machine's)")
+    parser.add_argument("--gpus-per-task", type=float, default=0.0, help="GPUs per Ray task (1: one worker per GPU)")
+    parser.add_argument("--storage", default=None, help="SQLAlchemy URL of the study (default sqlite:///DIR/study.db)")
+    parser.add_argument("--study", default="storm_jax_tune", help="study name in the storage")
+    parser.add_argument("--output", type=Path, default=Path("results/tune"))
+    args = parser.parse_args(argv)
+    if args.trials < 1 or args.batch < 1 or (args.group is not None and args.group < 1):
+        parser.error("--trials, --batch and --group must be >= 1")
+    args.group = min(args.group or args.batch, args.batch)
+    if args.objective == "score":
+        args.objectives = ["score"]
+    if not args.budget_ms > 0:
+        parser.error("--budget-ms must be > 0")
+    if args.startup is None:
+        args.startup = max(10, 2 * args.batch)
+    args.episodes = args.episodes or (3 if args.tiny else 8)
+    args.duration = args.duration or (1.5 if args.tiny else 3.0)
+    return args
+
+
+if __name__ == "__main__":
+    parse_args()  # --help and bad arguments answer at once, before the slow imports below
+
+from storm_jax.bench.runner import set_xla_flags  # noqa: E402
+
+set_xla_flags()
+
+import storm_jax as sj  # noqa: E402
+from storm_jax.bench.runner import config_record, run_metadata, write_json  # noqa: E402
+from storm_jax.bench.tune import OBJECTIVES, TrialSpec, TuneProblem, group_trials, make_executor  # noqa: E402
+
+
+def suggest(trial, space: dict) -> dict:
+    """The trial's settings: static ones (categorical) and runtime ones (log-uniform)."""
+    params = {name: trial.suggest_categorical(name, choices) for name, choices in space.items()}
+    for name, (low, high) in RUNTIME_RANGES.items():
+        params[name] = trial.suggest_float(name, low, high, log=True)
+    return params
+
+
+def static_part(params: dict) -> dict:
+    return {name: params[name] for name in ("particles", "horizon", "iterations", "refine_steps")}
+
+
+def mpc_kwargs(params: dict) -> dict:
+    """MPCConfig keyword arguments of a trial (refine as RefineConfig's: MPCConfig(**kw,
+    refine=RefineConfig(**kw.pop("refine"))))."""
+    return dict(num_particles=params["particles"], horizon=params["horizon"], iterations=params["iterations"],
+                beta=params["beta"], refine=dict(steps=params["refine_steps"]))
+
+
+def make_config(params: dict) -> sj.MPCConfig:
+    kwargs = mpc_kwargs(params)
+    # the temperature stays MPCConfig's default here: it is runtime data (TrialSpec.temperature), so
+    # trials that differ only in it share the config and the compile
+    return sj.MPCConfig(**{**kwargs, "beta": 1.0, "refine": sj.RefineConfig(**kwargs["refine"])})
+
+
+def trial_weights(params: dict) -> dict:
+    weights: dict = {}
+    for name, value in params.items():
+        if "." in name:
+            term, _, field = name.partition(".")
+            weights.setdefault(term, {})[field] = value
+    return weights
+
+
+def objective_values(result: dict, names: list[str], args) -> list[float]:
+    if names == ["score"]:
+        penalty = max(0.0, result["ms_per_step"] / args.budget_ms - 1.0)
+        return [result["held_rate"] - 0.1 * result["median_time_to_reach_s"] / args.duration - penalty]
+    return [float(result[name]) for name in names]
+
+
+def directions(names: list[str]) -> list[str]:
+    return ["maximize" if name == "score" else OBJECTIVES[name][1] for name in names]
+
+
+def clear_stale_trials(study) -> int:
+    """Trials a killed run left RUNNING or WAITING are marked failed (their settings are asked
+    again by the next rounds); returns how many."""
+    import optuna
+
+    stale = 0
+    for frozen in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        study.tell(frozen.number, state=optuna.trial.TrialState.FAIL)
+        stale += 1
+    while study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)):
+        study.tell(study.ask(), state=optuna.trial.TrialState.FAIL)
+        stale += 1
+    return stale
+
+
+def ask_round(study, size: int, group: int, space: dict) -> list:
+    """`size` asked trials; each run of `group` shares the static settings of its first."""
+    asked = []
+    while len(asked) < size:
+        first = study.ask()
+        params = suggest(first, space)
+        asked.append((first, params))
+        for _ in range(min(group - 1, size - len(asked))):
+            study.enqueue_trial(static_part(params), skip_if_exists=False)
+            trial = study.ask()
+            asked.append((trial, suggest(trial, space)))
+    return asked
+
+
+def run_study(args, study, executor, problem: TuneProblem, space: dict) -> dict:
+    import optuna
+
+    complete = lambda: len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))  # noqa: E731
+    task = sj.ReachTask()
+    counts = dict(rounds=0, batches=0, failed=0, stale=clear_stale_trials(study))
+    while complete() < args.trials:
+        asked = ask_round(study, min(args.batch, args.trials - complete()), args.group, space)
+        by_number = {trial.number: (trial, params) for trial, params in asked}
+        batches = group_trials(problem, [(make_config(p), task, TrialSpec(t.number, trial_weights(p), p["beta"]))
+                                         for t, p in asked], slots=args.group)
+        for batch, results in executor.map_unordered(batches):
+            counts["batches"] += 1
+            if isinstance(results, BaseException):
+                print(f"a batch failed ({type(results).__name__}: {results}); its trials are marked failed",
+                      file=sys.stderr)
+                for spec in batch.trials:
+                    study.tell(by_number[spec.number][0], state=optuna.trial.TrialState.FAIL)
+                counts["failed"] += len(batch.trials)
+                continue
+            for result in results:
+                trial, _ = by_number[result["number"]]
+                for key in ("held_rate", "median_time_to_reach_s", "median_jerk_rms", "ms_per_step", "compile_s",
+                            "wall_s", "compiled", "pid"):
+                    trial.set_user_attr(key, result[key])
+                trial.set_user_attr("backend", executor.name)
+                trial.set_user_attr("summary", {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                                                for k, v in result["summary"].items()})
+                study.tell(trial, objective_values(result, args.objectives, args))
+            print(f"trials {[s.number for s in batch.trials]} done ({complete()}/{args.trials} complete): held "
+                  f"{[round(r['held_rate'], 2) for r in results]}, {results[0]['ms_per_step']:.1f} ms/step", flush=True)
+        counts["rounds"] += 1
+    return counts
+
+
+def trial_record(trial, names: list[str]) -> dict:
+    return dict(number=trial.number, state=trial.state.name, params=trial.params,
+                values=None if trial.values is None else dict(zip(names, trial.values)),
+                backend=trial.user_attrs.get("backend"), **{k: v for k, v in trial.user_attrs.items() if k != "backend"})
+
+
+def best_record(trial, names: list[str]) -> dict:
+    """A best / Pareto-optimal trial as what builds its controller."""
+    return dict(number=trial.number, values=dict(zip(names, trial.values)), mpc_config=mpc_kwargs(trial.params),
+                weights=trial_weights(trial.params), temperature=trial.params["beta"])
+
+
+def plot(study, names: list[str], folder: Path) -> list[Path]:
+    """pareto.png (the first two objectives, the front marked; multi-objective only),
+    importances.png (each parameter's importance for each objective) and history.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna
+
+    trials = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    best = {t.number for t in study.best_trials}
+    written = []
+    if len(names) > 1:
+        figure, axis = plt.subplots(figsize=(5.5, 4))
+        x, y = [[t.values[i] for t in trials] for i in (1, 0)]
+        axis.scatter(x, y, c="lightgray", edgecolors="gray", label="trials")
+        front = sorted((t for t in trials if t.number in best), key=lambda t: t.values[1])
+        axis.plot([t.values[1] for t in front], [t.values[0] for t in front], "o-", color="tab:red", label="Pareto front")
+        for t in front:
+            axis.annotate(f"{t.params['particles']}x{t.params['horizon']} r{t.params['refine_steps']}",
+                          (t.values[1], t.values[0]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        axis.set_xlabel(names[1])
+        axis.set_ylabel(names[0])
+        axis.legend(fontsize=8)
+        figure.tight_layout()
+        written.append(folder / "pareto.png")
+        figure.savefig(written[-1], dpi=110)
+        plt.close(figure)
+    def panels(filename: str, draw) -> None:  # a figure of one panel per objective, draw(axis, index, name)
+        figure, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.4), squeeze=False)
+        for index, (axis, name) in enumerate(zip(axes[0], names)):
+            draw(axis, index, name)
+        figure.tight_layout()
+        written.append(folder / filename)
+        figure.savefig(written[-1], dpi=110)
+        plt.close(figure)
+
+    signs = [1.0 if d == "minimize" else -1.0 for d in directions(names)]  # PED-ANOVA ranks low values as good
+
+    def importances(axis, index, name):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                values = optuna.importance.get_param_importances(
+                    study, target=lambda t: signs[index] * t.values[index],
+                    evaluator=optuna.importance.PedAnovaImportanceEvaluator())
+        except Exception as error:  # too few trials, or an objective constant over them
+            axis.text(0.5, 0.5, f"no importances:\n{type(error).__name__}", ha="center", va="center", fontsize=8)
+            values = {}
+        axis.barh(list(values)[::-1], list(values.values())[::-1])
+        axis.set_title(f"importance for {name}", fontsize=9)
+        axis.tick_params(labelsize=7)
+
+    def history(axis, index, name):
+        axis.plot([t.number for t in trials], [t.values[index] for t in trials], "o", markersize=4)
+        axis.set_xlabel("trial")
+        axis.set_title(name, fontsize=9)
+
+    panels("importances.png", importances)
+    panels("history.png", history)
+    return written
+
+
+def main(argv=None) -> int:
+    import optuna
+
+    args = parse_args(argv)
+    began = time.perf_counter()
+    args.output.mkdir(parents=True, exist_ok=True)
+    storage = args.storage or f"sqlite:///{(args.output / 'study.db').resolve()}"
+    problem = TuneProblem(episodes=args.episodes, duration=args.duration, seed=args.seed, plant=args.plant,
+                          timing_calls=5 if args.tiny else 20)
+    space = STATIC_CHOICES["tiny" if args.tiny else "full"]
+    sampler = optuna.samplers.TPESampler(seed=args.seed, n_startup_trials=args.startup, constant_liar=True)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(study_name=args.study, storage=storage, sampler=sampler,
+                                directions=directions(args.objectives), load_if_exists=True)
+    study.set_metric_names(list(args.objectives))
+    options = {}
+    if args.ray == "local":
+        options["num_cpus"] = args.num_cpus
+    if args.ray is not None:
+        options["gpus_per_task"] = args.gpus_per_task
+    with make_executor(args.ray, **options) as executor:
+        print(f"study {args.study!r} in {storage}: {len(study.trials)} trial(s) so far; running on {executor.name}",
+              flush=True)
+        counts = run_study(args, study, executor, problem, space)
+    trials = study.get_trials(deepcopy=False)
+    complete = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
+    best = [best_record(t, args.objectives) for t in study.best_trials]
+    elapsed = time.perf_counter() - began
+    write_json(args.output / "results.json", dict(
+        metadata=run_metadata(), study=args.study, storage=storage, backend=executor.name,
+        objectives=args.objectives, directions=directions(args.objectives), budget_ms=args.budget_ms,
+        problem=config_record(problem), search_space=dict(static=space, runtime=RUNTIME_RANGES),
+        batch=args.batch, group=args.group, seed=args.seed, counts=counts, elapsed_s=elapsed,
+        trials=[trial_record(t, args.objectives) for t in trials], best=best))
+    write_json(args.output / "best.json", best)
+    figures = plot(study, args.objectives, args.output)
+    print(f"{len(complete)} complete trial(s) of {len(trials)} in {elapsed:.0f} s; {len(best)} best: "
+          + "; ".join(f"#{b['number']} {b['values']}" for b in best))
+    print(f"wrote {args.output / 'results.json'}, {args.output / 'best.json'}, {', '.join(str(f) for f in figures)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
