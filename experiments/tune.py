@@ -37,24 +37,17 @@ reach and jerk are (same goals, PRNG keys, program), ms_per_step is a timing. It
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 import warnings
 from pathlib import Path
 
 OBJECTIVE_NAMES = ("held_rate", "median_time_to_reach_s", "median_jerk_rms", "ms_per_step")
-# the search space: static settings (categorical: each value compiles its own loop) ...
+# the search spaces' static choices (each value compiles its own loop); the runtime ranges are
+# SearchSpace's defaults (the temperature and ReachTask weights, log-uniform)
 STATIC_CHOICES = {
     "full": dict(particles=(64, 128, 256, 500), horizon=(10, 20, 30), iterations=(1, 2), refine_steps=(0, 1, 3)),
     "tiny": dict(particles=(16, 32), horizon=(4, 6, 8), iterations=(1,), refine_steps=(0, 1)),
-}
-# ... and runtime settings (data: log-uniform ranges), the temperature and ReachTask weights
-RUNTIME_RANGES = {
-    "beta": (0.1, 10.0),
-    "goal_pose.orientation_weight": (5.0, 100.0),
-    "stop.weight": (10.0, 1000.0),
-    "manipulability.weight": (3.0, 300.0),
 }
 
 
@@ -106,131 +99,10 @@ from storm_jax.bench.runner import set_xla_flags  # noqa: E402
 
 set_xla_flags()
 
-import storm_jax as sj  # noqa: E402
 from storm_jax.bench.runner import config_record, run_metadata, write_json  # noqa: E402
-from storm_jax.bench.tune import OBJECTIVES, TrialSpec, TuneProblem, group_trials, make_executor  # noqa: E402
-
-
-def suggest(trial, space: dict) -> dict:
-    """The trial's settings: static ones (categorical) and runtime ones (log-uniform)."""
-    params = {name: trial.suggest_categorical(name, choices) for name, choices in space.items()}
-    for name, (low, high) in RUNTIME_RANGES.items():
-        params[name] = trial.suggest_float(name, low, high, log=True)
-    return params
-
-
-def static_part(params: dict) -> dict:
-    return {name: params[name] for name in ("particles", "horizon", "iterations", "refine_steps")}
-
-
-def mpc_kwargs(params: dict) -> dict:
-    """MPCConfig keyword arguments of a trial (refine as RefineConfig's: MPCConfig(**kw,
-    refine=RefineConfig(**kw.pop("refine"))))."""
-    return dict(num_particles=params["particles"], horizon=params["horizon"], iterations=params["iterations"],
-                beta=params["beta"], refine=dict(steps=params["refine_steps"]))
-
-
-def make_config(params: dict) -> sj.MPCConfig:
-    kwargs = mpc_kwargs(params)
-    # the temperature stays MPCConfig's default here: it is runtime data (TrialSpec.temperature), so
-    # trials that differ only in it share the config and the compile
-    return sj.MPCConfig(**{**kwargs, "beta": 1.0, "refine": sj.RefineConfig(**kwargs["refine"])})
-
-
-def trial_weights(params: dict) -> dict:
-    weights: dict = {}
-    for name, value in params.items():
-        if "." in name:
-            term, _, field = name.partition(".")
-            weights.setdefault(term, {})[field] = value
-    return weights
-
-
-def objective_values(result: dict, names: list[str], args) -> list[float]:
-    if names == ["score"]:
-        penalty = max(0.0, result["ms_per_step"] / args.budget_ms - 1.0)
-        return [result["held_rate"] - 0.1 * result["median_time_to_reach_s"] / args.duration - penalty]
-    return [float(result[name]) for name in names]
-
-
-def directions(names: list[str]) -> list[str]:
-    return ["maximize" if name == "score" else OBJECTIVES[name][1] for name in names]
-
-
-def clear_stale_trials(study) -> int:
-    """Trials a killed run left RUNNING or WAITING are marked failed (their settings are asked
-    again by the next rounds); returns how many."""
-    import optuna
-
-    stale = 0
-    for frozen in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
-        study.tell(frozen.number, state=optuna.trial.TrialState.FAIL)
-        stale += 1
-    while study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.WAITING,)):
-        study.tell(study.ask(), state=optuna.trial.TrialState.FAIL)
-        stale += 1
-    return stale
-
-
-def ask_round(study, size: int, group: int, space: dict) -> list:
-    """`size` asked trials; each run of `group` shares the static settings of its first."""
-    asked = []
-    while len(asked) < size:
-        first = study.ask()
-        params = suggest(first, space)
-        asked.append((first, params))
-        for _ in range(min(group - 1, size - len(asked))):
-            study.enqueue_trial(static_part(params), skip_if_exists=False)
-            trial = study.ask()
-            asked.append((trial, suggest(trial, space)))
-    return asked
-
-
-def run_study(args, study, executor, problem: TuneProblem, space: dict) -> dict:
-    import optuna
-
-    complete = lambda: len(study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))  # noqa: E731
-    task = sj.ReachTask()
-    counts = dict(rounds=0, batches=0, failed=0, stale=clear_stale_trials(study))
-    while complete() < args.trials:
-        asked = ask_round(study, min(args.batch, args.trials - complete()), args.group, space)
-        by_number = {trial.number: (trial, params) for trial, params in asked}
-        batches = group_trials(problem, [(make_config(p), task, TrialSpec(t.number, trial_weights(p), p["beta"]))
-                                         for t, p in asked], slots=args.group)
-        for batch, results in executor.map_unordered(batches):
-            counts["batches"] += 1
-            if isinstance(results, BaseException):
-                print(f"a batch failed ({type(results).__name__}: {results}); its trials are marked failed",
-                      file=sys.stderr)
-                for spec in batch.trials:
-                    study.tell(by_number[spec.number][0], state=optuna.trial.TrialState.FAIL)
-                counts["failed"] += len(batch.trials)
-                continue
-            for result in results:
-                trial, _ = by_number[result["number"]]
-                for key in ("held_rate", "median_time_to_reach_s", "median_jerk_rms", "ms_per_step", "compile_s",
-                            "wall_s", "compiled", "pid"):
-                    trial.set_user_attr(key, result[key])
-                trial.set_user_attr("backend", executor.name)
-                trial.set_user_attr("summary", {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                                                for k, v in result["summary"].items()})
-                study.tell(trial, objective_values(result, args.objectives, args))
-            print(f"trials {[s.number for s in batch.trials]} done ({complete()}/{args.trials} complete): held "
-                  f"{[round(r['held_rate'], 2) for r in results]}, {results[0]['ms_per_step']:.1f} ms/step", flush=True)
-        counts["rounds"] += 1
-    return counts
-
-
-def trial_record(trial, names: list[str]) -> dict:
-    return dict(number=trial.number, state=trial.state.name, params=trial.params,
-                values=None if trial.values is None else dict(zip(names, trial.values)),
-                backend=trial.user_attrs.get("backend"), **{k: v for k, v in trial.user_attrs.items() if k != "backend"})
-
-
-def best_record(trial, names: list[str]) -> dict:
-    """A best / Pareto-optimal trial as what builds its controller."""
-    return dict(number=trial.number, values=dict(zip(names, trial.values)), mpc_config=mpc_kwargs(trial.params),
-                weights=trial_weights(trial.params), temperature=trial.params["beta"])
+from storm_jax.bench.study import (SearchSpace, best_record, directions, objective_function, run_study,  # noqa: E402
+                                   trial_record)
+from storm_jax.bench.tune import TuneProblem, make_executor  # noqa: E402
 
 
 def plot(study, names: list[str], folder: Path) -> list[Path]:
@@ -305,7 +177,7 @@ def main(argv=None) -> int:
     storage = args.storage or f"sqlite:///{(args.output / 'study.db').resolve()}"
     problem = TuneProblem(episodes=args.episodes, duration=args.duration, seed=args.seed, plant=args.plant,
                           timing_calls=5 if args.tiny else 20)
-    space = STATIC_CHOICES["tiny" if args.tiny else "full"]
+    space = SearchSpace(static=STATIC_CHOICES["tiny" if args.tiny else "full"])
     sampler = optuna.samplers.TPESampler(seed=args.seed, n_startup_trials=args.startup, constant_liar=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(study_name=args.study, storage=storage, sampler=sampler,
@@ -319,7 +191,8 @@ def main(argv=None) -> int:
     with make_executor(args.ray, **options) as executor:
         print(f"study {args.study!r} in {storage}: {len(study.trials)} trial(s) so far; running on {executor.name}",
               flush=True)
-        counts = run_study(args, study, executor, problem, space)
+        counts = run_study(study, executor, problem, space, trials=args.trials, batch=args.batch, group=args.group,
+                           values=objective_function(args.objectives, args.duration, args.budget_ms))
     trials = study.get_trials(deepcopy=False)
     complete = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
     best = [best_record(t, args.objectives) for t in study.best_trials]
@@ -327,7 +200,7 @@ def main(argv=None) -> int:
     write_json(args.output / "results.json", dict(
         metadata=run_metadata(), study=args.study, storage=storage, backend=executor.name,
         objectives=args.objectives, directions=directions(args.objectives), budget_ms=args.budget_ms,
-        problem=config_record(problem), search_space=dict(static=space, runtime=RUNTIME_RANGES),
+        problem=config_record(problem), search_space=dict(static=space.static, runtime=space.runtime),
         batch=args.batch, group=args.group, seed=args.seed, counts=counts, elapsed_s=elapsed,
         trials=[trial_record(t, args.objectives) for t in trials], best=best))
     write_json(args.output / "best.json", best)

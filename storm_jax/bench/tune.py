@@ -242,11 +242,14 @@ class InProcessExecutor:
         self._evaluate = evaluate
         self.cache = ProgramCache()
 
-    def map_unordered(self, batches: Iterable[TrialBatch]) -> Iterator[tuple[TrialBatch, list | BaseException]]:
-        """(batch, its results) for each batch, or (batch, the exception it raised)."""
+    def map_unordered(self, batches: Iterable[TrialBatch], evaluate: Evaluate | None = None
+                      ) -> Iterator[tuple[TrialBatch, list | BaseException]]:
+        """(batch, its results) for each batch, or (batch, the exception it raised); evaluate:
+        instead of the executor's function."""
+        evaluate = evaluate or self._evaluate
         for batch in batches:
             try:
-                yield batch, self._evaluate(batch, self.cache)
+                yield batch, evaluate(batch, self.cache)
             except Exception as error:  # a failed batch fails its trials, not the study
                 yield batch, error
 
@@ -308,10 +311,13 @@ class RayExecutor:
         self._task = ray.remote(num_cpus=cpus_per_task, num_gpus=gpus_per_task, max_retries=max_retries,
                                 retry_exceptions=False)(_run_on_worker)
 
-    def map_unordered(self, batches: Iterable[TrialBatch]) -> Iterator[tuple[TrialBatch, list | BaseException]]:
-        """(batch, its results) as each task finishes (ray.wait), or (batch, the error it ended with)."""
+    def map_unordered(self, batches: Iterable[TrialBatch], evaluate: Evaluate | None = None
+                      ) -> Iterator[tuple[TrialBatch, list | BaseException]]:
+        """(batch, its results) as each task finishes (ray.wait), or (batch, the error it ended
+        with); evaluate: instead of the executor's function (shipped to the workers with the task)."""
         ray = self._ray
-        pending = {self._task.remote(self._evaluate, batch): batch for batch in batches}
+        evaluate = evaluate or self._evaluate
+        pending = {self._task.remote(evaluate, batch): batch for batch in batches}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             batch = pending.pop(done[0])
