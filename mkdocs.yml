@@ -49,6 +49,7 @@ nav:
       - Control quality: control-quality.md
       - Controllers compared: baselines.md
       - Performance: performance.md
+      - Tuning for a latency budget: tuning.md
       - Experiments: experiments.md
       - Design decisions: decisions.md
       - Dependencies: dependencies.md
@@ -59,6 +60,7 @@ nav:
       - GPU: results/gpu.md
       - Tasks: results/tasks.md
       - Perception: results/perception.md
+      - Tuning studies: results/tuning.md
   - API reference:
       - storm_jax: api/index.md
       - Controller: api/controller.md

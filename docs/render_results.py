@@ -423,6 +423,36 @@ def scene_collision_training(name: str, data: dict) -> list[str]:
 
 # ---- the pages ----------------------------------------------------------------------------------
 
+
+def tune_study(name: str, data: dict) -> list[str]:
+    """A study of experiments/tune.py (its results.json): trials per hour, then the best /
+    Pareto-optimal trials."""
+    trials = data["trials"]
+    complete = [t for t in trials if t["state"] == "COMPLETE"]
+    static = ("particles", "horizon", "iterations", "refine_steps")  # a loop per setting per process
+    compiles = len({(t["pid"], *(t["params"][k] for k in static)) for t in complete if t.get("compiled")})
+    rate = 3600.0 * len(complete) / data["elapsed_s"]
+    problem = data["problem"]
+    lines = [f"{len(complete)} complete trials of {len(trials)} in {number(data['elapsed_s'])} s on "
+             f"{data['backend']}: **{number(rate)} trials per hour**; batch {data['batch']}, "
+             f"{data['group']} trials per compiled loop ({compiles} loops compiled); "
+             f"{problem['episodes']} {problem['plant']} episodes of {problem['duration']} s per trial; "
+             f"objectives {', '.join(data['objectives'])}. Best / Pareto-optimal trials:", ""]
+    best = sorted(data["best"], key=lambda row: row["mpc_config"]["num_particles"])
+    for row in best:
+        row.update(row["values"], **{f"mpc_{k}": v for k, v in row["mpc_config"].items()})
+    columns = [
+        column("trial", "number"),
+        column("particles", "mpc_num_particles"),
+        column("horizon", "mpc_horizon"),
+        column("iterations", "mpc_iterations"),
+        column("refine steps", lambda row: row["mpc_refine"]["steps"]),
+        column("temperature", "temperature"),
+    ] + [column(name.replace("_", " "), name, percent if name == "held_rate" else number)
+         for name in data["objectives"]]
+    return lines + table(best, columns)
+
+
 @dataclass(frozen=True)
 class Section:
     prefix: str                                  # measurement files whose name starts with this
@@ -470,6 +500,11 @@ PAGES = (
           Section("orient_", orient, "Orientation constraint while moving: `{name}`"),
           Section("tray_", tray, "Ball on a tray: `{name}`"),
           Section("obstacles_", obstacles, "Obstacle scenes: `{name}`"))),
+    Page("tuning.md", "Tuning studies",
+         "Optuna studies of experiments/tune.py (one table per study: its trials per hour and its best or "
+         "Pareto-optimal trials). Files of one kind differ only in --batch: trials per hour batched against "
+         "not. The CPU machines are shared: compare files of one session. See [Tuning](../tuning.md).",
+         (Section("tune_", tune_study, "`{name}`"),)),
     Page("perception.md", "Perception",
          "Closed loops with perceived world models, the SDF and ray-cast timings, and the learned "
          "scene-collision checker's training report. See [Perception](../perception.md).",

@@ -3,11 +3,14 @@ kinematic, on the controller's own model: the same sweep without the physics, mu
 
 Each setting of a grid (the Cartesian product of the values given) or of a JSON list runs the
 same goals and seeds; the script writes DIR/sweep.csv (a row per setting: the setting and the
-summary metrics) and DIR/sweep.png. Episodes are sharded over `jax.devices()`.
+summary metrics) and DIR/sweep.png. Episodes are sharded over `jax.devices()`. The settings that
+share a compiled loop are one batch of storm_jax.bench.tune (evaluate_batch), run in this process
+or, with --ray, by the same Ray executor as experiments/tune.py's studies.
 
     python experiments/sweep.py --grid particles=100,500 sampler=halton_bspline,random_bspline
     python experiments/sweep.py --grid beta=0.3,1,3,10 goal_pose.orientation_weight=10,25,40,60   # one compile
     python experiments/sweep.py --list settings.json      # [{"particles": 500, "beta": 10}, ...]
+    python experiments/sweep.py --grid particles=100,500 --ray local   # each compiled loop a Ray task
 
 Static settings (each distinct combination compiles its own loop): particles, horizon, iterations,
 gamma, step_size_mean, step_size_covariance, initial_covariance, covariance_floor, covariance_type
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import itertools
 import json
 import sys
@@ -58,6 +62,9 @@ def parse_args(argv=None):
     parser.add_argument("--no-progress", action="store_true", help="no progress bars inside a setting")
     parser.add_argument("--plant", choices=("mjx", "kinematic"), default="mjx",
                         help="mjx (default): the physics plant; kinematic: the controller's own model as the plant")
+    parser.add_argument("--ray", default=None, metavar="local|ADDRESS",
+                        help="run each compiled loop's settings as a Ray task (storm_jax.bench.tune.RayExecutor): "
+                             "'local' starts an instance on this machine, else a cluster address")
     parser.add_argument("--compile-each", action="store_true",
                         help="bake every setting's weights into its own task and compile one loop per setting "
                              "(the way a static-weight controller must; for comparing compile counts and time)")
@@ -75,10 +82,8 @@ from storm_jax.bench.runner import set_xla_flags  # noqa: E402
 set_xla_flags()
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.bench.goals import sample_goal_set, sample_reaching_goals  # noqa: E402
 from storm_jax.costs.terms import default_min_manipulability  # noqa: E402
 
 # setting name -> (parser of one value, how it changes an MPCConfig)
@@ -232,70 +237,52 @@ def main(argv=None) -> int:
     begun = time.perf_counter()
 
     settings = parse_list(args.list) if args.list else parse_grid(args.grid)
-    robot = sj.load_robot("franka_panda")
-    chain, start = robot.chain, robot.configuration("start")
     base = sj.MPCConfig()
     task = sj.ReachTask()
     if args.min_manipulability is None:
         args.min_manipulability = default_min_manipulability(task.costs)
-    if args.goal_set == "spread":
-        goals, _ = sample_reaching_goals(chain, args.episodes, args.seed, start, spread=args.spread,
-                                         min_manipulability=args.min_manipulability)
-    else:
-        goals = list(sample_goal_set(robot, args.goal_set, args.episodes, args.seed, start,
-                                     min_manipulability=args.min_manipulability).goals)
-    if not args.no_ik_posture:
-        goals = sj.ik_postures(robot, goals, start, args.seed)
     configs = [build_config(base, s) for s in settings]  # all validated before anything runs
 
     from tqdm import tqdm
 
-    from storm_jax.sim import LoopConfig, episode_metrics, make_closed_loop, make_kinematic_plant, make_plant, summarize
-    from storm_jax.sim.episodes import run_episodes
+    from storm_jax.bench.tune import TrialBatch, TrialSpec, TuneProblem, evaluate_batch, make_executor
 
-    plant = (make_plant(robot, base.control_dt) if args.plant == "mjx"
-             else make_kinematic_plant(chain, base.control_dt))
-    steps = int(round(args.duration / base.control_dt))
-    starts = np.repeat(start[None], args.episodes, axis=0)
+    problem = TuneProblem(plant=args.plant, episodes=args.episodes, duration=args.duration, seed=args.seed,
+                          spread=args.spread, goal_set=args.goal_set, min_manipulability=args.min_manipulability,
+                          ik_posture=not args.no_ik_posture, timing_calls=0, chunk_size=args.chunk_size)
     args.output.mkdir(parents=True, exist_ok=True)
     print(f"{len(settings)} setting(s) x {args.episodes} episodes of {args.duration:g} s, {args.plant} plant, on "
           f"{len(jax.devices())} device(s): {', '.join(str(d) for d in jax.devices())}", flush=True)
-    # settings that differ only in runtime values share one compiled loop: a batch of
-    # settings x episodes worlds, each setting's episodes with the same keys as any other's
-    # groups: (config, task, the settings run through that loop, whether their weights are runtime)
+    # settings that differ only in runtime values share one compiled loop: one batch of
+    # settings x episodes worlds (storm_jax.bench.tune.evaluate_batch), each setting's episodes
+    # with the same goals and keys as any other's; a trial number is the setting's index
     if args.compile_each:  # the runtime values become static: a task and a config per setting
-        groups = []
-        for setting, config in zip(settings, configs):
+        batches = []
+        for index, (setting, config) in enumerate(zip(settings, configs)):
             values, temperature = runtime_weights(setting)
             config = config if temperature is None else config.replace(beta=temperature)
-            groups.append((config, baked_task(task, values), [setting], False))
+            batches.append(TrialBatch(problem, config, baked_task(task, values), (TrialSpec(index),)))
     else:
         shared: dict = {}
-        for setting, config in zip(settings, configs):
-            shared.setdefault(config, []).append(setting)
-        groups = [(config, task, members, True) for config, members in shared.items()]
-    keys = list(jax.random.split(jax.random.key(args.seed), args.episodes))
-    rows, compiles = [], 0
-    for config, group_task, members, runtime in tqdm(groups, desc="compiled loops", unit="loop"):
-        started = time.perf_counter()
-        loop = make_closed_loop(sj.make_mpc(robot, config, group_task), plant, LoopConfig(num_steps=steps))
-        weights = []
-        for setting in members:
-            values, temperature = runtime_weights(setting) if runtime else ({}, None)
-            weights += [(values, temperature)] * args.episodes
-        log = run_episodes(loop, np.tile(starts, (len(members), 1)), goals * len(members), args.seed,
-                           chunk_size=args.chunk_size, keys=keys * len(members), weights=weights,
-                           progress=not args.no_progress)
-        compiles += loop.simulate._cache_size()
-        wall = (time.perf_counter() - started) / len(members)
-        for index, setting in enumerate(members):
-            part = jax.tree.map(lambda x, i=index: x[i * args.episodes:(i + 1) * args.episodes], log)
-            summary = summarize(episode_metrics(part, chain))
-            row = {"setting": " ".join(f"{k}={v}" for k, v in setting.items()), **setting,
-                   **{column: summary[key] for key, column in METRICS.items()}, "wall_time_s": wall}
-            rows.append(row)
-            tqdm.write(f"{row['setting'] or 'default'}: held to the end {100 * row['success_rate']:.0f} %, "
-                       f"median final error {100 * row['median_final_position_error_m']:.2f} cm")
+        for index, (setting, config) in enumerate(zip(settings, configs)):
+            shared.setdefault(config, []).append(TrialSpec(index, *runtime_weights(setting)))
+        batches = [TrialBatch(problem, config, task, tuple(members)) for config, members in shared.items()]
+    evaluate = functools.partial(evaluate_batch, progress=not args.no_progress and args.ray is None)
+    rows, compiles = [None] * len(settings), 0
+    with make_executor(args.ray, evaluate=evaluate) as executor:
+        for batch, results in tqdm(executor.map_unordered(batches), total=len(batches), desc="compiled loops",
+                                   unit="loop"):
+            if isinstance(results, BaseException):
+                raise SystemExit(f"settings {[t.number for t in batch.trials]} failed: {results!r}")
+            compiles += results[0]["compiled"]
+            for result in results:
+                setting = settings[result["number"]]
+                summary = result["summary"]
+                row = {"setting": " ".join(f"{k}={v}" for k, v in setting.items()), **setting,
+                       **{column: summary[key] for key, column in METRICS.items()}, "wall_time_s": result["wall_s"]}
+                rows[result["number"]] = row
+                tqdm.write(f"{row['setting'] or 'default'}: held to the end {100 * row['success_rate']:.0f} %, "
+                           f"median final error {100 * row['median_final_position_error_m']:.2f} cm")
     print(f"{len(settings)} setting(s) ran through {compiles} compiled loop(s) in {time.perf_counter() - begun:.0f} s",
           flush=True)
     columns = ["setting", *sorted({k for s in settings for k in s}), *METRICS.values(), "wall_time_s"]

@@ -37,6 +37,7 @@ reach and jerk are (same goals, PRNG keys, program), ms_per_step is a timing. It
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import warnings
@@ -47,7 +48,7 @@ OBJECTIVE_NAMES = ("held_rate", "median_time_to_reach_s", "median_jerk_rms", "ms
 # SearchSpace's defaults (the temperature and ReachTask weights, log-uniform)
 STATIC_CHOICES = {
     "full": dict(particles=(64, 128, 256, 500), horizon=(10, 20, 30), iterations=(1, 2), refine_steps=(0, 1, 3)),
-    "tiny": dict(particles=(16, 32), horizon=(4, 6, 8), iterations=(1,), refine_steps=(0, 1)),
+    "tiny": dict(particles=(32, 64, 128), horizon=(10, 20), iterations=(1,), refine_steps=(0, 1)),
 }
 
 
@@ -63,10 +64,10 @@ def parse_args(argv=None):
                         help="pareto (default): the --objectives; score: one scalar (see above)")
     parser.add_argument("--budget-ms", type=float, default=20.0, help="the latency budget of --objective score [ms]")
     parser.add_argument("--episodes", type=int, default=None, help="goals per trial (default 8; --tiny 3)")
-    parser.add_argument("--duration", type=float, default=None, help="seconds per episode (default 3; --tiny 1.5)")
+    parser.add_argument("--duration", type=float, default=None, help="seconds per episode (default 3)")
     parser.add_argument("--plant", choices=("kinematic", "mjx"), default="kinematic")
     parser.add_argument("--tiny", action="store_true",
-                        help="small problems: 16-32 particles, horizons 4-8, 3 goals of 1.5 s, 5 timed steps")
+                        help="small problems: 32-128 particles, horizons 10-20, 3 goals, 5 timed steps")
     parser.add_argument("--seed", type=int, default=0, help="seed of the goals, the controllers' keys and the sampler")
     parser.add_argument("--startup", type=int, default=None,
                         help="random trials before TPE models the objectives (default max(10, 2 x batch))")
@@ -88,7 +89,7 @@ def parse_args(argv=None):
     if args.startup is None:
         args.startup = max(10, 2 * args.batch)
     args.episodes = args.episodes or (3 if args.tiny else 8)
-    args.duration = args.duration or (1.5 if args.tiny else 3.0)
+    args.duration = args.duration or 3.0
     return args
 
 
@@ -173,6 +174,7 @@ def main(argv=None) -> int:
 
     args = parse_args(argv)
     began = time.perf_counter()
+    load_before = os.getloadavg()  # the machine's load: trials per hour on a shared host depend on it
     args.output.mkdir(parents=True, exist_ok=True)
     storage = args.storage or f"sqlite:///{(args.output / 'study.db').resolve()}"
     problem = TuneProblem(episodes=args.episodes, duration=args.duration, seed=args.seed, plant=args.plant,
@@ -182,7 +184,9 @@ def main(argv=None) -> int:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(study_name=args.study, storage=storage, sampler=sampler,
                                 directions=directions(args.objectives), load_if_exists=True)
-    study.set_metric_names(list(args.objectives))
+    with warnings.catch_warnings():  # experimental in Optuna 3.2-5: names for the dashboard and the plots
+        warnings.simplefilter("ignore")
+        study.set_metric_names(list(args.objectives))
     options = {}
     if args.ray == "local":
         options["num_cpus"] = args.num_cpus
@@ -202,6 +206,7 @@ def main(argv=None) -> int:
         objectives=args.objectives, directions=directions(args.objectives), budget_ms=args.budget_ms,
         problem=config_record(problem), search_space=dict(static=space.static, runtime=space.runtime),
         batch=args.batch, group=args.group, seed=args.seed, counts=counts, elapsed_s=elapsed,
+        load_average_1_5_15min=dict(start=load_before, end=os.getloadavg()),
         trials=[trial_record(t, args.objectives) for t in trials], best=best))
     write_json(args.output / "best.json", best)
     figures = plot(study, args.objectives, args.output)

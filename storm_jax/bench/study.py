@@ -139,11 +139,13 @@ def ask_round(study, size: int, group: int, space: SearchSpace) -> list:
 
 
 def run_study(study, executor, problem: TuneProblem, space: SearchSpace, *, trials: int, batch: int,
-              group: int | None = None, values: Callable | None = None, task=None, log=print) -> dict:
+              group: int | None = None, values: Callable | None = None, task=None, log=print,
+              max_fruitless_rounds: int = 3) -> dict:
     """Asks, evaluates and tells rounds of `batch` trials until the study holds `trials` complete
     ones (a resumed study counts the ones it has). values: result -> the study's objective values
     (default: held_rate, ms_per_step). A batch that fails (an error, or a worker lost more often
-    than the executor retries) fails its trials, which later rounds replace. Each told trial
+    than the executor retries) fails its trials, which later rounds replace; after
+    `max_fruitless_rounds` rounds in a row without a complete trial a RuntimeError says why. Each told trial
     keeps RESULT_ATTRS, "summary" and "backend" (executor.name) as user attributes. Returns
     counts of rounds, batches, failed and stale trials."""
     from optuna.trial import TrialState
@@ -157,7 +159,11 @@ def run_study(study, executor, problem: TuneProblem, space: SearchSpace, *, tria
     task = sj.ReachTask() if task is None else task
     complete = lambda: len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))  # noqa: E731
     counts = dict(rounds=0, batches=0, failed=0, stale=clear_stale_trials(study))
+    fruitless, last_error = 0, None  # rounds in a row without a complete trial, and why
     while complete() < trials:
+        if fruitless >= max_fruitless_rounds:
+            raise RuntimeError(f"{fruitless} rounds in a row completed no trial; the last error: {last_error!r}")
+        before = complete()
         asked = ask_round(study, min(batch, trials - complete()), group, space)
         by_number = {trial.number: trial for trial, _ in asked}
         specs = [(static_config(p), task, TrialSpec(t.number, trial_weights(p), p.get("beta"))) for t, p in asked]
@@ -169,6 +175,7 @@ def run_study(study, executor, problem: TuneProblem, space: SearchSpace, *, tria
                 for spec in done.trials:
                     study.tell(by_number[spec.number], state=TrialState.FAIL)
                 counts["failed"] += len(done.trials)
+                last_error = results
                 continue
             for result in results:
                 trial = by_number[result["number"]]
@@ -182,6 +189,7 @@ def run_study(study, executor, problem: TuneProblem, space: SearchSpace, *, tria
                 log(f"trials {[s.number for s in done.trials]} ({complete()}/{trials} complete): held "
                     f"{[round(r['held_rate'], 2) for r in results]}, {results[0]['ms_per_step']:.2f} ms/step")
         counts["rounds"] += 1
+        fruitless = 0 if complete() > before else fruitless + 1
     return counts
 
 

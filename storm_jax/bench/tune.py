@@ -53,11 +53,13 @@ class TuneProblem:
     """What every trial of a study is evaluated on (hashable: it keys the compiled programs).
 
     robot: a shipped robot name; plant: "kinematic" (the controller's own model, cheap to compile)
-    or "mjx" (the physics); episodes: goals per trial, drawn with `seed` (sample_reaching_goals with
-    `spread` [rad] around the "start" configuration, above `min_manipulability`); duration [s] of
-    an episode; ik_posture: give each goal the IK posture nearest to the start (the task's posture
-    term on); timing_calls: timed single-world controller steps per static setting for ms_per_step
-    (0: not measured, ms_per_step None).
+    or "mjx" (the physics); episodes: goals per trial, drawn with `seed`: goal_set "spread"
+    (sample_reaching_goals with `spread` [rad] around the "start" configuration) or a named,
+    collision-free set (sample_goal_set: local, global, hard), above `min_manipulability`;
+    duration [s] of an episode; ik_posture: give each goal the IK posture nearest to the start
+    (the task's posture term on); timing_calls: timed single-world controller steps per static
+    setting for ms_per_step (0: not measured, ms_per_step None); chunk_size: worlds per call of
+    the loop (None: the whole batch; results do not depend on it).
     """
 
     robot: str = "franka_panda"
@@ -66,9 +68,11 @@ class TuneProblem:
     duration: float = 3.0
     seed: int = 0
     spread: float = 1.0
+    goal_set: str = "spread"
     min_manipulability: float = 0.0
     ik_posture: bool = False
     timing_calls: int = 20
+    chunk_size: int | None = None
 
     def __post_init__(self):
         if self.plant not in PLANTS:
@@ -77,6 +81,10 @@ class TuneProblem:
             raise ValueError(f"TuneProblem.episodes must be an int >= 1, got {self.episodes!r}")
         if not (math.isfinite(self.duration) and self.duration > 0):
             raise ValueError(f"TuneProblem.duration must be > 0 s, got {self.duration!r}")
+        from storm_jax.bench.goals import GOAL_SETS
+
+        if self.goal_set != "spread" and self.goal_set not in GOAL_SETS:
+            raise ValueError(f"TuneProblem.goal_set must be 'spread' or one of {tuple(GOAL_SETS)}, got {self.goal_set!r}")
         if not (isinstance(self.timing_calls, int) and self.timing_calls >= 0):
             raise ValueError(f"TuneProblem.timing_calls must be an int >= 0, got {self.timing_calls!r}")
 
@@ -134,7 +142,7 @@ class ProgramCache:
 
     def __init__(self):
         self._programs: dict = {}
-        self._robots: dict = {}
+        self._parts: dict = {}  # robots, goals and plants, each built once for every program that shares it
 
     def __len__(self) -> int:
         return len(self._programs)
@@ -144,34 +152,45 @@ class ProgramCache:
         key = (batch.problem, batch.config, batch.task, batch.num_slots)
         if key in self._programs:
             return self._programs[key], False
-        self._programs[key] = _build_program(batch, self._robot(batch.problem.robot))
+        self._programs[key] = _build_program(batch, self)
         return self._programs[key], True
 
-    def _robot(self, name: str):
-        if name not in self._robots:
-            import storm_jax as sj
+    def part(self, key: tuple, build: Callable):
+        """build() the first time `key` is asked for, the same object after."""
+        if key not in self._parts:
+            self._parts[key] = build()
+        return self._parts[key]
 
-            self._robots[name] = sj.load_robot(name)
-        return self._robots[name]
+
+def _goals(problem: TuneProblem, robot) -> list:
+    import storm_jax as sj
+    from storm_jax.bench.goals import sample_goal_set, sample_reaching_goals
+
+    start = robot.configuration("start")
+    if problem.goal_set == "spread":
+        goals, _ = sample_reaching_goals(robot.chain, problem.episodes, problem.seed, start, spread=problem.spread,
+                                         min_manipulability=problem.min_manipulability)
+    else:
+        goals = sample_goal_set(robot, problem.goal_set, problem.episodes, problem.seed, start,
+                                min_manipulability=problem.min_manipulability).goals
+    return list(sj.ik_postures(robot, list(goals), start, problem.seed) if problem.ik_posture else goals)
 
 
-def _build_program(batch: TrialBatch, robot) -> _Program:
+def _build_program(batch: TrialBatch, cache: ProgramCache) -> _Program:
     import jax
 
     import storm_jax as sj
-    from storm_jax.bench.goals import sample_reaching_goals
     from storm_jax.bench.timing import time_calls
     from storm_jax.sim import LoopConfig, make_closed_loop, make_kinematic_plant, make_plant
 
     problem, config = batch.problem, batch.config
+    robot = cache.part(("robot", problem.robot), lambda: sj.load_robot(problem.robot))
     start = robot.configuration("start")
-    goals, _ = sample_reaching_goals(robot.chain, problem.episodes, problem.seed, start, spread=problem.spread,
-                                     min_manipulability=problem.min_manipulability)
-    if problem.ik_posture:
-        goals = sj.ik_postures(robot, goals, start, problem.seed)
+    goals = cache.part(("goals", problem), lambda: _goals(problem, robot))
     controller = sj.make_mpc(robot, config, batch.task)
-    plant = (make_plant(robot, config.control_dt) if problem.plant == "mjx"
-             else make_kinematic_plant(robot.chain, config.control_dt))
+    plant = cache.part(("plant", problem.robot, problem.plant, config.control_dt), lambda: (
+        make_plant(robot, config.control_dt) if problem.plant == "mjx"
+        else make_kinematic_plant(robot.chain, config.control_dt)))
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=max(1, int(round(problem.duration / config.control_dt)))))
     keys = list(jax.random.split(jax.random.key(problem.seed), problem.episodes))
     timing = None
@@ -185,7 +204,7 @@ def _build_program(batch: TrialBatch, robot) -> _Program:
                     keys, timing)
 
 
-def evaluate_batch(batch: TrialBatch, cache: ProgramCache | None = None) -> list[dict]:
+def evaluate_batch(batch: TrialBatch, cache: ProgramCache | None = None, progress: bool = False) -> list[dict]:
     """Runs every trial of `batch` on the problem's episodes as one vmapped batch of worlds
     (trials x episodes) through one compiled closed loop; one result per trial, in order:
 
@@ -206,7 +225,8 @@ def evaluate_batch(batch: TrialBatch, cache: ProgramCache | None = None) -> list
     weights = [(trial.weights, trial.temperature) for trial in padded for _ in range(episodes)]
     began = time.perf_counter()
     log = run_episodes(program.loop, np.tile(program.starts, (len(padded), 1)), program.goals * len(padded),
-                       batch.problem.seed, keys=program.keys * len(padded), weights=weights)
+                       batch.problem.seed, keys=program.keys * len(padded), weights=weights,
+                       chunk_size=batch.problem.chunk_size, progress=progress)
     wall = time.perf_counter() - began
     if built:
         program.compile_s = wall  # the first run compiles: its time is compile + run
