@@ -164,3 +164,36 @@ def test_a_killed_worker_is_retried_and_the_study_completes(ray_executor, tmp_pa
     assert not [r for r in batches if isinstance(r, BaseException)]
     assert killed not in {t.user_attrs["pid"] for t in complete_trials(study)}
     assert np.all([0.0 <= t.values[0] <= 1.0 for t in complete_trials(study)])
+
+
+@pytest.mark.slow  # the script end to end on a local Ray instance, then resumed: the slow tier
+def test_the_script_on_ray_writes_its_outputs_and_resumes(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "tune"
+    command = [sys.executable, "experiments/tune.py", "--tiny", "--episodes", "1", "--duration", "0.2",
+               "--batch", "2", "--ray", "local", "--num-cpus", "1", "--output", str(out)]
+
+    def run(trials: int) -> dict:
+        result = subprocess.run([*command, "--trials", str(trials)], cwd=root, capture_output=True, text=True)
+        assert result.returncode == 0, f"{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+        return json.loads((out / "results.json").read_text())
+
+    first = run(4)
+    assert first["backend"] == "ray" and first["objectives"] == ["held_rate", "ms_per_step"]
+    complete = [t for t in first["trials"] if t["state"] == "COMPLETE"]
+    assert len(complete) == 4 and {t["backend"] for t in complete} == {"ray"}
+    for name in ("study.db", "best.json", "pareto.png", "importances.png", "history.png"):
+        assert (out / name).stat().st_size > 0, name
+    best = json.loads((out / "best.json").read_text())
+    assert best and {b["number"] for b in best} <= {t["number"] for t in complete}
+    kwargs = best[0]["mpc_config"]
+    config = sj.MPCConfig(**{**kwargs, "refine": sj.RefineConfig(**kwargs["refine"])})
+    assert config.num_particles in (32, 64, 128) and config.beta == best[0]["temperature"]
+    again = run(6)  # the same folder: the study in study.db goes on
+    assert [t for t in again["trials"] if t["number"] < 4] == first["trials"]
+    assert len([t for t in again["trials"] if t["state"] == "COMPLETE"]) == 6

@@ -6,7 +6,10 @@
 - `timing`: percentile summaries, timed calls, the compile split, XLA's view of a compiled step;
 - `latency`: the step benchmarks' cost stacks, moving goals and feedback loop;
 - `profiling`: kernel tables from `jax.profiler` traces, op counts of HLO text (standard library);
-- `scenes`: the obstacle experiments' scenes, moving target and goals.
+- `scenes`: the obstacle experiments' scenes, moving target and goals;
+- `tune`: batches of trials that share their static settings, each through one compiled closed
+  loop, and the executors that run them (in process, or Ray tasks: the `tune` extra);
+- `study`: the batched Optuna study over them (experiments/tune.py; the `tune` extra).
 
 The scripts in experiments/ are thin command lines over these (args -> run -> JSON + figures).
 This layer may import the controller, the plants and the tasks, never a viewer or matplotlib;

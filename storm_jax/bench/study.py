@@ -33,11 +33,14 @@ class SearchSpace:
     ReachTask weights (data: no compile)."""
 
     static: dict
+    # about a factor of 3 either side of ReachTask's weights and MPCConfig's beta, the stop weight
+    # reaching lower: in the first --tiny studies (x10 ranges) every trial with a stop weight above
+    # ~140 stayed where it started, the small controllers of those trials did not move at all
     runtime: dict = dataclasses.field(default_factory=lambda: {
-        "beta": (0.1, 10.0),
-        "goal_pose.orientation_weight": (5.0, 100.0),
-        "stop.weight": (10.0, 1000.0),
-        "manipulability.weight": (3.0, 300.0),
+        "beta": (0.3, 3.0),
+        "goal_pose.orientation_weight": (8.0, 75.0),
+        "stop.weight": (10.0, 300.0),
+        "manipulability.weight": (10.0, 90.0),
     })
 
     def __post_init__(self):

@@ -211,7 +211,8 @@ def evaluate_batch(batch: TrialBatch, cache: ProgramCache | None = None, progres
     number; held_rate, median_time_to_reach_s, median_jerk_rms (rad/s^3), ms_per_step (median of
     the timed single-world steps, None when not measured); summary (`storm_jax.sim.summarize` of
     the trial's episodes); compiled (whether this call built the loop), compile_s, wall_s (the
-    batch's run time shared out over its trials), pid (the process that ran it).
+    batch's run time shared out over its trials), pid (the process that ran it). progress: report
+    the compile and the episodes while they run (as run_episodes does).
     """
     import jax
 
