@@ -435,7 +435,7 @@ def tune_study(name: str, data: dict) -> list[str]:
     problem = data["problem"]
     lines = [f"{len(complete)} complete trials of {len(trials)} in {number(data['elapsed_s'])} s on "
              f"{data['backend']}: **{number(rate)} trials per hour**; batch {data['batch']}, "
-             f"{data['group']} trials per compiled loop ({compiles} loops compiled); "
+             f"{data['group']} trial(s) per compiled loop ({compiles} loops compiled); "
              f"{problem['episodes']} {problem['plant']} episodes of {problem['duration']} s per trial; "
              f"objectives {', '.join(data['objectives'])}. Best / Pareto-optimal trials:", ""]
     best = sorted(data["best"], key=lambda row: row["mpc_config"]["num_particles"])
