@@ -101,8 +101,8 @@ from storm_jax.bench.runner import set_xla_flags  # noqa: E402
 set_xla_flags()
 
 from storm_jax.bench.runner import config_record, run_metadata, write_json  # noqa: E402
-from storm_jax.bench.study import (SearchSpace, best_record, directions, objective_function, run_study,  # noqa: E402
-                                   trial_record)
+from storm_jax.bench.study import (STATIC_NAMES, SearchSpace, best_record, directions,  # noqa: E402
+                                   objective_function, run_study, trial_record)
 from storm_jax.bench.tune import TuneProblem, make_executor  # noqa: E402
 
 
@@ -149,8 +149,11 @@ def plot(study, names: list[str], folder: Path) -> list[Path]:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
+                # the step time depends on the static settings alone (the runtime ones are data
+                # in the same program): importances of the others would be noise
                 values = optuna.importance.get_param_importances(
                     study, target=lambda t: signs[index] * t.values[index],
+                    params=list(STATIC_NAMES) if name == "ms_per_step" else None,
                     evaluator=optuna.importance.PedAnovaImportanceEvaluator())
         except Exception as error:  # too few trials, or an objective constant over them
             axis.text(0.5, 0.5, f"no importances:\n{type(error).__name__}", ha="center", va="center", fontsize=8)

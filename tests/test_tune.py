@@ -136,6 +136,7 @@ def test_ray_study_gives_the_same_trials_as_in_process(in_process, ray_executor)
         assert [t.user_attrs[key] for t in remote_trials] == [t.user_attrs[key] for t in local_trials]
 
 
+@pytest.mark.slow  # a second compile in a fresh worker (~50 s on 2 cores): the slow tier, also run by CI
 def test_a_killed_worker_is_retried_and_the_study_completes(ray_executor, tmp_path):
     marker = tmp_path / "killed_pid"
 
