@@ -448,7 +448,7 @@ def tune_study(name: str, data: dict) -> list[str]:
         column("iterations", "mpc_iterations"),
         column("refine steps", lambda row: row["mpc_refine"]["steps"]),
         column("temperature", "temperature"),
-    ] + [column(name.replace("_", " "), name, percent if name == "held_rate" else number)
+    ] + [column("held [%]", name, percent) if name == "held_rate" else column(name.replace("_", " "), name)
          for name in data["objectives"]]
     return lines + table(best, columns)
 

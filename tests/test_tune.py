@@ -92,6 +92,23 @@ def test_bad_batches_are_refused_before_anything_runs():
         SearchSpace(static=dict(particles=(16,)))
 
 
+def test_the_scripts_names_are_the_librarys():
+    """experiments/tune.py lists its objectives and search spaces before it imports the library
+    (so --help answers at once): they must be what the library takes."""
+    import importlib.util
+    from pathlib import Path
+
+    from storm_jax.bench.tune import OBJECTIVES
+
+    path = Path(__file__).resolve().parent.parent / "experiments" / "tune.py"
+    spec = importlib.util.spec_from_file_location("experiment_tune", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    assert script.OBJECTIVE_NAMES == tuple(OBJECTIVES)
+    for choices in script.STATIC_CHOICES.values():
+        SearchSpace(static=choices)  # raises on a missing or unknown static setting
+
+
 def test_tiny_study_in_process(in_process):
     study = new_study()
     counts = run_study(study, in_process, PROBLEM, SPACE, trials=6, batch=3, log=None)
