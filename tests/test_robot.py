@@ -400,6 +400,7 @@ def test_bad_joint_vectors(panda):
 @pytest.mark.parametrize("folder,documents", [
     ("franka_panda", {"panda.urdf", "collision_spheres.json", "robot.json"}),
     ("ur5e", {"ur5e_primitives.urdf", "robot.json"}),
+    ("franka_fr3", {"fr3_primitives.urdf", "robot.json"}),
 ])
 def test_committed_robot_files_are_up_to_date(folder, documents):
     script = robot_file(folder, "build_description.py")

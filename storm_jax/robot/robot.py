@@ -48,6 +48,7 @@ from storm_jax.robot.self_collision_net import SelfCollisionNet, load_self_colli
 # Robots shipped in the package's robots/ folder: name -> description file (relative to it).
 SHIPPED_ROBOTS: dict[str, tuple[str, ...]] = {
     "franka_panda": ("franka_panda", "robot.json"),
+    "franka_fr3": ("franka_fr3", "robot.json"),
     "planar_arm": ("planar", "planar_arm.json"),
     "point_robot": ("planar", "point_robot.json"),
     "ur5e": ("ur5e", "robot.json"),
