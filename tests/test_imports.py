@@ -178,8 +178,8 @@ def test_no_import_cycle():
 def test_controller_imports_no_plant_viewer_or_mujoco():
     internal, external = import_graph()
     parent = reachable(internal, f"{PACKAGE}.controller")
-    upward = [module for module in sorted(parent) if module.split(".")[1:2] in (["sim"], ["viz"])]
-    assert not upward, "storm_jax.controller reaches the plant or viewer layer:\n" + "\n".join(
+    upward = [module for module in sorted(parent) if module.split(".")[1:2] in (["sim"], ["viz"], ["bridge"])]
+    assert not upward, "storm_jax.controller reaches the plant, bridge or viewer layer:\n" + "\n".join(
         _chain(parent, module) for module in upward)
     via_mujoco = [module for module in sorted(parent) if "mujoco" in external[module]]
     assert not via_mujoco, "storm_jax.controller reaches MuJoCo:\n" + "\n".join(
