@@ -253,11 +253,15 @@ class FrankaBridge:
         (info="none" keeps the step lean). goal: the first task parameters (e.g. make_goal(...)).
     key: the controller's PRNG key. on_period: optional callable(bridge) run in the loop thread
         every period before the step (its time counts against the deadline; an exception it
-        raises stops the arm and ends the loop like any other).
+        raises stops the arm and ends the loop like any other). arm: a franky.Robot already
+        connected (by `connect_arm`, say) to use instead of connecting: it stays connected after
+        close() (an arm serves one client at a time, so one connection can serve several bridges
+        in turn); by default the bridge connects on first use and disconnects in close().
     """
 
     def __init__(self, controller: Controller, robot: Robot, goal, config: BridgeConfig = BridgeConfig(),
-                 key: jax.Array | None = None, on_period: Callable[["FrankaBridge"], None] | None = None):
+                 key: jax.Array | None = None, on_period: Callable[["FrankaBridge"], None] | None = None,
+                 arm=None):
         if not math.isclose(controller.config.control_dt, config.period, rel_tol=1e-6):
             raise ValueError(f"the controller's control_dt ({controller.config.control_dt}) must be the bridge's "
                              f"period 1 / control_hz ({config.period})")
@@ -274,7 +278,8 @@ class FrankaBridge:
         self._stop_lock = threading.Lock()
         self._stop_requested = threading.Event()
         self._finished = threading.Event()
-        self._arm = None
+        self._arm = arm
+        self._owns_arm = arm is None
         self._loop_thread: threading.Thread | None = None
         self._watchdog_thread: threading.Thread | None = None
         self._last_send = math.inf
@@ -313,6 +318,8 @@ class FrankaBridge:
         if self._loop_thread is not None:
             raise BridgeError("the bridge was started already (a bridge runs once; build another)")
         measured = self.measured_state()
+        with self._goal_lock:  # the first goal goes into init, not into the loop's first period
+            self._goal_pending = False
         params = self.controller.init(make_state(measured.joint_positions, measured.joint_velocities),
                                       self._goal, self._key)
         state = make_state(measured.joint_positions, measured.joint_velocities)
@@ -412,7 +419,8 @@ class FrankaBridge:
             self._status = "stopped"
         if self._arm is not None and len(getattr(self, "_robot_clock", ())) == 1:
             self._robot_clock.append((time.monotonic(), self._arm.state.time.to_sec()))
-        self._arm = None  # disconnects (the arm serves one client); measured_state() reconnects
+        if self._owns_arm:
+            self._arm = None  # disconnects (the arm serves one client); measured_state() reconnects
         self._finished.set()
         if raise_error and self._error is not None:
             raise BridgeError(f"the control loop ended on an error: {self._error!r}") from self._error

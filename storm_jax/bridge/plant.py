@@ -44,17 +44,18 @@ class FrankaState(NamedTuple):
 @dataclasses.dataclass(eq=False)
 class FrankaPlant(Plant):
     """The arm behind the plant interface (module docstring). deadline_misses counts the periods
-    whose command was not sent."""
+    whose command was not sent. arm: as FrankaBridge's."""
 
     robot: Robot
     config: BridgeConfig = BridgeConfig()
+    arm: object = None  # a franky.Robot already connected (FrankaBridge's `arm`); default: connect
     deadline_misses: int = dataclasses.field(default=0, init=False)
 
     def __post_init__(self):
         if self.robot.chain.dof != 7:
             raise ValueError(f"a Franka arm has 7 joints, the robot has {self.robot.chain.dof}")
         self.limits = JointLimits.of(self.robot, self.config)
-        self._arm = connect_arm(self.config)
+        self._arm = connect_arm(self.config) if self.arm is None else self.arm
         self._deadline = None
         self._previous_acceleration = np.zeros(7)
 

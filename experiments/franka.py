@@ -1,0 +1,205 @@
+"""The controller on a Franka arm in real time: four goals, then a moving target, through franky.
+
+    python experiments/franka.py                          # starts franky-sim (MuJoCo FR3) on loopback itself
+    python experiments/franka.py --host 172.16.0.2        # a robot (or a server) that already runs
+    python experiments/franka.py --hz 100 --command velocity --particles 200
+
+The arm first moves to the FR3's "ready" configuration (franky's own joint motion), then the bridge
+(storm_jax.bridge.FrankaBridge) runs the MPC at --hz: each of four goals for --goal-time seconds
+(goal poses with the flange pointing down, their IK posture near the arm's joints), then a target
+moving on a horizontal circle for --track-time seconds (goals set from this thread at 10 Hz while
+the loop runs), then a smooth stop. Writes DIR/results.json (--output, default runs/franka/):
+control_hz, steps, deadline_misses, step_ms {p50, p90, p99, max}, the per-stage latencies, per goal
+{reached, t_reach_s, final_position_error_m}, tracking_error_m {median, p90}, reflexes,
+stopped_cleanly, and the configuration. --measurement FILE also writes the numbers there (the
+docs' loop statistics: experiments/measurements/). A goal counts as reached when the tool-centre
+point comes within --reach-tolerance of it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+GOAL_POSITIONS = ((0.45, 0.2, 0.45), (0.45, -0.2, 0.45), (0.55, 0.0, 0.3), (0.35, 0.1, 0.6))
+DOWN = (0.0, 1.0, 0.0, 0.0)  # flange z pointing down (w, x, y, z)
+# this thread samples the arm (and sets the moving target) at 10 Hz: it shares the CPU with the loop
+SAMPLE_S = 0.1
+TRACK_CENTRE, TRACK_RADIUS, TRACK_HZ = (0.45, 0.0, 0.45), 0.1, 0.1  # [m], [m], revolutions per second
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--host", help="the robot's address (default: start franky-sim on loopback)")
+    parser.add_argument("--hz", type=float, default=50.0, help="control rate")
+    parser.add_argument("--command", choices=("position", "velocity"), default="position")
+    # sized for 50 Hz on 2 shared CPU cores next to the simulator (the step's p99 must stay under 20 ms)
+    parser.add_argument("--particles", type=int, default=100)
+    parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--feedback-position", type=float, default=None,
+                        help="MPCConfig.feedback_position (default: MPCConfig's)")
+    parser.add_argument("--goal-time", type=float, default=10.0, help="seconds per goal")
+    # longer than the library default (0.1 s): on 2 shared cores a step now and then takes a few 100 ms
+    parser.add_argument("--watchdog", type=float, default=0.5,
+                        help="seconds without a command before the smooth stop (BridgeConfig.watchdog_s)")
+    parser.add_argument("--track-time", type=float, default=10.0, help="seconds of tracking")
+    parser.add_argument("--reach-tolerance", type=float, default=0.01, help="[m]")
+    parser.add_argument("--server-timeout", type=float, default=60.0, help="seconds for franky-sim to start")
+    parser.add_argument("--output", type=Path, default=Path("runs/franka"))
+    parser.add_argument("--measurement", type=Path, help="also write the numbers to this JSON file")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.hz <= 0 or args.goal_time <= 0 or args.track_time < 0:
+        parser.error("--hz and --goal-time must be > 0, --track-time >= 0")
+    return args
+
+
+def start_server(timeout_s: float) -> tuple[subprocess.Popen, str]:
+    """franky-sim (MuJoCo, headless) on a loopback address it picks; (process, address)."""
+    executable = shutil.which("franky-sim") or str(Path(sys.executable).parent / "franky-sim")
+    if not Path(executable).exists():
+        raise SystemExit("franky-sim is not installed: pip install 'storm_jax[franka-sim]' (or pass --host)")
+    server = subprocess.Popen([executable, "-s", "mujoco"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True, bufsize=1)
+    deadline = time.monotonic() + timeout_s
+    lines = []
+    while time.monotonic() < deadline:
+        line = server.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if "Connect to the server using '" in line:
+            return server, line.split("'")[1]
+    server.kill()
+    raise SystemExit("franky-sim did not start within the timeout:\n" + "".join(lines))
+
+
+def percentiles(values, names=(("median", 50), ("p90", 90))) -> dict:
+    import numpy as np
+
+    values = np.asarray(values, float)
+    return {name: (float(np.percentile(values, q)) if values.size else None) for name, q in names}
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    server, host = (None, args.host) if args.host else start_server(args.server_timeout)
+    try:
+        return run(args, host)
+    finally:
+        if server is not None:
+            server.terminate()
+            try:
+                server.wait(10)
+            except subprocess.TimeoutExpired:
+                server.kill()
+
+
+def run(args, host: str) -> int:
+    import jax
+    import numpy as np
+
+    import storm_jax as sj
+    from storm_jax.bridge import BridgeConfig, FrankaBridge
+    from storm_jax.robot.kinematics import link_pose
+
+    robot = sj.load_robot("franka_fr3")
+    config = BridgeConfig(host=host, control_hz=args.hz, command=args.command, watchdog_s=args.watchdog)
+    extra = {} if args.feedback_position is None else {"feedback_position": args.feedback_position}
+    controller = sj.make_mpc(robot, sj.MPCConfig(num_particles=args.particles, horizon=args.horizon,
+                                                 control_dt=config.period, info="none", **extra), sj.ReachTask())
+    tcp_position = jax.jit(lambda q: link_pose(robot.chain, q)[0])
+
+    def tcp():
+        """The tool-centre point [3] at the loop's last measurement (the arm's start before one)."""
+        measured = bridge.last_measurement
+        return np.asarray(tcp_position(ready if measured is None else measured.joint_positions))
+
+    goal_for = lambda position, near: sj.make_goal(robot, position, DOWN, posture_near=near)  # noqa: E731
+
+    bridge = FrankaBridge(controller, robot, None, config, key=jax.random.key(args.seed))
+    arm = bridge.connect()
+    import franky
+
+    arm.move(franky.JointMotion(franky.JointState(np.asarray(robot.configuration("ready"), float))))
+    ready = np.asarray(bridge.measured_state().joint_positions, np.float32)
+    goals = [goal_for(position, ready) for position in GOAL_POSITIONS]
+    bridge.set_goal(goals[0])
+    print(f"connected to {host}; compiling the step ({args.particles} particles x {args.horizon})", flush=True)
+    started = time.monotonic()
+    results_goals = []
+    tracking_errors = []
+    with bridge:
+        bridge.start()
+        print(f"started in {time.monotonic() - started:.1f} s", flush=True)
+        for index, (position, goal) in enumerate(zip(GOAL_POSITIONS, goals)):
+            if index:
+                bridge.set_goal(goal)
+            begin, t_reach, error = time.monotonic(), None, math.inf
+            while time.monotonic() - begin < args.goal_time and bridge.running:
+                bridge.wait(SAMPLE_S)
+                error = float(np.linalg.norm(tcp() - np.asarray(position)))
+                if t_reach is None and error < args.reach_tolerance:
+                    t_reach = time.monotonic() - begin
+            results_goals.append({"position": list(position), "reached": t_reach is not None, "t_reach_s": t_reach,
+                                  "final_position_error_m": error})
+            print(f"goal {index}: reached {t_reach is not None}, t_reach {t_reach}, final error {error * 1e3:.1f} mm",
+                  flush=True)
+        begin = time.monotonic()
+        while time.monotonic() - begin < args.track_time and bridge.running:
+            now = time.monotonic() - begin
+            angle = 2 * math.pi * TRACK_HZ * now
+            target = np.asarray(TRACK_CENTRE) + TRACK_RADIUS * np.array([0.0, math.sin(angle), 1 - math.cos(angle)])
+            bridge.set_goal(sj.make_goal(robot, target, DOWN, posture=goals[0].posture))
+            bridge.wait(SAMPLE_S)
+            tracking_errors.append(float(np.linalg.norm(tcp() - target)))
+    statistics = bridge.statistics()
+    step = statistics["latency"]["step"]
+    results = {
+        "host": host,
+        "robot": robot.name,
+        "control_hz": args.hz,
+        "command": args.command,
+        "steps": statistics["steps"],
+        "sent": statistics["sent"],
+        "deadline_misses": statistics["deadline_misses"],
+        "skipped_periods": statistics["skipped_periods"],
+        "step_ms": {"p50": step["p50_ms"], "p90": step["p90_ms"], "p99": step["p99_ms"], "max": step["max_ms"]},
+        "latency": statistics["latency"],
+        "goals": results_goals,
+        "tracking_error_m": percentiles(tracking_errors),
+        "reflexes": statistics["reflexes"],
+        "robot_time_rate": statistics["robot_time_rate"],
+        "watchdog_stops": statistics["watchdog_stops"],
+        "limit_rejections": statistics["limit_rejections"],
+        "stopped_cleanly": statistics["stopped_cleanly"],
+        "status": statistics["status"],
+        "error": statistics["error"],
+        "config": {"particles": args.particles, "horizon": args.horizon, "feedback_position": args.feedback_position, "goal_time_s": args.goal_time,
+                   "track_time_s": args.track_time, "watchdog_s": args.watchdog, "reach_tolerance_m": args.reach_tolerance, "seed": args.seed,
+                   "track": {"centre": TRACK_CENTRE, "radius_m": TRACK_RADIUS, "hz": TRACK_HZ}},
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "jax_devices": [str(d) for d in jax.devices()]},
+    }
+    args.output.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(results, indent=1) + "\n"
+    (args.output / "results.json").write_text(text)
+    if args.measurement is not None:
+        args.measurement.parent.mkdir(parents=True, exist_ok=True)
+        args.measurement.write_text(text)
+    print(f"steps {results['steps']}, deadline misses {results['deadline_misses']}, step p50/p99/max "
+          f"{step['p50_ms']:.1f}/{step['p99_ms']:.1f}/{step['max_ms']:.1f} ms, tracking median "
+          f"{results['tracking_error_m']['median']}, reflexes {results['reflexes']}, stopped cleanly "
+          f"{results['stopped_cleanly']}; wrote {args.output / 'results.json'}")
+    return 0 if all(g["reached"] for g in results_goals) and statistics["error"] is None else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
