@@ -44,6 +44,7 @@ nav:
       - Robots: robots.md
       - Tasks: tasks.md
       - Plants and the closed loop: plants.md
+      - On a real robot: franka.md
       - Collision avoidance: collision.md
       - Perception: perception.md
       - Control quality: control-quality.md

@@ -7,8 +7,8 @@
 The arm first moves to the FR3's "ready" configuration (franky's own joint motion), then the bridge
 (storm_jax.bridge.FrankaBridge) runs the MPC at --hz: each of four goals for --goal-time seconds
 (goal poses with the flange pointing down, their IK posture near the arm's joints), then a target
-moving on a horizontal circle for --track-time seconds (goals set from this thread at 10 Hz while
-the loop runs), then a smooth stop. Writes DIR/results.json (--output, default runs/franka/):
+moving on a vertical circle (radius 0.1 m, 10 s a turn) for --track-time seconds (goals set from this thread at 10 Hz while
+the loop runs; its start is reached first, unscored), then a smooth stop. Writes DIR/results.json (--output, default runs/franka/):
 control_hz, steps, deadline_misses, step_ms {p50, p90, p99, max}, the per-stage latencies, per goal
 {reached, t_reach_s, final_position_error_m}, tracking_error_m {median, p90}, reflexes,
 stopped_cleanly, and the configuration. --measurement FILE also writes the numbers there (the
@@ -55,6 +55,7 @@ def parse_args(argv=None):
     parser.add_argument("--output", type=Path, default=Path("runs/franka"))
     parser.add_argument("--measurement", type=Path, help="also write the numbers to this JSON file")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--verbose", action="store_true", help="print the tracking samples")
     args = parser.parse_args(argv)
     if args.hz <= 0 or args.goal_time <= 0 or args.track_time < 0:
         parser.error("--hz and --goal-time must be > 0, --track-time >= 0")
@@ -107,11 +108,14 @@ def run(args, host: str) -> int:
     import numpy as np
 
     import storm_jax as sj
-    from storm_jax.bridge import BridgeConfig, FrankaBridge
+    from storm_jax.bridge import BridgeConfig, FrankaBridge, connect_arm, within_arm_limits
+    from storm_jax.bridge.franka import import_franky
     from storm_jax.robot.kinematics import link_pose
 
-    robot = sj.load_robot("franka_fr3")
     config = BridgeConfig(host=host, control_hz=args.hz, command=args.command, watchdog_s=args.watchdog)
+    arm = connect_arm(config)
+    # the controller plans inside what the arm's trajectory generator accepts
+    robot = within_arm_limits(sj.load_robot("franka_fr3"), arm, config)
     extra = {} if args.feedback_position is None else {"feedback_position": args.feedback_position}
     controller = sj.make_mpc(robot, sj.MPCConfig(num_particles=args.particles, horizon=args.horizon,
                                                  control_dt=config.period, info="none", **extra), sj.ReachTask())
@@ -124,10 +128,10 @@ def run(args, host: str) -> int:
 
     goal_for = lambda position, near: sj.make_goal(robot, position, DOWN, posture_near=near)  # noqa: E731
 
-    bridge = FrankaBridge(controller, robot, None, config, key=jax.random.key(args.seed))
-    arm = bridge.connect()
-    import franky
+    bridge = FrankaBridge(controller, robot, None, config, key=jax.random.key(args.seed), arm=arm)
+    bridge.connect()
 
+    franky = import_franky()
     arm.move(franky.JointMotion(franky.JointState(np.asarray(robot.configuration("ready"), float))))
     ready = np.asarray(bridge.measured_state().joint_positions, np.float32)
     goals = [goal_for(position, ready) for position in GOAL_POSITIONS]
@@ -152,14 +156,26 @@ def run(args, host: str) -> int:
                                   "final_position_error_m": error})
             print(f"goal {index}: reached {t_reach is not None}, t_reach {t_reach}, final error {error * 1e3:.1f} mm",
                   flush=True)
+        # the moving target: first its start is reached (not scored, with its IK posture); the
+        # targets on the circle carry no posture (posture_weight 0): a fixed posture would hold the
+        # arm at the circle's start
+        circle = lambda t: np.asarray(TRACK_CENTRE) + TRACK_RADIUS * np.array(  # noqa: E731
+            [0.0, math.sin(2 * math.pi * TRACK_HZ * t), 1 - math.cos(2 * math.pi * TRACK_HZ * t)])
+        first = goal_for(circle(0.0), np.asarray(bridge.last_measurement.joint_positions))
+        bridge.set_goal(first)
+        begin = time.monotonic()
+        while time.monotonic() - begin < args.goal_time and bridge.running:
+            bridge.wait(SAMPLE_S)
+            if np.linalg.norm(tcp() - circle(0.0)) < args.reach_tolerance:
+                break
         begin = time.monotonic()
         while time.monotonic() - begin < args.track_time and bridge.running:
-            now = time.monotonic() - begin
-            angle = 2 * math.pi * TRACK_HZ * now
-            target = np.asarray(TRACK_CENTRE) + TRACK_RADIUS * np.array([0.0, math.sin(angle), 1 - math.cos(angle)])
-            bridge.set_goal(sj.make_goal(robot, target, DOWN, posture=goals[0].posture))
+            target = circle(time.monotonic() - begin)
+            bridge.set_goal(sj.make_goal(robot, target, DOWN))
             bridge.wait(SAMPLE_S)
-            tracking_errors.append(float(np.linalg.norm(tcp() - target)))
+            tracking_errors.append(float(np.linalg.norm(tcp() - circle(time.monotonic() - begin))))
+            if args.verbose:
+                print(f"track t {time.monotonic() - begin:.1f} s: tcp {np.round(tcp(), 3)}, target {np.round(target, 3)}")
     statistics = bridge.statistics()
     step = statistics["latency"]["step"]
     results = {

@@ -15,8 +15,11 @@ from storm_jax.bridge.franka import (
     JointLimits,
     LatencyLog,
     LimitViolation,
+    arm_limits,
     check_reachable,
+    connect_arm,
+    within_arm_limits,
 )
 
 __all__ = ["BridgeConfig", "BridgeError", "FrankaBridge", "JointLimits", "LatencyLog", "LimitViolation",
-           "check_reachable"]
+           "arm_limits", "check_reachable", "connect_arm", "within_arm_limits"]

@@ -113,9 +113,13 @@ class JointLimits:
     jerk: np.ndarray
 
     @classmethod
-    def of(cls, robot: Robot, config: BridgeConfig) -> "JointLimits":
+    def of(cls, robot: Robot, config: BridgeConfig, arm=None) -> "JointLimits":
+        """The robot description's limits, lowered to what the connected arm's trajectory generator
+        accepts (`arm_limits`) when `arm` is given."""
         chain = robot.chain
         limits = [np.asarray(x, float) for x in (chain.velocity_limits, chain.acceleration_limits, chain.jerk_limits)]
+        if arm is not None:
+            limits = [np.minimum(ours, theirs) for ours, theirs in zip(limits, arm_limits(arm, config))]
         if not all(np.isfinite(x).all() for x in limits):
             raise ValueError(f"robot {robot.name!r} lacks finite velocity / acceleration / jerk limits (URDF and "
                              "robot.json): the bridge checks every command against them")
@@ -160,6 +164,27 @@ class LatencyLog:
         out["max_ms"] = float(values.max()) if values.size else None
         out["histogram"] = {"edges_ms": list(HISTOGRAM_EDGES_MS), "counts": counts.tolist()}
         return out
+
+
+def arm_limits(arm, config: BridgeConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(velocity, acceleration, jerk) [dof] each that the connected arm's trajectory generator
+    accepts: franky's joint limits times the dynamics factor (a target beyond them is refused)."""
+    return tuple(config.dynamics_factor * np.asarray(limit.max, float)
+                 for limit in (arm.joint_velocity_limit, arm.joint_acceleration_limit, arm.joint_jerk_limit))
+
+
+def within_arm_limits(robot: Robot, arm, config: BridgeConfig, share: float = 0.9) -> Robot:
+    """The robot with its chain's velocity / acceleration / jerk limits lowered to `share` of what
+    the arm accepts (`arm_limits`), for building the controller: it then plans inside what the
+    bridge's check lets through (franky reports the Panda's limits also for an FR3, which are lower
+    than the FR3 datasheet's)."""
+    chain = robot.chain
+    velocity, acceleration, jerk = (share * x for x in arm_limits(arm, config))
+    lowered = chain.replace(
+        velocity_limits=np.minimum(np.asarray(chain.velocity_limits), velocity).astype(np.float32),
+        acceleration_limits=np.minimum(np.asarray(chain.acceleration_limits), acceleration).astype(np.float32),
+        jerk_limits=np.minimum(np.asarray(chain.jerk_limits), jerk).astype(np.float32))
+    return robot.replace(chain=lowered)
 
 
 def check_reachable(host: str, timeout_s: float, port: int = FRANKA_COMMAND_PORT) -> None:
@@ -268,7 +293,7 @@ class FrankaBridge:
         if controller.chain.dof != 7:
             raise ValueError(f"a Franka arm has 7 joints, the controller's robot has {controller.chain.dof}")
         self.controller, self.robot, self.config = controller, robot, config
-        self.limits = JointLimits.of(robot, config)
+        self.limits = JointLimits.of(robot, config)  # lowered to the arm's own on connect()
         self.on_period = on_period
         self._key = jax.random.key(0) if key is None else key
         self._goal = goal
@@ -304,6 +329,9 @@ class FrankaBridge:
         """Connects to the arm (a clear BridgeError within connect_timeout_s if nothing answers)."""
         if self._arm is None:
             self._arm = connect_arm(self.config)
+        if not getattr(self, "_limits_from_arm", False):
+            self.limits = JointLimits.of(self.robot, self.config, self._arm)
+            self._limits_from_arm = True
         return self._arm
 
     def measured_state(self) -> JointState:

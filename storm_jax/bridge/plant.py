@@ -54,8 +54,8 @@ class FrankaPlant(Plant):
     def __post_init__(self):
         if self.robot.chain.dof != 7:
             raise ValueError(f"a Franka arm has 7 joints, the robot has {self.robot.chain.dof}")
-        self.limits = JointLimits.of(self.robot, self.config)
         self._arm = connect_arm(self.config) if self.arm is None else self.arm
+        self.limits = JointLimits.of(self.robot, self.config, self._arm)
         self._deadline = None
         self._previous_acceleration = np.zeros(7)
 
