@@ -60,6 +60,7 @@ nav:
       - GPU: results/gpu.md
       - Tasks: results/tasks.md
       - Perception: results/perception.md
+      - Franka bridge: results/franka.md
   - API reference:
       - storm_jax: api/index.md
       - Controller: api/controller.md

@@ -423,6 +423,26 @@ def scene_collision_training(name: str, data: dict) -> list[str]:
 
 # ---- the pages ----------------------------------------------------------------------------------
 
+def franka_loop(name: str, data: dict) -> list[str]:
+    """The real-time bridge's loop (experiments/franka.py): its counts, per-stage latencies, goals."""
+    summary = [{"what": key, "value": data.get(key)} for key in
+               ("control_hz", "command", "steps", "sent", "deadline_misses", "skipped_periods", "reflexes",
+                "watchdog_stops", "limit_rejections", "stopped_cleanly", "robot_time_rate")]
+    summary.append({"what": "tracking error median / p90 [mm]",
+                    "value": " / ".join(number(1e3 * data["tracking_error_m"][k]) for k in ("median", "p90"))})
+    stages = [{"stage": stage, **values} for stage, values in data["latency"].items()]
+    goals = [{"goal": str(goal["position"]), **goal} for goal in data["goals"]]
+    config = data.get("config", {})
+    line = (f"FR3 at `{data.get('host')}`, {config.get('particles')} particles x horizon {config.get('horizon')}, "
+            f"{number(config.get('goal_time_s'))} s per goal, {number(config.get('track_time_s'))} s of tracking.")
+    return ([line, ""] + table(summary, [column("", "what", str), column("value", "value", str)]) + [""]
+            + table(stages, [column("stage", "stage", str), column("count", "count"), column("p50 [ms]", "p50_ms"),
+                             column("p90 [ms]", "p90_ms"), column("p99 [ms]", "p99_ms"), column("max [ms]", "max_ms")])
+            + [""] + table(goals, [column("goal [m]", "goal", str), column("reached", "reached", str),
+                                   column("time to reach [s]", "t_reach_s"),
+                                   column("final error [mm]", "final_position_error_m", scaled(1e3))]))
+
+
 @dataclass(frozen=True)
 class Section:
     prefix: str                                  # measurement files whose name starts with this
@@ -475,6 +495,11 @@ PAGES = (
          "scene-collision checker's training report. See [Perception](../perception.md).",
          (Section("perceive_", perceive, "`{name}`"),
           Section("scene_collision_training_", scene_collision_training, "Learned scene-collision checker: `{name}`"))),
+    Page("franka.md", "On a real robot: the Franka bridge",
+         "The real-time bridge's loop against franky-sim (a MuJoCo FR3 behind libfranka's protocol) on "
+         "loopback: counts, per-stage latencies and the goals of `experiments/franka.py`. See "
+         "[On a real robot](../franka.md).",
+         (Section("franka_cpu_", franka_loop, "`{name}`"),)),
 )
 
 

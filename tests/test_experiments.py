@@ -247,7 +247,8 @@ def test_readme_task_and_plant_examples_run():
 # with checks of what the block does; test_every_other_readme_python_block_runs runs the rest.
 README_SECTIONS_WITH_THEIR_OWN_TEST = ("Use it from your own loop", "Robots, tasks, plants",
                                        "Conventions: units, frames, timing, what to send to the robot",
-                                       "Collision avoidance")
+                                       "Collision avoidance",
+                                       "Install and start")  # docs/franka.md: tests/test_franka.py runs it
 
 
 def readme_python_blocks() -> list[tuple[str, str]]:

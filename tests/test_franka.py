@@ -139,6 +139,23 @@ def server():
         process.kill()
 
 
+def test_the_docs_example_runs(server):
+    """docs/franka.md's block against the server (before the shared connection below exists: the
+    server serves one client at a time)."""
+    import gc
+    import re
+
+    text = (Path(__file__).resolve().parent.parent / "docs" / "franka.md").read_text()
+    block = re.search(r"^```python\n(.*?)^```", text, re.S | re.M)
+    assert block is not None, "docs/franka.md lost its example"
+    namespace = {}
+    exec(compile(block.group(1).replace('"127.0.0.1"', repr(server)), "docs/franka.md", "exec"), namespace)
+    stats = namespace["bridge"].statistics()
+    assert stats["status"] == "stopped" and stats["stopped_cleanly"] and stats["goal_updates"] == 1
+    namespace.clear()
+    gc.collect()  # drops the block's connection
+
+
 @pytest.fixture(scope="module")
 def arm(server):
     """One connection for every test: the server serves one client at a time."""
