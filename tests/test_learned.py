@@ -24,7 +24,7 @@ def chain():
     return PANDA.chain
 
 
-@pytest.mark.parametrize("name", ["franka_panda", "ur5e"])
+@pytest.mark.parametrize("name", ["franka_panda", "ur5e", "franka_fr3"])
 def test_committed_net_meets_its_report(name):
     robot = sj.load_robot(name)
     chain = robot.chain
