@@ -44,6 +44,7 @@ nav:
       - Robots: robots.md
       - Tasks: tasks.md
       - Plants and the closed loop: plants.md
+      - On a real robot: franka.md
       - Collision avoidance: collision.md
       - Perception: perception.md
       - Control quality: control-quality.md
@@ -61,6 +62,7 @@ nav:
       - Tasks: results/tasks.md
       - Perception: results/perception.md
       - Tuning studies: results/tuning.md
+      - Franka bridge: results/franka.md
   - API reference:
       - storm_jax: api/index.md
       - Controller: api/controller.md

@@ -182,8 +182,8 @@ def test_controllers_import_no_plant_viewer_or_mujoco(layer):
     # the MPC and the baselines sit below the plants: the OSC is handed M(q) by the plant layer
     internal, external = import_graph()
     parent = reachable(internal, f"{PACKAGE}.{layer}")
-    upward = [module for module in sorted(parent) if module.split(".")[1:2] in (["sim"], ["viz"])]
-    assert not upward, f"storm_jax.{layer} reaches the plant or viewer layer:\n" + "\n".join(
+    upward = [module for module in sorted(parent) if module.split(".")[1:2] in (["sim"], ["viz"], ["bridge"])]
+    assert not upward, f"storm_jax.{layer} reaches the plant, bridge or viewer layer:\n" + "\n".join(
         _chain(parent, module) for module in upward)
     via_mujoco = [module for module in sorted(parent) if "mujoco" in external[module]]
     assert not via_mujoco, f"storm_jax.{layer} reaches MuJoCo:\n" + "\n".join(
