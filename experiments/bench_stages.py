@@ -83,7 +83,7 @@ def run_stages(args, chain, start, meta):
         return jax.vmap(lambda s, u: rollout(setup, s, u), in_axes=(None, 0))(state, controls)
 
     def total_costs(rollouts, goal):
-        _, per_step = jax.vmap(lambda r: trajectory_costs(setup, r, goal, weights))(rollouts)
+        _, per_step = jax.vmap(lambda r: trajectory_costs(setup, r, goal, params.world, weights))(rollouts)
         return discounted(setup, per_step)
 
     def update(policy, controls, totals):
@@ -125,7 +125,7 @@ def run_stages(args, chain, start, meta):
                   [(rollouts, goal)], "detail")
     stage("costs: all terms, discounted totals", total_costs, [(rollouts, goal)], "step")
     stage("rollout + all costs, fused (discounted_costs)",
-          lambda s, u, g: discounted_costs(setup, s, g, weights, u)[1], [(state, controls, goal)], "detail")
+          lambda s, u, g: discounted_costs(setup, s, g, params.world, weights, u)[1], [(state, controls, goal)], "detail")
     stage("MPPI update (weights, mean, covariance)", update, [(policy, controls, totals)], "step")
     shown = {"full": f"top-k, {config.num_top_paths + 2} rollouts, mean costs", "costs": "argmin, 1 rollout, mean costs",
              "none": "the command only"}[info]

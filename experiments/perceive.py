@@ -130,19 +130,24 @@ def scene_config(name: str, robot, args, noisy: bool = True):
     return SceneConfig(moving_obstacle=ball, cameras=cameras(args, noisy))
 
 
-def goals_for(name: str, robot, count: int, seed: int, grid, scene, scene_code=None):
+def goals_for(name: str, robot, count: int, seed: int):
     chain, start = robot.chain, robot.configuration("start")
     position, rotation = sj.link_pose(chain, start)
     quaternion = np.asarray(sj.matrix_to_quaternion(rotation), np.float64)
     quaternion /= np.linalg.norm(quaternion)
-    world = scene.obstacle_world(moving=True).arrays()
     rng = np.random.default_rng(seed)
     if name == "crossing":  # hold a target near the start hand (the ball's path runs through the start hand)
         return [sj.make_goal(robot, np.asarray(position) + rng.uniform(-1, 1, 3) * HOLD_SPREAD, quaternion,
-                             world=world, voxel_sdf=grid.empty_sdf(), scene_code=scene_code, posture_near=start)
-                for _ in range(count)]
-    return [sj.make_goal(robot, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion, world=world,
-                         voxel_sdf=grid.empty_sdf(), scene_code=scene_code, posture_near=start) for _ in range(count)]
+                             posture_near=start) for _ in range(count)]
+    return [sj.make_goal(robot, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion, posture_near=start)
+            for _ in range(count)]
+
+
+def world_for(grid, scene, scene_code):
+    """The controller's starting world model: the scene's primitives (the moving obstacle at its
+    start), an empty SDF of `grid` and `scene_code`, for the world updates to fill in."""
+    return sj.make_world_model(primitives=scene.obstacle_world(moving=True).arrays(), voxel_sdf=grid.empty_sdf(),
+                               scene_code=scene_code)
 
 
 def true_clearance(robot, scene, joint_positions, times):
@@ -187,13 +192,13 @@ def mjx_data_at(plant, q, time_s=0.0):
     return _import_mjx().put_data(plant.model, data)
 
 
-def step_times(robot, config, costs, goal, calls: int):
+def step_times(robot, config, costs, goal, world, calls: int):
     """time_calls of the jitted controller step (one world) with `costs` added to the reacher's."""
     from storm_jax.bench.timing import time_calls
 
     controller = sj.make_mpc(robot, config, sj.ReachTask(costs=sj.reach_costs() + costs))
     state = sj.make_state(robot.configuration("start"))
-    params = controller.init(state, goal, jax.random.key(0))
+    params = controller.init(state, goal, jax.random.key(0), world=world)
     return time_calls(controller.mpc_step, [(state, params)], calls, warmup=2)
 
 
@@ -347,8 +352,9 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
         updates.insert(0, tracked_obstacle_update(scene))
     steps = int(round(args.duration / config.control_dt))
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps, log_top_paths=args.rerun),
-                            task_update=compose_updates(*updates))
-    goals = goals_for(name, robot, args.episodes, args.seed, grid, scene, net.empty_code())
+                            world_update=compose_updates(*updates))
+    goals = goals_for(name, robot, args.episodes, args.seed)
+    world = world_for(grid, scene, net.empty_code())
     episodes, count = args.episodes, len(models)
     # worlds: the episodes with each world model in turn (the other models' terms weighted 0)
     weights = [{COST_NAMES[other]: {"weight": 0.0} for other in models if other != model}
@@ -357,12 +363,12 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
     keys = list(jax.random.split(jax.random.key(args.seed), episodes)) * count  # paired: the same key per episode
     began = time.perf_counter()
     log = run_reporting(loop, f"{name}: {count * episodes} worlds x {steps} steps", starts, goals * count, keys,
-                        weights=weights)
+                        weights=weights, world=world)
     loop_s = time.perf_counter() - began
     metrics = episode_metrics(log, chain)
     clearance = true_clearance(robot, scene, log.joint_positions, log.time)
     timing_goal = goals[0]
-    timings = {model: step_times(robot, config, (LearnedSelfCollisionCost(), model_costs[model]), timing_goal,
+    timings = {model: step_times(robot, config, (LearnedSelfCollisionCost(), model_costs[model]), timing_goal, world,
                                  args.bench_calls) for model in models}
     from storm_jax.bench.timing import time_calls
 

@@ -49,6 +49,7 @@ from storm_jax.learned.scene_collision import (LearnedSceneCollisionCost, SceneC
 from storm_jax.perception import DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points
 from storm_jax.tasks import Goal, ReachTask, Task, check_goal, ik_posture, ik_postures, make_goal, reach_costs
 from storm_jax.types import JointState
+from storm_jax.world.model import WorldModel, make_world_model
 from storm_jax.world.voxel import VoxelGrid, voxel_sdf_from_cloud
 
 # The public API: one name per idea (tests/test_package.py checks every name resolves and no two
@@ -61,7 +62,7 @@ __all__ = [
     "IKSolution", "integrate", "jacobian", "JointBoundsCost", "JointState", "JointVelocityCost",
     "KinematicChain", "LearnedSceneCollisionCost", "link_acceleration", "link_pose", "link_velocity",
     "LinkPoses", "load_chain", "load_robot", "load_scene_collision_net", "make_goal", "make_mpc",
-    "make_noise_bank", "make_osc", "make_resolved_rate", "make_state", "ManipulabilityCost",
+    "make_noise_bank", "make_world_model", "make_osc", "make_resolved_rate", "make_state", "ManipulabilityCost",
     "matrix_to_quaternion", "MPCConfig", "MPCParams", "mppi_weights", "OSCConfig", "OSCGains", "PointCloud",
     "pose_and_jacobian", "PostureCost", "quaternion_to_matrix", "reach_costs", "reach_sphere", "ReachTask",
     "refine_plan", "RefineConfig", "Refined", "ResolvedRateConfig", "ResolvedRateGains", "Robot",
@@ -69,6 +70,7 @@ __all__ = [
     "sample_reaching_goals", "SamplerConfig", "SceneCode", "SceneCollisionConfig", "SceneCollisionNet",
     "shift_policy", "SHIPPED_ROBOTS", "SmoothnessCost", "solve_ik", "stack_problems", "StepInfo", "StopCost",
     "storm_reacher_costs", "Task", "ToolAxisCost", "update_policy", "voxel_sdf_from_cloud", "VoxelGrid",
+    "WorldModel",
 ]
 
 __version__ = "0.1.0"

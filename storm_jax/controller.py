@@ -2,11 +2,13 @@
 
     controller = make_mpc(robot, MPCConfig(), task=ReachTask())    # robot: a Robot or a KinematicChain
     params = controller.init(state, goal, jax.random.key(0))       # goal: the task's parameters
+    params = controller.init(state, goal, key, world=make_world_model(primitives=...))   # obstacles
     command, params, info = controller.step(state, params)          # checks inputs, then the jitted step
 
 `controller.mpc_step` is the bare jitted function (no input checks, so it can be `vmap`ped over
-many problems or called inside a user's own `jit`). The task parameters, the cost weights and the
-MPPI temperature are all part of `params`: changing any of them every call does not recompile, and
+many problems or called inside a user's own `jit`). The task parameters, the world model, the cost
+weights and the MPPI temperature are all part of `params`: changing any of them every call does
+not recompile (with the same shapes), and
 `jax.vmap(controller.mpc_step)` over params that differ only in their weights runs a whole weight
 sweep through one compiled step (`controller.with_weights`).
 
@@ -60,13 +62,16 @@ from storm_jax.sampling import make_noise_bank, sample_noise
 from storm_jax.tasks.base import TERMINAL_PREFIX, Task, concrete
 from storm_jax.tasks.reach import ReachTask
 from storm_jax.types import JointState
+from storm_jax.world.model import WorldModel, check_world_model
 
 @struct.dataclass
 class MPCParams:
     """What one step carries to the next (all data: none of it recompiles when it changes).
 
     policy: the Gaussian policy (mean [horizon, dof], covariance [dof]); task_params: the task's
-    parameter pytree (for ReachTask a Goal); key: the PRNG key; command: the JointState the
+    parameter pytree (for ReachTask a Goal); world: the WorldModel the collision terms read
+    (obstacle primitives, a voxel SDF, a learned scene code; empty: WorldModel()); key: the PRNG
+    key; command: the JointState the
     previous step issued (after `init`: the initial state); the step plans from it blended with the
     measurement (MPCConfig.feedback_position / feedback_velocity), so a plant that executes commands
     imperfectly does not feed its error back into the next command. weights: {term name: {weight
@@ -76,6 +81,7 @@ class MPCParams:
 
     policy: GaussianPolicy
     task_params: Any
+    world: WorldModel
     key: jax.Array
     command: JointState
     weights: dict
@@ -434,21 +440,22 @@ def rollout(setup: MPCSetup, state: JointState, controls: jnp.ndarray) -> Rollou
     )
 
 
-def trajectory_costs(setup: MPCSetup, traj: Rollout, task_params, weights: dict, costs=None, terminal_costs=None):
-    """({name: [H]} weighted cost per term, total [H]) of one rollout; terminal terms at H-1
-    (named "terminal_<name>").
+def trajectory_costs(setup: MPCSetup, traj: Rollout, task_params, world: WorldModel, weights: dict, costs=None,
+                     terminal_costs=None):
+    """({name: [H]} weighted cost per term, total [H]) of one rollout, the terms reading the task
+    parameters and the world model; terminal terms at H-1 (named "terminal_<name>").
 
     costs / terminal_costs: the terms to evaluate (None: the task's; the refinement passes the
     differentiable ones)."""
     task, chain, horizon = setup.task, setup.chain, setup.horizon
     costs = task.costs if costs is None else costs
     terminal_costs = task.terminal_costs if terminal_costs is None else terminal_costs
-    terms = evaluate_terms(costs, traj, task_params, chain, weights)
+    terms = evaluate_terms(costs, traj, task_params, world, chain, weights)
     total = sum(terms.values()) if terms else jnp.zeros(horizon, jnp.float32)
     if terminal_costs:
         last = jax.tree_util.tree_map(lambda x: x[-1:] if x.ndim and x.shape[0] == horizon else x, traj)
         terminal_weights = {term: weights[name] for term, name in setup.terminal_names.items() if name in weights}
-        terminal = evaluate_terms(terminal_costs, last, task_params, chain, terminal_weights)
+        terminal = evaluate_terms(terminal_costs, last, task_params, world, chain, terminal_weights)
         for name, value in terminal.items():
             step_cost = jnp.zeros(horizon, jnp.float32).at[-1].set(value[0])
             terms[TERMINAL_PREFIX + name] = step_cost
@@ -461,11 +468,12 @@ def discounted(setup: MPCSetup, per_step: jnp.ndarray) -> jnp.ndarray:
     return (per_step * setup.discount).sum(-1)
 
 
-def discounted_costs(setup: MPCSetup, state: JointState, task_params, weights: dict, controls: jnp.ndarray):
+def discounted_costs(setup: MPCSetup, state: JointState, task_params, world: WorldModel, weights: dict,
+                     controls: jnp.ndarray):
     """(rollouts [P, ...], discounted total costs [P]) of controls [P, H, dof] from `state`."""
     rollouts = jax.vmap(functools.partial(rollout, setup), in_axes=(None, 0))(state, controls)
-    _, per_step = jax.vmap(functools.partial(trajectory_costs, setup), in_axes=(0, None, None))(
-        rollouts, task_params, weights)
+    _, per_step = jax.vmap(functools.partial(trajectory_costs, setup), in_axes=(0, None, None, None))(
+        rollouts, task_params, world, weights)
     return rollouts, discounted(setup, per_step)
 
 
@@ -498,7 +506,7 @@ def mppi_iteration(setup: MPCSetup, state: JointState, params: MPCParams, carry:
     policy, key = carry[0], carry[1]
     key, noise_key = jax.random.split(key)
     controls = particle_controls(setup, policy, particle_noise(setup, noise_key), state.joint_velocities)
-    _, totals = discounted_costs(setup, state, params.task_params, params.weights, controls)
+    _, totals = discounted_costs(setup, state, params.task_params, params.world, params.weights, controls)
     policy = mppi_update(setup, policy, controls, totals, params.temperature)
     return (policy, key, controls, totals) if setup.keeps_particles else (policy, key)
 
@@ -522,7 +530,7 @@ def refine(setup: MPCSetup, state: JointState, policy: GaussianPolicy, params: M
     the full cost judges the steps (and the result is never worse by it than the sampled plan)."""
     def cost_of(costs, terminal_costs):
         def cost(controls):
-            _, per_step = trajectory_costs(setup, rollout(setup, state, controls), params.task_params,
+            _, per_step = trajectory_costs(setup, rollout(setup, state, controls), params.task_params, params.world,
                                            params.weights, costs, terminal_costs)
             return discounted(setup, per_step)
         return cost
@@ -580,7 +588,7 @@ def step_outputs(setup: MPCSetup, state: JointState, policy: GaussianPolicy, key
             shown.append(controls[top])
         shown_rollouts = jax.vmap(one_rollout, in_axes=(None, 0))(state, jnp.concatenate(shown, 0))
         mean_rollout = jax.tree_util.tree_map(lambda x: x[0], shown_rollouts)
-    terms, total = trajectory_costs(setup, mean_rollout, params.task_params, params.weights)
+    terms, total = trajectory_costs(setup, mean_rollout, params.task_params, params.world, params.weights)
     info = StepInfo(
         total_cost=discounted(setup, total),
         best_cost=totals[best],
@@ -635,31 +643,36 @@ def with_weights(task: Task, params: MPCParams, weights: dict | None = None, tem
     return params.replace(weights=merged, temperature=params.temperature if temperature is None else temperature)
 
 
-def init_params(setup: MPCSetup, state, task_params, key, weights: dict | None = None, temperature=None) -> MPCParams:
-    """Initial params: zero mean, the configured covariance, the checked task parameters, the
-    PRNG key, the state as the last command, the task's weights (updated by `weights`) and the
-    config's temperature (MPCConfig.beta, unless `temperature` is given)."""
+def init_params(setup: MPCSetup, state, task_params, key, weights: dict | None = None, temperature=None,
+                world: WorldModel | None = None) -> MPCParams:
+    """Initial params: zero mean, the configured covariance, the checked task parameters and world
+    model (None: WorldModel(), no obstacles but the terms' static ones), the PRNG key, the state as
+    the last command, the task's weights (updated by `weights`) and the config's temperature
+    (MPCConfig.beta, unless `temperature` is given)."""
     chain, config, task = setup.chain, setup.config, setup.task
     state = check_state(chain, state, config.state_limit_tolerance)
     task_params = task.check_params(chain, task_params)
+    world = check_world_model(world)
     if not (isinstance(key, jax.Array) and (jnp.issubdtype(key.dtype, jax.dtypes.prng_key) or key.shape == (2,))):
         raise TypeError("key must be a JAX PRNG key, e.g. jax.random.key(0)")
     policy = GaussianPolicy(mean=jnp.zeros((setup.horizon, setup.dof), jnp.float32),
                             covariance=jnp.full((setup.dof,), config.initial_covariance, jnp.float32))
     # the command is a copy: params sharing a buffer with the state could not be donated with it
     command = JointState(*(jnp.array(x, copy=True) for x in state))
-    params = MPCParams(policy=policy, task_params=task_params, key=key, command=command,
+    params = MPCParams(policy=policy, task_params=task_params, world=world, key=key, command=command,
                        weights=default_weights(task), temperature=jnp.asarray(config.beta, jnp.float32))
     return with_weights(task, params, weights, temperature)
 
 
 def check_inputs(setup: MPCSetup, state, params: MPCParams):
-    """`step`'s checks: the state, the task parameters and the weights (clear errors before tracing)."""
+    """`step`'s checks: the state, the task parameters, the world model and the weights (clear
+    errors before tracing)."""
     chain, task, shape = setup.chain, setup.task, (setup.horizon, setup.dof)
     state = check_state(chain, state, setup.config.state_limit_tolerance)
     if not isinstance(params, MPCParams):
         raise TypeError(f"params must be the MPCParams returned by init, got {type(params).__name__}")
-    params = params.replace(task_params=task.check_params(chain, params.task_params))
+    params = params.replace(task_params=task.check_params(chain, params.task_params),
+                            world=check_world_model(params.world))
     if params.policy.mean.shape != shape:
         raise ValueError(f"params.policy.mean must have shape {shape}, got {params.policy.mean.shape}")
     if not isinstance(params.command, JointState):
@@ -709,7 +722,7 @@ def beyond_reach_warning(setup: MPCSetup, task_params) -> str | None:
 class Controller(NamedTuple):
     """A built controller: its setup and the functions bound to it (make_mpc)."""
 
-    init: Callable  # (state, task_params, key, weights=None, temperature=None) -> MPCParams (checked)
+    init: Callable  # (state, task_params, key, weights=None, temperature=None, world=None) -> MPCParams (checked)
     step: Callable  # (state, params) -> (JointState, MPCParams, StepInfo): checks inputs, then mpc_step
     mpc_step: Callable  # the same, jitted, no checks
     step_batch: Callable  # (states, params) stacked [B, ...]: checks the batch, then jax.vmap(mpc_step), jitted
@@ -758,8 +771,8 @@ def make_mpc(robot, config: MPCConfig = MPCConfig(), task: Task | None = None) -
         return state, params
 
     def step(state, params: MPCParams):
-        """Checks the state, the task parameters and the weights (clear errors before tracing), then
-        runs the jitted step."""
+        """Checks the state, the task parameters, the world model and the weights (clear errors
+        before tracing), then runs the jitted step."""
         return jitted_step(*checked_inputs(state, params))
 
     def step_batch(states, params: MPCParams):

@@ -121,12 +121,12 @@ def test_self_collision_cost_on_a_rollout(robot, chain, samples):
     state = sj.make_state(colliding)
     rollout = stage_rollout(controller.setup, state, jnp.zeros((4, chain.dof)))
     term = SelfCollisionCost(margin=0.01).bind(robot)
-    cost = np.asarray(term(rollout, None, chain))
+    cost = np.asarray(term(rollout, None, None, chain))
     assert cost.shape == (4,)
     np.testing.assert_allclose(cost, 5000.0 * (d.max() + 0.01), rtol=1e-4)
     free = q[np.argmin(d)]
     free_rollout = stage_rollout(controller.setup, sj.make_state(free), jnp.zeros((4, chain.dof)))
-    assert np.all(np.asarray(term(free_rollout, None, chain)) == 0)
+    assert np.all(np.asarray(term(free_rollout, None, None, chain)) == 0)
 
 
 def test_self_distance_batched_shapes(robot):
@@ -191,9 +191,9 @@ def test_sphere_terms_take_the_robots_spheres_when_bound(robot, chain):
     rollout = stage_rollout(sj.make_mpc(robot, sj.MPCConfig(num_particles=16, horizon=4)).setup,
                             sj.make_state(robot.configuration("start")), jnp.zeros((4, chain.dof)))
     with pytest.raises(ValueError, match="bind it to a robot"):
-        SelfCollisionCost()(rollout, None, chain)
+        SelfCollisionCost()(rollout, None, None, chain)
     with pytest.raises(ValueError, match="bind it to a robot"):
-        WorldCollisionCost(world=world)(rollout, None, chain)
+        WorldCollisionCost(world=world)(rollout, None, None, chain)
     bare = Robot.from_chain(chain)
     task = sj.ReachTask(costs=sj.storm_reacher_costs() + (SelfCollisionCost(),))
     with pytest.raises(ValueError, match=f"SelfCollisionCost needs collision spheres, and robot '{bare.name}'"):
@@ -206,9 +206,9 @@ def test_sphere_terms_take_the_robots_spheres_when_bound(robot, chain):
     # two loads of one robot bind equal terms (static config: the same compiled step)
     again = SelfCollisionCost().bind(sj.load_robot("franka_panda", end_effector_link="panda_tcp"))
     assert again == SelfCollisionCost().bind(robot) and hash(again) == hash(SelfCollisionCost().bind(robot))
-    np.testing.assert_array_equal(np.asarray(bound(rollout, None, chain)),
-                                  np.asarray(SelfCollisionCost().bind(robot)(rollout, None, chain)))
-    np.testing.assert_array_equal(np.asarray(own(rollout, None, chain)), np.asarray(bound(rollout, None, chain)))
+    np.testing.assert_array_equal(np.asarray(bound(rollout, None, None, chain)),
+                                  np.asarray(SelfCollisionCost().bind(robot)(rollout, None, None, chain)))
+    np.testing.assert_array_equal(np.asarray(own(rollout, None, None, chain)), np.asarray(bound(rollout, None, None, chain)))
     assert WorldCollisionCost().bind(robot).ignore_links == robot.static_links == ("panda_link0",)
     with pytest.raises(TypeError, match="make_mpc takes a Robot"):
         sj.make_mpc(robot.spheres_file)

@@ -233,24 +233,33 @@ def test_a_goal_out_of_reach_is_reported_and_warned_about_once(panda):
     assert 3.5 < expected < 4.5  # the Panda reaches about a metre from its shoulder
 
 
-def test_goal_carrying_a_world_changes_every_call_without_recompiling(panda):
+def test_the_world_model_changes_every_call_without_recompiling(panda):
     from storm_jax.costs import WorldCollisionCost
-    from storm_jax.world import make_world
+    from storm_jax.world import World, make_world
 
     config = sj.MPCConfig(num_particles=32, horizon=8)
     controller = sj.make_mpc(ROBOT, config, sj.ReachTask(costs=sj.storm_reacher_costs() + (WorldCollisionCost(),)))
     state = sj.make_state(START)
     goal = reachable_goals(panda, 1, seed=4, min_manipulability=0.0)[0]
-    params = controller.init(state, goal.replace(world=make_world(spheres=[(0.5, 0.0, 0.5, 0.1)])),
-                             jax.random.key(0))
+    params = controller.init(state, goal, jax.random.key(0),
+                             world=sj.make_world_model(primitives=make_world(spheres=[(0.5, 0.0, 0.5, 0.1)])))
     ee = np.asarray(sj.link_pose(panda, START)[0])
     costs = []
     for radius in (0.02, 0.05, 0.1, 0.15, 0.2):  # a ball around the hand, growing
-        world = make_world(spheres=[(*ee, radius)], table_height=0.0)
-        command, params, info = controller.step(state, params.replace(task_params=goal.replace(world=world)))
+        world = sj.make_world_model(primitives=make_world(spheres=[(*ee, radius)], table_height=0.0))
+        command, params, info = controller.step(state, params.replace(world=world))
         costs.append(float(info.term_costs["world_collision"]))
     assert controller.mpc_step._cache_size() == 1
     assert costs == sorted(costs) and costs[-1] > costs[0]  # the cost saw each new world
+    # the host-side checks see the world model: a wrong type or a NaN is an error before tracing
+    with pytest.raises(TypeError, match="WorldModel"):
+        controller.step(state, params.replace(world=make_world(spheres=[(*ee, 0.1)])))
+    bad = make_world(spheres=[(*ee, 0.1)])
+    bad = bad.replace(sphere_centres=bad.sphere_centres.at[0, 0].set(np.nan))
+    with pytest.raises(ValueError, match="world.primitives contains NaN"):
+        controller.step(state, params.replace(world=sj.make_world_model().replace(primitives=bad)))
+    with pytest.raises(TypeError, match="world.primitives must be a PrimitiveWorld"):
+        controller.init(state, goal, jax.random.key(0), world=sj.WorldModel(primitives=World(table_height=0.0)))
 
 
 def test_brake_particles_come_to_rest_at_their_time(panda):

@@ -123,7 +123,7 @@ def test_goal_pose_zero_at_goal():
         term = GoalPoseCost(orientation_error=error)
         rollout = make_rollout(ee_positions=np.tile(GOAL_POSITION, (5, 1)),
                                ee_rotations=np.tile(GOAL_ROTATION.as_matrix(), (5, 1, 1)))
-        cost = np.asarray(term(rollout, goal, None))
+        cost = np.asarray(term(rollout, goal, None, None))
         assert cost.shape == (5,)
         # sqrt(1e-12) * 100 = 1e-4 from the epsilon; the orientation part is float32 round-off
         # (geodesic: the angle of R^T R = I + O(1e-7) is ~ sqrt of that, so up to ~1e-3 rad)
@@ -137,7 +137,7 @@ def test_goal_pose_position_part_default_axis_weights():
     rollout = make_rollout(6, ee_positions=positions, ee_rotations=np.tile(GOAL_ROTATION.as_matrix(), (6, 1, 1)))
     term = GoalPoseCost(position_weight=100.0, orientation_weight=0.0, weight=2.0)
     expected = 2.0 * 100.0 * np.linalg.norm(positions - GOAL_POSITION, axis=-1)
-    np.testing.assert_allclose(term(rollout, goal, None), expected, rtol=RTOL)
+    np.testing.assert_allclose(term(rollout, goal, None, None), expected, rtol=RTOL)
 
 
 def test_goal_pose_axis_weights_are_in_the_goal_frame():
@@ -147,24 +147,24 @@ def test_goal_pose_axis_weights_are_in_the_goal_frame():
     steps = np.array([-0.3, 0.1, 0.5])
     # along the goal frame's z (world direction R_g[:, 2]): free
     along_z = GOAL_POSITION + steps[:, None] * r_goal[:, 2]
-    cost_z = np.asarray(term(make_rollout(3, ee_positions=along_z), goal, None))
+    cost_z = np.asarray(term(make_rollout(3, ee_positions=along_z), goal, None, None))
     assert np.all(cost_z < 10 * 1e-5), cost_z
     # along world z (not the goal's z): costs, since the goal frame is rotated
     along_world_z = GOAL_POSITION + steps[:, None] * np.array([0.0, 0.0, 1.0])
-    cost_world = np.asarray(term(make_rollout(3, ee_positions=along_world_z), goal, None))
+    cost_world = np.asarray(term(make_rollout(3, ee_positions=along_world_z), goal, None, None))
     local = (along_world_z - GOAL_POSITION) @ r_goal  # rows: R_g^T (p - p_g)
     np.testing.assert_allclose(cost_world, 10 * np.linalg.norm(local[:, :2], axis=-1), rtol=RTOL)
     assert np.all(cost_world > 0.1)
     # along the goal's x: full cost
     along_x = GOAL_POSITION + steps[:, None] * r_goal[:, 0]
-    np.testing.assert_allclose(term(make_rollout(3, ee_positions=along_x), goal, None), 10 * np.abs(steps), rtol=1e-4)
+    np.testing.assert_allclose(term(make_rollout(3, ee_positions=along_x), goal, None, None), 10 * np.abs(steps), rtol=1e-4)
     # general weights vs numpy: || diag(w) R_g^T (p - p_g) ||
     rng = np.random.default_rng(1)
     positions = GOAL_POSITION + rng.normal(0, 0.3, (5, 3))
     weights = (0.5, 2.0, 0.25)
     term = GoalPoseCost(position_weight=7.0, orientation_weight=0.0, position_axis_weights=weights)
     local = (r_goal.T @ (positions - GOAL_POSITION).T).T * np.asarray(weights)
-    np.testing.assert_allclose(term(make_rollout(ee_positions=positions), goal, None),
+    np.testing.assert_allclose(term(make_rollout(ee_positions=positions), goal, None, None),
                                7.0 * np.linalg.norm(local, axis=-1), rtol=RTOL)
 
 
@@ -179,7 +179,7 @@ def test_goal_pose_storm_orientation():
         diff = np.eye(3) - r_goal.T @ r
         row_norms = np.array([np.sqrt((row**2).sum()) for row in diff])
         expected.append(15.0 * np.sqrt((row_norms**2).sum()))
-    np.testing.assert_allclose(term(rollout, goal, None), expected, rtol=1e-4)
+    np.testing.assert_allclose(term(rollout, goal, None, None), expected, rtol=1e-4)
 
 
 @pytest.mark.parametrize("angle", [0.3, 1.2, 3.0])
@@ -190,11 +190,11 @@ def test_goal_pose_geodesic_orientation(angle):
     rotations = np.stack([(GOAL_ROTATION * Rotation.from_rotvec(angle * a)).as_matrix() for a in axes])
     rollout = make_rollout(4, ee_positions=np.tile(GOAL_POSITION, (4, 1)), ee_rotations=rotations)
     term = GoalPoseCost(position_weight=0.0, orientation_weight=15.0, orientation_error="geodesic")
-    np.testing.assert_allclose(term(rollout, goal, None), 15.0 * angle, rtol=1e-4)
+    np.testing.assert_allclose(term(rollout, goal, None, None), 15.0 * angle, rtol=1e-4)
     # and the two parts add
     both = GoalPoseCost(position_weight=100.0, orientation_weight=15.0, orientation_error="geodesic")
     shifted = rollout._replace(ee_positions=rollout.ee_positions + jnp.array([0.0, 0.03, 0.04]))
-    np.testing.assert_allclose(both(shifted, goal, None), 100.0 * 0.05 + 15.0 * angle, rtol=1e-4)
+    np.testing.assert_allclose(both(shifted, goal, None, None), 100.0 * 0.05 + 15.0 * angle, rtol=1e-4)
 
 
 def test_goal_pose_invalid_orientation_error():
@@ -227,7 +227,7 @@ def test_stop_cost_matches_eq9():
     term = StopCost(weight=100.0, max_acceleration=1.5)
     expected = np_stop(qd, dt, 1.5, 100.0)
     assert np.any(expected == 0) and np.any(expected > 0)  # both branches exercised
-    np.testing.assert_allclose(term(rollout, None, None), expected, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(term(rollout, None, None, None), expected, rtol=1e-4, atol=1e-3)
 
 
 def test_stop_cost_zero_under_limit_positive_over():
@@ -237,20 +237,20 @@ def test_stop_cost_zero_under_limit_positive_over():
     # every joint at 95% of its row's limit (which shrinks to 0 at the last row)
     qd = 0.95 * a_max * time_left[:, None] * np.array([1, -1, 0.5, -0.2, 1, 0.9, -1.0])
     term = StopCost(weight=100.0, max_acceleration=a_max)
-    cost = np.asarray(term(make_rollout(30, joint_velocities=qd, dt=dt), None, None))
+    cost = np.asarray(term(make_rollout(30, joint_velocities=qd, dt=dt), None, None, None))
     np.testing.assert_array_equal(cost, 0.0)
     # 10% over: one joint at the second-last row; any speed at the last row
     qd_over = qd.copy()
     qd_over[-2, 2] = 1.1 * a_max * dt[-1]
     qd_over[-1, 4] = 0.05
-    cost = np.asarray(term(make_rollout(30, joint_velocities=qd_over, dt=dt), None, None))
+    cost = np.asarray(term(make_rollout(30, joint_velocities=qd_over, dt=dt), None, None, None))
     np.testing.assert_array_equal(cost[:-2], 0.0)
     np.testing.assert_allclose(cost[-2], 100.0 * 0.1 * a_max * dt[-1], rtol=1e-4)
     np.testing.assert_allclose(cost[-1], 100.0 * 0.05, rtol=1e-4)
     # the same speed is fine at the start of the horizon, where there is time left to brake
     qd_early = np.zeros_like(qd)
     qd_early[0, 2] = 1.1 * a_max * dt[-1]
-    assert np.all(np.asarray(term(make_rollout(30, joint_velocities=qd_early, dt=dt), None, None)) == 0)
+    assert np.all(np.asarray(term(make_rollout(30, joint_velocities=qd_early, dt=dt), None, None, None)) == 0)
 
 
 # --------------------------------------------------------------------------
@@ -275,7 +275,7 @@ def test_joint_bounds_zero_inside(panda):
     rng = np.random.default_rng(4)
     q = rng.uniform(lower + 0.2 * (upper - lower), upper - 0.2 * (upper - lower), (5, 7))
     qd = 0.5 * np.asarray(panda.velocity_limits) * rng.uniform(-1, 1, (5, 7))
-    cost = JointBoundsCost()(make_rollout(joint_positions=q, joint_velocities=qd), None, panda)
+    cost = JointBoundsCost()(make_rollout(joint_positions=q, joint_velocities=qd), None, None, panda)
     np.testing.assert_array_equal(cost, 0.0)
 
 
@@ -295,12 +295,12 @@ def test_joint_bounds_hinge_values(panda):
     rollout = make_rollout(4, joint_positions=q, joint_velocities=qd)
     term = JointBoundsCost(weight=1000.0)
     expected = 1000.0 * (np_hinge(q, lower, upper, 0.05) + np_hinge(qd, -vel, vel, 0.05))
-    np.testing.assert_allclose(term(rollout, None, panda), expected, rtol=1e-4)
+    np.testing.assert_allclose(term(rollout, None, None, panda), expected, rtol=1e-4)
     np.testing.assert_allclose(expected[0], 1000.0 * 0.01, rtol=1e-6)  # the hand value of the first row
     np.testing.assert_allclose(expected[1], 1000.0 * (0.2 + margin3), rtol=1e-6)
     assert np.all(expected > 0)
     # velocities off: the last row (velocities only) costs nothing
-    no_vel = JointBoundsCost(include_velocities=False)(rollout, None, panda)
+    no_vel = JointBoundsCost(include_velocities=False)(rollout, None, None, panda)
     np.testing.assert_allclose(no_vel, 1000.0 * np_hinge(q, lower, upper, 0.05), rtol=1e-4)
     assert no_vel[3] == 0.0
 
@@ -311,18 +311,18 @@ def test_joint_bounds_continuous_joint(planar):
     q[:, 0] = [0.0, 1e3, -1e3, 50.0]  # any angle of a continuous joint is fine
     q[:, 3] = 0.05  # slide mid-range
     rollout = make_rollout(4, 4, joint_positions=q)
-    cost = np.asarray(JointBoundsCost()(rollout, None, planar))
+    cost = np.asarray(JointBoundsCost()(rollout, None, None, planar))
     assert np.all(np.isfinite(cost))
     np.testing.assert_array_equal(cost, 0.0)
     # the other joints still bind
     q[1, 1] = 3.0
-    cost = np.asarray(JointBoundsCost(weight=1.0)(make_rollout(4, 4, joint_positions=q), None, planar))
+    cost = np.asarray(JointBoundsCost(weight=1.0)(make_rollout(4, 4, joint_positions=q), None, None, planar))
     np.testing.assert_allclose(cost, [0.0, 3.0 - (2.5 - 0.05 * 5.0), 0.0, 0.0], rtol=1e-5, atol=1e-7)
     # infinite velocity limits never bind either
     free = planar.replace(velocity_limits=jnp.full(4, jnp.inf))
     qd = np.full((4, 4), 1e6)
     q[1, 1] = 0.0
-    cost = np.asarray(JointBoundsCost()(make_rollout(4, 4, joint_positions=q, joint_velocities=qd), None, free))
+    cost = np.asarray(JointBoundsCost()(make_rollout(4, 4, joint_positions=q, joint_velocities=qd), None, None, free))
     assert np.all(np.isfinite(cost))
     np.testing.assert_array_equal(cost, 0.0)
 
@@ -359,7 +359,7 @@ def test_manipulability_panda(panda, panda_rollout, threshold):
     scores, expected = np_manipulability(rollout.ee_jacobians, threshold, 30.0)
     assert np.all(scores[:3] > 0.05) and np.all(scores[3:] < 0.005)  # the stretched arm is near-singular
     term = ManipulabilityCost(weight=30.0, threshold=threshold)
-    cost = np.asarray(term(rollout, None, panda))
+    cost = np.asarray(term(rollout, None, None, panda))
     assert np.all(np.isfinite(cost))
     # cost = w (1 - score) below the threshold: compare scores through the cost (see tolerances)
     np.testing.assert_allclose(cost[:3], expected[:3], atol=30 * 1e-4)
@@ -375,13 +375,13 @@ def test_manipulability_uses_jtj_for_few_joints(point):
     rollout = kinematic_rollout(point, q)
     scores, _ = np_manipulability(rollout.ee_jacobians, 2.0, 1.0, transpose_first=True)
     np.testing.assert_allclose(scores, 1.0, atol=1e-6)  # two orthogonal unit slides
-    cost = np.asarray(ManipulabilityCost(weight=30.0, threshold=0.1)(rollout, None, point))
+    cost = np.asarray(ManipulabilityCost(weight=30.0, threshold=0.1)(rollout, None, None, point))
     np.testing.assert_array_equal(cost, 0.0)  # with J J^T (rank 2 of 6) the score would be 0: cost 30
     # a scaled Jacobian: score = det(diag(a, b)) = a b
     jac = np.zeros((3, 6, 2))
     jac[:, 0, 0], jac[:, 1, 1] = [0.4, 0.2, 1.0], [0.5, 0.1, 0.05]
     rollout = rollout._replace(ee_jacobians=jnp.asarray(jac, jnp.float32))
-    cost = np.asarray(ManipulabilityCost(weight=2.0, threshold=0.06)(rollout, None, point))
+    cost = np.asarray(ManipulabilityCost(weight=2.0, threshold=0.06)(rollout, None, None, point))
     assert np.all(np.isfinite(cost))
     np.testing.assert_allclose(cost, [0.0, 2.0 * (1 - 0.02), 2.0 * (1 - 0.05)], rtol=1e-5)
 
@@ -397,18 +397,18 @@ def test_posture_cost(panda):
     posture = rng.uniform(-1, 1, 7)
     goal = make_test_goal(GOAL_POSITION, GOAL_ROTATION, posture)
     rollout = make_rollout(joint_positions=q)
-    np.testing.assert_allclose(PostureCost(weight=3.0)(rollout, goal, panda),
+    np.testing.assert_allclose(PostureCost(weight=3.0)(rollout, goal, None, panda),
                                3.0 * np.linalg.norm(q - posture, axis=-1), rtol=RTOL)
     weights = (1.0, 0.0, 2.0, 0.5, 0.0, 1.0, 3.0)
-    np.testing.assert_allclose(PostureCost(weight=3.0, joint_weights=weights)(rollout, goal, panda),
+    np.testing.assert_allclose(PostureCost(weight=3.0, joint_weights=weights)(rollout, goal, None, panda),
                                3.0 * np.linalg.norm((q - posture) * np.asarray(weights), axis=-1), rtol=RTOL)
     with pytest.raises(ValueError, match="joint_weights"):
-        PostureCost(weight=1.0, joint_weights=(1.0, 2.0))(rollout, goal, panda)
+        PostureCost(weight=1.0, joint_weights=(1.0, 2.0))(rollout, goal, None, panda)
     # the goal's posture_weight scales it: 0 for a goal without a posture (make_goal's filler)
-    np.testing.assert_allclose(PostureCost(weight=3.0)(rollout, goal.replace(posture_weight=jnp.float32(0.5)), panda),
+    np.testing.assert_allclose(PostureCost(weight=3.0)(rollout, goal.replace(posture_weight=jnp.float32(0.5)), None, panda),
                                1.5 * np.linalg.norm(q - posture, axis=-1), rtol=RTOL)
     filler = storm_jax.make_goal(panda, GOAL_POSITION)
-    assert np.all(np.asarray(PostureCost(weight=3.0)(rollout, filler, panda)) == 0.0)
+    assert np.all(np.asarray(PostureCost(weight=3.0)(rollout, filler, None, panda)) == 0.0)
 
 
 def test_joint_velocity_cost(panda):
@@ -416,12 +416,12 @@ def test_joint_velocity_cost(panda):
     qd = rng.uniform(-2, 2, (12, 7))
     weights = (1.0, 2.0, 0.5, 1.0, 0.0, 1.0, 3.0)
     rollout = make_rollout(12, joint_velocities=qd)
-    np.testing.assert_allclose(storm_jax.JointVelocityCost(weight=4.0)(rollout, None, panda),
+    np.testing.assert_allclose(storm_jax.JointVelocityCost(weight=4.0)(rollout, None, None, panda),
                                4.0 * np.linalg.norm(qd, axis=-1), rtol=1e-5)
-    np.testing.assert_allclose(storm_jax.JointVelocityCost(weight=2.0, joint_weights=weights)(rollout, None, panda),
+    np.testing.assert_allclose(storm_jax.JointVelocityCost(weight=2.0, joint_weights=weights)(rollout, None, None, panda),
                                2.0 * np.linalg.norm(qd * np.asarray(weights), axis=-1), rtol=1e-5)
     with pytest.raises(ValueError, match="joint_weights needs 7"):
-        storm_jax.JointVelocityCost(weight=1.0, joint_weights=(1.0,) * 6)(rollout, None, panda)
+        storm_jax.JointVelocityCost(weight=1.0, joint_weights=(1.0,) * 6)(rollout, None, None, panda)
 
 
 def test_smoothness_cost():
@@ -436,10 +436,10 @@ def test_smoothness_cost():
         jerk = (qdd[h] - previous) / dt[h]
         expected[h] = 0.5 * (jerk**2).sum()
         previous = qdd[h]
-    np.testing.assert_allclose(SmoothnessCost(weight=0.5)(rollout, None, None), expected, rtol=1e-4)
+    np.testing.assert_allclose(SmoothnessCost(weight=0.5)(rollout, None, None, None), expected, rtol=1e-4)
     # constant acceleration equal to the start one: no jerk
     constant = make_rollout(10, 3, joint_accelerations=np.tile(start, (10, 1)), dt=dt, start_accelerations=start)
-    np.testing.assert_allclose(SmoothnessCost(weight=0.5)(constant, None, None), 0.0, atol=1e-6)
+    np.testing.assert_allclose(SmoothnessCost(weight=0.5)(constant, None, None, None), 0.0, atol=1e-6)
 
 
 def test_end_effector_velocity_cost(panda, panda_rollout):
@@ -449,7 +449,7 @@ def test_end_effector_velocity_cost(panda, panda_rollout):
     rollout = panda_rollout._replace(joint_velocities=jnp.asarray(qd, jnp.float32))
     jac = np.asarray(rollout.ee_jacobians, np.float64)
     expected = [4.0 * np.linalg.norm(jac[h, :3] @ qd[h]) for h in range(len(q))]
-    np.testing.assert_allclose(EndEffectorVelocityCost(weight=4.0)(rollout, None, panda), expected, rtol=1e-4)
+    np.testing.assert_allclose(EndEffectorVelocityCost(weight=4.0)(rollout, None, None, panda), expected, rtol=1e-4)
     # the angular rows are not part of it: a pure wrist roll (last joint, axis through the tcp) is free
     roll = np.zeros_like(qd)
     roll[:, 6] = 1.0
@@ -457,7 +457,7 @@ def test_end_effector_velocity_cost(panda, panda_rollout):
     angular = np.linalg.norm(np.einsum("hij,hj->hi", jac[:, 3:], roll), axis=-1)
     assert np.all(linear < 1e-5) and np.all(angular > 0.99)
     cost = np.asarray(EndEffectorVelocityCost(weight=4.0)(rollout._replace(joint_velocities=jnp.asarray(roll, jnp.float32)),
-                                                          None, panda))
+                                                          None, None, panda))
     assert np.all(cost < 4.0 * 2e-5)
 
 
@@ -475,7 +475,7 @@ def test_zero_weight_terms_are_inactive_and_omitted(panda):
     goal = make_test_goal(GOAL_POSITION, GOAL_ROTATION, np.zeros(7))
     rollout = make_rollout(links=panda.num_links)
     out = evaluate_terms((GoalPoseCost(), StopCost(weight=0.0), PostureCost(), JointBoundsCost(weight=2.0)),
-                         rollout, goal, panda)
+                         rollout, goal, None, panda)
     assert set(out) == {"goal_pose", "joint_bounds"}
     assert all(v.shape == (5,) for v in out.values())
 
@@ -527,7 +527,7 @@ class EndEffectorHeightCost(CostTerm):
     weight: float = 5.0
     height: float = 0.3
 
-    def __call__(self, rollout, goal, chain):
+    def __call__(self, rollout, params, world, chain):
         return self.weight * (rollout.ee_positions[:, 2] - self.height) ** 2
 
 
@@ -562,7 +562,7 @@ def test_tool_axis_cost_is_a_hinge_on_the_axis_angle(panda):
     rollout = make_rollout(5, ee_rotations=(Rotation.from_euler("x", 180, degrees=True) * rotations).as_matrix())
     term = storm_jax.ToolAxisCost(weight=10.0, max_angle=np.deg2rad(5.0))  # tool z within 5 deg of down
     expected = 10.0 * np.maximum(np.deg2rad([0.0, 3.0, 5.0, 8.0, 30.0]) - np.deg2rad(5.0), 0.0)
-    np.testing.assert_allclose(term(rollout, None, panda), expected, atol=2e-3)
+    np.testing.assert_allclose(term(rollout, None, None, panda), expected, atol=2e-3)
     assert term.direction == (0.0, 0.0, -1.0) and storm_jax.ToolAxisCost(axis=(0, 0, 2)).axis == (0.0, 0.0, 1.0)
     for bad in (dict(axis=(0, 0, 0)), dict(direction=(1, np.nan, 0)), dict(max_angle=-0.1), dict(weight=-1.0)):
         with pytest.raises(ValueError):

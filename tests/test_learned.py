@@ -47,17 +47,17 @@ def test_learned_cost_on_a_rollout(chain):
     start = np.asarray([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8], np.float32)
     rollout = stage_rollout(controller.setup, sj.make_state(start), jnp.zeros((4, chain.dof)))
     term = LearnedSelfCollisionCost(margin=0.5)
-    cost = np.asarray(term.bind(PANDA)(rollout, None, chain))
+    cost = np.asarray(term.bind(PANDA)(rollout, None, None, chain))
     expected = 5000 * np.maximum(np.asarray(net(rollout.joint_positions)) + 0.5, 0)
     assert cost.shape == (4,)
     np.testing.assert_allclose(cost, expected, rtol=1e-5)
     # the net is the robot's (bound, no lookup); a file given to the term is that file's net
     assert term.bind(PANDA).net is PANDA.self_collision_net
     own = LearnedSelfCollisionCost(margin=0.5, weights_file=PANDA_NET)
-    np.testing.assert_array_equal(np.asarray(own(rollout, None, chain)), cost)
+    np.testing.assert_array_equal(np.asarray(own(rollout, None, None, chain)), cost)
     assert own.bind(PANDA) is own
     with pytest.raises(ValueError, match="bind it to a robot"):
-        term(rollout, None, chain)
+        term(rollout, None, None, chain)
     bare = sj.Robot.from_chain(chain)
     with pytest.raises(ValueError, match=f"LearnedSelfCollisionCost needs a learned self-collision net, and robot "
                                          f"'{bare.name}' has none"):

@@ -182,18 +182,19 @@ def test_cost_compiles_once_across_scene_updates():
                       ee_positions=jnp.zeros((horizon, 3)), ee_rotations=jnp.tile(jnp.eye(3), (horizon, 1, 1)),
                       ee_jacobians=jnp.zeros((horizon, 6, chain.dof)), link_positions=poses.positions,
                       link_rotations=poses.rotations, start_accelerations=jnp.zeros(chain.dof))
-    goal = sj.make_goal(chain, [0.5, 0.0, 0.4], scene_code=net.empty_code())
-    evaluate = jax.jit(lambda rollout, goal: cost(rollout, goal, chain))
-    free = np.asarray(evaluate(rollout, goal))
+    goal = sj.make_goal(chain, [0.5, 0.0, 0.4])
+    world = sj.make_world_model(scene_code=net.empty_code())
+    evaluate = jax.jit(lambda rollout, world: cost(rollout, goal, world, chain))
+    free = np.asarray(evaluate(rollout, world))
     hand = np.asarray(sj.link_pose(chain, q)[0])
     ball = hand + 0.06 * np.random.default_rng(0).normal(size=(400, 3)) / 1.0
-    near = np.asarray(evaluate(rollout, goal.replace(scene_code=net.encode(jnp.asarray(ball, jnp.float32),
-                                                                              jnp.ones(400, bool)))))
+    near = np.asarray(evaluate(rollout, world.replace(scene_code=net.encode(jnp.asarray(ball, jnp.float32),
+                                                                               jnp.ones(400, bool)))))
     assert evaluate._cache_size() == 1
     assert free.shape == near.shape == (horizon,)
     np.testing.assert_array_equal(free, 0.0)  # an empty scene costs nothing
     assert np.all(near > 0)  # points all around the hand: the hand's spheres are in collision
-    assert np.all(np.asarray(cost(rollout, goal.replace(scene_code=None), chain)) == 0)
+    assert np.all(np.asarray(cost(rollout, goal, world.replace(scene_code=None), chain)) == 0)
 
 
 def test_learned_perception_update_checks_its_arguments():

@@ -351,14 +351,6 @@ def scripted_camera(robot, camera, ball: Sphere, path: sim.MovingObstacle, contr
     return sensors
 
 
-@dataclasses.dataclass(frozen=True)
-class LoggedReach(sj.ReachTask):
-    """ReachTask that also logs the world model the controller used at each step."""
-
-    def log(self, params):
-        return {**super().log(params), "sdf": params.voxel_sdf.values, "ball": params.world.sphere_centres[-1]}
-
-
 def test_closed_loop_rebuilds_the_world_model_at_the_camera_rate(robot):
     """Cloud -> self-filter -> SDF -> VoxelCollisionCost in one compiled closed loop (a kinematic
     plant whose sensors cast a noisy camera analytically at the moving ball, the floor and the
@@ -373,27 +365,28 @@ def test_closed_loop_rebuilds_the_world_model_at_the_camera_rate(robot):
     scene = sim.SceneConfig(obstacles=STATIC, moving_obstacle=MOVING)
     sensors = scripted_camera(robot, camera, BALL, MOVING, dt)
     plant = sim.make_kinematic_plant(chain, dt, sensors=sensors)
-    task = LoggedReach(costs=(VoxelCollisionCost(),))  # the world term alone: a smaller step to compile
+    task = sj.ReachTask(costs=(VoxelCollisionCost(),))  # the world term alone: a smaller step to compile
     controller = sj.make_mpc(robot, sj.MPCConfig(num_particles=16, horizon=5, iterations=1), task)
     update = sim.compose_updates(sim.tracked_obstacle_update(scene),
                                  sim.perception_update(chain, GRID, plant, spheres_file=robot.spheres_file,
                                                        rate_hz=camera.rate_hz))
-    loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps), task_update=update)
+    # the log keeps the world model the controller used at each step
+    loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps, log_world=True), world_update=update)
     start = np.asarray(robot.configuration("start"), np.float32)
     position, rotation = sj.link_pose(chain, start)
-    goal = sj.make_goal(chain, np.asarray(position) + [0.0, -0.1, 0.0], np.asarray(sj.matrix_to_quaternion(rotation)),
-                        voxel_sdf=GRID.empty_sdf(), world=scene.obstacle_world(moving=True).arrays())
-    loop.run(start[None], [goal], 0)
-    log = loop.run(start[None] + 0.01, [goal], 1)  # other data: the same compiled loop
+    goal = sj.make_goal(chain, np.asarray(position) + [0.0, -0.1, 0.0], np.asarray(sj.matrix_to_quaternion(rotation)))
+    world = sj.make_world_model(primitives=scene.obstacle_world(moving=True).arrays(), voxel_sdf=GRID.empty_sdf())
+    loop.run(start[None], [goal], 0, world=world)
+    log = loop.run(start[None] + 0.01, [goal], 1, world=world)  # other data: the same compiled loop
     assert loop.simulate._cache_size() == 1
-    sdf = log.task_log["sdf"][0]  # [steps, 16, 16, 16]
+    sdf = log.world.voxel_sdf.values[0]  # [steps, 16, 16, 16]
     frames = np.asarray(jax.vmap(lambda k: is_frame_step(k, camera.rate_hz, dt))(jnp.arange(steps)))
     changed = np.r_[True, [not np.array_equal(sdf[k], sdf[k - 1]) for k in range(1, steps)]]
     np.testing.assert_array_equal(changed, frames)
     # the joints each step measured: the previous step's result (the start at step 0)
     measured = np.concatenate([start[None] + 0.01, log.joint_positions[0][:-1]], 0)
     ball = sim.moving_obstacle_path(scene, np.arange(steps) * dt)
-    np.testing.assert_allclose(log.task_log["ball"][0], ball, atol=1e-5)
+    np.testing.assert_allclose(log.world.primitives.sphere_centres[0, :, -1], ball, atol=1e-5)
     model = robot.collision_model
 
     @jax.jit

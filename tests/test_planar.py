@@ -69,11 +69,11 @@ def test_obstacle_cost_is_a_hinge_on_the_signed_distance_plus_an_indicator():
     world = PlanarTask(boxes=((0.0, 0.0, 0.2, 0.1),), circles=((1.0, 1.0, 0.5),)).world()
     term = EndEffectorObstacleCost(weight=10.0, world=world, margin=0.1, collision_weight=7.0)
     points = [(0.0, 0.0), (0.25, 0.0), (0.5, 0.0), (1.0, 1.0)]  # sd: -0.1, 0.05, 0.3, -0.5
-    cost = np.asarray(term(_rollout(points), None, chain))
+    cost = np.asarray(term(_rollout(points), None, None, chain))
     np.testing.assert_allclose(cost, [10 * 0.2 + 7, 10 * 0.05, 0.0, 10 * 0.6 + 7], atol=1e-4)
     assert term.name == "ee_obstacles" and term.active
     assert hash(term) == hash(dataclasses.replace(term))  # static config
-    np.testing.assert_array_equal(EndEffectorObstacleCost()(_rollout(points), None, chain), 0.0)  # no world: free
+    np.testing.assert_array_equal(EndEffectorObstacleCost()(_rollout(points), None, None, chain), 0.0)  # no world: free
     for bad in (dict(margin=-0.1), dict(weight=-1.0), dict(collision_weight=float("nan"))):
         with pytest.raises(ValueError):
             EndEffectorObstacleCost(**bad)

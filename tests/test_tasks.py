@@ -34,7 +34,7 @@ class HeightCost(CostTerm):
     name: ClassVar[str] = "height"
     weight: float = 200.0
 
-    def __call__(self, rollout, params, chain):
+    def __call__(self, rollout, params, world, chain):
         return self.weight * jnp.abs(rollout.ee_positions[:, 2] - params.height)
 
 
@@ -45,7 +45,7 @@ class LeanCost(CostTerm):
     name: ClassVar[str] = "lean"
     weight: float = 20.0
 
-    def __call__(self, rollout, params, chain):
+    def __call__(self, rollout, params, world, chain):
         return self.weight * (rollout.joint_positions[:, 0] - params.lean) ** 2
 
 

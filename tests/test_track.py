@@ -108,9 +108,9 @@ def test_pose_cost_predicts_a_moving_goal_at_constant_velocity(panda):
     times = np.cumsum(np.asarray(controller.setup.dt, np.float64))  # row h is the state at the end of step h
     expected = 100.0 * np.linalg.norm(np.asarray(rollout.ee_positions, np.float64)
                                       - (np.array([0.4, 0.3, 0.5]) + times[:, None] * velocity), axis=-1)
-    np.testing.assert_allclose(term(rollout, moving, chain), expected, rtol=1e-5)
+    np.testing.assert_allclose(term(rollout, moving, None, chain), expected, rtol=1e-5)
     standing = sj.make_goal(chain, [0.4, 0.3, 0.5])
-    np.testing.assert_allclose(term(rollout, standing, chain), 100.0 * np.linalg.norm(
+    np.testing.assert_allclose(term(rollout, standing, None, chain), 100.0 * np.linalg.norm(
         np.asarray(rollout.ee_positions, np.float64) - [0.4, 0.3, 0.5], axis=-1), rtol=1e-5)
     with pytest.raises(ValueError, match="velocity"):
         sj.make_goal(chain, [0.4, 0.3, 0.5], velocity=[0.1, np.nan, 0.0])

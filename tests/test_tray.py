@@ -51,7 +51,7 @@ def test_ball_cost_matches_a_numpy_loop(panda):
                           for _ in range(horizon)])
     term = BallOnTrayCost(tray=tray, prediction_time=0.5)
     params = tray_params(chain, [0.4, 0.0, 0.4], [0, 1, 0, 0], tray, ball_position=[0.03, -0.02], ball_velocity=[0.1, 0.05])
-    got = np.asarray(term(_rollout(chain, rotations, dt), params, chain))
+    got = np.asarray(term(_rollout(chain, rotations, dt), params, None, chain))
     position, velocity = np.array([0.03, -0.02]), np.array([0.1, 0.05])
     usable = np.asarray(tray.half_size) - tray.ball_radius
     elapsed, expected = 0.0, []
@@ -108,7 +108,7 @@ def test_a_level_tray_predicts_a_ball_at_rest(panda):
     level = np.tile(Rotation.from_euler("x", np.pi).as_matrix(), (6, 1, 1))
     params = tray_params(chain, [0.4, 0.0, 0.4], [0, 1, 0, 0])
     term = BallOnTrayCost(velocity_weight=0.0, edge_weight=0.0)
-    cost = np.asarray(term(_rollout(chain, level, np.full(6, 0.05)), params, chain))
+    cost = np.asarray(term(_rollout(chain, level, np.full(6, 0.05)), params, None, chain))
     np.testing.assert_allclose(cost, term.centre_weight * np.linalg.norm(Tray().ball_start), rtol=1e-4)
 
 

@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import struct
 
 import storm_jax as sj
 from storm_jax.controller import rollout as stage_rollout
@@ -90,16 +89,6 @@ def test_bad_worlds_rejected():
         make_world(capsules=[(0, 0, 0, 1, 1, 1, -0.1)])
 
 
-@struct.dataclass
-class WorldGoal:
-    """A goal pytree that carries a world (what the controller would need to accept)."""
-
-    position: jnp.ndarray
-    quaternion: jnp.ndarray
-    posture: jnp.ndarray
-    world: object
-
-
 @pytest.fixture(scope="module")
 def panda():
     return sj.load_robot("franka_panda", end_effector_link="panda_tcp")
@@ -113,26 +102,25 @@ def panda_rollout(panda):
     return chain, stage_rollout(controller.setup, sj.make_state(start), jnp.zeros((4, chain.dof)))
 
 
-def test_world_cost_from_goal_does_not_recompile(panda, panda_rollout):
+def test_world_cost_from_the_world_model_does_not_recompile(panda, panda_rollout):
     chain, rollout = panda_rollout
     term = WorldCollisionCost(margin=0.02).bind(panda)
     traces = []
 
     @jax.jit
-    def cost(goal):
+    def cost(world):
         traces.append(1)
-        return term(rollout, goal, chain)
+        return term(rollout, None, world, chain)
 
-    base = dict(position=jnp.zeros(3), quaternion=jnp.array([1.0, 0, 0, 0]), posture=jnp.zeros(7))
     ee = np.asarray(rollout.ee_positions[0])
-    near = WorldGoal(**base, world=make_world(spheres=[(*ee, 0.05)]))
-    far = WorldGoal(**base, world=make_world(spheres=[(3.0, 3.0, 3.0, 0.05)], table_height=-0.5))
+    near = sj.make_world_model(primitives=make_world(spheres=[(*ee, 0.05)]))
+    far = sj.make_world_model(primitives=make_world(spheres=[(3.0, 3.0, 3.0, 0.05)], table_height=-0.5))
     hit, miss = np.asarray(cost(near)), np.asarray(cost(far))
     assert len(traces) == 1
     assert hit.shape == (4,) and np.all(hit > 0) and np.all(miss == 0)
-    # The static fallback (a World in the term) gives the same cost as the same world in the goal.
+    # The static fallback (a World in the term) gives the same cost as the same world in the world model.
     static = WorldCollisionCost(margin=0.02, world=World(spheres=(Sphere(tuple(ee), 0.05),))).bind(panda)
-    np.testing.assert_allclose(np.asarray(static(rollout, None, chain)), hit, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(static(rollout, None, None, chain)), hit, rtol=1e-5)
 
 
 def test_world_cost_table_ignores_the_base(panda, panda_rollout):
@@ -140,9 +128,9 @@ def test_world_cost_table_ignores_the_base(panda, panda_rollout):
     # Base spheres reach below z = 0; they are ignored (the robot's static links, taken at bind), the
     # raised arm is clear of a z = 0 table.
     table = World(table_height=0.0)
-    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, world=table).bind(panda)(rollout, None, chain)) == 0)
+    assert np.all(np.asarray(WorldCollisionCost(margin=0.0, world=table).bind(panda)(rollout, None, None, chain)) == 0)
     kept = WorldCollisionCost(margin=0.0, world=table, ignore_links=()).bind(panda)
-    assert np.all(np.asarray(kept(rollout, None, chain)) > 0)
+    assert np.all(np.asarray(kept(rollout, None, None, chain)) > 0)
 
 
 def test_voxel_sdf_of_a_sphere_cloud():
@@ -199,7 +187,7 @@ def test_voxel_cost(panda, panda_rollout):
     ee = np.asarray(rollout.ee_positions[0])
     cloud = ee + np.random.default_rng(0).uniform(-0.05, 0.05, (2000, 3))
     sdf = voxel_sdf_from_points(cloud, ee - 0.3, (31, 31, 31), 0.02)
-    cost = np.asarray(VoxelCollisionCost(sdf=sdf).bind(panda)(rollout, None, chain))
+    cost = np.asarray(VoxelCollisionCost(sdf=sdf).bind(panda)(rollout, None, None, chain))
     assert cost.shape == (4,) and np.all(cost > 0)
     assert VoxelCollisionCost(sdf=sdf) == VoxelCollisionCost(sdf=sdf)  # same object: same config
     assert hash(VoxelCollisionCost(sdf=sdf))  # hashable (a static jit argument)

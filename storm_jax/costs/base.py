@@ -1,8 +1,10 @@
 """What every cost term sees (`Rollout`), what it is (`CostTerm`), and how terms are combined.
 
 A cost term is a frozen dataclass (static, hashable: it lives in a task, see storm_jax.tasks) that
-maps one rollout, the task's parameter pytree and the robot's chain to a weighted cost per horizon
-step, `[horizon]`. The controller sums the terms the task gives it; adding a term never touches it.
+maps one rollout, the task's parameter pytree, the world model (a storm_jax.world.WorldModel, or
+None: no obstacles) and the robot's chain to a weighted cost per horizon step, `[horizon]`:
+`term(rollout, params, world, chain)`, the one call signature of every term. The controller sums
+the terms the task gives it; adding a term never touches it.
 
 Static vs runtime: *which* terms exist and their non-weight fields are static (a change means a new
 compile). The fields whose names end in "weight" are also runtime data: the controller carries them
@@ -99,8 +101,9 @@ class CostTerm:
         The base reads none: itself. A term that needs data the robot lacks raises a ValueError."""
         return self
 
-    def __call__(self, rollout: Rollout, params: Any, chain: KinematicChain) -> jnp.ndarray:
-        """Weighted cost per step, [horizon]; `params` is the task's parameter pytree."""
+    def __call__(self, rollout: Rollout, params: Any, world: Any, chain: KinematicChain) -> jnp.ndarray:
+        """Weighted cost per step, [horizon]; `params` is the task's parameter pytree, `world` the
+        controller's storm_jax.world.WorldModel (`MPCParams.world`) or None."""
         raise NotImplementedError
 
 
@@ -118,12 +121,13 @@ def check_cost_terms(terms) -> tuple[CostTerm, ...]:
     return terms
 
 
-def evaluate_terms(terms, rollout: Rollout, params, chain: KinematicChain, weights: dict | None = None
+def evaluate_terms(terms, rollout: Rollout, params, world, chain: KinematicChain, weights: dict | None = None
                    ) -> dict[str, jnp.ndarray]:
-    """{name: weighted cost [horizon]} for every active term.
+    """{name: weighted cost [horizon]} for every active term, each called as
+    `term(rollout, params, world, chain)`.
 
     weights: {name: {field: value}} runtime weights (missing names or fields: as configured).
     """
     weights = weights or {}
-    return {term.name: (term.with_weights(weights[term.name]) if term.name in weights else term)(rollout, params, chain)
-            for term in terms if term.active}
+    return {term.name: (term.with_weights(weights[term.name]) if term.name in weights else term)(
+        rollout, params, world, chain) for term in terms if term.active}

@@ -4,7 +4,8 @@
     centres = posed_spheres(model.spheres, rollout.link_positions, rollout.link_rotations)  # [H, S, 3]
     d = self_distance(model, centres)                 # [H] largest penetration (STORM's sign)
     SelfCollisionCost(weight=5000, margin=0.02)       # weight * max(0, d + margin)
-    WorldCollisionCost(weight=5000, margin=0.02, world=World(boxes=(Box(...),), table_height=0.0))
+    WorldCollisionCost(weight=5000, margin=0.02, world=World(boxes=(Box(...),), table_height=0.0))   # static
+    WorldCollisionCost()                              # reads MPCParams.world.primitives (a WorldModel)
     term.bind(robot)                                  # the robot's spheres (make_mpc binds every term)
 
 Sign convention (STORM's): a *self-distance* is positive when two spheres penetrate (by how much)
@@ -26,6 +27,7 @@ import numpy as np
 from storm_jax.costs.base import CostTerm, Rollout
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.collision_model import RobotCollisionModel, robot_collision_model
+from storm_jax.robot.constant import ConstantData
 from storm_jax.robot.robot import Robot
 from storm_jax.robot.spheres import LinkSpheres, posed_sphere_groups, posed_sphere_planes, posed_spheres
 
@@ -174,7 +176,7 @@ class SelfCollisionCost(CostTerm):
     def bind(self, robot: Robot) -> "SelfCollisionCost":
         return bind_spheres(self, robot)
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         model = bound_model(self, chain)
         x, y, z = posed_sphere_planes(model.spheres, rollout.link_positions, rollout.link_rotations)
         return self.weight * jnp.maximum(self_distance_xyz(model, x, y, z) + self.margin, 0.0)
@@ -230,9 +232,10 @@ class WorldCollisionCost(LinkSphereCost):
 
     pen = r - sd(centre) is each sphere's penetration (positive inside an obstacle), reduced per link
     by its worst sphere (as STORM does) and summed over links, so two links in contact cost more
-    than one. The world comes from the task parameters when they carry one (`params.world`, a
-    `storm_jax.world.PrimitiveWorld`: data, so a new world every call does not recompile), else from
-    this term's static `world` (a `storm_jax.world.World`, baked into the compiled step).
+    than one. The obstacles come from the world model's `primitives` when it has them
+    (`MPCParams.world.primitives`, a `storm_jax.world.PrimitiveWorld`: data, so a new world every
+    call does not recompile), else from this term's static `world` (a `storm_jax.world.World`,
+    baked into the compiled step).
     """
 
     name: ClassVar[str] = "world_collision"
@@ -251,15 +254,16 @@ class WorldCollisionCost(LinkSphereCost):
             return None
         return self.world.arrays()  # exact counts (no padding): nothing computed for absent shapes
 
-    def __call__(self, rollout: Rollout, params, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         from storm_jax.world import world_signed_distance_xyz
 
-        world = getattr(params, "world", None)
-        if world is None:
-            world = self.static_world()
-        if world is None:
+        primitives = None if world is None else world.primitives
+        if primitives is None:
+            primitives = self.static_world()
+        if primitives is None:
             return jnp.zeros(rollout.link_positions.shape[0], jnp.float32)
-        return self.sphere_cost(rollout, chain, lambda x, y, z, radii: radii - world_signed_distance_xyz(world, x, y, z))
+        return self.sphere_cost(rollout, chain,
+                                lambda x, y, z, radii: radii - world_signed_distance_xyz(primitives, x, y, z))
 
 
 def moving_spheres(chain: KinematicChain, model: RobotCollisionModel, ignore_links=()) -> LinkSpheres:
@@ -272,18 +276,13 @@ def moving_spheres(chain: KinematicChain, model: RobotCollisionModel, ignore_lin
     return LinkSpheres(np.asarray(spheres.link_indices)[keep], spheres.centres[keep], spheres.radii[keep])
 
 
-class StaticData:
-    """Wraps an array pytree (e.g. a VoxelSDF) as static cost config: hashed and compared by
-    identity, so a different object is a different config (a recompile, never a stale constant)."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class StaticData(ConstantData):
+    """An array pytree (e.g. a VoxelSDF) as static cost config: hashed and compared by its content
+    (ConstantData), so equal arrays are one config and different arrays are never mistaken for
+    the same (a recompile, never a stale constant)."""
 
-    def __init__(self, value):
-        self.value = value
-
-    def __hash__(self):
-        return id(self.value)
-
-    def __eq__(self, other):
-        return isinstance(other, StaticData) and other.value is self.value
+    value: object
 
     def __repr__(self):
         return f"StaticData({type(self.value).__name__})"
@@ -293,8 +292,9 @@ class StaticData:
 class VoxelCollisionCost(LinkSphereCost):
     """Link spheres against a voxel SDF (e.g. of a point cloud): same form as WorldCollisionCost.
 
-    The SDF comes from `goal.voxel_sdf` when the goal carries one (data: no recompile), else from
-    `sdf` (a `storm_jax.world.VoxelSDF`; wrapped as StaticData, baked into the compiled step).
+    The SDF comes from the world model's `voxel_sdf` when it has one (`MPCParams.world.voxel_sdf`:
+    data, no recompile), else from `sdf` (a `storm_jax.world.VoxelSDF`; wrapped as StaticData,
+    baked into the compiled step).
     """
 
     name: ClassVar[str] = "voxel_collision"
@@ -309,10 +309,10 @@ class VoxelCollisionCost(LinkSphereCost):
                 raise TypeError(f"VoxelCollisionCost.sdf must be a VoxelSDF, got {type(self.sdf).__name__}")
             object.__setattr__(self, "sdf", StaticData(self.sdf))
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         from storm_jax.world import cell_corners, query_sdf
 
-        sdf = getattr(goal, "voxel_sdf", None)
+        sdf = None if world is None else world.voxel_sdf
         if sdf is None and self.sdf is not None:
             sdf = self.sdf.value
         if sdf is None:

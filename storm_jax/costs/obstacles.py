@@ -3,8 +3,8 @@
     cost = EndEffectorObstacleCost(world=World(spheres=(...), boxes=(...)), weight=1000, margin=0.05)
 
 The world is a `storm_jax.world.World` (the same description the collision costs and the simulated
-scene use), baked into the compiled step, or the task parameters' `world` (a PrimitiveWorld: data,
-no recompile). The planar reacher of the paper's Fig. 3 (storm_jax.ablations.planar) puts its discs
+scene use), baked into the compiled step, or the world model's `primitives` (`MPCParams.world`, a
+storm_jax.world.WorldModel: data, no recompile). The planar reacher of the paper's Fig. 3 (storm_jax.ablations.planar) puts its discs
 and rectangles in the plane z = 0 as spheres and boxes centred there: at z = 0 their 3-D signed
 distance is exactly the 2-D one of the disc / rectangle.
 """
@@ -36,7 +36,7 @@ class EndEffectorObstacleCost(CostTerm):
 
     name: ClassVar[str] = "ee_obstacles"
     weight: float = 1000.0
-    world: object = None  # storm_jax.world.World, or None: the task parameters' `world`
+    world: object = None  # storm_jax.world.World, or None: the world model's `primitives`
     margin: float = 0.05
     collision_weight: float = 0.0
 
@@ -51,19 +51,20 @@ class EndEffectorObstacleCost(CostTerm):
             raise ValueError(f"EndEffectorObstacleCost.margin must be a finite number >= 0, got {self.margin!r}")
         object.__setattr__(self, "margin", float(self.margin))
 
-    def signed_distance(self, points, params=None):
-        """Signed distance [...] of points [..., 3] to the world (the parameters' if they carry one)."""
+    def signed_distance(self, points, world=None):
+        """Signed distance [...] of points [..., 3] to the obstacles: the primitives of `world` (a
+        storm_jax.world.WorldModel) where it has them, else this term's static `world`."""
         from storm_jax.world import FAR, world_signed_distance
 
-        world = getattr(params, "world", None)
-        if world is None:
+        primitives = None if world is None else world.primitives
+        if primitives is None:
             if self.world is None or self.world.empty:
                 return jnp.full(jnp.shape(points)[:-1], FAR, jnp.float32)
-            world = self.world.arrays()
-        return world_signed_distance(world, points)
+            primitives = self.world.arrays()
+        return world_signed_distance(primitives, points)
 
-    def __call__(self, rollout: Rollout, params, chain) -> jnp.ndarray:
-        sd = self.signed_distance(rollout.ee_positions, params)
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
+        sd = self.signed_distance(rollout.ee_positions, world)
         cost = self.weight * jnp.maximum(self.margin - sd, 0.0)
         if self.static.collision_weight > 0:
             cost = cost + self.collision_weight * (sd < 0)

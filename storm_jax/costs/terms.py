@@ -15,6 +15,21 @@ from storm_jax.geometry import (
     rotation_angle,
     storm_orientation_error,
 )
+from storm_jax.types import Goal
+
+
+def goal_of(params) -> Goal:
+    """The pose target the pose and posture terms read: the task parameters themselves when they
+    are a Goal (ReachTask's), else the Goal they are composed of, their `goal` field (e.g.
+    storm_jax.tasks.tray.TrayParams)."""
+    if isinstance(params, Goal):
+        return params
+    composed = dataclasses.is_dataclass(params) and "goal" in {field.name for field in dataclasses.fields(params)}
+    goal = params.goal if composed else None
+    if not isinstance(goal, Goal):
+        raise TypeError(f"this cost term reads a Goal: task parameters that are one, or hold one as their `goal` "
+                        f"field; got {type(params).__name__}")
+    return goal
 
 
 def _hinge_outside(values, lower, upper, margin_fraction):
@@ -59,12 +74,13 @@ class GoalPoseCost(CostTerm):
         static = self.static
         return static.weight > 0 and (static.position_weight > 0 or static.orientation_weight > 0)
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
+        goal = goal_of(params)
         goal_rotation = quaternion_to_matrix(goal.quaternion)
         cost = 0.0
         if self.static.position_weight > 0:
             target = goal.position
-            velocity = getattr(goal, "velocity", None)
+            velocity = goal.velocity
             if velocity is not None:  # static: a goal without a velocity stands still
                 target = target + jnp.cumsum(rollout.dt)[:, None] * velocity  # [H, 3]
             offset = (rollout.ee_positions - target) @ goal_rotation  # rows: R_g^T (p - p_g)
@@ -93,7 +109,7 @@ class StopCost(CostTerm):
     # rest), 1 rad/s^2 slowed the median time to reach from 1.63 to 1.78 s (MPCConfig's docstring)
     max_acceleration: float = 2.0
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         time_left = jnp.cumsum(rollout.dt[::-1])[::-1] - rollout.dt
         limit = self.max_acceleration * time_left[:, None]
         excess = jnp.maximum(jnp.abs(rollout.joint_velocities) - limit, 0.0)
@@ -113,7 +129,7 @@ class JointBoundsCost(CostTerm):
     velocity_margin_fraction: float = 0.05
     include_velocities: bool = True
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         cost = _hinge_outside(rollout.joint_positions, chain.lower_limits, chain.upper_limits, self.margin_fraction)
         if self.include_velocities:
             cost = cost + _hinge_outside(rollout.joint_velocities, -chain.velocity_limits, chain.velocity_limits,
@@ -129,7 +145,7 @@ class ManipulabilityCost(CostTerm):
     weight: float = 30.0
     threshold: float = 0.05
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         jac = rollout.ee_jacobians
         # A robot with fewer than 6 joints has rank(J J^T) < 6; J^T J [dof, dof] is then the
         # meaningful Gram matrix (its determinant is the same volume for square J).
@@ -187,15 +203,16 @@ def _weighted_joint_norm(values, joint_weights, chain, owner: str):
 
 @dataclasses.dataclass(frozen=True)
 class PostureCost(CostTerm):
-    """Retract / null-space posture: weighted distance of the joints to `goal.posture`, times
-    `goal.posture_weight` where the task parameters have one (a Goal: 0 when it has no posture)."""
+    """Retract / null-space posture: weighted distance of the joints to the goal's posture, times
+    its `posture_weight` (0 for a Goal made without a posture); the goal: `goal_of(params)`."""
 
     name: ClassVar[str] = "posture"
     weight: float = 0.0
     joint_weights: tuple[float, ...] | None = None  # one per joint; None: all 1
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
-        scale = getattr(goal, "posture_weight", 1.0)
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
+        goal = goal_of(params)
+        scale = goal.posture_weight
         return self.weight * scale * _weighted_joint_norm(rollout.joint_positions - goal.posture, self.joint_weights,
                                                           chain, "PostureCost")
 
@@ -207,7 +224,7 @@ class SmoothnessCost(CostTerm):
     name: ClassVar[str] = "smoothness"
     weight: float = 0.0
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         previous = jnp.concatenate([rollout.start_accelerations[None], rollout.joint_accelerations[:-1]], axis=0)
         jerk = (rollout.joint_accelerations - previous) / rollout.dt[:, None]
         return self.weight * (jerk**2).sum(-1)
@@ -220,7 +237,7 @@ class EndEffectorVelocityCost(CostTerm):
     name: ClassVar[str] = "ee_velocity"
     weight: float = 0.0
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         velocity = (rollout.ee_jacobians[:, :3, :] * rollout.joint_velocities[:, None, :]).sum(-1)
         return self.weight * jnp.sqrt((velocity**2).sum(-1) + 1e-12)
 
@@ -238,7 +255,7 @@ class JointVelocityCost(CostTerm):
     weight: float = 0.0
     joint_weights: tuple[float, ...] | None = None  # one per joint; None: all 1
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         return self.weight * _weighted_joint_norm(rollout.joint_velocities, self.joint_weights, chain,
                                                   "JointVelocityCost")
 
@@ -277,7 +294,7 @@ class ToolAxisCost(CostTerm):
             raise ValueError(f"ToolAxisCost.max_angle must be in [0, pi] rad, got {self.max_angle!r}")
         object.__setattr__(self, "max_angle", float(self.max_angle))
 
-    def __call__(self, rollout: Rollout, params, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         angle = axis_angle_from(rollout.ee_rotations, self.axis, self.direction)
         return self.weight * jnp.maximum(angle - self.max_angle, 0.0)
 

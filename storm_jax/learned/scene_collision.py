@@ -4,7 +4,7 @@ the environment and a cheap query of the clearance at points (the robot's collis
     net = load_scene_collision_net()                    # the shipped weights (robots/franka_panda/)
     code = net.encode(cloud.points, cloud.valid)        # SceneCode: once per perception update
     d = net.distance(code, centres)                     # [...] for centres [..., 3]: signed distance (m)
-    LearnedSceneCollisionCost(weight=5000, margin=0.02) # reads goal.scene_code, hinge on radius - d
+    LearnedSceneCollisionCost(weight=5000, margin=0.02) # reads MPCParams.world.scene_code, hinge on radius - d
 
 Two parts, both in the robot base frame:
 
@@ -185,7 +185,7 @@ class SceneCollisionNet(NamedTuple):
 
     def empty_code(self) -> SceneCode:
         """The SceneCode of an empty cloud (everything free): a placeholder of the right shapes, e.g.
-        for the goal the closed loop's perception update fills in."""
+        for the world model the closed loop's perception update fills in."""
         shape = (self.config.query_layers, self.config.query_width)
         return SceneCode(scale=jnp.zeros(shape, jnp.float32), shift=jnp.zeros(shape, jnp.float32),
                          occupied=jnp.asarray(False))
@@ -274,7 +274,7 @@ class LearnedSceneCollisionCost(LinkSphereCost):
     """Link spheres against the learned scene model: per step
     weight * sum over links of max(0, max over the link's spheres (radius - net.distance) + margin), [H].
 
-    The scene comes from the task parameters' `scene_code` (a SceneCode, e.g. `Goal.scene_code`,
+    The scene comes from the world model's `scene_code` (a SceneCode in `MPCParams.world`,
     re-encoded on every perception update: data, so no recompile); without one the term is 0.
     weights_file: None = the shipped net (`default_scene_collision_weights`).
     """
@@ -288,8 +288,8 @@ class LearnedSceneCollisionCost(LinkSphereCost):
             object.__setattr__(self, "weights_file", str(self.weights_file))
         load_scene_collision_net(self.weights_file)  # fail now (missing or bad file), not inside a trace
 
-    def __call__(self, rollout: Rollout, params, chain) -> jnp.ndarray:
-        code = getattr(params, "scene_code", None)
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
+        code = None if world is None else world.scene_code
         if code is None:
             return jnp.zeros(rollout.link_positions.shape[0], jnp.float32)
         net = load_scene_collision_net(self.weights_file)

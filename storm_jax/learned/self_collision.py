@@ -57,7 +57,7 @@ class LearnedSelfCollisionCost(CostTerm):
                              "weights_file")
         return dataclasses.replace(self, net=robot.self_collision_net)
 
-    def __call__(self, rollout: Rollout, goal, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         if self.net is None:
             raise ValueError(f"{type(self).__name__} has no net: bind it to a robot (term.bind(robot); make_mpc "
                              "does) or give it a weights_file")

@@ -4,6 +4,7 @@
     log = loop.run(start_positions, task_params, keys)      # [worlds, steps, ...], one jitted call
     log = loop.run(starts, goals, keys, schedule=moving_goals)   # task parameters replaced every step
     log = loop.run(starts, goals, keys, perturbations=[{}, {"latency_steps": 1}])  # errors per world
+    log = loop.run(starts, goals, keys, world=make_world_model(...))   # the obstacles the controller knows
 
 `plant` is any `storm_jax.sim.Plant`: the MJX plant (make_plant: a batch of worlds in MJX),
 `MujocoPlant(plant)` (the same model in C MuJoCo through callbacks: one or a few worlds, the
@@ -14,7 +15,8 @@ the per-world ones of `run(..., perturbations=...)`).
 
 One control step k: the plant's state at t_k = k * control_dt is observed (q, qd from the plant,
 plus Gaussian velocity noise if configured; qdd as `LoopConfig.acceleration_estimate` says); the
-task parameters for step k are set (from `schedule`, then `task_update`, when given);
+task parameters for step k are set (from `schedule`, then `task_update`, when given) and the
+controller's world model (`MPCParams.world`, by `world_update`, when given: e.g. perception);
 `controller.mpc_step` returns a command for t_{k+1}; the plant executes the command issued
 `LoopConfig.latency_steps` periods earlier (0: this one) for one control period. The log's row k is
 the state at the end of that period, t_{k+1}, next to the command the plant executed, so
@@ -22,8 +24,9 @@ the state at the end of that period, t_{k+1}, next to the command the plant exec
 task logs of the parameters used at step k (ReachTask: the goal pose).
 
 The loop is one `jax.jit`: `lax.scan` over control steps of `vmap` over worlds of (controller step,
-plant period). Each world has its own start configuration, task parameters, PRNG key and (through
-`initial_params(..., weights=...)`) its own cost weights, so a weight sweep is a batch of worlds.
+plant period). Each world has its own start configuration, task parameters, world model, PRNG key
+and (through `initial_params(..., weights=...)`) its own cost weights, so a weight sweep is a batch
+of worlds.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from storm_jax.sim.perturbed import ACCELERATION_ESTIMATES, PERTURBATION_FIELDS,
 from storm_jax.sim.plant import check_joint_array
 from storm_jax.types import Array, JointState
 from storm_jax.validation import check_int
+from storm_jax.world.model import WorldModel
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +65,8 @@ class LoopConfig:
     log_top_paths: also log `info.top_ee_paths` ([worlds, steps, top, horizon, 3]: large) and the
         mean's planned end-effector path (`mean_ee_paths`, [worlds, steps, horizon, 3]); needs
         MPCConfig.info "full". (With info "none" the log's `cost` is None.)
+    log_world: also log the world model the controller used at each step (`EpisodeLog.world`,
+        [worlds, steps, ...] leaves: a voxel SDF per step is large).
     """
 
     num_steps: int = 100
@@ -68,6 +74,7 @@ class LoopConfig:
     latency_steps: int = 0
     velocity_noise: float = 0.0
     log_top_paths: bool = False
+    log_world: bool = False
 
     def __post_init__(self):
         check_int("LoopConfig.num_steps", self.num_steps, 1)
@@ -102,6 +109,7 @@ class EpisodeLog:
     task_log: dict  # {name: [worlds, steps, ...]} Task.log of the parameters used at step k
     top_ee_paths: Array | None = None  # [worlds, steps, top, horizon, 3] when LoopConfig.log_top_paths
     mean_ee_paths: Array | None = None  # [worlds, steps, horizon, 3] when LoopConfig.log_top_paths
+    world: WorldModel | None = None  # [worlds, steps, ...] leaves: the world model used at step k (LoopConfig.log_world)
     control_dt: float = struct.field(pytree_node=False, default=0.02)
 
     @property
@@ -140,9 +148,9 @@ class ClosedLoop(NamedTuple):
     """A built closed loop (see the module docstring)."""
 
     run: Callable  # (start_positions [W, dof], task_params, keys, weights=None, schedule=None, temperature=None,
-    #                 perturbations=None)
+    #                 perturbations=None, world=None)
     simulate: Callable  # the jitted loop: (start_positions [W, dof], batched params, schedule, Perturbations) -> EpisodeLog
-    initial_params: Callable  # (start_positions, task_params, keys, weights=None, temperature=None) -> params
+    initial_params: Callable  # (start_positions, task_params, keys, weights=None, temperature=None, world=None)
     perturbations: Callable  # (settings, worlds) -> Perturbations: per-world errors, checked
     controller: Controller  # or a baseline (storm_jax.baselines): see check_controller
     plant: Plant
@@ -204,7 +212,7 @@ def check_controller(controller) -> None:
 
 
 def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopConfig(),
-                     task_update: Callable | None = None) -> ClosedLoop:
+                     task_update: Callable | None = None, world_update: Callable | None = None) -> ClosedLoop:
     """Builds the closed loop of a controller and a plant of the same robot.
 
     controller: a Controller (make_mpc) or any object with the fields `check_controller` names
@@ -216,6 +224,10 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         A plant that measures more than the joints (a tray scene's ball, a moving obstacle, camera
         clouds: `storm_jax.sim.plant.plant_sensors`) calls it as `(step, state, task_params,
         observation)`; the cameras cast only then, and only on their frame steps.
+    world_update: optional `(step, state, world) -> world` (or `(step, state, world,
+        observation) -> world` with such a plant), traced in the same place: the controller's
+        WorldModel (`MPCParams.world`) that follows the plant, e.g. a voxel SDF rebuilt from the
+        cameras (storm_jax.sim.perception). Needs a Controller (make_mpc) and a `world` in `run`.
     """
     check_controller(controller)
     if not isinstance(plant, Plant):
@@ -225,6 +237,11 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         raise TypeError(f"config must be a LoopConfig, got {type(config).__name__}")
     if task_update is not None and not callable(task_update):
         raise TypeError("task_update must be a function (step, state, task_params) -> task_params")
+    if world_update is not None and not callable(world_update):
+        raise TypeError("world_update must be a function (step, state, world) -> world")
+    if (world_update is not None or config.log_world) and not isinstance(controller, Controller):
+        raise TypeError(f"world_update and LoopConfig.log_world need a Controller (make_mpc): a "
+                        f"{type(controller).__name__} has no world model")
     chain, task = controller.chain, controller.task
     if tuple(chain.joint_names) != tuple(plant.joint_names):
         raise ValueError(f"controller joints {chain.joint_names} differ from the plant's {plant.joint_names}")
@@ -256,14 +273,15 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
             state = JointState(seen.joint_positions, seen.joint_velocities, seen.joint_accelerations)
             if step_params is not None:
                 params = params.replace(task_params=step_params)
-            if task_update is not None:
-                if seen.sensors is None:
-                    updated = jax.vmap(task_update, in_axes=(None, 0, 0))(index, state, params.task_params)
-                else:
-                    updated = jax.vmap(task_update, in_axes=(None, 0, 0, 0))(index, state, params.task_params,
-                                                                             seen.sensors)
-                params = params.replace(task_params=updated)
-            used = params.task_params
+            for update, field in ((task_update, "task_params"), (world_update, "world")):
+                if update is not None:
+                    current = getattr(params, field)
+                    if seen.sensors is None:
+                        updated = jax.vmap(update, in_axes=(None, 0, 0))(index, state, current)
+                    else:
+                        updated = jax.vmap(update, in_axes=(None, 0, 0, 0))(index, state, current, seen.sensors)
+                    params = params.replace(**{field: updated})
+            used, used_world = params.task_params, (params.world if config.log_world else None)
             command, params, info = jax.vmap(controller.mpc_step)(state, params)
             plant_state = perturbed.step_batch(plant_state, command)
             current = plant_state.executed  # the command the plant ran this period (latency: an older one)
@@ -277,6 +295,8 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
                 self_penetration=after.contacts.self_penetration, scene_penetration=after.contacts.scene_penetration,
                 num_contacts=after.contacts.num_contacts, cost=info.total_cost, task_log=jax.vmap(task.log)(used),
             )
+            if config.log_world:
+                record["world"] = used_world
             if config.log_top_paths:
                 record["top_ee_paths"] = info.top_ee_paths
                 record["mean_ee_paths"] = info.mean_ee_path
@@ -289,13 +309,15 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
 
     jitted = jax.jit(simulate)
 
-    def initial_params(start_positions, task_params, keys, weights=None, temperature=None) -> MPCParams:
+    def initial_params(start_positions, task_params, keys, weights=None, temperature=None, world=None) -> MPCParams:
         """Checked, stacked controller params (`controller.init`'s), one world per row of
         `start_positions` [W, dof].
 
         weights: None (the task's), one {name: {field: value}} for every world, or a list of W of
         them; temperature: None (MPCConfig.beta), one value, or a list of W values (None: beta).
         A weight sweep is a batch of worlds with different settings, all through one compiled loop.
+        world: None (no world model: the controller's default), one WorldModel for every world, or
+        a list of W of them (one structure and shapes for all).
         """
         starts = check_joint_array(plant, start_positions, "start_positions", batched=True)
         worlds = starts.shape[0]
@@ -305,8 +327,18 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         if len(weights) != worlds or len(temperature) != worlds:
             raise ValueError(f"{len(weights)} weight settings and {len(temperature)} temperatures for {worlds} worlds: "
                              "give one per world (or one for all)")
-        return stack_problems([controller.init(make_state(q), p, key, weights=w, temperature=t)
-                               for q, p, key, w, t in zip(starts, task_params, keys, weights, temperature)])
+        if world is None:
+            if world_update is not None:
+                raise ValueError("this loop's world_update needs a world model to update: run(..., world=WorldModel)")
+            return stack_problems([controller.init(make_state(q), p, key, weights=w, temperature=t)
+                                   for q, p, key, w, t in zip(starts, task_params, keys, weights, temperature)])
+        if not isinstance(controller, Controller):
+            raise TypeError(f"a world model needs a Controller (make_mpc): a {type(controller).__name__} has none")
+        models = list(world) if isinstance(world, (list, tuple)) else [world] * worlds
+        if len(models) != worlds:
+            raise ValueError(f"{len(models)} world models for {worlds} worlds: give one per world (or one for all)")
+        return stack_problems([controller.init(make_state(q), p, key, weights=w, temperature=t, world=m)
+                               for q, p, key, w, t, m in zip(starts, task_params, keys, weights, temperature, models)])
 
     def check_schedule(schedule, worlds: int):
         """A schedule: one task-parameter pytree per world with a [steps] axis after the world axis."""
@@ -360,7 +392,7 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
             estimates=tuple(name for name in ACCELERATION_ESTIMATES if name in estimates))
 
     def run(start_positions, task_params, keys, weights=None, schedule=None, temperature=None,
-            perturbations=None) -> EpisodeLog:
+            perturbations=None, world=None) -> EpisodeLog:
         """The closed loop over a batch of worlds, one jitted call; returns an EpisodeLog of numpy.
 
         start_positions: [W, dof]; task_params: W task parameter pytrees (a list, or one pytree with
@@ -371,9 +403,10 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         every world), or one {field: value} for all / a list of W of them, fields
         PERTURBATION_FIELDS (e.g. {"velocity_gain": 1.05}, {"latency_steps": 1}): the robustness
         of one controller to several errors in one compiled loop (a new largest latency, or noise
-        where there was none, compiles anew).
+        where there was none, compiles anew); world: the controller's world model(s), see
+        `initial_params` (what `world_update` starts from).
         """
-        params = initial_params(start_positions, task_params, keys, weights, temperature)
+        params = initial_params(start_positions, task_params, keys, weights, temperature, world)
         starts = jnp.asarray(check_joint_array(plant, start_positions, "start_positions", batched=True))
         schedule = check_schedule(schedule, starts.shape[0])
         errors = None if perturbations is None else make_perturbations(perturbations, starts.shape[0])

@@ -1,12 +1,15 @@
 """The closed-loop updates that turn what the plant observes (the MJX plant's depth cameras and
-moving obstacle: `storm_jax.sim.plant.plant_sensors`) into the controller's world (perception in
-the loop).
+moving obstacle: `storm_jax.sim.plant.plant_sensors`) into the controller's world model
+(`MPCParams.world`, a storm_jax.world.WorldModel: perception in the loop).
 
     scene = SceneConfig(cameras=(DepthCamera.looking_at(...),), moving_obstacle=MovingObstacle(...))
     plant = make_plant(robot, control_dt, scene)        # observes: "points", "point_valid", "obstacle_position"
-    update = perception_update(robot.chain, grid, plant)   # the loop's task_update: cloud -> goal.voxel_sdf
-    update = learned_perception_update(robot.chain, net, plant)   # cloud -> goal.scene_code (learned net)
-    loop = make_closed_loop(controller, plant, config, task_update=update)
+    update = perception_update(robot.chain, grid, plant)   # the loop's world_update: cloud -> world.voxel_sdf
+    update = learned_perception_update(robot.chain, net, plant)   # cloud -> world.scene_code (learned net)
+    loop = make_closed_loop(controller, plant, config, world_update=update)
+    log = loop.run(starts, goals, keys, world=make_world_model(voxel_sdf=grid.empty_sdf()))
+
+Each update is `(step, state, world, observation) -> world`; `compose_updates` chains them.
 
 """
 
@@ -21,13 +24,14 @@ from storm_jax.perception import PointCloud, filter_robot_points, frame_ratio, i
 from storm_jax.sim.plant import MjxPlant
 from storm_jax.sim.scene import SceneConfig
 from storm_jax.world.shapes import Box
+from storm_jax.world.model import WorldModel
 from storm_jax.world.voxel import VoxelGrid, voxel_sdf_from_cloud
 
 
-def _cloud_update(owner: str, chain, plant, margin, spheres_file, check_params, rebuild, rate_hz=None):
-    """A task_update that, on camera frames, calls rebuild(params, filtered cloud) -> params (the
-    observed cloud minus the robot's points at the measured joints) and keeps params otherwise;
-    check_params(params) raises when the parameters lack what rebuild replaces. plant: the MJX
+def _cloud_update(owner: str, chain, plant, margin, spheres_file, check_world, rebuild, rate_hz=None):
+    """A world_update that, on camera frames, calls rebuild(world, filtered cloud) -> world (the
+    observed cloud minus the robot's points at the measured joints) and keeps the world otherwise;
+    check_world(world) raises when the world model lacks what rebuild replaces. plant: the MJX
     plant of a scene with cameras (the frame rate is theirs), or a `KinematicPlant` with `sensors`
     that deliver a cloud at `rate_hz` (needed then: the plant cannot know it)."""
     from storm_jax.sim.kinematic import KinematicPlant
@@ -48,71 +52,74 @@ def _cloud_update(owner: str, chain, plant, margin, spheres_file, check_params, 
         raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
     control_dt = plant.control_dt
 
-    def update(step, state, params, observation):
+    def update(step, state, world: WorldModel, observation) -> WorldModel:
         if observation is None or "points" not in observation:
             raise ValueError(f"{owner} needs a plant whose observation carries a cloud (SceneConfig.cameras)")
-        check_params(params)
+        if not isinstance(world, WorldModel):
+            raise TypeError(f"{owner} updates the controller's WorldModel, got {type(world).__name__}")
+        check_world(world)
 
-        def on_frame(params):
+        def on_frame(world):
             cloud = PointCloud(observation["points"], observation["point_valid"])
-            return rebuild(params, filter_robot_points(chain, state.joint_positions, cloud, margin, spheres_file))
+            return rebuild(world, filter_robot_points(chain, state.joint_positions, cloud, margin, spheres_file))
 
-        return jax.lax.cond(is_frame_step(step, rate, control_dt), on_frame, lambda params: params, params)
+        return jax.lax.cond(is_frame_step(step, rate, control_dt), on_frame, lambda world: world, world)
 
     return update
 
 
 def perception_update(chain, grid: VoxelGrid, plant, margin: float = 0.02, spheres_file=None, *,
                       rate_hz: float | None = None):
-    """The closed loop's task_update for perception: on every camera frame, the observed cloud
+    """The closed loop's world_update for perception: on every camera frame, the observed cloud
     minus the robot's own points (`filter_robot_points` at the measured joints, spheres inflated by
-    `margin` m) becomes the goal's `voxel_sdf` (`voxel_sdf_from_cloud` on `grid`); between frames
-    the last one stays. The goal must start with a `voxel_sdf` of that grid (`grid.empty_sdf()`).
-    Same shapes every step: the loop compiles once.
+    `margin` m) becomes the world model's `voxel_sdf` (`voxel_sdf_from_cloud` on `grid`); between
+    frames the last one stays. The world model must start with a `voxel_sdf` of that grid
+    (`make_world_model(voxel_sdf=grid.empty_sdf())`). Same shapes every step: the loop compiles once.
 
     plant: the MJX plant of a scene with cameras (the frame rate is theirs), or a `KinematicPlant`
     with `sensors` that deliver a cloud at `rate_hz` (needed then: the plant cannot know it)."""
     if not isinstance(grid, VoxelGrid):
         raise TypeError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
 
-    def check(params):
-        if getattr(params, "voxel_sdf", None) is None or params.voxel_sdf.values.shape != grid.shape:
-            raise ValueError(f"the task parameters need a voxel_sdf of the grid's shape {grid.shape} to replace "
-                             "(make_goal(..., voxel_sdf=grid.empty_sdf()))")
+    def check(world: WorldModel):
+        if world.voxel_sdf is None or world.voxel_sdf.values.shape != grid.shape:
+            raise ValueError(f"the world model needs a voxel_sdf of the grid's shape {grid.shape} to replace "
+                             "(make_world_model(voxel_sdf=grid.empty_sdf()))")
 
     return _cloud_update("perception_update", chain, plant, margin, spheres_file, check,
-                         lambda params, cloud: params.replace(voxel_sdf=voxel_sdf_from_cloud(cloud.points, cloud.valid,
-                                                                                             grid)), rate_hz)
+                         lambda world, cloud: world.replace(voxel_sdf=voxel_sdf_from_cloud(cloud.points, cloud.valid,
+                                                                                           grid)), rate_hz)
 
 
 def learned_perception_update(chain, net, plant, margin: float = 0.02, spheres_file=None, *,
                               rate_hz: float | None = None):
-    """The closed loop's task_update for the learned scene-collision checker: on every camera frame
-    the observed cloud minus the robot's own points (as `perception_update`) is encoded by `net`
-    (a storm_jax.learned.SceneCollisionNet) into the goal's `scene_code`; between frames the last
-    one stays. The goal must start with a scene code of that net (`make_goal(...,
-    scene_code=net.empty_code())`). Same shapes every step: the loop compiles once. plant and
-    rate_hz as for `perception_update`."""
-    from storm_jax.learned.scene_collision import SceneCollisionNet
+    """The closed loop's world_update for the learned scene-collision checker: on every camera
+    frame the observed cloud minus the robot's own points (as `perception_update`) is encoded by
+    `net` (a storm_jax.learned.SceneCollisionNet) into the world model's `scene_code`; between
+    frames the last one stays. The world model must start with a scene code of that net
+    (`make_world_model(scene_code=net.empty_code())`). Same shapes every step: the loop compiles
+    once. plant and rate_hz as for `perception_update`."""
+    from storm_jax.learned.scene_collision import SceneCode, SceneCollisionNet
 
     if not isinstance(net, SceneCollisionNet):
         raise TypeError(f"net must be a SceneCollisionNet (load_scene_collision_net()), got {type(net).__name__}")
     expected = (net.config.query_layers, net.config.query_width)
 
-    def check(params):
-        code = getattr(params, "scene_code", None)
-        if code is None or tuple(code.scale.shape) != expected:
-            raise ValueError(f"the task parameters need a scene_code of this net ({expected}) to replace "
-                             "(make_goal(..., scene_code=net.empty_code()))")
+    def check(world: WorldModel):
+        code = world.scene_code
+        if not isinstance(code, SceneCode) or tuple(code.scale.shape) != expected:
+            raise ValueError(f"the world model needs a scene_code of this net ({expected}) to replace "
+                             "(make_world_model(scene_code=net.empty_code()))")
 
     return _cloud_update("learned_perception_update", chain, plant, margin, spheres_file, check,
-                         lambda params, cloud: params.replace(scene_code=net.encode(cloud.points, cloud.valid)), rate_hz)
+                         lambda world, cloud: world.replace(scene_code=net.encode(cloud.points, cloud.valid)), rate_hz)
 
 
 def tracked_obstacle_update(scene: SceneConfig):
-    """The ground-truth task_update of a scene with a moving obstacle: every control step the
-    goal's `world` (the arrays of `scene.obstacle_world(moving=True)`) gets the obstacle where the
-    plant observes it, with no delay and no noise (the reference perception is compared with)."""
+    """The ground-truth world_update of a scene with a moving obstacle: every control step the
+    world model's `primitives` (the arrays of `scene.obstacle_world(moving=True)`) get the obstacle
+    where the plant observes it, with no delay and no noise (the reference perception is compared
+    with)."""
     obstacle = scene.moving_obstacle
     if obstacle is None:
         raise ValueError("tracked_obstacle_update needs a scene with a moving_obstacle")
@@ -120,31 +127,32 @@ def tracked_obstacle_update(scene: SceneConfig):
     is_box = isinstance(obstacle.shape, Box)
     index = (len(world.boxes) if is_box else len(world.spheres)) - 1  # last of its kind
 
-    def update(step, state, params, observation):
+    def update(step, state, world: WorldModel, observation) -> WorldModel:
         if observation is None or "obstacle_position" not in observation:
             raise ValueError("tracked_obstacle_update needs the plant of the scene with the moving obstacle")
-        if getattr(params, "world", None) is None:
-            raise ValueError("the task parameters need a world to update: "
-                             "make_goal(..., world=scene.obstacle_world(moving=True).arrays())")
-        position, current = observation["obstacle_position"], params.world
+        if not isinstance(world, WorldModel) or world.primitives is None:
+            raise ValueError("the world model needs primitives to update: "
+                             "make_world_model(primitives=scene.obstacle_world(moving=True).arrays())")
+        position, current = observation["obstacle_position"], world.primitives
         if is_box:
             current = current.replace(box_centres=current.box_centres.at[index].set(position))
         else:
             current = current.replace(sphere_centres=current.sphere_centres.at[index].set(position))
-        return params.replace(world=current)
+        return world.replace(primitives=current)
 
     return update
 
 
 def compose_updates(*updates):
-    """One task_update (step, state, params, observation) -> params that applies `updates` in order."""
+    """One update (step, state, value, observation) -> value that applies `updates` in order (e.g.
+    world_updates: `tracked_obstacle_update`, then `perception_update`)."""
     if not updates or not all(callable(u) for u in updates):
-        raise TypeError("compose_updates takes one or more task_update functions")
+        raise TypeError("compose_updates takes one or more update functions (world_update or task_update)")
 
-    def update(step, state, params, observation):
+    def update(step, state, value, observation):
         for each in updates:
-            params = each(step, state, params, observation)
-        return params
+            value = each(step, state, value, observation)
+        return value
 
     return update
 

@@ -4,7 +4,9 @@
     controller = make_mpc(robot, MPCConfig(), task=ReachTask())
 
 `Task` (base.py) is the interface; `ReachTask` (reach.py) reaches a `Goal` pose, optionally among
-obstacles (its collision costs read `goal.world` / `goal.voxel_sdf`). A new task is a new module.
+obstacles (its collision costs read the controller's world model, `MPCParams.world`, not the
+goal). Composed parameters hold a Goal beside their own fields (tray.py: `TrayParams.goal`). A new
+task is a new module.
 `metrics.py`: the reach / hold / settle metrics of closed-loop episodes (`ReachTask.metrics`).
 """
 

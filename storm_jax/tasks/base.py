@@ -6,10 +6,11 @@ and what the closed loop logs and measures of it.
     params = controller.init(state, make_goal(robot, ...), key)   # task parameters: data, not config
 
 The controller never looks inside the task parameters: it hands them to the task's cost terms
-(`term(rollout, task_params, chain)`), carries them from call to call in `MPCParams.task_params`,
+(`term(rollout, task_params, world, chain)`, with the world model of `MPCParams.world`), carries
+them from call to call in `MPCParams.task_params`,
 and lets the task check them before tracing. A new task is one module with a `Task` subclass (and a
 parameter pytree type); no controller change. Task parameters may change every call (a moving
-target, a new perceived world) without a recompile as long as their shapes and dtypes stay the same.
+target) without a recompile as long as their shapes and dtypes stay the same.
 """
 
 from __future__ import annotations

@@ -2,13 +2,13 @@
 
     task = ReachTask()                                           # STORM's reacher terms
     task = ReachTask(costs=storm_reacher_costs() + (WorldCollisionCost(),))   # a collision scene
-    goal = make_goal(chain, position=[0.5, 0.0, 0.4], quaternion=[0, 1, 0, 0], world=make_world(...))
-    params = make_mpc(robot, config, task).init(state, goal, key)
+    goal = make_goal(chain, position=[0.5, 0.0, 0.4], quaternion=[0, 1, 0, 0])
+    params = make_mpc(robot, config, task).init(state, goal, key, world=make_world_model(primitives=make_world(...)))
 
-The task parameters are a `Goal`: the target pose, a posture (for the posture cost), and optional
-obstacle data (a `PrimitiveWorld` that `WorldCollisionCost` reads, a `VoxelSDF` that
-`VoxelCollisionCost` reads). The planar reacher of the paper's Fig. 3 is this task with the point
-robot and an `EndEffectorObstacleCost` (storm_jax.ablations.planar).
+The task parameters are a `Goal` (storm_jax.types): the target pose and a posture (for the posture
+cost). The obstacles the collision terms read are not part of it: they are the controller's
+`WorldModel` (`MPCParams.world`). The planar reacher of the paper's Fig. 3 is this task with the
+point robot and an `EndEffectorObstacleCost` (storm_jax.ablations.planar).
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from storm_jax.costs.base import CostTerm
 from storm_jax.costs.terms import PostureCost, default_min_manipulability, storm_reacher_costs
@@ -24,41 +23,13 @@ from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.robot import as_robot
 from storm_jax.tasks.base import Task, concrete
 from storm_jax.tasks.metrics import episode_metrics
-from storm_jax.world.primitives import PrimitiveWorld
-from storm_jax.world.voxel import VoxelSDF
+from storm_jax.types import Goal
 
 
-@struct.dataclass
-class Goal:
-    """A reaching goal: end-effector position [3], orientation (w, x, y, z) [4], posture [dof].
-
-    `posture_weight` (a scalar, data) multiplies the PostureCost: 1 for a posture that was given or
-    solved by IK (make_goal's `posture_near`), 0 when make_goal filled in the joint-range middle
-    because none was given (that filler is no target to pull toward).
-    `velocity` [3] (m/s, optional) makes it a moving target: GoalPoseCost predicts it at constant
-    velocity over the horizon. `world` (a storm_jax.world.PrimitiveWorld) and `voxel_sdf` (a
-    VoxelSDF) are optional data that collision costs read, and so is `scene_code` (a
-    storm_jax.learned.SceneCode: a point cloud encoded by the learned scene-collision net, which
-    `LearnedSceneCollisionCost` reads). Like the rest of the goal they can change
-    every call without a recompile (as long as their shapes stay the same; having a velocity or not
-    is part of the structure).
-    """
-
-    position: jnp.ndarray
-    quaternion: jnp.ndarray
-    posture: jnp.ndarray
-    world: PrimitiveWorld | None = None
-    voxel_sdf: VoxelSDF | None = None
-    velocity: jnp.ndarray | None = None
-    posture_weight: jnp.ndarray | float = 1.0
-    scene_code: object = None  # a storm_jax.learned.SceneCode (LearnedSceneCollisionCost) or None
-
-
-def make_goal(robot, position, quaternion=None, posture=None, world=None, voxel_sdf=None,
-              velocity=None, *, scene_code=None, posture_near=None, ik_key=None, ik_config=None) -> Goal:
+def make_goal(robot, position, quaternion=None, posture=None, velocity=None, *, posture_near=None, ik_key=None,
+              ik_config=None) -> Goal:
     """A checked Goal: finite position [3], unit quaternion (w, x, y, z) [4], posture [dof],
-    optionally a target velocity [3] (m/s) and a `scene_code` (storm_jax.learned.SceneCode, e.g.
-    `net.encode(cloud.points, cloud.valid)` or `net.empty_code()` to be filled in by the loop).
+    optionally a target velocity [3] (m/s).
     robot: a Robot or a bare KinematicChain (its collision spheres, if any, check the IK posture's path).
 
     posture_near [dof] (e.g. the robot's current joint positions): the posture becomes the inverse
@@ -79,9 +50,8 @@ def make_goal(robot, position, quaternion=None, posture=None, world=None, voxel_
         lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
         posture = np.where(np.isfinite(lower) & np.isfinite(upper), 0.5 * (lower + upper), 0.0)
         posture_weight = 0.0
-    goal = check_goal(chain, Goal(position=position, quaternion=quaternion, posture=posture, world=world,
-                                  voxel_sdf=voxel_sdf, velocity=velocity, posture_weight=posture_weight,
-                                  scene_code=scene_code))
+    goal = check_goal(chain, Goal(position=position, quaternion=quaternion, posture=posture, velocity=velocity,
+                                  posture_weight=posture_weight))
     if posture_near is not None:
         goal = ik_posture(robot, goal, posture_near, ik_key, ik_config)
     return goal

@@ -42,7 +42,8 @@ from storm_jax.integrate import integrate
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.kinematics import link_pose, link_velocity
 from storm_jax.tasks.base import Task, concrete
-from storm_jax.tasks.reach import make_goal
+from storm_jax.tasks.reach import check_goal, make_goal
+from storm_jax.types import Goal
 
 GRAVITY = 9.81
 ROLLING = 5.0 / 7.0  # a solid sphere rolling without slipping: a = (5/7) g sin(tilt)
@@ -94,18 +95,15 @@ class Tray:
 
 @struct.dataclass
 class TrayParams:
-    """The task parameters: the hand's target (Goal's fields, read by GoalPoseCost / PostureCost)
-    and the observed ball, in the tray frame: ball_position [2] and ball_velocity [2] (x, y), and
-    ball_height [] (its centre above the tray surface; about the radius while it lies on it)."""
+    """The task parameters: the hand's target `goal` (a Goal, read by GoalPoseCost / PostureCost
+    through `goal_of`) and the observed ball, in the tray frame: ball_position [2] and
+    ball_velocity [2] (x, y), and ball_height [] (its centre above the tray surface; about the
+    radius while it lies on it)."""
 
-    position: jnp.ndarray
-    quaternion: jnp.ndarray
-    posture: jnp.ndarray
+    goal: Goal
     ball_position: jnp.ndarray
     ball_velocity: jnp.ndarray
     ball_height: jnp.ndarray
-    posture_weight: jnp.ndarray | float = 0.0
-    velocity: jnp.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,7 +144,7 @@ class BallOnTrayCost(CostTerm):
             in_plane = in_plane - jnp.einsum("hji,hj->hi", rotations, centre_acceleration)  # - R^T a
         return ROLLING * in_plane[:, :2]
 
-    def __call__(self, rollout: Rollout, params, chain) -> jnp.ndarray:
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         ball = integrate(params.ball_position, params.ball_velocity, self.ball_accelerations(rollout), rollout.dt)
         cost = self.centre_weight * jnp.sqrt((ball.joint_positions**2).sum(-1) + 1e-12)
         cost = cost + self.velocity_weight * jnp.sqrt((ball.joint_velocities**2).sum(-1) + 1e-12)
@@ -184,22 +182,18 @@ class TrayTask(Task):
     def check_params(self, chain: KinematicChain, params) -> TrayParams:
         if not isinstance(params, TrayParams):
             raise TypeError(f"TrayTask's parameters must be TrayParams (see tray_params), got {type(params).__name__}")
-        checked = {}
-        for name, shape in (("position", (3,)), ("quaternion", (4,)), ("posture", (chain.dof,)),
-                            ("ball_position", (2,)), ("ball_velocity", (2,)), ("ball_height", ()),
-                            ("posture_weight", ())):
+        checked = {"goal": check_goal(chain, params.goal)}
+        for name, shape in (("ball_position", (2,)), ("ball_velocity", (2,)), ("ball_height", ())):
             value = getattr(params, name)
             if tuple(np.shape(value)) != shape:
                 raise ValueError(f"TrayParams.{name} must have shape {shape}, got {tuple(np.shape(value))}")
             if concrete(value) and not np.all(np.isfinite(np.asarray(value, np.float64))):
                 raise ValueError(f"TrayParams.{name} contains NaN or inf")
             checked[name] = jnp.asarray(value, jnp.float32)
-        if concrete(params.quaternion) and abs(float(np.linalg.norm(np.asarray(params.quaternion))) - 1) > 1e-3:
-            raise ValueError("TrayParams.quaternion must be a unit quaternion (w, x, y, z)")
         return params.replace(**checked)
 
     def log(self, params: TrayParams) -> dict:
-        return {"goal_position": params.position, "goal_quaternion": params.quaternion,
+        return {"goal_position": params.goal.position, "goal_quaternion": params.goal.quaternion,
                 "ball_position": params.ball_position, "ball_velocity": params.ball_velocity,
                 "ball_height": params.ball_height}
 
@@ -211,12 +205,10 @@ def tray_params(chain: KinematicChain, hand_position, quaternion, tray: Tray = T
                 ball_velocity=(0.0, 0.0), posture=None) -> TrayParams:
     """Checked TrayParams for a hand target (the end-effector link's position [3] and orientation
     (w, x, y, z) [4]); the ball defaults to `tray.ball_start` at rest."""
-    goal = make_goal(chain, hand_position, quaternion, posture)
     ball_position = tray.ball_start if ball_position is None else ball_position
     return TrayTask(tray=tray).check_params(chain, TrayParams(
-        position=goal.position, quaternion=goal.quaternion, posture=goal.posture,
-        ball_position=np.asarray(ball_position, np.float32), ball_velocity=np.asarray(ball_velocity, np.float32),
-        ball_height=np.float32(tray.ball_radius), posture_weight=goal.posture_weight))
+        goal=make_goal(chain, hand_position, quaternion, posture), ball_position=np.asarray(ball_position, np.float32),
+        ball_velocity=np.asarray(ball_velocity, np.float32), ball_height=np.float32(tray.ball_radius)))
 
 
 def hand_target(tray: Tray, tray_centre, link_rotation) -> np.ndarray:

@@ -8,7 +8,7 @@
 
 A `World` is what users write; `PrimitiveWorld` (storm_jax.world.primitives) is its array form, padded
 to fixed counts so that a new world every call is new data for the jitted step, not a recompile
-(put it in the task parameters, e.g. `Goal.world`).
+(put it in the controller's world model: `make_world_model(primitives=world.arrays())`).
 """
 
 from __future__ import annotations
