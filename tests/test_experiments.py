@@ -213,7 +213,8 @@ def test_readme_collision_example_runs():
     namespace = {}
     exec(compile(block.group(1), "docs/collision.md", "exec"), namespace)  # on its own, as written
     controller, goal, plant, log = namespace["controller"], namespace["goal"], namespace["plant"], namespace["log"]
-    assert int(goal.world.box_mask.sum()) == 1 and int(goal.world.sphere_mask.sum()) == 1
+    world = namespace["world"].primitives
+    assert int(world.box_mask.sum()) == 1 and int(world.sphere_mask.sum()) == 1
     assert plant.model.ngeom == 82 + 1 + 2  # robot spheres, floor, the two obstacles
     assert {"learned_self_collision", "world_collision"} <= set(controller.default_weights())
     assert log.joint_positions.shape == (1, 25, 7) and np.all(np.isfinite(log.joint_positions))

@@ -172,7 +172,8 @@ def test_task_checks(panda):
     with pytest.raises(TypeError, match="SceneConfig.tray"):
         sim.SceneConfig(tray="tray")
     schedule = tray_schedule(chain, Tray(), [[0.4, 0.0, 0.3], [0.5, 0.1, 0.3]], [0, 1, 0, 0], 3)
-    assert schedule.position.shape == (6, 3) and np.allclose(schedule.position[3] - schedule.position[0], [0.1, 0.1, 0])
+    hand = schedule.goal.position  # the hand's target: the Goal the tray's params are composed of
+    assert hand.shape == (6, 3) and np.allclose(hand[3] - hand[0], [0.1, 0.1, 0])
 
 
 @pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)

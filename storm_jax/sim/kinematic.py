@@ -17,8 +17,8 @@ the robustness matrix of the benchmark. No contacts and no torques are simulated
 
 `sensors` (optional): what else the plant measures, a jittable (joint_positions [dof], step [] int32,
 key) -> dict of arrays, e.g. a point cloud from a camera model ("points" [P, 3], "point_valid" [P])
-or an obstacle's position ("obstacle_position" [3]): the loop's task_update reads it as the
-observation, as it reads the MJX plant's (`storm_jax.sim.plant.plant_sensors`). A scripted
+or an obstacle's position ("obstacle_position" [3]): the loop's task_update and world_update read
+it as the observation, as they read the MJX plant's (`storm_jax.sim.plant.plant_sensors`). A scripted
 source without physics: it tests the perception side of the loop with no MJX step to compile.
 """
 
