@@ -214,3 +214,31 @@ def test_world_description_and_its_arrays_agree():
         Capsule((0, 0, 0), (0, 0, 1), 0.0)
     with pytest.raises(TypeError, match="Sphere"):
         World(spheres=(Box((0, 0, 0), (1, 1, 1)),))
+
+
+def test_world_model_checks_and_static_sdfs_compare_by_content():
+    """make_world_model refuses wrong kinds and non-finite values before tracing; a VoxelSDF baked
+    into a VoxelCollisionCost is static config compared by its content, not by object identity."""
+    world = make_world(spheres=[(0.5, 0.0, 0.4, 0.1)])
+    model = sj.make_world_model(primitives=world)
+    assert model.voxel_sdf is None and model.scene_code is None
+    assert model.primitives.sphere_centres.dtype == jnp.float32
+    with pytest.raises(TypeError, match="world.primitives must be a PrimitiveWorld"):
+        sj.make_world_model(primitives=World(table_height=0.0))
+    with pytest.raises(TypeError, match="world.voxel_sdf must be a VoxelSDF"):
+        sj.make_world_model(voxel_sdf=np.zeros((4, 4, 4)))
+    with pytest.raises(TypeError, match="world.scene_code must be a SceneCode"):
+        sj.make_world_model(scene_code=np.zeros(3))
+    with pytest.raises(ValueError, match="world.primitives contains NaN"):
+        sj.make_world_model(primitives=world.replace(sphere_radii=world.sphere_radii.at[0].set(np.inf)))
+    with pytest.raises(TypeError, match="WorldModel"):
+        sj.world.check_world_model(world)  # a bare PrimitiveWorld is not the world model
+
+    points = np.random.default_rng(0).uniform(-0.2, 0.2, (50, 3))
+    sdf = voxel_sdf_from_points(points, (-0.3, -0.3, -0.3), (8, 8, 8), 0.08)
+    same = voxel_sdf_from_points(points.copy(), (-0.3, -0.3, -0.3), (8, 8, 8), 0.08)  # another object, same data
+    other = sdf.replace(values=sdf.values + 0.01)
+    assert same is not sdf
+    assert VoxelCollisionCost(sdf=sdf) == VoxelCollisionCost(sdf=same)
+    assert hash(VoxelCollisionCost(sdf=sdf)) == hash(VoxelCollisionCost(sdf=same))
+    assert VoxelCollisionCost(sdf=sdf) != VoxelCollisionCost(sdf=other)
