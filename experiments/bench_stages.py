@@ -121,7 +121,7 @@ def run_stages(args, chain, start, meta):
     for term in controller.task.costs:
         if term.active:
             stage(f"cost: {term.name}",
-                  lambda r, g, term=term: (jax.vmap(lambda x: term(x, g, chain))(r) * discount).sum(-1),
+                  lambda r, g, term=term: (jax.vmap(lambda x: term(x, g, params.world, chain))(r) * discount).sum(-1),
                   [(rollouts, goal)], "detail")
     stage("costs: all terms, discounted totals", total_costs, [(rollouts, goal)], "step")
     stage("rollout + all costs, fused (discounted_costs)",
