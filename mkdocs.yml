@@ -49,6 +49,7 @@ nav:
       - Control quality: control-quality.md
       - Controllers compared: baselines.md
       - Performance: performance.md
+      - The live viewer: viewer.md
       - Experiments: experiments.md
       - Design decisions: decisions.md
       - Dependencies: dependencies.md

@@ -232,6 +232,17 @@ def default_step(name: str, data: dict) -> list[str]:
     return ([line, ""] if line else []) + table(data["rows"], columns)
 
 
+def live_viewer(name: str, data: dict) -> list[str]:
+    columns = [column("browser", "browser"), column("steps", "steps"),
+               column("step p50 [ms]", "step_p50_ms"), column("step p90 [ms]", "step_p90_ms"),
+               column("loop p50 [ms]", "loop_p50_ms"), column("loop p90 [ms]", "loop_p90_ms")]
+    mpc = data.get("mpc", {})
+    line = (f"experiments/live.py --measure: {mpc.get('num_particles')} particles x {mpc.get('horizon')} steps, "
+            f"plant {data.get('args', {}).get('plant')}, paced at the control period {data.get('control_dt')} s; "
+            "step: the compiled controller call; loop: plant, controller and bookkeeping of one iteration.")
+    return [line, ""] + table(data["rows"], columns)
+
+
 LATENCY_COLUMNS = [
     column("particles", "particles"), column("horizon", "horizon"), column("iterations", "iterations"),
     column("costs", "cost_stack"), column("batch", "batch"), column("info", "info"),
@@ -448,11 +459,13 @@ PAGES = (
           Section("refine_screen_", refine_screen, "Refinement screen: `{name}`"))),
     Page("cpu-step.md", "The controller step on the CPU",
          "Step times of the controller on the CPU: the default against sampling only and variants, calls "
-         "interleaved in one process (`default_*`), and the latency grid (`latency_cpu_*`). Compare rows of one "
+         "interleaved in one process (`default_*`), the latency grid (`latency_cpu_*`) and the live viewer's "
+         "control step without and with a browser drawing the page (`live_viewer_cpu_*`). Compare rows of one "
          "file only: the machines are shared and their load differs between runs. See "
          "[Performance](../performance.md).",
          (Section("default_cpu_", default_step, "The default against sampling only: `{name}`"),
-          Section("latency_cpu_", latency, "Latency grid: `{name}`"))),
+          Section("latency_cpu_", latency, "Latency grid: `{name}`"),
+          Section("live_viewer_cpu_", live_viewer, "The live viewer, without and with a browser: `{name}`"))),
     Page("gpu.md", "GPU measurements",
          "Step latency, stage split, kernel profile, the MJX plant alone and the closed loop on one GPU. "
          "Each table names its card; rows of different cards or sessions are not comparable to a few "

@@ -9,7 +9,6 @@ where no Chromium is installed (`.ci/run` installs it).
 
 from __future__ import annotations
 
-import io
 import threading
 import urllib.error
 import urllib.request
@@ -20,7 +19,7 @@ import pytest
 pytest.importorskip("viser", reason="the live viewer needs viser: pip install -e '.[viewer]'")
 
 import storm_jax as sj  # noqa: E402
-from storm_jax.viz.browser import HeadlessBrowser, find_chromium  # noqa: E402
+from storm_jax.viz.browser import HeadlessBrowser, find_chromium, png_pixels  # noqa: E402
 from storm_jax.viz.live import LiveConfig, LiveViewer, live_task  # noqa: E402
 
 MAX_SCREENSHOTS = 60  # tries for the page's first drawing (software WebGL on a busy CPU is slow)
@@ -95,21 +94,8 @@ def test_weights_temperature_and_modes_change_the_next_steps(viewer):
     viewer.set_mode("reach")
 
 
-def _image(png: bytes) -> np.ndarray:
-    from PIL import Image
-
-    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), np.float64)
-
-
-def _settled(browser) -> np.ndarray:
-    """The page's picture once two screenshots in a row agree (viser fades changes in)."""
-    last = _image(browser.screenshot())
-    for _ in range(MAX_SCREENSHOTS):
-        now = _image(browser.screenshot())
-        if np.abs(now - last).mean() < 0.05:
-            return now
-        last = now
-    raise AssertionError(f"the page did not settle in {MAX_SCREENSHOTS} screenshots")
+def settled(browser) -> np.ndarray:
+    return png_pixels(browser.settled_screenshot(MAX_SCREENSHOTS))
 
 
 def _changed_pixels(a: np.ndarray, b: np.ndarray) -> int:
@@ -118,23 +104,20 @@ def _changed_pixels(a: np.ndarray, b: np.ndarray) -> int:
 
 @pytest.mark.skipif(find_chromium() is None, reason="no Chromium on PATH (apt-get install chromium): "
                                                      "the real-browser test needs one")
-def test_a_real_browser_draws_the_arm_and_follows_the_goal(viewer, tmp_path):
+def test_a_real_browser_draws_the_arm_and_follows_the_goal(viewer):
     viewer.pause()  # a still scene: what changes on the page is what the test changes
     viewer.wait_for(lambda s: s.paused, max_steps=5)
     with HeadlessBrowser(960, 640) as browser:
         browser.open(viewer.url)
         assert viewer.wait_for_client(), "the page never connected to the viewer"
-        for _ in range(MAX_SCREENSHOTS):  # until the page has drawn something
-            if _image(browser.screenshot()).std() > 10:
-                break
-        with_arm = _settled(browser)
-        (tmp_path / "with_arm.png").write_bytes(browser.screenshot())
+        browser.drawn_screenshot(MAX_SCREENSHOTS)
+        with_arm = settled(browser)
         viewer.show_robot(False)
-        without_arm = _settled(browser)
+        without_arm = settled(browser)
         viewer.show_robot(True)
-        assert _changed_pixels(_settled(browser), with_arm) < 50  # the arm back: the picture as before
+        assert _changed_pixels(settled(browser), with_arm) < 50  # the arm back: the picture as before
         viewer.set_goal(viewer.latest().target_position + np.array([0.0, 0.25, 0.15]))
-        moved = _settled(browser)
+        moved = settled(browser)
     viewer.resume()
     arm_pixels, goal_pixels = _changed_pixels(without_arm, with_arm), _changed_pixels(moved, with_arm)
     assert arm_pixels > 2000, f"hiding the arm changed only {arm_pixels} pixels: is it drawn?"

@@ -96,7 +96,7 @@ def pip_install(python: Path, *args) -> None:
 
 
 # The packages of the extras (pyproject.toml): the core controller must run without any of them.
-EXTRA_MODULES = ("mujoco", "rerun", "matplotlib", "tqdm", "scipy")
+EXTRA_MODULES = ("mujoco", "rerun", "matplotlib", "tqdm", "scipy", "viser")
 
 # The controller use is kept minimal on purpose: this checks the installation, not the controller.
 # The extras' modules are blocked, so the step also shows the core dependencies suffice.
@@ -166,7 +166,7 @@ def test_core_dependencies_are_minimal_and_dev_holds_every_extra():
     cap = project["dependencies"][-1]
     assert cap.startswith("orbax-checkpoint<") and ">" not in cap and "=" not in cap.replace("<=", "<"), cap
     extras = project["optional-dependencies"]
-    for extra in ("sim", "experiments", "docs"):
+    for extra in ("sim", "experiments", "docs", "viewer"):
         missing = [requirement for requirement in extras[extra] if requirement not in extras["dev"]]
         assert not missing, f"dev lacks {extra}'s {missing}"
 

@@ -14,11 +14,14 @@ software (SwiftShader), which is what a machine without a GPU has.
 from __future__ import annotations
 
 import base64
+import io
 import json
 import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 # Chromium's names on Debian / Ubuntu / other distributions, tried in this order
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
@@ -139,6 +142,28 @@ class HeadlessBrowser:
         """The viewport as PNG bytes [height, width]."""
         return base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
 
+    def drawn_screenshot(self, max_shots: int = 60, min_spread: float = 10.0) -> bytes:
+        """The first screenshot that is not a blank page (its pixel values' standard deviation at
+        least `min_spread`): the page has loaded and drawn. Raises after `max_shots` blank ones."""
+        for _ in range(max_shots):
+            png = self.screenshot()
+            if png_pixels(png).std() >= min_spread:
+                return png
+        raise RuntimeError(f"the page stayed blank for {max_shots} screenshots")
+
+    def settled_screenshot(self, max_shots: int = 60, tolerance: float = 0.05) -> bytes:
+        """A screenshot once two in a row agree (mean absolute difference below `tolerance` per
+        channel, 0-255): a page that fades its changes in has finished drawing them. Raises
+        after `max_shots` screenshots without agreement."""
+        last = png_pixels(self.screenshot())
+        for _ in range(max_shots):
+            png = self.screenshot()
+            now = png_pixels(png)
+            if np.abs(now - last).mean() < tolerance:
+                return png
+            last = now
+        raise RuntimeError(f"the page did not settle in {max_shots} screenshots")
+
     def close(self) -> None:
         """Closes the connection, ends chromium (the process this object started) and removes its profile."""
         if self._socket is not None:
@@ -162,6 +187,13 @@ def threading_drain(stream) -> None:
     import threading
 
     threading.Thread(target=lambda: stream.read(), daemon=True).start()
+
+
+def png_pixels(png: bytes) -> np.ndarray:
+    """PNG bytes as RGB values [height, width, 3] float64 (0-255)."""
+    from PIL import Image  # pillow: viser's own dependency (through imageio)
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), np.float64)
 
 
 def save_png(path: str | Path, png: bytes) -> Path:
