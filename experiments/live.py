@@ -68,8 +68,11 @@ from storm_jax.viz.live import LiveConfig, LiveViewer, live_task  # noqa: E402
 # on a laptop CPU; --particles / --horizon override it
 LIVE_SIZE = dict(num_particles=200, horizon=20)
 # hides viser's "software WebGL" notice (a headless browser has no GPU) before a screenshot
-CLOSE_NOTICES = "document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())"
-SCREENSHOT_STEPS = 150  # control steps between the goal's move and the screenshot (3 s at 20 ms)
+CLOSE_NOTICES = ("(() => { let closed = 0; for (const e of document.querySelectorAll('*')) {"
+                 " if (e.childElementCount || !e.textContent.includes('Software WebGL')) continue;"
+                 " let box = e; while (box && !box.querySelector('button')) box = box.parentElement;"
+                 " if (box) { box.querySelector('button').click(); closed++; } } return closed; })()")
+SCREENSHOT_STEPS = 40  # control steps between the goal's move and the screenshot: the arm on its way
 
 
 def build_viewer(args, history: int = 250) -> LiveViewer:

@@ -377,14 +377,19 @@ class LiveViewer:
         self.stop()
 
     # ------------------------------------------------------------------ the control thread
+    def _target_motion(self, requests: _Requests, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """(position [3], velocity [3]) the controller is sent at `step`: the gizmo's, or in
+        "track" a point circling from it (the circle's centre track_radius in -x of the gizmo)."""
+        if requests.mode != "track":
+            return requests.goal_position, np.zeros(3)
+        rate = 2 * math.pi / self.config.track_period
+        angle = rate * step * self.controller.config.control_dt
+        radius = self.config.track_radius
+        return (requests.goal_position + radius * np.array([math.cos(angle) - 1.0, math.sin(angle), 0.0]),
+                radius * rate * np.array([-math.sin(angle), math.cos(angle), 0.0]))
+
     def _goal_now(self, requests: _Requests, step: int) -> Goal:
-        position, velocity = requests.goal_position, np.zeros(3)
-        if requests.mode == "track":
-            rate = 2 * math.pi / self.config.track_period
-            angle = rate * step * self.controller.config.control_dt
-            radius = self.config.track_radius
-            position = position + radius * np.array([math.cos(angle) - 1.0, math.sin(angle), 0.0])
-            velocity = radius * rate * np.array([-math.sin(angle), math.cos(angle), 0.0])
+        position, velocity = self._target_motion(requests, step)
         return task_params(self.chain, position, requests.goal_quaternion, velocity, requests.obstacles)
 
     def _initial(self, requests: _Requests):
@@ -430,7 +435,7 @@ class LiveViewer:
         with self._lock:
             requests = dataclasses.replace(self._requests)
         plant_state, measured, params = self._initial(requests)
-        applied_version, step, weights_applied = -1, 0, {}
+        applied_version, step, weights_applied, temperature_applied = -1, 0, {}, None
         next_tick = time.perf_counter()
         while not self._stop.is_set():
             with self._stepped:
@@ -446,14 +451,20 @@ class LiveViewer:
             began = time.perf_counter()
             if requests.reset:
                 plant_state, measured, params = self._initial(requests)
-                step, weights_applied = 0, {}
+                step, weights_applied, temperature_applied = 0, {}, None
                 next_tick = began
-            if requests.weights != weights_applied or requests.temperature is not None:
+                with self._lock:
+                    self._history.clear()
+            if requests.weights != weights_applied or requests.temperature != temperature_applied:
                 params = self.controller.with_weights(params, requests.weights, requests.temperature)
-                weights_applied = requests.weights
-            if requests.mode == "track" or requests.version != applied_version:
+                weights_applied, temperature_applied = requests.weights, requests.temperature
+            if requests.version != applied_version:  # a new goal, obstacle or mode: checked
                 params = params.replace(task_params=self._goal_now(requests, step))
                 applied_version = requests.version
+            elif requests.mode == "track":  # only the moving target's position and velocity change
+                position, velocity = self._target_motion(requests, step)
+                params = params.replace(task_params=params.task_params.replace(
+                    position=jnp.asarray(position, jnp.float32), velocity=jnp.asarray(velocity, jnp.float32)))
             command, params, info = self._step(measured, params)
             jax.block_until_ready(command)
             stepped = time.perf_counter()
@@ -515,7 +526,7 @@ class LiveViewer:
         self._gizmos = {"goal": scene.add_transform_controls("/goal", scale=0.2, position=requests.goal_position,
                                                              wxyz=requests.goal_quaternion)}
         scene.add_frame("/goal/frame", axes_length=0.08, axes_radius=0.006)
-        self._target = scene.add_icosphere("/target", radius=0.015, color=(230, 40, 40),
+        self._target_marker = scene.add_icosphere("/target", radius=0.015, color=(230, 40, 40),
                                            position=requests.goal_position)
 
         @self._gizmos["goal"].on_update
@@ -538,14 +549,14 @@ class LiveViewer:
             gizmo.on_update(moved)
         horizon = self.controller.setup.horizon
         self._mean_path = scene.add_line_segments("/plan/mean", np.zeros((horizon - 1, 2, 3), np.float32),
-                                                  colors=(40, 170, 60), thickness=4.0,
+                                                  colors=(20, 200, 60), thickness=5.0,
                                                   thickness_units="screen")
         count = min(self.config.particle_paths, self.controller.config.num_top_paths)
         self._particle_paths = scene.add_line_segments(
             "/plan/particles", np.zeros((max(count, 1) * (horizon - 1), 2, 3), np.float32),
-            colors=(150, 150, 150), thickness=1.5, thickness_units="screen", visible=count > 0)
-        self.server.initial_camera.position = (1.4, -1.1, 0.9)
-        self.server.initial_camera.look_at = (0.35, 0.0, 0.35)
+            colors=(110, 110, 110), thickness=2.0, thickness_units="screen", visible=count > 0)
+        self.server.initial_camera.position = (1.3, -0.75, 0.75)
+        self.server.initial_camera.look_at = (0.3, 0.15, 0.3)
 
     def _build_panel(self) -> None:
         gui = self.server.gui
@@ -572,8 +583,23 @@ class LiveViewer:
         def _(event) -> None:
             self.reset()
 
+        empty = (np.zeros(2), np.zeros(2))
+        terms = list(self.defaults)
+        with gui.add_folder("plots"):
+            self._plot_costs = gui.add_uplot(
+                (np.zeros(2),) + tuple(np.zeros(2) for _ in terms), series=({"label": "t [s]"},) + tuple(
+                    {"label": name, "stroke": _colour(i), "width": 1.5} for i, name in enumerate(terms)),
+                title="cost terms (mean plan)", aspect=2.2, scales=_STEP_AXIS, legend=_LEGEND)
+            self._plot_errors = gui.add_uplot(
+                empty + (np.zeros(2),), series=({"label": "t [s]"}, {"label": "position [cm]", "stroke": _colour(0)},
+                                                {"label": "orientation [deg]", "stroke": _colour(1)}),
+                title="error", aspect=2.2, scales=_STEP_AXIS, legend=_LEGEND)
+            self._plot_times = gui.add_uplot(
+                empty + (np.zeros(2),), series=({"label": "t [s]"}, {"label": "step [ms]", "stroke": _colour(2)},
+                                                {"label": "loop [ms]", "stroke": _colour(3)}),
+                title="time per control step", aspect=2.2, scales=_STEP_AXIS, legend=_LEGEND)
         self._sliders = {}
-        with gui.add_folder("weights"):
+        with gui.add_folder("weights", expand_by_default=False):
             temperature = gui.add_slider("temperature", min=0.05, max=10.0, step=0.05,
                                          initial_value=self.temperature)
             temperature.on_update(lambda event: self.set_temperature(float(temperature.value)))
@@ -587,21 +613,6 @@ class LiveViewer:
                                             initial_value=initial[name][field])
                     slider.on_update(lambda event, n=name, f=field, s=slider: self.set_weight(n, f, float(s.value)))
                     self._sliders[(name, field)] = slider
-        empty = (np.zeros(2), np.zeros(2))
-        terms = list(self.defaults)
-        with gui.add_folder("plots"):
-            self._plot_costs = gui.add_uplot(
-                (np.zeros(2),) + tuple(np.zeros(2) for _ in terms), series=({"label": "t [s]"},) + tuple(
-                    {"label": name, "stroke": _colour(i), "width": 1.5} for i, name in enumerate(terms)),
-                title="cost terms (mean plan)", aspect=1.6)
-            self._plot_errors = gui.add_uplot(
-                empty + (np.zeros(2),), series=({"label": "t [s]"}, {"label": "position [cm]", "stroke": _colour(0)},
-                                                {"label": "orientation [deg]", "stroke": _colour(1)}),
-                title="error", aspect=1.6)
-            self._plot_times = gui.add_uplot(
-                empty + (np.zeros(2),), series=({"label": "t [s]"}, {"label": "step [ms]", "stroke": _colour(2)},
-                                                {"label": "loop [ms]", "stroke": _colour(3)}),
-                title="time per control step", aspect=1.6)
 
     def _draw_loop(self) -> None:
         drawn, plotted = None, 0.0
@@ -632,7 +643,7 @@ class LiveViewer:
         self._mean_path.points = _segments(stats.mean_ee_path[None])
         if len(stats.top_ee_paths):
             self._particle_paths.points = _segments(stats.top_ee_paths)
-        self._target.position = stats.target_position
+        self._target_marker.position = stats.target_position
         self._status.content = (f"**{stats.mode}**{' (paused)' if stats.paused else ''} · step {stats.step} · "
                                 f"error {100 * stats.position_error:.1f} cm / "
                                 f"{math.degrees(stats.orientation_error):.1f} deg · "
@@ -658,6 +669,9 @@ def _segments(paths: np.ndarray) -> np.ndarray:
     return np.stack([paths[:, :-1], paths[:, 1:]], axis=2).reshape(-1, 2, 3)
 
 
+# the plots' x axis is the time of the episode in seconds, not a date (uPlot's default)
+_STEP_AXIS = {"x": {"time": False}}
+_LEGEND = {"live": False}  # the series' names only: values under the cursor would make the panel jump
 _PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#17becf")
 
 
