@@ -136,7 +136,7 @@ def main(argv=None) -> int:
                 if not viewer.wait_for_client():
                     raise RuntimeError("the headless browser never connected")
                 # a drag of the goal, as a user would: the arm reaches for it, and the plots show it
-                goal = viewer.latest().target_position + np.array([-0.05, 0.15, 0.1])
+                goal = viewer.latest().ee_position + np.array([0.0, -0.1, -0.08])
                 viewer.set_goal(goal)
                 moved = viewer.wait_for(lambda s: np.allclose(s.target_position, goal, atol=1e-6), max_steps=5)
                 later = viewer.wait_for(lambda s: s.step >= moved.step + SCREENSHOT_STEPS, max_steps=SCREENSHOT_STEPS)
@@ -147,7 +147,8 @@ def main(argv=None) -> int:
                 print(f"wrote {save_png(args.screenshot, browser.screenshot())}")
         if args.measure is not None:
             rows = measure(viewer, args.measure)
-            output = args.output or Path("experiments/measurements") / f"live_viewer_cpu_{time.strftime('%Y-%m-%d')}.json"
+            dated = f"live_viewer_cpu_{time.strftime('%Y-%m-%d')}.json"
+            output = args.output or Path(__file__).resolve().parent / "measurements" / dated
             record = dict(rows=rows, args={k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
                           mpc=config_record(viewer.controller.config), control_dt=viewer.controller.config.control_dt,
                           metadata=run_metadata())

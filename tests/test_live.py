@@ -131,3 +131,23 @@ def test_stop_ends_the_threads_and_closes_the_port(viewer):
     with pytest.raises(urllib.error.URLError):
         urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5)
     viewer.stop()  # idempotent (the fixture stops it again)
+
+
+@pytest.mark.slow  # the script end to end (compile, server, a headless browser): the slow tier
+@pytest.mark.skipif(find_chromium() is None, reason="no Chromium on PATH (apt-get install chromium): "
+                                                     "--measure connects one")
+def test_the_script_measures_the_step_without_and_with_a_browser(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    output = tmp_path / "live.json"
+    result = subprocess.run([sys.executable, "experiments/live.py", "--port", "0", "--particles", "32", "--horizon",
+                             "8", "--measure", "10", "--output", str(output)], cwd=root, capture_output=True,
+                            text=True)
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = json.loads(output.read_text())["rows"]
+    assert [row["browser"] for row in rows] == ["none", "headless Chromium (drawing)"]
+    assert all(row["steps"] >= 10 and row["step_p50_ms"] > 0 for row in rows)

@@ -164,8 +164,8 @@ class LiveViewer:
     works; the cone mode needs its ToolAxisCost, obstacles its WorldCollisionCost) and info="full";
     plant: a JAX plant (storm_jax.sim: kinematic or MJX); start [dof]: the start (and reset)
     configuration; goal: (position [3], quaternion [4]) or None (10 cm in front of the start's
-    end-effector position, tool pointing down); obstacles: spheres ((x, y, z), radius), draggable on the page (their number
-    is fixed).
+    end-effector position, tool pointing down); obstacles: spheres ((x, y, z), radius), draggable
+    on the page (their number is fixed).
     """
 
     def __init__(self, robot, controller, plant, start, goal=None, obstacles=(), config: LiveConfig = LiveConfig(),
@@ -183,9 +183,8 @@ class LiveViewer:
         self.defaults = {name: {field: float(v) for field, v in fields.items()}
                          for name, fields in controller.default_weights().items()}
         self.temperature = float(controller.config.beta)
-        self._pose = jax.jit(lambda q: link_pose(self.chain, q))
         if goal is None:
-            position, _ = self._pose(jnp.asarray(self.start_positions))
+            position, _ = link_pose(self.chain, jnp.asarray(self.start_positions))
             goal = (np.asarray(position, np.float64) + np.array([0.1, 0.0, 0.0]), DEFAULT_GOAL_QUATERNION)
         checked_obstacles = []
         for centre, radius in obstacles:
