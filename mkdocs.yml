@@ -51,6 +51,7 @@ nav:
       - Controllers compared: baselines.md
       - Performance: performance.md
       - Tuning for a latency budget: tuning.md
+      - The live viewer: viewer.md
       - Experiments: experiments.md
       - Design decisions: decisions.md
       - Dependencies: dependencies.md
