@@ -139,6 +139,7 @@ def server():
         process.kill()
 
 
+@pytest.mark.slow  # the docs page's example end to end against the server: the slow tier
 def test_the_docs_example_runs(server):
     """docs/franka.md's block against the server (before the shared connection below exists: the
     server serves one client at a time)."""

@@ -102,6 +102,7 @@ def _changed_pixels(a: np.ndarray, b: np.ndarray) -> int:
     return int((np.abs(a - b).max(axis=-1) > 30).sum())
 
 
+@pytest.mark.slow  # a real browser end to end (~85 s on 2 cores): the slow tier (.ci/run's third step)
 @pytest.mark.skipif(find_chromium() is None, reason="no Chromium on PATH (apt-get install chromium): "
                                                      "the real-browser test needs one")
 def test_a_real_browser_draws_the_arm_and_follows_the_goal(viewer):
