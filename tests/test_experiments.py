@@ -285,13 +285,27 @@ def test_readme_conventions_examples_run():
     np.testing.assert_allclose(batch["new_params"].command.joint_positions, commands.joint_positions)
 
 
+# docs sections whose example is a whole run (a tuning study, the live viewer reaching a goal): the
+# slow tier runs them (together ~3 min on 2 cores), in a scratch folder (the study writes study.db)
+SLOW_DOCS_SECTIONS = ("From the library", "The handle")
+
+
 def test_every_other_readme_python_block_runs():
     blocks = readme_python_blocks()
     sections = {section for section, _ in blocks}
     assert set(README_SECTIONS_WITH_THEIR_OWN_TEST) <= sections, "a README section lost its python block"
     for section, code in blocks:
-        if section not in README_SECTIONS_WITH_THEIR_OWN_TEST:
+        if section not in README_SECTIONS_WITH_THEIR_OWN_TEST + SLOW_DOCS_SECTIONS:
             exec(compile(code, f"docs ({section})", "exec"), {})  # each block on its own, as written
+
+
+@pytest.mark.slow  # whole runs: the slow tier (.ci/run's third step, pytest -m slow)
+def test_the_docs_examples_that_are_whole_runs_run(tmp_path, monkeypatch):
+    blocks = [(section, code) for section, code in readme_python_blocks() if section in SLOW_DOCS_SECTIONS]
+    assert {section for section, _ in blocks} == set(SLOW_DOCS_SECTIONS), "a docs section lost its python block"
+    monkeypatch.chdir(tmp_path)
+    for section, code in blocks:
+        exec(compile(code, f"docs ({section})", "exec"), {})
 
 
 @pytest.mark.slow  # an end-to-end run: the slow tier (.ci/run's third step, pytest -m slow)

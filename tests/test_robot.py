@@ -587,7 +587,7 @@ def test_load_robot_from_folder_json_and_urdf_paths(tmp_path):
 def test_load_robot_errors(tmp_path):
     from storm_jax.robot import Robot, load_robot
 
-    with pytest.raises(ValueError, match=r"unknown robot 'panda'; shipped robots: franka_panda, planar_arm, point_robot"):
+    with pytest.raises(ValueError, match=r"unknown robot 'panda'; shipped robots: franka_panda, franka_fr3, planar_arm, point_robot, ur5e"):
         load_robot("panda")
     with pytest.raises(FileNotFoundError, match=r"robot description not found: .*nothing[/\\]here.urdf"):
         load_robot(tmp_path / "nothing" / "here.urdf")
