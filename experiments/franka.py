@@ -157,8 +157,8 @@ def run(args, host: str) -> int:
             print(f"goal {index}: reached {t_reach is not None}, t_reach {t_reach}, final error {error * 1e3:.1f} mm",
                   flush=True)
         # the moving target: first its start is reached (not scored, with its IK posture); the
-        # targets on the circle carry no posture (posture_weight 0): a fixed posture would hold the
-        # arm at the circle's start
+        # targets on the circle carry no posture (posture_weight 0): the reaching task's tracked
+        # posture follows them (ReachTask.tracked_posture_steps), no IK solve per target
         circle = lambda t: np.asarray(TRACK_CENTRE) + TRACK_RADIUS * np.array(  # noqa: E731
             [0.0, math.sin(2 * math.pi * TRACK_HZ * t), 1 - math.cos(2 * math.pi * TRACK_HZ * t)])
         first = goal_for(circle(0.0), np.asarray(bridge.last_measurement.joint_positions))

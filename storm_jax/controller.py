@@ -69,7 +69,9 @@ class MPCParams:
     """What one step carries to the next (all data: none of it recompiles when it changes).
 
     policy: the Gaussian policy (mean [horizon, dof], covariance [dof]); task_params: the task's
-    parameter pytree (for ReachTask a Goal); world: the WorldModel the collision terms read
+    parameter pytree (for ReachTask a Goal); task_state: what the task carries beside them
+    (`Task.init_state`; ReachTask: its tracked posture [dof]); a caller who replaces
+    task_params keeps it; world: the WorldModel the collision terms read
     (obstacle primitives, a voxel SDF, a learned scene code; empty: WorldModel()); key: the PRNG
     key; command: the JointState the
     previous step issued (after `init`: the initial state); the step plans from it blended with the
@@ -81,6 +83,7 @@ class MPCParams:
 
     policy: GaussianPolicy
     task_params: Any
+    task_state: Any
     world: WorldModel
     key: jax.Array
     command: JointState
@@ -614,10 +617,16 @@ def mpc_step(setup: MPCSetup, state: JointState, params: MPCParams):
     """One control step, unchecked (traceable): (state [dof] each, params) -> (JointState,
     MPCParams, StepInfo). `make_mpc` jits it with the setup bound."""
     state = start_state(setup, traced_inputs(state, params, MPCParams), params.command)
+    carried_task_params = params.task_params
+    # the task's view of its parameters for this step (e.g. ReachTask's tracked posture)
+    task_params, task_state = setup.task.step_params(params.task_params, params.task_state, state.joint_positions,
+                                                        setup.chain)
+    params = params.replace(task_params=task_params, task_state=task_state)
     policy, key, controls, totals = optimise(setup, state, params)
     if setup.config.refine.enabled:
         policy = refine(setup, state, policy, params)
-    return step_outputs(setup, state, policy, key, controls, totals, params)
+    command, carried, info = step_outputs(setup, state, policy, key, controls, totals, params)
+    return command, carried.replace(task_params=carried_task_params), info
 
 
 # ---------------------------------------------------------------------------------------------
@@ -659,7 +668,8 @@ def init_params(setup: MPCSetup, state, task_params, key, weights: dict | None =
                             covariance=jnp.full((setup.dof,), config.initial_covariance, jnp.float32))
     # the command is a copy: params sharing a buffer with the state could not be donated with it
     command = JointState(*(jnp.array(x, copy=True) for x in state))
-    params = MPCParams(policy=policy, task_params=task_params, world=world, key=key, command=command,
+    task_state = task.init_state(task_params, state.joint_positions, chain)
+    params = MPCParams(policy=policy, task_params=task_params, task_state=task_state, world=world, key=key, command=command,
                        weights=default_weights(task), temperature=jnp.asarray(config.beta, jnp.float32))
     return with_weights(task, params, weights, temperature)
 
@@ -675,6 +685,7 @@ def check_inputs(setup: MPCSetup, state, params: MPCParams):
                             world=check_world_model(params.world))
     if params.policy.mean.shape != shape:
         raise ValueError(f"params.policy.mean must have shape {shape}, got {params.policy.mean.shape}")
+    check_task_state(setup, params)
     if not isinstance(params.command, JointState):
         raise TypeError("params.command must be the JointState of the last step (use the params init returns)")
     expected = {name: set(term.weight_fields()) for name, term in task.weighted_terms().items()}
@@ -682,6 +693,19 @@ def check_inputs(setup: MPCSetup, state, params: MPCParams):
         raise ValueError("params.weights must hold every active term's weights (use init / with_weights)")
     check_weight_values(task, params.weights, params.temperature)
     return state, params
+
+
+def check_task_state(setup: MPCSetup, params: MPCParams, batch: tuple = ()) -> None:
+    """params.task_state has the structure and shapes the task's init_state gives (with a leading
+    `batch` shape)."""
+    expected = jax.eval_shape(lambda p: setup.task.init_state(p, jnp.zeros(setup.dof, jnp.float32), setup.chain),
+                              jax.tree.map(lambda x: x[(0,) * len(batch)], params.task_params) if batch
+                              else params.task_params)
+    shapes = lambda tree: jax.tree.map(lambda x: tuple(np.shape(x)), tree)  # noqa: E731
+    want = jax.tree.map(lambda x: batch + tuple(x.shape), expected)
+    if jax.tree.structure(params.task_state) != jax.tree.structure(expected) or shapes(params.task_state) != want:
+        raise ValueError(f"params.task_state must be what init gives ({want}), got {shapes(params.task_state)}: "
+                         "replace task_params, keep the task_state")
 
 
 def check_batch_inputs(setup: MPCSetup, states, params: MPCParams):
@@ -696,6 +720,7 @@ def check_batch_inputs(setup: MPCSetup, states, params: MPCParams):
     if params.policy.mean.shape[1:] != (setup.horizon, setup.dof):
         raise ValueError(f"params.policy.mean must have shape [B, {setup.horizon}, {setup.dof}], "
                          f"got {params.policy.mean.shape}")
+    check_task_state(setup, params, (batch,))
     return JointState(*states), params
 
 

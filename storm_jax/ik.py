@@ -112,7 +112,7 @@ def _path_self_distance(chain: KinematicChain, config: IKConfig, reference, solu
     return chain_self_distance(chain, robot_collision_model(chain, config.spheres_file), paths).max(-1)
 
 
-def _shrunk_limits(chain: KinematicChain, margin_fraction: float) -> tuple[jnp.ndarray, jnp.ndarray]:
+def shrunk_limits(chain: KinematicChain, margin_fraction: float) -> tuple[jnp.ndarray, jnp.ndarray]:
     lower, upper = chain.lower_limits, chain.upper_limits
     bounded = jnp.isfinite(lower) & jnp.isfinite(upper)
     margin = jnp.where(bounded, margin_fraction * (upper - lower), 0.0)
@@ -120,28 +120,35 @@ def _shrunk_limits(chain: KinematicChain, margin_fraction: float) -> tuple[jnp.n
     return jnp.where(bounded, lower + margin, -jnp.pi), jnp.where(bounded, upper - margin, jnp.pi)
 
 
-def _refine(chain: KinematicChain, config: IKConfig, goal_position, goal_rotation, lower, upper, seed):
-    """Damped least-squares iterations from one seed [dof] -> (q [dof], position error, angle)."""
+def pose_error(chain: KinematicChain, config: IKConfig, goal_position, goal_rotation, q):
+    """(error [6]: position [m] then config.orientation_scale x rotation, the Jacobian [6, dof],
+    the end-effector position [3] and rotation [3, 3]) at q [dof]."""
+    position, rotation, jac = pose_and_jacobian(chain, q)
+    # half the sum of column cross products: the rotation vector for small errors, smooth everywhere
+    orientation = 0.5 * jnp.cross(rotation, goal_rotation, axisa=0, axisb=0).sum(0)
+    error = jnp.concatenate([goal_position - position, config.orientation_scale * orientation])
+    return error, jac, position, rotation
+
+
+def damped_least_squares_step(chain: KinematicChain, config: IKConfig, goal_position, goal_rotation, lower, upper, q):
+    """One Levenberg-Marquardt step [dof] -> [dof] toward the pose, its norm capped at
+    config.max_step and the result clamped to [lower, upper]."""
     scale = jnp.float32(config.orientation_scale)
     damping = jnp.float32(config.damping) ** 2 * jnp.eye(6, dtype=jnp.float32)
+    error, jac, _, _ = pose_error(chain, config, goal_position, goal_rotation, q)
+    weighted = jac * jnp.concatenate([jnp.ones(3), jnp.full(3, scale)])[:, None].astype(jnp.float32)
+    dq = weighted.T @ jnp.linalg.solve(weighted @ weighted.T + damping, error)
+    norm = jnp.linalg.norm(dq)
+    dq = dq * jnp.minimum(1.0, config.max_step / jnp.maximum(norm, 1e-9))
+    return jnp.clip(q + dq, lower, upper)
 
-    def error_of(q):
-        position, rotation, jac = pose_and_jacobian(chain, q)
-        # half the sum of column cross products: the rotation vector for small errors, smooth everywhere
-        orientation = 0.5 * jnp.cross(rotation, goal_rotation, axisa=0, axisb=0).sum(0)
-        error = jnp.concatenate([goal_position - position, scale * orientation])
-        return error, jac, position, rotation
 
-    def step(q, _):
-        error, jac, _, _ = error_of(q)
-        weighted = jac * jnp.concatenate([jnp.ones(3), jnp.full(3, scale)])[:, None].astype(jnp.float32)
-        dq = weighted.T @ jnp.linalg.solve(weighted @ weighted.T + damping, error)
-        norm = jnp.linalg.norm(dq)
-        dq = dq * jnp.minimum(1.0, config.max_step / jnp.maximum(norm, 1e-9))
-        return jnp.clip(q + dq, lower, upper), None
-
+def _refine(chain: KinematicChain, config: IKConfig, goal_position, goal_rotation, lower, upper, seed):
+    """Damped least-squares iterations from one seed [dof] -> (q [dof], position error, angle)."""
+    step = lambda q, _: (damped_least_squares_step(chain, config, goal_position, goal_rotation, lower, upper, q),  # noqa: E731
+                         None)
     q, _ = jax.lax.scan(step, seed, None, length=config.iterations)
-    _, jac, position, rotation = error_of(q)
+    _, jac, position, rotation = pose_error(chain, config, goal_position, goal_rotation, q)
     angle = rotation_angle(jnp.swapaxes(goal_rotation, -1, -2) @ rotation)
     rows = jac if jac.shape[-1] >= 6 else jac.T  # as ManipulabilityCost: J^T J for fewer than 6 joints
     manipulability = jnp.sqrt(gram_determinant(rows @ rows.T))
@@ -150,7 +157,7 @@ def _refine(chain: KinematicChain, config: IKConfig, goal_position, goal_rotatio
 
 @functools.partial(jax.jit, static_argnums=1)  # the chain is a pytree (its structure is static)
 def _solve(chain: KinematicChain, config: IKConfig, goal_position, goal_quaternion, reference, key):
-    lower, upper = _shrunk_limits(chain, config.margin_fraction)
+    lower, upper = shrunk_limits(chain, config.margin_fraction)
     uniform = jax.random.uniform(key, (config.num_seeds - 1, chain.dof), jnp.float32)
     seeds = jnp.concatenate([jnp.clip(reference, lower, upper)[None], lower + uniform * (upper - lower)])
     goal_rotation = quaternion_to_matrix(goal_quaternion)
@@ -196,4 +203,4 @@ def solve_ik(chain: KinematicChain, position, quaternion, reference, key, config
                   reference, key)
 
 
-__all__ = ["IKConfig", "IKSolution", "solve_ik"]
+__all__ = ["IKConfig", "IKSolution", "damped_least_squares_step", "pose_error", "shrunk_limits", "solve_ik"]

@@ -211,3 +211,76 @@ def test_task_validation():
                                                         sj.ManipulabilityCost, sj.PostureCost]
     with pytest.raises(TypeError, match="Task"):
         sj.make_mpc(sj.load_robot("point_robot").chain, sj.MPCConfig(num_particles=16, horizon=4), task=sj.storm_reacher_costs())
+
+
+# --- ReachTask's tracked posture ---------------------------------------------------------------
+
+
+def _tracked(task, chain, goal, joints, calls: int):
+    """The task's view of `goal` after `calls` steps with the arm held at `joints`, and its state."""
+    @jax.jit
+    def run(goal, joints):
+        state = task.init_state(goal, joints, chain)
+
+        def call(state, _):
+            seen, state = task.step_params(goal, state, joints, chain)
+            return state, seen.posture_weight
+        state, _ = jax.lax.scan(call, state, None, length=calls)
+        return task.step_params(goal, state, joints, chain)
+    return run(goal, joints)
+
+
+def _pose_error(chain, goal, q):
+    from storm_jax.geometry import quaternion_to_matrix, rotation_angle
+    from storm_jax.robot.kinematics import link_pose
+    position, rotation = link_pose(chain, q)
+    return (float(np.linalg.norm(np.asarray(position) - np.asarray(goal.position))),
+            float(rotation_angle(np.asarray(quaternion_to_matrix(goal.quaternion)).T @ np.asarray(rotation))))
+
+
+def test_tracked_posture_converges_to_the_pose_and_leaves_a_stuck_candidate(panda):
+    """Pose-only goals (FK of random joints) get a posture whose pose is the goal's; where the
+    candidate from the current joints stays stuck (a joint limit), a converged one takes over."""
+    from storm_jax.geometry import matrix_to_quaternion
+    from storm_jax.robot.kinematics import link_pose
+    task, single = sj.ReachTask(), sj.ReachTask(tracked_posture_steps=2, tracked_posture_seeds=1)
+    rng = np.random.default_rng(0)
+    lower, upper = np.asarray(panda.lower_limits), np.asarray(panda.upper_limits)
+    stuck_found = 0
+    for _ in range(24):
+        target = (lower + rng.uniform(0.1, 0.9, panda.dof) * (upper - lower)).astype(np.float32)
+        position, rotation = link_pose(panda, jnp.asarray(target))
+        goal = sj.make_goal(panda, np.asarray(position), np.asarray(matrix_to_quaternion(rotation)))
+        assert float(goal.posture_weight) == 0.0
+        seen, state = _tracked(task, panda, goal, jnp.asarray(START), 60)
+        assert float(seen.posture_weight) == 1.0 and state.postures.shape == (8, panda.dof)
+        position_error, angle = _pose_error(panda, goal, seen.posture)
+        assert position_error < 2e-3 and angle < 2e-2, (position_error, angle)
+        alone, _ = _tracked(single, panda, goal, jnp.asarray(START), 60)
+        stuck_found += _pose_error(panda, goal, alone.posture)[0] > 1e-2
+    assert stuck_found >= 1  # the case the other candidates are for did occur
+    # a goal with a posture keeps it
+    given = sj.make_goal(panda, [0.5, 0.0, 0.4], [0.0, 1.0, 0.0, 0.0], posture=START)
+    seen, state = _tracked(task, panda, given, jnp.asarray(START) * 0.5, 5)
+    np.testing.assert_array_equal(np.asarray(seen.posture), START)
+    assert int(state.active) == 0
+
+
+def test_pose_only_goal_is_reached_and_task_state_is_checked(panda):
+    controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=64, horizon=12, info="none"), sj.ReachTask())
+    from storm_jax.geometry import matrix_to_quaternion
+    from storm_jax.robot.kinematics import link_pose
+    target = START + np.array([0.4, -0.3, 0.3, 0.4, 0.3, -0.3, 0.5], np.float32)
+    position, rotation = link_pose(panda, jnp.asarray(target))
+    goal = sj.make_goal(panda, np.asarray(position), np.asarray(matrix_to_quaternion(rotation)))
+    state = sj.make_state(START)
+    params = controller.init(state, goal, jax.random.key(0))
+    for _ in range(150):  # 3 s
+        command, params, _ = controller.step(state, params)
+        state = sj.JointState(*command)
+        params = params.replace(task_params=goal)  # the caller replaces the goal, the task state stays
+    position_error, angle = _pose_error(panda, goal, state.joint_positions)
+    assert position_error < 0.01 and angle < 0.05, (position_error, angle)
+    assert controller.mpc_step._cache_size() == 1
+    with pytest.raises(ValueError, match="task_state"):
+        controller.step(state, params.replace(task_state=None))

@@ -84,6 +84,18 @@ class Task:
 
         return jax.tree.map(leaf, params)
 
+    def init_state(self, params, joint_positions, chain: KinematicChain):
+        """What the task carries from step to step beside its parameters (`MPCParams.task_state`, a
+        pytree; a caller who replaces the parameters keeps it), from the checked parameters and
+        the start joints [dof]. The base: None (nothing)."""
+        return None
+
+    def step_params(self, params, task_state, joint_positions, chain: KinematicChain):
+        """(the task parameters this step's costs read, the next task_state), given the joints
+        [dof] the step plans from; traced, inside the step. The carried parameters stay the
+        caller's. The base: both unchanged."""
+        return params, task_state
+
     def target_position(self, params):
         """The base-frame point [3] the end-effector is sent to (the controller reports how far it
         lies beyond the arm's reach: StepInfo.goal_beyond_reach), or None (the base: no such point)."""

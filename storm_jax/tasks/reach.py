@@ -14,16 +14,37 @@ point robot and an `EndEffectorObstacleCost` (storm_jax.ablations.planar).
 from __future__ import annotations
 
 import dataclasses
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flax import struct
+
 from storm_jax.costs.base import CostTerm
 from storm_jax.costs.terms import PostureCost, default_min_manipulability, storm_reacher_costs
+from storm_jax.geometry import quaternion_to_matrix, rotation_angle
+from storm_jax.ik import IKConfig, damped_least_squares_step, pose_error, shrunk_limits, solve_ik
 from storm_jax.robot.chain import KinematicChain
 from storm_jax.robot.robot import as_robot
+from storm_jax.sampling import halton
 from storm_jax.tasks.base import Task, concrete
 from storm_jax.tasks.metrics import episode_metrics
 from storm_jax.types import Goal
+from storm_jax.validation import check_int
+
+
+# a tracked posture whose pose error shrinks by less than this factor per step is stuck
+STUCK_PROGRESS = 0.95
+
+
+@struct.dataclass
+class TrackedPostures:
+    """ReachTask's carried IK candidates (MPCParams.task_state): postures [seeds, dof], active []
+    int32 (the one the posture term pulls toward)."""
+
+    postures: jnp.ndarray
+    active: jnp.ndarray
 
 
 def make_goal(robot, position, quaternion=None, posture=None, velocity=None, *, posture_near=None, ik_key=None,
@@ -69,8 +90,6 @@ def ik_posture(robot, goal: Goal, near, key=None, config=None) -> Goal:
     of reach gets the closest configuration found.
     """
     import jax
-
-    from storm_jax.ik import IKConfig, solve_ik
 
     robot = as_robot(robot, "ik_posture")
     chain = robot.chain
@@ -156,11 +175,80 @@ class ReachTask(Task):
     """Reach a `Goal` pose; success is judged by storm_jax.tasks.metrics.episode_metrics (held to the end).
 
     costs: default `reach_costs()`: STORM's reacher set (pose 100 / 25, stop, joint bounds,
-    manipulability) and a posture term (weight 300) that acts only on goals with an IK posture
-    (make_goal's `posture_near`; posture_weight 0 otherwise).
+    manipulability) and a posture term (weight 300) that pulls toward the goal's posture.
+
+    tracked_posture_steps: a goal without a posture (posture_weight 0: make_goal without
+    `posture` or `posture_near`) gets one inside the step. The task carries
+    `tracked_posture_seeds` candidate postures (`MPCParams.task_state`, a `TrackedPostures`: the
+    start joints and fixed Halton points of the joint ranges) and moves every one this many damped
+    least-squares IK iterations toward the goal's pose each step; the posture term (with
+    posture_weight 1) pulls toward the active candidate, which changes only when it has not
+    converged and another has (then to the converged one nearest the current joints): the local
+    solution from where the arm is when there is one, a far branch when the near one is stuck at a
+    joint limit. So the posture converges within a few steps, follows a moving target, and
+    needs no IK solve per goal. 0: such goals get no posture term (the joint-range middle is no
+    target). Goals with a posture are unaffected (their posture becomes the active candidate).
+    tracked_posture_ik: the settings of those iterations (damping, max_step, orientation_scale,
+    margin_fraction, position_tolerance / orientation_tolerance for "converged"; not num_seeds or
+    iterations).
     """
 
     costs: tuple[CostTerm, ...] = dataclasses.field(default_factory=lambda: reach_costs())
+    tracked_posture_steps: int = 2
+    tracked_posture_seeds: int = 8
+    tracked_posture_ik: IKConfig = IKConfig()
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_int("ReachTask.tracked_posture_steps", self.tracked_posture_steps, 0)
+        check_int("ReachTask.tracked_posture_seeds", self.tracked_posture_seeds, 1)
+        if not isinstance(self.tracked_posture_ik, IKConfig):
+            raise TypeError(f"ReachTask.tracked_posture_ik must be an IKConfig, got {type(self.tracked_posture_ik).__name__}")
+
+    def init_state(self, params: Goal, joint_positions, chain: KinematicChain):
+        """The tracked postures (None without tracked_posture_steps): candidate 0 the goal's posture
+        if it has one, else the start joints [dof]; the others Halton points of the shrunk joint
+        ranges (fixed: the same for every problem)."""
+        if not self.tracked_posture_steps:
+            return None
+        lower, upper = shrunk_limits(chain, self.tracked_posture_ik.margin_fraction)
+        start = jnp.where(params.posture_weight > 0, params.posture, jnp.asarray(joint_positions, jnp.float32))
+        postures = [start[None]]
+        if self.tracked_posture_seeds > 1:
+            fractions = halton(self.tracked_posture_seeds - 1, chain.dof, skip=1)
+            postures.append(lower + jnp.asarray(fractions, jnp.float32) * (upper - lower))
+        return TrackedPostures(postures=jnp.concatenate(postures, 0), active=jnp.int32(0))
+
+    def step_params(self, params: Goal, task_state, joint_positions, chain: KinematicChain):
+        if not self.tracked_posture_steps:
+            return params, task_state
+        config = self.tracked_posture_ik
+        lower, upper = shrunk_limits(chain, config.margin_fraction)
+        rotation = quaternion_to_matrix(params.quaternion)
+        postures = jnp.clip(task_state.postures, lower, upper)
+
+        def track(posture):
+            before = jnp.linalg.norm(pose_error(chain, config, params.position, rotation, posture)[0])
+            for _ in range(self.tracked_posture_steps):  # a few steps: straight-line code
+                posture = damped_least_squares_step(chain, config, params.position, rotation, lower, upper, posture)
+            error, _, position, rotation_now = pose_error(chain, config, params.position, rotation, posture)
+            converged = (jnp.linalg.norm(params.position - position) < config.position_tolerance) & \
+                (rotation_angle(rotation.T @ rotation_now) < config.orientation_tolerance)
+            # stuck: not converged and (almost) no progress, e.g. pressed against a joint limit
+            stuck = ~converged & (jnp.linalg.norm(error) > STUCK_PROGRESS * before)
+            return posture, converged, stuck
+
+        postures, converged, stuck = jax.vmap(track)(postures)
+        distance = jnp.abs(postures - joint_positions).max(-1)  # the largest joint motion to get there
+        nearest_converged = jnp.argmin(jnp.where(converged, distance, jnp.inf))
+        # the active candidate gives way only when it is stuck and another one has converged
+        active = jnp.where(stuck[task_state.active] & converged.any(), nearest_converged, task_state.active)
+        given = params.posture_weight > 0
+        postures = jnp.where(given, postures.at[0].set(params.posture), postures)
+        active = jnp.where(given, 0, active)
+        state = TrackedPostures(postures=postures, active=active.astype(jnp.int32))
+        return params.replace(posture=postures[active], posture_weight=jnp.where(given, params.posture_weight,
+                                                                                  jnp.float32(1.0))), state
 
     def check_params(self, chain: KinematicChain, params) -> Goal:
         return check_goal(chain, params)
