@@ -380,8 +380,13 @@ def make_setup(robot: Robot, config: MPCConfig, task: Task) -> MPCSetup:
 
 def start_state(setup: MPCSetup, measured: JointState, last: JointState) -> JointState:
     """The state the step plans from: the last command [dof] each corrected toward the measurement
-    [dof] by MPCConfig.feedback_position / feedback_velocity (the measured accelerations as they are)."""
+    [dof] by MPCConfig.feedback_position / feedback_velocity (the measured accelerations as they are).
+
+    A non-finite measured entry (a driver's NaN or inf) is replaced by the last command's: the step
+    plans as if that joint were where it was commanded to be, so no NaN reaches a command (the
+    checked `step` rejects such a state before tracing instead)."""
     config = setup.config
+    measured = JointState(*(jnp.where(jnp.isfinite(m), m, c) for m, c in zip(measured, last)))
     q = last.joint_positions + config.feedback_position * (measured.joint_positions - last.joint_positions)
     qd = last.joint_velocities + config.feedback_velocity * (measured.joint_velocities - last.joint_velocities)
     return JointState(q, qd, measured.joint_accelerations)

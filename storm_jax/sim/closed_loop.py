@@ -43,8 +43,9 @@ from storm_jax.controller import Controller, MPCParams, make_state, stack_proble
 from storm_jax.robot.kinematics import link_pose
 from storm_jax.sim.interface import Plant
 from storm_jax.sim.kinematic import KinematicPlant
-from storm_jax.sim.perturbed import ACCELERATION_ESTIMATES, PERTURBATION_FIELDS, Perturbations, PerturbedPlant
-from storm_jax.sim.plant import check_joint_array
+from storm_jax.sim.perturbed import (ACCELERATION_ESTIMATES, DYNAMICS_FIELDS, NO_ERRORS, Perturbations, PerturbedPlant,
+                                    check_setting)
+from storm_jax.sim.plant import MjxPlant, check_joint_array
 from storm_jax.types import Array, JointState
 from storm_jax.validation import check_int
 from storm_jax.world.model import WorldModel
@@ -260,7 +261,7 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
             perturbations = Perturbations.same(worlds, latency_steps=config.latency_steps,
                                                velocity_noise=config.velocity_noise,
                                                acceleration_estimate=config.acceleration_estimate)
-        perturbed = PerturbedPlant(plant, perturbations)
+        perturbed = PerturbedPlant(plant, perturbations, velocity_limits=tuple(np.asarray(chain.velocity_limits)))
         # each world's key seeds its sensors (camera noise, dropout) and its velocity noise
         plant_state = perturbed.reset_batch(start_positions, keys=params.key)
         # the schedule's leaves are [worlds, steps, ...]: scan over steps
@@ -361,35 +362,20 @@ def make_closed_loop(controller: Controller, plant, config: LoopConfig = LoopCon
         settings = list(settings) if isinstance(settings, (list, tuple)) else [settings] * worlds
         if len(settings) != worlds:
             raise ValueError(f"{len(settings)} perturbation settings for {worlds} worlds: give one per world (or one for all)")
-        rows = []
+        defaults = dict(latency_steps=config.latency_steps, velocity_noise=config.velocity_noise,
+                        acceleration_estimate=config.acceleration_estimate)
         for index, setting in enumerate(settings):
-            setting = {} if setting is None else setting
-            if not isinstance(setting, dict):
+            if not (setting is None or isinstance(setting, dict)):
                 raise TypeError(f"perturbations[{index}] must be a dict {{field: value}} or None, got {type(setting).__name__}")
-            unknown = sorted(set(setting) - set(PERTURBATION_FIELDS))
-            if unknown:
-                raise ValueError(f"perturbations[{index}]: unknown field(s) {unknown}; known: {', '.join(PERTURBATION_FIELDS)}")
-            row = dict(dict(velocity_gain=1.0, latency_steps=config.latency_steps, velocity_noise=config.velocity_noise,
-                            acceleration_estimate=config.acceleration_estimate), **setting)
-            # LoopConfig's own checks give the errors for latency, noise and the estimate
-            LoopConfig(num_steps=steps, latency_steps=row["latency_steps"], velocity_noise=row["velocity_noise"],
-                       acceleration_estimate=row["acceleration_estimate"])
-            gain = row["velocity_gain"]
-            if not (isinstance(gain, (int, float, np.floating, np.integer)) and np.isfinite(gain) and gain > 0):
-                raise ValueError(f"perturbations[{index}]: velocity_gain must be a finite number > 0, got {gain!r}")
-            if gain != 1.0 and not isinstance(plant, KinematicPlant):
+            row = check_setting(index, dict(defaults, **(setting or {})))
+            if row["velocity_gain"] != 1.0 and not isinstance(plant, KinematicPlant):
                 raise ValueError(f"perturbations[{index}]: velocity_gain needs a KinematicPlant (a physics plant's "
                                  f"execution error is its own), this loop's plant is a {type(plant).__name__}")
-            rows.append(row)
-        column = lambda name: [row[name] for row in rows]  # noqa: E731
-        estimates = column("acceleration_estimate")
-        return Perturbations(
-            velocity_gain=jnp.asarray(column("velocity_gain"), jnp.float32),
-            latency_steps=jnp.asarray(column("latency_steps"), jnp.int32),
-            velocity_noise=jnp.asarray(column("velocity_noise"), jnp.float32),
-            acceleration_estimate=jnp.asarray([ACCELERATION_ESTIMATES.index(v) for v in estimates], jnp.int32),
-            buffer=max(column("latency_steps")), noisy=any(v > 0 for v in column("velocity_noise")),
-            estimates=tuple(name for name in ACCELERATION_ESTIMATES if name in estimates))
+            dynamics = [name for name in DYNAMICS_FIELDS if row[name] != NO_ERRORS[name]]
+            if dynamics and not isinstance(plant, MjxPlant):
+                raise ValueError(f"perturbations[{index}]: {', '.join(dynamics)} need the MJX plant (make_plant), "
+                                 f"this loop's plant is a {type(plant).__name__}")
+        return Perturbations.from_settings([dict(defaults, **(setting or {})) for setting in settings])
 
     def run(start_positions, task_params, keys, weights=None, schedule=None, temperature=None,
             perturbations=None, world=None) -> EpisodeLog:
