@@ -44,6 +44,7 @@ nav:
       - Robots: robots.md
       - Tasks: tasks.md
       - Plants and the closed loop: plants.md
+      - Faults and the soak: faults.md
       - On a real robot: franka.md
       - Collision avoidance: collision.md
       - Perception: perception.md
@@ -64,6 +65,7 @@ nav:
       - Perception: results/perception.md
       - Tuning studies: results/tuning.md
       - Franka bridge: results/franka.md
+      - Soak with faults: results/soak.md
   - API reference:
       - storm_jax: api/index.md
       - Controller: api/controller.md

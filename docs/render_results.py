@@ -484,6 +484,45 @@ def franka_loop(name: str, data: dict) -> list[str]:
                                    column("final error [mm]", "final_position_error_m", scaled(1e3))]))
 
 
+SOAK_COLUMNS = [
+    column("fault", "fault", str),
+    column("episodes", "episodes"),
+    column("control steps", "control_steps"),
+    column("held [%]", "held_rate", percent),
+    column("NaN commands", "nonfinite_commands"),
+    column("position / velocity / acceleration violations",
+           lambda row: " / ".join(str(row[k]) for k in ("position_violations", "velocity_violations",
+                                                       "acceleration_violations"))),
+    column("plant outside limits", "plant_position_violations"),
+    column("max penetration [mm]", "max_penetration", milli),
+    column("at the end [mm]", "max_final_penetration", milli),
+]
+
+
+def soak(name: str, data: dict) -> list[str]:
+    """experiments/soak.py: per robot, one row per fault, with the run's recompiles and memory."""
+    lines = []
+    for run in data["runs"]:
+        config = run.get("config", {})
+        memory = run.get("memory", {})
+
+        def megabytes(when: str, key: str) -> str:
+            value = (memory.get(when) or {}).get(key)
+            return "-" if value is None else number(value / 1e6)
+
+        lines += [f"**{run['robot']}** on the {run['plant']} plant: {number(run['episodes'])} episodes, "
+                  f"{number(run['control_steps'])} control steps"
+                  f"{'' if run.get('complete', True) else ' (cut short)'}, chunks of {run['chunk_size']}; "
+                  f"controller {config.get('num_particles')} particles x horizon {config.get('horizon')}. "
+                  f"Compiled loops {run['recompiles']['loop_executables']}, compiles after the first chunk "
+                  f"{run['recompiles']['compiles_after_first_chunk']}; RSS {megabytes('first_chunk', 'rss_bytes')} -> "
+                  f"{megabytes('last_chunk', 'rss_bytes')} MB, device {megabytes('first_chunk', 'device_bytes')} -> "
+                  f"{megabytes('last_chunk', 'device_bytes')} MB (after the first / last chunk). "
+                  f"The checked step, given a NaN state: {run['bad_input']['checked_step_with_nan_state']}", ""]
+        lines += table(run["faults"], SOAK_COLUMNS) + [""]
+    return lines
+
+
 @dataclass(frozen=True)
 class Section:
     prefix: str                                  # measurement files whose name starts with this
@@ -543,6 +582,12 @@ PAGES = (
          "scene-collision checker's training report. See [Perception](../perception.md).",
          (Section("perceive_", perceive, "`{name}`"),
           Section("scene_collision_training_", scene_collision_training, "Learned scene-collision checker: `{name}`"))),
+    Page("soak.md", "Soak with injected faults",
+         "experiments/soak.py: reaching episodes on the MJX plant with one fault each (random goals of the "
+         "global set, random obstacle scenes), all faults through one compiled loop. Held = held to the end "
+         "(a goal jump resets the goal halfway; an unreachable goal cannot be held). Violations count the "
+         "control steps whose command left the limits. See [Faults and the soak](../faults.md).",
+         (Section("soak_", soak, "`{name}`"),)),
     Page("franka.md", "On a real robot: the Franka bridge",
          "The real-time bridge's loop against franky-sim (a MuJoCo FR3 behind libfranka's protocol) on "
          "loopback: counts, per-stage latencies and the goals of `experiments/franka.py`. See "

@@ -100,7 +100,9 @@ def bad_input_answer(controller, start, goal) -> str:
     return "accepted (no error)"
 
 
-def soak_robot(name: str, args, compiles: list) -> dict:
+def soak_robot(name: str, args, compiles: list, report) -> dict:
+    """Runs one robot's soak; calls report(run) with the results so far after every chunk (a run
+    cut short by a time limit still leaves them) and returns the complete run."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -135,7 +137,24 @@ def soak_robot(name: str, args, compiles: list) -> dict:
     prepared = time.perf_counter() - began
     print(f"{name}: {episodes} episodes x {steps} steps, {len(args.faults)} faults, chunks of {size} "
           f"(goals, scenes and controller in {prepared:.0f} s)", flush=True)
+    bad_input = dict(checked_step_with_nan_state=bad_input_answer(controller, start, goals[0]),
+                     loop_with_nan_measurements="the step plans from its last command where a measured entry "
+                                                "is not finite (storm_jax.controller.start_state)")
     columns, memory, seconds = {}, {}, []
+
+    def results(done: int) -> dict:
+        joined = {key: np.concatenate(parts) for key, parts in columns.items()}
+        held, chosen_names = joined.pop("held"), np.asarray(names[:done])
+        rows = [faults.fault_summary(fault, {k: v[chosen_names == fault] for k, v in joined.items()},
+                                     held[chosen_names == fault], steps) for fault in args.faults]
+        return dict(
+            robot=name, plant="mjx", complete=done == episodes, episodes=done, control_steps=done * steps,
+            control_dt=config.control_dt, chunk_size=size, faults=rows,
+            recompiles=dict(loop_executables=cache_size(loop.simulate),
+                            compiles_after_first_chunk=len(compiles) - compiles_before),
+            memory=memory, seconds=dict(prepare=prepared, first_chunk=seconds[0], other_chunks=sum(seconds[1:])),
+            bad_input=bad_input, config=config_record(config))
+
     for first in range(0, episodes, size):
         index = np.arange(first, first + size) % episodes  # the last chunk is padded with the first worlds
         starts = np.repeat(start[None], size, 0)
@@ -147,7 +166,8 @@ def soak_robot(name: str, args, compiles: list) -> dict:
         log = loop.simulate(jnp.asarray(starts), params, schedule, errors).to_numpy()
         metrics = sim.episode_metrics(log, chain, torque_limits=plant.torque_limits)
         checks = faults.judge(log, controller)
-        checks["penetration"] = np.asarray(penetration(jnp.asarray(log.joint_positions), params.world))
+        checks["penetration"], checks["final_penetration"] = map(
+            np.asarray, penetration(jnp.asarray(log.joint_positions), params.world))
         checks["held"] = np.asarray(metrics["held_to_end"], bool)
         seconds.append(time.perf_counter() - tic)
         keep = min(size, episodes - first)
@@ -157,23 +177,9 @@ def soak_robot(name: str, args, compiles: list) -> dict:
             memory["first_chunk"] = dict(rss_bytes=resident_bytes(), device_bytes=device_bytes())
             compiles_before = len(compiles)
             print(f"  first chunk (compiles) {seconds[0]:.0f} s", flush=True)
-    memory["end"] = dict(rss_bytes=resident_bytes(), device_bytes=device_bytes())
-    columns = {key: np.concatenate(parts) for key, parts in columns.items()}
-    held = columns.pop("held")
-    fault_rows = []
-    for fault in args.faults:
-        chosen = np.asarray([n == fault for n in names])
-        fault_rows.append(faults.fault_summary(fault, {k: v[chosen] for k, v in columns.items()}, held[chosen], steps))
-    return dict(
-        robot=name, plant="mjx", episodes=episodes, control_steps=episodes * steps, control_dt=config.control_dt,
-        chunk_size=size, faults=fault_rows,
-        recompiles=dict(loop_executables=cache_size(loop.simulate), compiles_after_first_chunk=len(compiles) - compiles_before),
-        memory=memory, seconds=dict(prepare=prepared, first_chunk=seconds[0], other_chunks=sum(seconds[1:])),
-        bad_input=dict(checked_step_with_nan_state=bad_input_answer(controller, start, goals[0]),
-                       loop_with_nan_measurements="the step plans from its last command where a measured entry "
-                                                  "is not finite (storm_jax.controller.start_state)"),
-        config=config_record(config),
-    )
+        memory["last_chunk"] = dict(rss_bytes=resident_bytes(), device_bytes=device_bytes())
+        report(results(first + keep))
+    return results(episodes)
 
 
 def main(argv=None) -> int:
@@ -188,10 +194,15 @@ def main(argv=None) -> int:
     compiles = []  # one entry per backend compile of this process (jax.monitoring)
     jax.monitoring.register_event_duration_secs_listener(
         lambda event, duration, **kwargs: compiles.append(event) if event.endswith("backend_compile_duration") else None)
-    runs = [soak_robot(name, args, compiles) for name in args.robot]
     args.output.mkdir(parents=True, exist_ok=True)
-    write_json(args.output / "results.json", dict(metadata=run_metadata(), seed=args.seed, duration=args.duration,
-                                                  runs=runs))
+    runs = []
+
+    def report(run):  # the file holds every finished robot and the one under way
+        write_json(args.output / "results.json", dict(metadata=run_metadata(), seed=args.seed,
+                                                      duration=args.duration, runs=runs + [run]))
+
+    for name in args.robot:
+        runs.append(soak_robot(name, args, compiles, report))
     bad = 0
     for run in runs:
         for row in run["faults"]:
@@ -201,7 +212,7 @@ def main(argv=None) -> int:
             print(f"{run['robot']:>14} {row['fault']:>20}: {row['episodes']:4d} episodes, held {row['held_rate']:6.1%}, "
                   f"NaN commands {row['nonfinite_commands']}, limit violations {violations - row['nonfinite_commands']}, "
                   f"plant outside limits {row['plant_position_violations']}, "
-                  f"max penetration {1000 * row['max_penetration']:.1f} mm")
+                  f"max penetration {1000 * row['max_penetration']:.1f} mm (at the end {1000 * row['max_final_penetration']:.1f})")
         print(f"{run['robot']}: {run['control_steps']} control steps, recompiles {run['recompiles']}, "
               f"memory {run['memory']}, seconds {run['seconds']}")
     print(f"wrote {args.output / 'results.json'}")

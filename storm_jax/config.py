@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from storm_jax.refine import RefineConfig
 from storm_jax.sampling import SamplerConfig
@@ -118,8 +119,10 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.horizon must be > shift_steps ({self.shift_steps}; the warm start moves the "
                              f"plan on by that many steps per call), got horizon {self.horizon}")
         for name in ("dt", "max_dt", "control_dt", "beta", "initial_covariance", "covariance_floor"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"MPCConfig.{name} must be > 0, got {getattr(self, name)!r}")
+            if not 0 < getattr(self, name) < math.inf:
+                raise ValueError(f"MPCConfig.{name} must be finite and > 0, got {getattr(self, name)!r}")
+        if not 0 <= self.state_limit_tolerance < math.inf:
+            raise ValueError(f"MPCConfig.state_limit_tolerance must be finite and >= 0, got {self.state_limit_tolerance!r}")
         if self.max_dt < self.dt:
             raise ValueError(f"max_dt ({self.max_dt}) must be >= dt ({self.dt})")
         for name in ("gamma", "step_size_mean", "step_size_covariance", "feedback_position", "feedback_velocity"):
@@ -136,8 +139,8 @@ class MPCConfig:
                              f"got {self.info!r}")
         if self.command_from not in ("mean", "best"):
             raise ValueError(f"command_from must be 'mean' or 'best', got {self.command_from!r}")
-        if self.max_acceleration is not None and not self.max_acceleration > 0:
-            raise ValueError(f"max_acceleration must be > 0 or None, got {self.max_acceleration!r}")
+        if self.max_acceleration is not None and not 0 < self.max_acceleration < math.inf:
+            raise ValueError(f"max_acceleration must be finite and > 0, or None, got {self.max_acceleration!r}")
         if not isinstance(self.refine, RefineConfig):
             raise TypeError(f"MPCConfig.refine must be a RefineConfig, got {type(self.refine).__name__}")
         if not isinstance(self.sampler, SamplerConfig):

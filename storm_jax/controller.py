@@ -117,15 +117,22 @@ def make_state(joint_positions, joint_velocities=None, joint_accelerations=None,
     """A JointState from positions [dof] (velocities and accelerations default to zero), float32.
 
     The three vectors must have one shape; with `robot` (a Robot or a KinematicChain) the state
-    is also checked against it as `controller.step` would (dof, finite values, limits).
+    is also checked against it as `controller.step` would (dof, finite values, limits). Real
+    numbers only: a complex, boolean or non-numeric array is a TypeError.
     """
-    q = jnp.asarray(joint_positions, jnp.float32)
+    def real(name, value):
+        dtype = np.asarray(value).dtype if concrete(value) else jnp.asarray(value).dtype
+        if not (np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)) or dtype == np.bool_:
+            raise TypeError(f"{name} must hold real numbers (float or int), got dtype {dtype}")
+        return jnp.asarray(value, jnp.float32)
+
+    q = real("joint_positions", joint_positions)
     if q.ndim != 1:
         raise ValueError(f"joint_positions must be one joint vector [dof], got shape {q.shape} (stack states with "
                          "stack_problems)")
     zeros = jnp.zeros_like(q)
-    qd = zeros if joint_velocities is None else jnp.asarray(joint_velocities, jnp.float32)
-    qdd = zeros if joint_accelerations is None else jnp.asarray(joint_accelerations, jnp.float32)
+    qd = zeros if joint_velocities is None else real("joint_velocities", joint_velocities)
+    qdd = zeros if joint_accelerations is None else real("joint_accelerations", joint_accelerations)
     for name, value in (("joint_velocities", qd), ("joint_accelerations", qdd)):
         if value.shape != q.shape:
             raise ValueError(f"{name} must have the shape of joint_positions {q.shape}, got {value.shape}")
@@ -224,6 +231,9 @@ def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> JointS
     q = check_joint_vector(chain, state.joint_positions, "state.joint_positions")
     qd = check_joint_vector(chain, state.joint_velocities, "state.joint_velocities")
     qdd = check_joint_vector(chain, state.joint_accelerations, "state.joint_accelerations")
+    for name, value in (("joint_positions", q), ("joint_velocities", qd), ("joint_accelerations", qdd)):
+        if concrete(value) and not np.all(np.isfinite(np.asarray(value))):  # finite in float64, inf in float32
+            raise ValueError(f"state.{name} overflows float32 (|value| > 3.4e38): {np.asarray(value)}")
     if concrete(q):
         lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
         values = np.asarray(q)
@@ -266,7 +276,7 @@ def check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, A
             if concrete(value):
                 array = np.asarray(value)
                 if array.shape != () or not np.issubdtype(array.dtype, np.number) or not (
-                        np.isfinite(array) and array >= 0):
+                        np.isfinite(array.astype(np.float32)) and array >= 0):  # finite as stored
                     raise ValueError(f"weights[{name!r}][{field!r}] must be a finite number >= 0, got {value!r}")
             elif jnp.shape(value) != ():
                 raise ValueError(f"weights[{name!r}][{field!r}] must be a scalar, got shape {jnp.shape(value)}")
@@ -274,7 +284,7 @@ def check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, A
         checked[name] = values
     if temperature is not None and concrete(temperature):
         array = np.asarray(temperature)
-        if array.shape != () or not (np.isfinite(array) and array > 0):
+        if array.shape != () or not (np.isfinite(array.astype(np.float32)) and array > 0):
             raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}")
     return checked, (None if temperature is None else jnp.asarray(temperature, jnp.float32))
 

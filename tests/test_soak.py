@@ -139,8 +139,8 @@ def test_small_soak_never_gives_a_nan_or_out_of_limit_command(robot, start):
         checks = faults.judge(log, controller)
         for key in ("nonfinite_commands", "position_violations", "velocity_violations", "acceleration_violations"):
             assert checks[key].sum() == 0, (key, [names[i] for i in order[checks[key] > 0]])
-        depth = np.asarray(penetration(jnp.asarray(log.joint_positions), params.world))
-        assert depth.shape == (worlds,) and np.isfinite(depth).all()
+        deepest, last = map(np.asarray, penetration(jnp.asarray(log.joint_positions), params.world))
+        assert deepest.shape == (worlds,) and np.isfinite(deepest).all() and (last <= deepest + 1e-7).all()
     assert loop.simulate._cache_size() == 1  # 0 recompiles
     jumped = [i for i, name in enumerate(names) if name == "goal_jump"][0]  # the schedule switches goal halfway
     assert not np.allclose(plan.schedule.position[jumped, 0], plan.schedule.position[jumped, -1])

@@ -165,9 +165,10 @@ def _stack(trees):
 
 
 def make_penetration(robot, appear_step: int):
-    """A jitted (joint positions [W, steps, dof], stacked WorldModels) -> [W] deepest penetration
-    [m] of the robot's moving spheres into the obstacles over each episode (the appearing
-    obstacle from its step on, the floor included)."""
+    """A jitted (joint positions [W, steps, dof], stacked WorldModels) -> ([W] deepest, [W] last)
+    penetration [m] of the robot's moving spheres into the obstacles over each episode / at its
+    end (the appearing obstacle from its step on, the floor included): an obstacle that appears
+    around a link is penetrated at once; the last row says whether the arm got out."""
     spheres = moving_spheres(robot.chain, robot.collision_model, robot.static_links)
     radii = jnp.asarray(spheres.radii, jnp.float32)
 
@@ -180,7 +181,8 @@ def make_penetration(robot, appear_step: int):
 
     def episode(qs, primitives):
         appeared = jnp.arange(qs.shape[0]) + 1 >= appear_step  # log row k is the state after step k
-        return jax.vmap(depth, in_axes=(0, None, 0))(qs, primitives, appeared).max()
+        depths = jax.vmap(depth, in_axes=(0, None, 0))(qs, primitives, appeared)
+        return depths.max(), depths[-1]
 
     return jax.jit(jax.vmap(lambda qs, world: episode(qs, world.primitives)))
 
@@ -213,7 +215,8 @@ def judge(log, controller) -> dict:
 def fault_summary(name: str, rows: dict, held: np.ndarray, steps: int) -> dict:
     """The results.json entry of one fault from the per-world arrays of its worlds."""
     worlds = int(held.size)
-    total = {key: int(np.sum(value)) for key, value in rows.items() if key != "penetration"}
+    depths = ("penetration", "final_penetration")
+    total = {key: int(np.sum(value)) for key, value in rows.items() if key not in depths}
+    deepest = {f"max_{key}": float(np.max(rows[key])) if worlds else 0.0 for key in depths}
     return dict(fault=name, episodes=worlds, control_steps=worlds * steps,
-                held_rate=float(held.mean()) if worlds else math.nan,
-                max_penetration=float(np.max(rows["penetration"])) if worlds else 0.0, **total)
+                held_rate=float(held.mean()) if worlds else math.nan, **deepest, **total)

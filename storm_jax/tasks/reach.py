@@ -141,8 +141,8 @@ def check_goal(chain: KinematicChain, goal) -> Goal:
             array = np.asarray(value)
             if not np.issubdtype(array.dtype, np.floating):
                 raise TypeError(f"goal.{name} must be floating point, got dtype {array.dtype}")
-            if not np.all(np.isfinite(array)):
-                raise ValueError(f"goal.{name} contains NaN or inf: {array}")
+            if not np.all(np.isfinite(array.astype(np.float32))):  # as the task stores it (1e39 is inf)
+                raise ValueError(f"goal.{name} contains NaN or inf (in float32): {array}")
     if concrete(goal.quaternion):
         norm = float(np.linalg.norm(np.asarray(goal.quaternion)))
         if abs(norm - 1.0) > 1e-3:

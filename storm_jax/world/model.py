@@ -55,8 +55,8 @@ def _checked_leaves(name: str, tree):
             return jnp.asarray(array)
         if not np.issubdtype(array.dtype, np.floating):
             raise TypeError(f"world.{name} must hold floating point or boolean arrays, got dtype {array.dtype}")
-        if not np.all(np.isfinite(array)):
-            raise ValueError(f"world.{name} contains NaN or inf")
+        if not np.all(np.isfinite(array.astype(np.float32))):  # finite as stored (float32)
+            raise ValueError(f"world.{name} contains NaN or inf (in float32)")
         return jnp.asarray(array, jnp.float32)
 
     return jax.tree.map(leaf, tree)
