@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
 from storm_jax.refine import RefineConfig
 from storm_jax.sampling import SamplerConfig
-from storm_jax.validation import check_int
+from storm_jax.validation import check_int, finite_in_float32
 
 COVARIANCE_TYPES = ("scalar", "per_joint")
 # What `StepInfo` holds (MPCConfig.info): "full" everything; "costs" the costs (mean, best, per
@@ -119,9 +118,9 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.horizon must be > shift_steps ({self.shift_steps}; the warm start moves the "
                              f"plan on by that many steps per call), got horizon {self.horizon}")
         for name in ("dt", "max_dt", "control_dt", "beta", "initial_covariance", "covariance_floor"):
-            if not 0 < getattr(self, name) < math.inf:
+            if not (getattr(self, name) > 0 and finite_in_float32(getattr(self, name))):
                 raise ValueError(f"MPCConfig.{name} must be finite and > 0, got {getattr(self, name)!r}")
-        if not 0 <= self.state_limit_tolerance < math.inf:
+        if not (self.state_limit_tolerance >= 0 and finite_in_float32(self.state_limit_tolerance)):
             raise ValueError(f"MPCConfig.state_limit_tolerance must be finite and >= 0, got {self.state_limit_tolerance!r}")
         if self.max_dt < self.dt:
             raise ValueError(f"max_dt ({self.max_dt}) must be >= dt ({self.dt})")
@@ -139,7 +138,7 @@ class MPCConfig:
                              f"got {self.info!r}")
         if self.command_from not in ("mean", "best"):
             raise ValueError(f"command_from must be 'mean' or 'best', got {self.command_from!r}")
-        if self.max_acceleration is not None and not 0 < self.max_acceleration < math.inf:
+        if self.max_acceleration is not None and not (self.max_acceleration > 0 and finite_in_float32(self.max_acceleration)):
             raise ValueError(f"max_acceleration must be finite and > 0, or None, got {self.max_acceleration!r}")
         if not isinstance(self.refine, RefineConfig):
             raise TypeError(f"MPCConfig.refine must be a RefineConfig, got {type(self.refine).__name__}")

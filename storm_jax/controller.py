@@ -62,6 +62,7 @@ from storm_jax.sampling import make_noise_bank, sample_noise
 from storm_jax.tasks.base import TERMINAL_PREFIX, Task, concrete
 from storm_jax.tasks.reach import ReachTask
 from storm_jax.types import JointState
+from storm_jax.validation import finite_in_float32
 from storm_jax.world.model import WorldModel, check_world_model
 
 @struct.dataclass
@@ -276,7 +277,7 @@ def check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, A
             if concrete(value):
                 array = np.asarray(value)
                 if array.shape != () or not np.issubdtype(array.dtype, np.number) or not (
-                        np.isfinite(array.astype(np.float32)) and array >= 0):  # finite as stored
+                        finite_in_float32(array) and array >= 0):
                     raise ValueError(f"weights[{name!r}][{field!r}] must be a finite number >= 0, got {value!r}")
             elif jnp.shape(value) != ():
                 raise ValueError(f"weights[{name!r}][{field!r}] must be a scalar, got shape {jnp.shape(value)}")
@@ -284,7 +285,7 @@ def check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, A
         checked[name] = values
     if temperature is not None and concrete(temperature):
         array = np.asarray(temperature)
-        if array.shape != () or not (np.isfinite(array.astype(np.float32)) and array > 0):
+        if array.shape != () or not (finite_in_float32(array) and array > 0):
             raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}")
     return checked, (None if temperature is None else jnp.asarray(temperature, jnp.float32))
 

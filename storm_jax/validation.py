@@ -25,3 +25,12 @@ def check_finite(name: str, value, size: int | None = None):
             not all(math.isfinite(v) for v in values):
         raise ValueError(f"{name} must be {what}, got {value!r}")
     return values if size is not None else values[0]
+
+
+def finite_in_float32(values) -> bool:
+    """Whether every value (a real array or number) is finite once stored as float32: 1e39 is
+    finite as a Python float but overflows to inf in float32, where the controller computes."""
+    import numpy as np  # here, not at import: the configs above need no numpy
+
+    with np.errstate(over="ignore"):
+        return bool(np.all(np.isfinite(np.asarray(values).astype(np.float32))))

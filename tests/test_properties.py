@@ -191,7 +191,7 @@ def test_controller_configs_are_finite_or_refused(field, value):
     except ValueError as error:
         assert field in str(error)
         return
-    assert math.isfinite(getattr(config, field))
+    assert finite_float32(getattr(config, field))
 
 
 @FAST
@@ -217,7 +217,7 @@ def test_loop_configs_are_valid_or_refused(noise, latency):
     except ValueError as error:
         assert "velocity_noise" in str(error) or "latency_steps" in str(error)
         return
-    assert math.isfinite(config.velocity_noise) and config.velocity_noise >= 0 and config.latency_steps >= 0
+    assert finite_float32(config.velocity_noise) and config.velocity_noise >= 0 and config.latency_steps >= 0
 
 
 @FAST

@@ -47,7 +47,7 @@ from storm_jax.sim.perturbed import (ACCELERATION_ESTIMATES, DYNAMICS_FIELDS, NO
                                     check_setting)
 from storm_jax.sim.plant import MjxPlant, check_joint_array
 from storm_jax.types import Array, JointState
-from storm_jax.validation import check_int
+from storm_jax.validation import check_int, finite_in_float32
 from storm_jax.world.model import WorldModel
 
 
@@ -83,7 +83,7 @@ class LoopConfig:
         if self.acceleration_estimate not in ACCELERATION_ESTIMATES:
             raise ValueError(f"LoopConfig.acceleration_estimate must be one of {ACCELERATION_ESTIMATES}, "
                              f"got {self.acceleration_estimate!r}")
-        if not (np.isfinite(self.velocity_noise) and self.velocity_noise >= 0):
+        if not (finite_in_float32(self.velocity_noise) and self.velocity_noise >= 0):
             raise ValueError(f"LoopConfig.velocity_noise must be a finite number >= 0, got {self.velocity_noise!r}")
 
 

@@ -58,6 +58,7 @@ from flax import struct
 
 from storm_jax.sim.interface import Observation, Plant, at_rest
 from storm_jax.types import Array, JointState
+from storm_jax.validation import finite_in_float32
 
 ACCELERATION_ESTIMATES = ("command", "finite_difference", "zero")
 # every error field and its value without the error
@@ -97,13 +98,13 @@ def check_setting(index: int, setting) -> dict:
         value, least = row[name], 1 if name == "dropout_steps" else 0
         if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= least):
             raise ValueError(f"{where}: {name} must be an integer >= {least}, got {value!r}")
-    rules = dict(velocity_gain=("a finite number > 0", lambda v: math.isfinite(v) and v > 0),
-                 actuator_gain=("a finite number > 0", lambda v: math.isfinite(v) and v > 0),
-                 velocity_noise=("a finite number >= 0", lambda v: math.isfinite(v) and v >= 0),
-                 position_noise=("a finite number >= 0", lambda v: math.isfinite(v) and v >= 0),
+    rules = dict(velocity_gain=("a finite number > 0", lambda v: finite_in_float32(v) and v > 0),
+                 actuator_gain=("a finite number > 0", lambda v: finite_in_float32(v) and v > 0),
+                 velocity_noise=("a finite number >= 0", lambda v: finite_in_float32(v) and v >= 0),
+                 position_noise=("a finite number >= 0", lambda v: finite_in_float32(v) and v >= 0),
                  velocity_saturation=("a number > 0 (inf: none)", lambda v: v > 0),
                  torque_saturation=("a number in (0, 1]", lambda v: 0 < v <= 1),
-                 payload=("a finite mass [kg]", math.isfinite),
+                 payload=("a finite mass [kg]", finite_in_float32),
                  **{name: ("a probability in [0, 1]", lambda v: 0 <= v <= 1) for name in PROBABILITY_FIELDS})
     for name, (what, valid) in rules.items():
         value = row[name]

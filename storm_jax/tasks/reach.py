@@ -24,6 +24,7 @@ from storm_jax.robot.robot import as_robot
 from storm_jax.tasks.base import Task, concrete
 from storm_jax.tasks.metrics import episode_metrics
 from storm_jax.types import Goal
+from storm_jax.validation import finite_in_float32
 
 
 def make_goal(robot, position, quaternion=None, posture=None, velocity=None, *, posture_near=None, ik_key=None,
@@ -141,7 +142,7 @@ def check_goal(chain: KinematicChain, goal) -> Goal:
             array = np.asarray(value)
             if not np.issubdtype(array.dtype, np.floating):
                 raise TypeError(f"goal.{name} must be floating point, got dtype {array.dtype}")
-            if not np.all(np.isfinite(array.astype(np.float32))):  # as the task stores it (1e39 is inf)
+            if not finite_in_float32(array):  # as the task stores it (1e39 is inf)
                 raise ValueError(f"goal.{name} contains NaN or inf (in float32): {array}")
     if concrete(goal.quaternion):
         norm = float(np.linalg.norm(np.asarray(goal.quaternion)))

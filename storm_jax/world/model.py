@@ -21,6 +21,7 @@ import numpy as np
 from flax import struct
 
 from storm_jax.world.primitives import PrimitiveWorld
+from storm_jax.validation import finite_in_float32
 from storm_jax.world.voxel import VoxelSDF
 
 
@@ -55,7 +56,7 @@ def _checked_leaves(name: str, tree):
             return jnp.asarray(array)
         if not np.issubdtype(array.dtype, np.floating):
             raise TypeError(f"world.{name} must hold floating point or boolean arrays, got dtype {array.dtype}")
-        if not np.all(np.isfinite(array.astype(np.float32))):  # finite as stored (float32)
+        if not finite_in_float32(array):
             raise ValueError(f"world.{name} contains NaN or inf (in float32)")
         return jnp.asarray(array, jnp.float32)
 

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from storm_jax.validation import check_int
+from storm_jax.validation import check_int, finite_in_float32
 
 # Stand-in for "no obstacle": large but finite, so hinge costs and gradients stay NaN-free.
 FAR = 1.0e3
@@ -54,7 +54,7 @@ def _rows(name: str, values, size: int, maximum: int) -> np.ndarray:
         raise ValueError(f"{len(values)} {name} exceed the world's maximum of {maximum}: raise max_{name}")
     for i, row in enumerate(values):
         row = np.asarray(row, np.float64).reshape(-1)
-        if row.shape != (size,) or not np.all(np.isfinite(row.astype(np.float32))):  # finite as stored (float32)
+        if row.shape != (size,) or not finite_in_float32(row):
             raise ValueError(f"{name}[{i}] must be {size} finite numbers, got {row.tolist()}")
         rows[i] = row
     return rows
@@ -84,8 +84,7 @@ def make_world(spheres=(), boxes=(), capsules=(), table_height: float | None = N
             if row.size not in (6, 10):
                 raise ValueError(f"boxes[{i}] as a row must have 6 or 10 numbers, got {row.size}")
         centre, half = np.asarray(box["center"], np.float64), np.asarray(box["half_size"], np.float64)
-        finite = np.all(np.isfinite(centre.astype(np.float32))) and np.all(np.isfinite(half.astype(np.float32)))
-        if centre.shape != (3,) or half.shape != (3,) or not (finite and np.all(half > 0)):
+        if centre.shape != (3,) or half.shape != (3,) or not (finite_in_float32([centre, half]) and np.all(half > 0)):
             raise ValueError(f"boxes[{i}] needs a finite center [3] and half_size [3] > 0, got {box}")
         rotation = np.eye(3)
         if box.get("rotation") is not None:
@@ -100,7 +99,7 @@ def make_world(spheres=(), boxes=(), capsules=(), table_height: float | None = N
         box_centres[i], box_half[i], box_rot[i] = centre, half, rotation
     if np.any(sphere_rows[: len(list(spheres)), 3] <= 0) or np.any(capsule_rows[: len(list(capsules)), 6] <= 0):
         raise ValueError("sphere and capsule radii must be > 0")
-    if table_height is not None and not np.isfinite(np.float32(table_height)):  # finite as stored (float32)
+    if table_height is not None and not finite_in_float32(float(table_height)):
         raise ValueError(f"table_height must be finite or None, got {table_height!r}")
 
     def mask(count, maximum):
