@@ -510,14 +510,15 @@ def soak(name: str, data: dict) -> list[str]:
             value = (memory.get(when) or {}).get(key)
             return "-" if value is None else number(value / 1e6)
 
-        lines += [f"**{run['robot']}** on the {run['plant']} plant: {number(run['episodes'])} episodes, "
-                  f"{number(run['control_steps'])} control steps"
+        device = ("" if (memory.get("first_chunk") or {}).get("device_bytes") is None else
+                  f", device {megabytes('first_chunk', 'device_bytes')} -> {megabytes('last_chunk', 'device_bytes')} MB")
+        lines += [f"**{run['robot']}** on the {run['plant'].upper()} plant: {number(run['episodes'])} episodes of "
+                  f"{number(data.get('duration'))} s, {number(run['control_steps'])} control steps"
                   f"{'' if run.get('complete', True) else ' (cut short)'}, chunks of {run['chunk_size']}; "
                   f"controller {config.get('num_particles')} particles x horizon {config.get('horizon')}. "
                   f"Compiled loops {run['recompiles']['loop_executables']}, compiles after the first chunk "
                   f"{run['recompiles']['compiles_after_first_chunk']}; RSS {megabytes('first_chunk', 'rss_bytes')} -> "
-                  f"{megabytes('last_chunk', 'rss_bytes')} MB, device {megabytes('first_chunk', 'device_bytes')} -> "
-                  f"{megabytes('last_chunk', 'device_bytes')} MB (after the first / last chunk). "
+                  f"{megabytes('last_chunk', 'rss_bytes')} MB{device} (after the first / last chunk). "
                   f"The checked step, given a NaN state: {run['bad_input']['checked_step_with_nan_state']}", ""]
         lines += table(run["faults"], SOAK_COLUMNS) + [""]
     return lines

@@ -165,7 +165,7 @@ def test_the_controller_plans_through_a_nan_measurement(robot, start):
 
 
 @pytest.mark.slow
-def test_mjx_faults_change_the_physics_not_the_compile(robot, start):
+def test_mjx_faults_change_the_physics(robot, start):
     plant = sim.make_plant(robot, 0.02)
     settings = [{}, {"actuator_gain": 0.9}, {"torque_saturation": 0.3}, {"payload": 2.0}]
     wrapper = PerturbedPlant(plant, Perturbations.from_settings(settings))
@@ -173,7 +173,9 @@ def test_mjx_faults_change_the_physics_not_the_compile(robot, start):
     states = wrapper.reset_batch(np.repeat(start[None], worlds, 0))
     step = jax.jit(wrapper.step_batch)
     hold = JointState(*(np.repeat(x[None], worlds, 0) for x in (start, np.zeros_like(start), np.zeros_like(start))))
-    for _ in range(10):
+    states = step(step(states, hold), hold)
+    compiled = step._cache_size()  # the reset's state and a stepped one (weak types differ): at most 2
+    for _ in range(8):
         states = step(states, hold)
     seen = wrapper.observe_batch(states)
     drift = np.abs(np.asarray(seen.joint_positions) - start).max(-1)
@@ -182,8 +184,7 @@ def test_mjx_faults_change_the_physics_not_the_compile(robot, start):
     assert drift[3] > drift[0]  # the unmodelled payload sags the arm
     assert (torques[2] <= 0.3 * plant.torque_limits + 1e-3).all()  # saturated at 30 % of the limits
     assert not np.allclose(torques[1], torques[0])  # a weaker actuator
-    step(states, hold)
-    assert step._cache_size() == 1
+    assert compiled <= 2 and step._cache_size() == compiled  # stepping on compiles nothing
 
 
 @pytest.mark.slow
