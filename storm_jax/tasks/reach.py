@@ -31,7 +31,7 @@ from storm_jax.sampling import halton
 from storm_jax.tasks.base import Task, concrete
 from storm_jax.tasks.metrics import episode_metrics
 from storm_jax.types import Goal
-from storm_jax.validation import check_int
+from storm_jax.validation import check_int, finite_in_float32
 
 
 # a tracked posture whose pose error shrinks by less than this factor per step is stuck
@@ -160,8 +160,8 @@ def check_goal(chain: KinematicChain, goal) -> Goal:
             array = np.asarray(value)
             if not np.issubdtype(array.dtype, np.floating):
                 raise TypeError(f"goal.{name} must be floating point, got dtype {array.dtype}")
-            if not np.all(np.isfinite(array)):
-                raise ValueError(f"goal.{name} contains NaN or inf: {array}")
+            if not finite_in_float32(array):  # as the task stores it (1e39 is inf)
+                raise ValueError(f"goal.{name} contains NaN or inf (in float32): {array}")
     if concrete(goal.quaternion):
         norm = float(np.linalg.norm(np.asarray(goal.quaternion)))
         if abs(norm - 1.0) > 1e-3:
