@@ -1,4 +1,4 @@
-"""Adds a robot: from a URDF with primitive collision geometry to a robot folder storm_jax loads.
+"""Adds a robot: from a URDF (mesh or primitive collision geometry) to a robot folder storm_jax loads.
 
     python experiments/add_robot.py path/to/arm.urdf --output robots/my_arm
     python experiments/add_robot.py robots/ur5e/ur5e_primitives.urdf --output robots/ur5e
@@ -9,10 +9,13 @@ Writes into the output folder:
   the MJX plant collides with, like the Panda's: spheres keep MJX fast and make the plant and the
   controller's collision model one and the same);
 - `collision_spheres.json`: the spheres per link (link frame), the primitives they cover, the link
-  pairs the self-collision check skips and the fit report (`storm_jax.robot.spheres` fits them);
+  pairs the self-collision check skips and the fit report (`storm_jax.robot.spheres` fits them: a
+  box, cylinder or sphere as it is, a mesh as its convex hull; at most --max-spheres per link);
 - `robot.json`: an existing one is kept and only its "urdf" and "collision_spheres" (and the links
   given on the command line) are set; a new one also gets an automatically chosen collision-free
-  "start" configuration (unless --start gives it);
+  "start" configuration (unless --start gives it) and, where it has none, the MJX plant's joint
+  gains derived from the URDF's masses and inertias (`storm_jax.sim.scene.derived_joint_gains`)
+  and the arm's "manipulability_scale" (`storm_jax.robot.kinematics.manipulability_scale`);
 - `spheres.png`: every link's spheres over its primitives.
 
 Skipped pairs: MuJoCo's own contact filter already leaves out links of one rigid body and a body
@@ -32,15 +35,17 @@ from pathlib import Path
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("urdf", type=Path, help="URDF with box / cylinder / sphere collision geometry")
+    parser.add_argument("urdf", type=Path, help="URDF with mesh (STL, OBJ, ...) or box / cylinder / sphere "
+                                                "collision geometry")
     parser.add_argument("--output", type=Path, required=True, help="robot folder to write")
     parser.add_argument("--name", help="robot name (default: the URDF's <robot name>)")
     parser.add_argument("--base-link", help="the chain's root (default: robot.json's, else the URDF's root)")
     parser.add_argument("--end-effector-link", help="default: robot.json's, else the deepest link")
     # defaults None: SphereFitConfig's (importing it here would import JAX before --help answers)
-    parser.add_argument("--max-spheres", type=int, help="target spheres per link (default: SphereFitConfig's, 8)")
+    parser.add_argument("--max-spheres", type=int, help="the most spheres per link (default: SphereFitConfig's, 8)")
     parser.add_argument("--max-excess", type=float,
-                        help="[m] how far a sphere may poke out of its primitive (default: SphereFitConfig's, 0.03)")
+                        help="[m] how far a sphere may poke out of its primitive, unless --max-spheres needs more "
+                             "(default: SphereFitConfig's, 0.03)")
     parser.add_argument("--resolution", type=float, help="[m] surface point spacing (default: SphereFitConfig's, 0.005)")
     parser.add_argument("--pair-samples", type=int, default=2000, help="configurations for the skipped pairs")
     parser.add_argument("--always-fraction", type=float, default=0.8,
@@ -65,6 +70,7 @@ if __name__ == "__main__":
 import numpy as np  # noqa: E402
 
 from storm_jax.robot.chain import load_chain  # noqa: E402
+from storm_jax.robot.robot import load_robot  # noqa: E402
 from storm_jax.robot.spheres import (  # noqa: E402
     SphereFitConfig,
     fit_link_spheres,
@@ -106,9 +112,12 @@ def spheres_urdf_text(source: Path, spheres: dict[str, np.ndarray], name: str) -
 
 
 def primitive_record(primitive) -> dict:
-    return {"kind": primitive.kind, "size": [round(v, 6) for v in primitive.size],
-            "translation": [round(v, 6) for v in primitive.translation.tolist()],
-            "rotation": np.round(primitive.rotation, 9).tolist()}
+    record = {"kind": primitive.kind, "size": [round(v, 6) for v in primitive.size],
+              "translation": [round(v, 6) for v in primitive.translation.tolist()],
+              "rotation": np.round(primitive.rotation, 9).tolist()}
+    if primitive.hull is not None:  # a mesh: its hull's size (size: half its bounding box)
+        record["hull_vertices"] = len(primitive.hull[0])
+    return record
 
 
 def fit_robot(primitives: dict, config: SphereFitConfig) -> tuple[dict, dict]:
@@ -126,10 +135,34 @@ def fit_robot(primitives: dict, config: SphereFitConfig) -> tuple[dict, dict]:
                         "check_points": len(check), "volume_excess": round(excess, 3),
                         "volume_covered": round(covered, 4)}
         row = report[link]
+        if fit.excess > config.max_excess + 1e-12:
+            print(f"warning: {link}: {config.max_spheres} spheres need an over-approximation of "
+                  f"{100 * fit.excess:.1f} cm, more than --max-excess {100 * config.max_excess:.1f} cm "
+                  "(raise --max-spheres for a tighter fit)", flush=True)
         print(f"{link}: {row['spheres']} spheres, excess <= {100 * row['max_excess_m']:.1f} cm, surface covered "
               f"{row['surface_coverage']:.2%}, volume excess {row['volume_excess']:.0%} "
               f"({time.perf_counter() - began:.1f} s)", flush=True)
     return spheres, report
+
+
+def missing_limit_warnings(chain, description: dict) -> list[str]:
+    """What the controller does for the joints whose acceleration or jerk limits robot.json lacks
+    (a URDF has no field for them)."""
+    from storm_jax.config import MPCConfig
+
+    lines = []
+    for key in ("acceleration_limits", "jerk_limits"):
+        values = np.asarray(getattr(chain, key), np.float64)
+        missing = [name for name, value in zip(chain.joint_names, values) if not np.isfinite(value)]
+        if not missing:
+            continue
+        default = (f"the controller clamps sampled accelerations at MPCConfig.max_acceleration "
+                   f"({MPCConfig().max_acceleration:g} rad/s^2)" if key == "acceleration_limits" else
+                   "the controller limits no jerk (its B-spline samples are smooth; the Franka bridge clips jerk "
+                   "with its own limits)")
+        lines.append(f"warning: no {key} for joints {', '.join(missing)} (robot.json \"{key}\": [{chain.dof} values] "
+                     f"sets them): {default}")
+    return lines
 
 
 def choose_start(robot, skip_pairs, seed: int, candidates: int = 400) -> list[float]:
@@ -204,7 +237,6 @@ def plot_spheres(path: Path, primitives: dict, spheres: dict) -> None:
 
 def record_spheres(path: Path, folder: Path, primitives: dict, seed: int, poses: int = 4) -> None:
     """A rerun recording: the start configuration, then `poses` random ones in the joint limits."""
-    from storm_jax.robot.robot import load_robot
     from storm_jax.robot.spheres import load_spheres
     from storm_jax.viz.rerun_log import record_sphere_fit
 
@@ -269,8 +301,6 @@ def main(argv=None) -> int:
         configurations["start"] = list(args.start)
     description_path.write_text(json.dumps(description, indent=1) + "\n")
     if "start" not in configurations:
-        from storm_jax.robot.robot import load_robot
-
         configurations["start"] = choose_start(load_robot(output), skip_pairs, args.seed)
         description_path.write_text(json.dumps(description, indent=1) + "\n")
         print(f"start configuration (chosen): {configurations['start']}")
@@ -280,9 +310,25 @@ def main(argv=None) -> int:
         record_spheres(args.rerun, output, primitives, args.seed)
     print(f"{document['fit']['total_spheres']} spheres on {len(spheres)} links; skipped pairs: "
           f"{', '.join('-'.join(p) for p in skip_pairs) or 'none'}; wrote {output} ({time.perf_counter() - started:.0f} s)")
+    robot = load_robot(output)
+    if "manipulability_scale" not in description:
+        from storm_jax.robot.kinematics import manipulability_scale
+
+        description["manipulability_scale"] = manipulability_scale(robot.chain)
+        description_path.write_text(json.dumps(description, indent=1) + "\n")
+        print(f"manipulability scale (the arm's typical manipulability over the Panda's, for the manipulability "
+              f"cost's threshold): {description['manipulability_scale']}")
+    for line in missing_limit_warnings(robot.chain, description):
+        print(line, flush=True)
     if "stiffness" not in description or "damping" not in description:
-        print("note: robot.json has no plant gains (stiffness, damping): the MJX plant needs them there or in "
-              "SceneConfig(stiffness=..., damping=...)")
+        from storm_jax.sim.scene import derived_joint_gains
+
+        stiffness, damping = derived_joint_gains(robot)
+        description.setdefault("stiffness", list(stiffness))
+        description.setdefault("damping", list(damping))
+        description_path.write_text(json.dumps(description, indent=1) + "\n")
+        print(f"plant gains derived from the URDF's masses and inertias (derived_joint_gains): stiffness "
+              f"{description['stiffness']} Nm/rad, damping {description['damping']} Nm s/rad")
     return 0
 
 

@@ -198,7 +198,7 @@ def main(argv=None) -> int:
     steps = int(round(args.duration / control_dt))
     # goals above the manipulability cost's threshold (below it that cost pulls away from them); the
     # hard set's low-manipulability goals lie below it
-    threshold = default_min_manipulability(task.costs) or DEFAULT_MIN_MANIPULABILITY
+    threshold = default_min_manipulability(task.costs, robot) or DEFAULT_MIN_MANIPULABILITY * robot.manipulability_scale
     goal_sets = {name: sample_goal_set(robot, name, args.episodes, args.seed, start, min_manipulability=threshold)
                  for name in args.sets}
     posture = args.posture or ("none" if args.preset == "previous" else "ik")

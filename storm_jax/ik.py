@@ -23,7 +23,7 @@ from flax import struct
 
 from storm_jax.costs.terms import gram_determinant
 from storm_jax.geometry import quaternion_to_matrix, rotation_angle
-from storm_jax.robot.chain import KinematicChain
+from storm_jax.robot.chain import REVOLUTE, KinematicChain
 from storm_jax.robot.kinematics import check_joint_vector, pose_and_jacobian
 
 
@@ -120,6 +120,21 @@ def _shrunk_limits(chain: KinematicChain, margin_fraction: float) -> tuple[jnp.n
     return jnp.where(bounded, lower + margin, -jnp.pi), jnp.where(bounded, upper - margin, jnp.pi)
 
 
+def _nearest_turn(chain: KinematicChain, solutions, reference, lower, upper):
+    """Solutions [seeds, dof] with each revolute joint moved by whole turns to the angle nearest
+    the reference within the (shrunk) limits: the same pose with less joint motion. Only joints
+    whose range holds more than one turn change (the UR arms' +-2 pi); a mimicked joint is left as
+    it is (its followers would turn by another angle)."""
+    counts = np.bincount([i for i in chain.dof_indices if i >= 0], minlength=chain.dof)
+    revolute = np.zeros(chain.dof, bool)
+    for kind, index in zip(chain.joint_kinds, chain.dof_indices):
+        if index >= 0 and kind == REVOLUTE and counts[index] == 1:
+            revolute[index] = True
+    turn = jnp.float32(2 * np.pi)
+    shifted = solutions - turn * jnp.round((solutions - reference) / turn)
+    return jnp.where(revolute & (shifted >= lower) & (shifted <= upper), shifted, solutions)
+
+
 def _refine(chain: KinematicChain, config: IKConfig, goal_position, goal_rotation, lower, upper, seed):
     """Damped least-squares iterations from one seed [dof] -> (q [dof], position error, angle)."""
     scale = jnp.float32(config.orientation_scale)
@@ -156,6 +171,7 @@ def _solve(chain: KinematicChain, config: IKConfig, goal_position, goal_quaterni
     goal_rotation = quaternion_to_matrix(goal_quaternion)
     solutions, position_errors, angles, manipulability = jax.vmap(
         lambda seed: _refine(chain, config, goal_position, goal_rotation, lower, upper, seed))(seeds)
+    solutions = _nearest_turn(chain, solutions, reference, lower, upper)
     converged = (position_errors < config.position_tolerance) & (angles < config.orientation_tolerance)
     distance = jnp.abs(solutions - reference).max(-1)  # the largest joint motion to get there
     if config.path_samples:

@@ -177,3 +177,30 @@ def test_path_check_prefers_a_solution_whose_path_clears_the_arm(panda):
         IKConfig(path_samples=-1)
     with pytest.raises(ValueError, match="give spheres_file"):
         IKConfig(path_samples=16)
+
+
+
+def test_joints_of_more_than_a_turn_take_the_turn_nearest_the_reference():
+    """The UR5e's joints span +-2 pi: solutions a turn away from the reference come back as the
+    same angles modulo 2 pi, each within half a turn of the reference where the shrunk limits
+    allow; the Panda's joints (less than a turn) are never shifted."""
+    from storm_jax.ik import _nearest_turn, _shrunk_limits
+
+    for name, shifted in (("ur5e", True), ("franka_panda", False)):
+        chain = sj.load_robot(name).chain
+        lower, upper = (np.asarray(v) for v in _shrunk_limits(chain, CONFIG.margin_fraction))
+        rng = np.random.default_rng(0)
+        reference = rng.uniform(lower / 2, upper / 2).astype(np.float32)
+        solutions = rng.uniform(lower, upper, (256, chain.dof)).astype(np.float32)
+        moved = np.asarray(_nearest_turn(chain, solutions, reference, lower, upper))
+        turns = (moved - solutions) / (2 * np.pi)
+        np.testing.assert_allclose(turns, np.round(turns), atol=1e-5)  # whole turns only: the same pose
+        assert np.all((moved >= lower) & (moved <= upper))
+        if not shifted:
+            np.testing.assert_array_equal(moved, solutions)
+            continue
+        far = np.abs(moved - reference) > np.pi + 1e-5
+        # a joint stays more than half a turn away only where the nearer turn is outside the limits
+        nearer = moved - 2 * np.pi * np.sign(moved - reference)
+        assert np.all(~far | (nearer < lower) | (nearer > upper))
+        assert np.abs(solutions - reference).max() > np.pi and (moved != solutions).any()

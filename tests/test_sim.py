@@ -5,6 +5,9 @@ control steps), one open-loop MJX plant rollout (75 control periods) and the con
 unbatched step for the C MuJoCo loop. Tolerances were measured first (numbers in each test).
 """
 
+import re
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -13,6 +16,7 @@ import pytest
 
 import storm_jax
 from storm_jax import sim
+from storm_jax.sim.scene import derived_joint_gains
 from storm_jax.types import JointState
 from storm_jax.geometry import matrix_to_quaternion
 from storm_jax.robot import Robot, load_robot
@@ -174,7 +178,7 @@ def test_scene_filters_contacts(plant):
         assert (data.ncon > 0) == expect_contact
 
 
-def test_scene_options_and_errors(robot, chain):
+def test_scene_options_and_errors(robot, chain, tmp_path):
     table = Box(center=(0.5, 0.0, 0.1), half_size=(0.2, 0.3, 0.1))
     model = sim.build_model(robot, sim.SceneConfig(table=table, floor=False, self_collision=False))
     assert model.geom("table").type == mujoco.mjtGeom.mjGEOM_BOX and model.ngeom == 82 + 1  # 82 URDF spheres, no floor
@@ -187,8 +191,16 @@ def test_scene_options_and_errors(robot, chain):
     with pytest.raises(ValueError, match=r"joints \['shoulder'.*not in .*panda.urdf"):
         sim.build_model(Robot.from_chain(storm_jax.load_robot("planar_arm").chain, robot.urdf_path), sim.SceneConfig(
             stiffness=(1.0,) * 4, damping=(1.0,) * 4))
-    with pytest.raises(ValueError, match=r"no stiffness for robot 'planar_arm'.*SceneConfig\(stiffness=\.\.\.\)"):
-        sim.build_model(load_robot("planar_arm"))
+    # a robot without gains gets them from its URDF's masses (derived_joint_gains); without masses, an error
+    planar = load_robot("planar_arm")
+    derived = sim.build_model(planar)
+    stiffness, damping = derived_joint_gains(planar)
+    np.testing.assert_allclose(-derived.actuator_biasprm[:, 1], stiffness, rtol=1e-6)
+    np.testing.assert_allclose(-derived.actuator_biasprm[:, 2], damping, rtol=1e-6)
+    massless = tmp_path / "massless.urdf"
+    massless.write_text(re.sub(r"<inertial>.*?</inertial>", "", Path(planar.urdf_path).read_text()))
+    with pytest.raises(ValueError, match=r"no stiffness for robot 'planar_arm'.*cannot derive them.*SceneConfig\(stiffness=\.\.\., damping=\.\.\.\)"):
+        derived_joint_gains(planar.replace(urdf_path=str(massless)))
     with pytest.raises(TypeError, match="not a bare KinematicChain"):
         sim.make_plant(chain, 0.02)
     with pytest.raises(ValueError, match="half_size"):

@@ -90,8 +90,11 @@ def outside_distance(primitive, points):
 
 def test_fit_covers_random_surface_points_and_keeps_its_excess_bound(tmp_path):
     primitives = read_collision_primitives(write_urdf(tmp_path / "one.urdf", [_link("body", "".join(MIXED))]))["body"]
-    config = SphereFitConfig(max_spheres=8, max_excess=0.02, resolution=0.005)
+    # max_spheres is a hard bound that would grow the excess past 0.02 (8 spheres do not cover
+    # this link within it): room for as many as the bound needs
+    config = SphereFitConfig(max_spheres=256, max_excess=0.02, resolution=0.005)
     fit = fit_link_spheres(primitives, config)
+    assert len(fit.spheres) > 8
     spheres = fit.spheres
     assert spheres.shape[1] == 4 and np.all(spheres[:, 3] > 0)
     rng = np.random.default_rng(7)
@@ -116,11 +119,14 @@ def test_fit_meets_the_target_count_when_it_can():
 
     tube = CollisionPrimitive("tube", "cylinder", np.eye(3), np.zeros(3), (0.05, 0.2))
     loose = fit_link_spheres([tube], SphereFitConfig(max_spheres=6, max_excess=0.05))
-    tight = fit_link_spheres([tube], SphereFitConfig(max_spheres=6, max_excess=0.015))
+    tight = fit_link_spheres([tube], SphereFitConfig(max_spheres=64, max_excess=0.015))
     assert len(loose.spheres) <= 6
     # a tighter bound needs more spheres and protrudes less (volume: no sphere bigger than allowed)
     assert len(tight.spheres) > len(loose.spheres) and tight.excess < loose.excess
     assert tight.spheres[:, 3].max() <= 0.05 + 0.015 + 1e-9
+    # max_spheres is a hard bound: 6 spheres at a bound they cannot meet grow the excess instead
+    capped = fit_link_spheres([tube], SphereFitConfig(max_spheres=6, max_excess=0.015))
+    assert len(capped.spheres) <= 6 and capped.excess > 0.015
 
 
 def test_signed_distance_matches_a_dense_surface_sample(tmp_path):
@@ -140,11 +146,15 @@ def test_signed_distance_matches_a_dense_surface_sample(tmp_path):
 def test_bad_urdfs_get_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="not found"):
         read_collision_primitives(tmp_path / "missing.urdf")
+    # meshes are fitted (tests/test_add_robot_mesh.py); a missing mesh file is an error naming it
     mesh = write_urdf(tmp_path / "mesh.urdf", [_link("body", _collision('<mesh filename="body.stl"/>'))])
-    with pytest.raises(ValueError, match=r"link 'body' has a collision geometry of mesh.*not meshes"):
+    with pytest.raises(FileNotFoundError, match=r"mesh 'body.stl' not found"):
         read_collision_primitives(mesh)
+    unknown = write_urdf(tmp_path / "cone.urdf", [_link("body", _collision('<cone radius="0.1"/>'))])
+    with pytest.raises(ValueError, match=r"link 'body' has a collision geometry of cone; sphere fitting takes one of"):
+        read_collision_primitives(unknown)
     bare = write_urdf(tmp_path / "bare.urdf", [_link("body")])
-    with pytest.raises(ValueError, match="no primitive collision geometry"):
+    with pytest.raises(ValueError, match="no collision geometry"):
         read_collision_primitives(bare)
     flat = write_urdf(tmp_path / "flat.urdf", [_link("body", _collision('<box size="0.1 0 0.1"/>'))])
     with pytest.raises(ValueError, match="non-positive size"):

@@ -139,11 +139,23 @@ class JointBoundsCost(CostTerm):
 
 @dataclasses.dataclass(frozen=True)
 class ManipulabilityCost(CostTerm):
-    """Avoid singular configurations (eq. 10): 1 - sqrt(det(J J^T)) where that score is < threshold."""
+    """Avoid singular configurations (eq. 10): 1 - sqrt(det(J J^T)) where that score is < threshold.
+
+    threshold: for an arm of the Panda's typical manipulability; `bind` multiplies it by the
+    robot's `manipulability_scale` (1 for the Panda; robot.json's, which add_robot.py derives).
+    """
 
     name: ClassVar[str] = "manipulability"
     weight: float = 30.0
     threshold: float = 0.05
+
+    def bind(self, robot) -> "ManipulabilityCost":
+        scale = getattr(robot, "manipulability_scale", 1.0)
+        if scale == 1.0 or self.__dict__.get("_scaled"):  # scaled once: binding a bound task again keeps it
+            return self
+        bound = dataclasses.replace(self, threshold=self.threshold * scale)
+        object.__setattr__(bound, "_scaled", True)
+        return bound
 
     def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
         jac = rollout.ee_jacobians
@@ -155,14 +167,15 @@ class ManipulabilityCost(CostTerm):
         return self.weight * jnp.where(score < self.threshold, 1.0 - score, 0.0)
 
 
-def default_min_manipulability(costs) -> float:
-    """The threshold of the active manipulability cost in `costs` (0 if none).
+def default_min_manipulability(costs, robot=None) -> float:
+    """The threshold of the active manipulability cost in `costs` (0 if none), for `robot` (times
+    its `manipulability_scale`, as `ManipulabilityCost.bind` does) when one is given.
 
     Below it that cost pulls the arm away from the goal configuration, so benchmarks sample goals
     above it.
     """
     thresholds = [term.threshold for term in costs if isinstance(term, ManipulabilityCost) and term.active]
-    return thresholds[0] if thresholds else 0.0
+    return thresholds[0] * getattr(robot, "manipulability_scale", 1.0) if thresholds else 0.0
 
 
 def gram_determinant(gram: jnp.ndarray) -> jnp.ndarray:

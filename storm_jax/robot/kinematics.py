@@ -220,3 +220,33 @@ def transform_points(positions: jnp.ndarray, rotations: jnp.ndarray, link_indice
     """
     link_indices = np.asarray(link_indices)
     return positions[link_indices] + matvec3(rotations[link_indices], local_points)
+
+
+# The median manipulability of the Panda (`typical_manipulability(load_robot("franka_panda").chain)`):
+# the reference the manipulability cost's threshold was set on (storm_jax.costs.terms).
+PANDA_TYPICAL_MANIPULABILITY = 0.0301
+
+
+def typical_manipulability(chain: KinematicChain, samples: int = 1024, seed: int = 0) -> float:
+    """The median end-effector manipulability sqrt(det(J J^T)) (J^T J for fewer than 6 joints) over
+    `samples` configurations uniform in the joint limits (+-pi where a joint has none): numpy on
+    the host, float64, deterministic for a seed.
+
+    Manipulability carries units (m^3 rad^-3 for six joints) and grows with the number of
+    joints, so one fixed threshold means "near a singularity" on one arm and "almost everywhere"
+    on another; `manipulability_scale` relates an arm to the Panda.
+    """
+    lower = np.where(np.isfinite(chain.lower_limits), chain.lower_limits, -np.pi)
+    upper = np.where(np.isfinite(chain.upper_limits), chain.upper_limits, np.pi)
+    q = np.random.default_rng(seed).uniform(lower, upper, (samples, chain.dof)).astype(np.float32)
+    jac = np.asarray(jax.jit(jax.vmap(lambda x: jacobian(chain, x)))(q), np.float64)  # [samples, 6, dof]
+    rows = jac if chain.dof >= 6 else np.swapaxes(jac, -1, -2)
+    gram = rows @ np.swapaxes(rows, -1, -2)
+    return float(np.median(np.sqrt(np.maximum(np.linalg.det(gram), 0.0))))
+
+
+def manipulability_scale(chain: KinematicChain) -> float:
+    """The arm's typical manipulability relative to the Panda's, to 2 significant digits (the
+    Panda: 1.0): what `ManipulabilityCost` multiplies its threshold by for this arm
+    (experiments/add_robot.py writes it into robot.json as "manipulability_scale")."""
+    return float(f"{typical_manipulability(chain) / PANDA_TYPICAL_MANIPULABILITY:.2g}")

@@ -24,6 +24,9 @@ relative to the JSON file:
     self_collision_net   path       learned self-collision weights; loaded into Robot.self_collision_net
     stiffness, damping   [dof]      the simulated joint impedance gains (Nm/rad, Nm s/rad)
     static_links         [str]      links whose collision spheres never move (the bolted base)
+    manipulability_scale float      the arm's typical manipulability relative to the Panda's
+                                    (`storm_jax.robot.kinematics.manipulability_scale`; add_robot.py
+                                    writes it): scales the manipulability cost's threshold (default 1)
 
 Per-joint lists follow the chain's default controlled joints (URDF order from base to end
 effector). When `joint_names=` picks other joints, lists of the wrong length are dropped (limits
@@ -114,6 +117,9 @@ class Robot:
         stiffness, damping: [dof] joint impedance gains of the simulated plant, or None when the
             robot ships none (then `SceneConfig` must set them).
         static_links: links whose collision spheres never move (e.g. ("panda_link0",)).
+        manipulability_scale: the arm's typical manipulability relative to the Panda's (> 0);
+            `ManipulabilityCost` (and the IK posture's and goal sets' manipulability floors) use
+            their threshold times this, so "near a singularity" means the same on every arm.
     """
 
     chain: KinematicChain
@@ -125,6 +131,7 @@ class Robot:
     stiffness: tuple[float, ...] | None = struct.field(pytree_node=False, default=None)
     damping: tuple[float, ...] | None = struct.field(pytree_node=False, default=None)
     static_links: tuple[str, ...] = struct.field(pytree_node=False, default=())
+    manipulability_scale: float = struct.field(pytree_node=False, default=1.0)
     # numpy data, hashed and compared by content (ConstantData): loaded once, never rebuilt by a step
     collision_model: RobotCollisionModel | None = struct.field(pytree_node=False, default=None)
     self_collision_net: SelfCollisionNet | None = struct.field(pytree_node=False, default=None)
@@ -157,6 +164,10 @@ class Robot:
         if unknown:
             raise ValueError(f"Robot.static_links {unknown} are not links of the chain; links: {', '.join(links)}")
         object.__setattr__(self, "static_links", static_links)
+        scale = self.manipulability_scale
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale) or scale <= 0:
+            raise ValueError(f"Robot.manipulability_scale must be a finite number > 0, got {scale!r}")
+        object.__setattr__(self, "manipulability_scale", float(scale))
 
     def __repr__(self) -> str:
         # The default repr would print every array of the chain.
@@ -316,6 +327,7 @@ def load_robot(name_or_path: str | Path, *, end_effector_link: str | None = None
         stiffness=per_joint("stiffness"),
         damping=per_joint("damping"),
         static_links=tuple(link for link in meta.get("static_links", ()) if link in chain.link_names),
+        manipulability_scale=meta.get("manipulability_scale", 1.0),
     )
 
 

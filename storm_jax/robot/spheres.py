@@ -1,6 +1,6 @@
 """Collision spheres fixed in the links (robots/<name>/collision_spheres.json): loading them and
-posing them by FK (jax), and fitting them to a URDF's primitive collision geometry (numpy, the
-bottom half; experiments/add_robot.py runs it)."""
+posing them by FK (jax), and fitting them to a URDF's collision geometry, primitives or meshes
+(numpy, the bottom half; experiments/add_robot.py runs it)."""
 
 from __future__ import annotations
 
@@ -137,16 +137,26 @@ def load_skip_pairs(path: str | Path) -> tuple[tuple[str, str], ...]:
 # spheres: the farthest point of the sphere beyond each face or the side is r + that face's
 # distance). So every candidate sphere honours the over-approximation bound by construction, and
 # the fit is a set cover: candidates (a lattice inside each primitive) against surface points.
+#
+# A mesh is covered as its convex hull (the spheres over-approximate the mesh): the hull's face
+# planes give the signed distance of an inside point exactly (the largest plane distance), and
+# the same bound holds face by face; beyond an edge or a corner a sphere may reach a little
+# further from the hull than `excess`, as it may beyond a box's edge.
 
 PRIMITIVE_KINDS = ("box", "cylinder", "sphere")
+MESH_KIND = "mesh"
 
 
 class CollisionPrimitive(NamedTuple):
     """One URDF <collision> primitive in its link's frame.
 
     kind: "box" (size = half extents x, y, z), "cylinder" (size = radius, half length; axis its
-    own z) or "sphere" (size = radius,); rotation [3, 3] and translation [3] place its frame in the
-    link frame (the <origin>).
+    own z), "sphere" (size = radius,) or "mesh" (size = the half extents of its bounding box;
+    `hull` holds its convex hull); rotation [3, 3] and translation [3] place its frame in the link
+    frame (the <origin>).
+    hull: for a mesh, (vertices [v, 3], triangles [f, 3] int, outward face planes [f, 4] as
+        (normal, offset) with normal . x = offset on the face), in the primitive's frame (the
+        URDF's scale applied); None otherwise.
     """
 
     link: str
@@ -154,6 +164,7 @@ class CollisionPrimitive(NamedTuple):
     rotation: np.ndarray
     translation: np.ndarray
     size: tuple[float, ...]
+    hull: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def to_local(self, points: np.ndarray) -> np.ndarray:
         """Link-frame points [n, 3] -> the primitive's frame [n, 3]."""
@@ -179,12 +190,69 @@ def _floats(text: str | None, count: int, what: str) -> tuple[float, ...]:
     return values
 
 
-def read_collision_primitives(urdf_path: str | Path) -> dict[str, tuple[CollisionPrimitive, ...]]:
-    """The <collision> primitives of every link of a URDF, {link: (CollisionPrimitive, ...)}, in
-    file order; links without collision geometry are left out.
+def _mesh_file(urdf: Path, filename: str) -> Path:
+    """The file a URDF <mesh filename> names: relative to the URDF, file://, or
+    package://<package>/<path> (looked up in the URDF's folder and the folders above it, with and
+    without the package folder)."""
+    if filename.startswith("file://"):
+        filename = filename[len("file://"):]
+    tried = []
+    if filename.startswith("package://"):
+        package, _, rest = filename[len("package://"):].partition("/")
+        for folder in [urdf.parent, *urdf.parent.parents][:4]:
+            tried += [folder / package / rest, folder / rest]
+    else:
+        tried.append(urdf.parent / filename)
+    for path in tried:
+        if path.is_file():
+            return path
+    raise FileNotFoundError(f"URDF {urdf}: mesh {filename!r} not found; looked at: {', '.join(map(str, tried))}")
 
-    Raises FileNotFoundError for a missing file, ValueError for malformed XML, a mesh (or any other
-    non-primitive) collision geometry, a non-positive size, or a URDF with no collision primitive.
+
+def convex_hull_of_mesh(path: Path, scale: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices [v, 3], triangles [f, 3], face planes [f, 4]) of the convex hull of a mesh file
+    (STL, OBJ, PLY, ...; trimesh reads it) with the URDF's scale applied."""
+    try:
+        import trimesh
+    except ImportError as error:  # an extra: storm_jax[experiments]
+        raise ImportError("fitting spheres to mesh collision geometry needs trimesh and scipy "
+                          "(pip install 'storm_jax[experiments]')") from error
+    try:
+        mesh = trimesh.load(str(path), force="mesh")
+    except Exception as error:  # trimesh raises many kinds for unreadable files
+        raise ValueError(f"could not read the mesh {path}: {error}") from error
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"the mesh {path} has no triangles")
+    mesh = trimesh.Trimesh(np.asarray(mesh.vertices, np.float64) * np.asarray(scale), mesh.faces, process=True)
+    if np.ptp(mesh.vertices, 0).min() <= 0:
+        raise ValueError(f"the mesh {path} is flat (no volume): sphere fitting needs a solid")
+    hull = mesh.convex_hull
+    vertices, triangles, normals = (np.asarray(hull.vertices, np.float64), np.asarray(hull.faces),
+                                    np.asarray(hull.face_normals, np.float64))
+    offsets = np.einsum("fi,fi->f", normals, vertices[triangles[:, 0]])
+    return vertices, triangles, np.concatenate([normals, offsets[:, None]], -1)
+
+
+def _mesh_primitive(urdf: Path, link: str, shape, rotation: np.ndarray, translation: np.ndarray) -> CollisionPrimitive:
+    filename = shape.get("filename")
+    if not filename:
+        raise ValueError(f"URDF {urdf}: link {link!r} has a <mesh> without a filename")
+    scale = _floats(shape.get("scale"), 3, f"{link}: mesh scale") if shape.get("scale") is not None else (1.0,) * 3
+    if not all(v > 0 for v in scale):
+        raise ValueError(f"URDF {urdf}: link {link!r} has a mesh of non-positive scale {scale}")
+    hull = convex_hull_of_mesh(_mesh_file(urdf, filename), scale)
+    half = tuple(float(v) for v in np.ptp(hull[0], 0) / 2)
+    return CollisionPrimitive(link, MESH_KIND, rotation, translation, half, hull)
+
+
+def read_collision_primitives(urdf_path: str | Path) -> dict[str, tuple[CollisionPrimitive, ...]]:
+    """The <collision> geometry of every link of a URDF, {link: (CollisionPrimitive, ...)}, in
+    file order; links without collision geometry are left out. Boxes, cylinders and spheres are
+    kept exactly; a mesh (any format trimesh reads: STL, OBJ, PLY, ...) becomes its convex hull.
+
+    Raises FileNotFoundError for a missing URDF or mesh file, ValueError for malformed XML, an
+    unknown geometry, a non-positive size, an unreadable or flat mesh, or a URDF with no collision
+    geometry; ImportError when a mesh needs trimesh and it is not installed.
     """
     import xml.etree.ElementTree as ElementTree
 
@@ -205,11 +273,14 @@ def read_collision_primitives(urdf_path: str | Path) -> dict[str, tuple[Collisio
             rpy = _floats(None if origin is None else origin.get("rpy"), 3, f"{name}: collision origin rpy")
             geometry = collision.find("geometry")
             shapes = [] if geometry is None else list(geometry)
-            if len(shapes) != 1 or shapes[0].tag not in PRIMITIVE_KINDS:
+            if len(shapes) != 1 or shapes[0].tag not in PRIMITIVE_KINDS + (MESH_KIND,):
                 tags = ", ".join(s.tag for s in shapes) or "nothing"
                 raise ValueError(f"URDF {path}: link {name!r} has a collision geometry of {tags}; sphere fitting "
-                                 f"needs primitives ({', '.join(PRIMITIVE_KINDS)}), not meshes")
+                                 f"takes one of {', '.join(PRIMITIVE_KINDS + (MESH_KIND,))}")
             shape = shapes[0]
+            if shape.tag == MESH_KIND:
+                found.append(_mesh_primitive(path, name, shape, _rpy_matrix(*rpy), np.asarray(xyz, np.float64)))
+                continue
             if shape.tag == "box":
                 size = tuple(0.5 * v for v in _floats(shape.get("size"), 3, f"{name}: box size"))
             elif shape.tag == "cylinder":
@@ -223,14 +294,19 @@ def read_collision_primitives(urdf_path: str | Path) -> dict[str, tuple[Collisio
         if found:
             out[name] = tuple(found)
     if not out:
-        raise ValueError(f"URDF {path} has no primitive collision geometry (<collision> with a box, cylinder or "
-                         "sphere): nothing to fit spheres to")
+        raise ValueError(f"URDF {path} has no collision geometry (<collision> with a box, cylinder, sphere or "
+                         "mesh): nothing to fit spheres to")
     return out
 
 
 def primitive_signed_distance(primitive: CollisionPrimitive, points: np.ndarray) -> np.ndarray:
-    """Exact signed distance [n] (negative inside) of link-frame points [n, 3] to the primitive."""
+    """Signed distance [n] (negative inside) of link-frame points [n, 3] to the primitive: exact
+    for boxes, cylinders and spheres; for a mesh's hull exact inside and, outside, the largest face
+    plane distance (a lower bound, positive: the sign is exact)."""
     local = primitive.to_local(points)
+    if primitive.kind == MESH_KIND:
+        planes = primitive.hull[2]
+        return (local @ planes[:, :3].T - planes[:, 3]).max(-1)
     if primitive.kind == "sphere":
         return np.linalg.norm(local, axis=-1) - primitive.size[0]
     if primitive.kind == "box":
@@ -243,6 +319,10 @@ def primitive_signed_distance(primitive: CollisionPrimitive, points: np.ndarray)
 
 
 def primitive_volume(primitive: CollisionPrimitive) -> float:
+    if primitive.kind == MESH_KIND:
+        vertices, triangles, _ = primitive.hull  # outward triangles: the divergence theorem
+        a, b, c = (vertices[triangles[:, i]] for i in range(3))
+        return float(np.einsum("fi,fi->f", a, np.cross(b, c)).sum() / 6)
     if primitive.kind == "box":
         return float(8 * np.prod(primitive.size))
     if primitive.kind == "cylinder":
@@ -266,7 +346,16 @@ def _disc(radius: float, spacing: float) -> np.ndarray:
 
 def primitive_surface_points(primitive: CollisionPrimitive, spacing: float) -> np.ndarray:
     """A deterministic grid [n, 3] (link frame) on the primitive's surface, edges included, every
-    surface point within ~spacing / sqrt(2) of one of them."""
+    surface point within ~spacing / sqrt(2) of one of them (a mesh: its hull's triangles, each a
+    barycentric grid with neighbours at most `spacing` apart)."""
+    if primitive.kind == MESH_KIND:
+        vertices, triangles, _ = primitive.hull
+        parts = []
+        for a, b, c in vertices[triangles]:
+            n = max(int(np.ceil(max(np.linalg.norm(b - a), np.linalg.norm(c - b), np.linalg.norm(a - c)) / spacing)), 1)
+            i, j = np.triu_indices(n + 1)  # i <= j: weights (n - j, j - i, i) / n, all >= 0
+            parts.append(((n - j)[:, None] * a + (j - i)[:, None] * b + i[:, None] * c) / n)
+        return primitive.to_link(np.concatenate(parts))
     if primitive.kind == "sphere":
         radius = primitive.size[0]
         count = max(int(np.ceil(4 * np.pi * radius**2 / spacing**2)), 8)
@@ -300,29 +389,38 @@ def _interior_lattice(primitive: CollisionPrimitive, spacing: float) -> np.ndarr
     """Candidate centres [n, 3] (link frame): a lattice inside the primitive plus its centre line."""
     if primitive.kind == "sphere":
         return primitive.to_link(np.zeros((1, 3)))
-    if primitive.kind == "box":
+    centre = np.zeros(3)
+    if primitive.kind == MESH_KIND:
+        vertices = primitive.hull[0]
+        centre, half = (vertices.max(0) + vertices.min(0)) / 2, np.asarray(primitive.size)
+    elif primitive.kind == "box":
         half = np.asarray(primitive.size)
     else:
         half = np.array([primitive.size[0], primitive.size[0], primitive.size[1]])
     spacing = min(spacing, half.min() / 2)  # at least 5 values across the thinnest side
-    axes = [_grid(h, spacing) for h in half]
+    axes = [centre[i] + _grid(h, spacing) for i, h in enumerate(half)]
     lattice = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     # the centre line along the longest axis: where a long primitive's best spheres sit
-    line = np.zeros((len(axes[int(np.argmax(half))]), 3))
+    line = np.tile(centre, (len(axes[int(np.argmax(half))]), 1))
     line[:, int(np.argmax(half))] = axes[int(np.argmax(half))]
     local = np.concatenate([lattice, line])
     points = primitive.to_link(local)
-    return points[primitive_signed_distance(primitive, points) <= 1e-12]
+    # a mesh file's float32 vertices leave its face planes ~1e-8 off the lattice's boundary points
+    tolerance = 1e-7 if primitive.kind == MESH_KIND else 1e-12
+    return points[primitive_signed_distance(primitive, points) <= tolerance]
 
 
 @dataclasses.dataclass(frozen=True)
 class SphereFitConfig:
     """How `fit_link_spheres` covers a link.
 
-    max_spheres: the target count per link; the fit uses the smallest over-approximation (from
-        `excess_steps` values up to `max_excess`) whose greedy cover needs no more spheres, or
-        `max_excess` and as many spheres as it needs when none does.
-    max_excess: [m] how far any sphere may poke out of the primitive its centre lies in.
+    max_spheres: the most spheres per link (a hard bound); the fit uses the smallest
+        over-approximation (from `excess_steps` values up to `max_excess`) whose greedy cover
+        needs no more spheres. When even `max_excess` needs more, the over-approximation grows
+        past it (x1.5 a step) until the cover fits, and the fit reports the excess it used
+        (`LinkSphereFit.excess` > max_excess: add_robot.py warns).
+    max_excess: [m] how far a sphere may poke out of the primitive its centre lies in, unless
+        `max_spheres` cannot be met within it.
     coverage_margin: [m] each surface point is covered this far inside a sphere, so the surface
         between the points is covered too; None: 0.75 resolution (a point of a face is at most
         resolution / sqrt(2) from the grid).
@@ -362,8 +460,9 @@ class SphereFitConfig:
 class LinkSphereFit(NamedTuple):
     """The spheres fitted to one link and what they cost.
 
-    spheres: [k, 4] x, y, z, radius in the link frame. excess: [m] the over-approximation bound
-    used. surface_points: how many points were covered (all of them, by construction).
+    spheres: [k, 4] x, y, z, radius in the link frame, k <= max_spheres. excess: [m] the
+    over-approximation bound used (above the config's max_excess when max_spheres needed it).
+    surface_points: how many points were covered (all of them, by construction).
     """
 
     link: str
@@ -423,6 +522,9 @@ def fit_link_spheres(primitives: Sequence[CollisionPrimitive], config: SphereFit
     preselected = np.zeros(len(points), bool)
     for x, y, z, r in exact_spheres:
         preselected |= np.linalg.norm(points - (x, y, z), axis=-1) <= r + 1e-9
+    if len(exact_spheres) > config.max_spheres:
+        raise ValueError(f"link {primitives[0].link!r} has {len(exact_spheres)} sphere primitives, more than "
+                         f"max_spheres {config.max_spheres}: raise max_spheres")
     others = [p for p in primitives if p.kind != "sphere"]
     if not others:
         return LinkSphereFit(primitives[0].link, exact_spheres, 0.0, len(points))
@@ -436,8 +538,12 @@ def fit_link_spheres(primitives: Sequence[CollisionPrimitive], config: SphereFit
     squared = (c32**2).sum(-1)[:, None] + (p32**2).sum(-1)[None] - 2 * c32 @ p32.T
     reach = np.sqrt(np.maximum(squared, 0)) + np.float32(margin + 1e-6)  # 1 um: float32 round-off
     low = min(2 * margin, config.max_excess)
+    # past max_excess x1.5 a step, up to the points' extent (where the deepest candidate alone covers all)
+    extent = float(np.linalg.norm(np.ptp(points, 0))) + margin
+    beyond = config.max_excess * 1.5 ** np.arange(1, max(int(np.ceil(np.log(extent / config.max_excess)
+                                                                      / np.log(1.5))), 0) + 2)
     best = None
-    for excess in np.geomspace(low, config.max_excess, config.excess_steps):
+    for excess in np.concatenate([np.geomspace(low, config.max_excess, config.excess_steps), beyond]):
         radii = excess + depth
         chosen = _greedy_cover(reach <= radii[:, None].astype(np.float32), preselected)
         if chosen is None:
@@ -445,9 +551,9 @@ def fit_link_spheres(primitives: Sequence[CollisionPrimitive], config: SphereFit
         best = (excess, chosen, radii)
         if len(chosen) + len(exact_spheres) <= config.max_spheres:
             break
-    if best is None:
-        raise ValueError(f"link {primitives[0].link!r}: no cover within max_excess {config.max_excess} m at "
-                         f"resolution {config.resolution} m; raise max_excess or lower the resolution")
+    if best is None or len(best[1]) + len(exact_spheres) > config.max_spheres:
+        raise ValueError(f"link {primitives[0].link!r}: no cover with at most {config.max_spheres} spheres at "
+                         f"resolution {config.resolution} m; raise max_spheres or the resolution")
     excess, chosen, radii = best
     kept = ~preselected
     shrunk = _shrink(centres[chosen], radii[chosen], points[kept], margin)
@@ -468,7 +574,8 @@ def sphere_volume_excess(primitives: Sequence[CollisionPrimitive], spheres: np.n
     the spheres outside every primitive, and the fraction of the primitives' volume inside some
     sphere, both relative to the primitives' (union) volume."""
     spheres = np.asarray(spheres, np.float64).reshape(-1, 4)
-    corners = [p.to_link(np.array(np.meshgrid(*[(-1, 1)] * 3)).reshape(3, -1).T * _half_extent(p)) for p in primitives]
+    corners = [p.to_link(p.hull[0] if p.kind == MESH_KIND else
+                         np.array(np.meshgrid(*[(-1, 1)] * 3)).reshape(3, -1).T * _half_extent(p)) for p in primitives]
     lower = np.minimum(np.min([c.min(0) for c in corners], 0), (spheres[:, :3] - spheres[:, 3:]).min(0))
     upper = np.maximum(np.max([c.max(0) for c in corners], 0), (spheres[:, :3] + spheres[:, 3:]).max(0))
     points = np.random.default_rng(seed).uniform(lower, upper, (samples, 3))

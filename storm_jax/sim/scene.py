@@ -15,7 +15,8 @@ The URDF stays the one source of truth for kinematics, inertias, joint limits an
 - contact filtering: robot vs scene, and robot vs itself between links that are neither
   parent/child (MuJoCo skips those itself) nor listed in the robot's spheres file's "skip_pairs";
 - one joint-impedance actuator per driven joint (see `SceneConfig` for the control law; the gains
-  are the robot's, `Robot.stiffness` / `damping`, unless the SceneConfig sets its own);
+  are the robot's, `Robot.stiffness` / `damping`, unless the SceneConfig sets its own; a robot
+  that ships none gets `derived_joint_gains`, from its URDF's link masses and inertias);
 - solver options chosen for MJX on the CPU (implicitfast integrator, few solver iterations, a cap
   on the number of contacts MJX carries).
 
@@ -115,8 +116,8 @@ class SceneConfig:
     stay stable at a 2 ms step.
 
     stiffness / damping: None (the default) takes the robot's (`Robot.stiffness` / `damping`, from
-    its robot.json; the Panda's are Franka's joint impedance example gains); a robot that ships
-    none needs them set here.
+    its robot.json; the Panda's are Franka's joint impedance example gains); for a robot that
+    ships none, `derived_joint_gains` derives them from the URDF's masses and inertias.
     """
 
     timestep: float = 0.002  # simulator step [s]; control_dt must be a whole multiple of it
@@ -220,15 +221,14 @@ class SceneConfig:
         """(stiffness, damping), each [dof]: this config's where set, else the robot's."""
         if not isinstance(robot, Robot):
             raise TypeError(f"robot must be a storm_jax Robot (load_robot(...)), got {type(robot).__name__}")
-        gains = []
-        for name in ("stiffness", "damping"):
+        gains, derived = [], None
+        for index, name in enumerate(("stiffness", "damping")):
             values = getattr(self, name)
             if values is None:
                 values = getattr(robot, name)
-            if values is None:
-                raise ValueError(f"no {name} for robot {robot.name!r}: SceneConfig.{name} is None (use the "
-                                 f"robot's) and the robot ships none (robot.json \"{name}\"); set "
-                                 f"SceneConfig({name}=...) with {robot.dof} values")
+            if values is None:  # neither here nor in robot.json: the description's rule
+                derived = derived_joint_gains(robot) if derived is None else derived
+                values = derived[index]
             if len(values) != robot.dof:
                 raise ValueError(f"SceneConfig.{name} has {len(values)} values; the scene drives {robot.dof} joints")
             gains.append(tuple(values))
@@ -252,6 +252,63 @@ class SceneConfig:
             boxes, spheres = (boxes + (shape,), spheres) if isinstance(shape, Box) else (boxes, spheres + (shape,))
         return World(boxes=boxes, spheres=spheres, capsules=self.obstacles.capsules,
                      table_height=0.0 if floor else None)
+
+
+# derived_joint_gains: every joint a critically damped spring of this natural frequency on its
+# reference inertia. 20 rad/s is what the hand-set gains of the Panda, the FR3 and the UR5e give
+# their shoulder and elbow joints (15-26 rad/s on MuJoCo's mass matrix at their start).
+DERIVED_GAINS_FREQUENCY = 20.0  # [rad/s]
+DERIVED_GAINS_DAMPING_RATIO = 1.0
+# A wrist's own inertia is ~1 % of the shoulder's; springs that soft would let every disturbance
+# through, so no joint's reference inertia is below this fraction of the largest one (the hand-set
+# gains stiffen the wrists in the same way).
+DERIVED_GAINS_INERTIA_FLOOR = 0.1
+
+
+def derived_joint_gains(robot: Robot) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(stiffness [dof] Nm/rad, damping [dof] Nm s/rad) from the URDF's link masses and inertias,
+    for a robot whose robot.json has none.
+
+    The rule: I_j = max(M_jj(q_ref), DERIVED_GAINS_INERTIA_FLOOR * max_k M_kk(q_ref)), with M(q)
+    MuJoCo's joint-space mass matrix of the URDF and q_ref the robot's "start" configuration (else
+    the middle of the joint ranges); stiffness_j = I_j w^2 and damping_j = 2 zeta I_j w, with
+    w = DERIVED_GAINS_FREQUENCY and zeta = DERIVED_GAINS_DAMPING_RATIO. A ValueError names the
+    robot when its URDF has no mass on the driven joints (nothing to derive them from).
+    """
+    if robot.urdf_path is None:
+        raise ValueError(f"no stiffness for robot {robot.name!r}: it has no URDF to derive gains from; set "
+                         f"SceneConfig(stiffness=..., damping=...) with {robot.dof} values")
+    advice = f"set SceneConfig(stiffness=..., damping=...) with {robot.dof} values"
+    try:
+        model = mujoco.MjModel.from_xml_path(str(robot.urdf_path))
+    except ValueError as error:  # MuJoCo refuses moving bodies without mass
+        raise ValueError(f"no stiffness for robot {robot.name!r}: robot.json has no \"stiffness\" / \"damping\" and "
+                         f"MuJoCo cannot derive them from its URDF {robot.urdf_path} ({' '.join(str(error).split())}); "
+                         f"{advice}") from error
+    data = mujoco.MjData(model)
+    chain = robot.chain
+    if "start" in robot.configuration_names:
+        reference = robot.configuration("start").astype(np.float64)
+    else:
+        lower, upper = np.asarray(chain.lower_limits, np.float64), np.asarray(chain.upper_limits, np.float64)
+        bounded = np.isfinite(lower) & np.isfinite(upper)
+        reference = np.where(bounded, (np.where(bounded, lower, 0.0) + np.where(bounded, upper, 0.0)) / 2, 0.0)
+    dofs = []
+    for name, q in zip(robot.joint_names, reference):
+        joint = model.joint(name)
+        data.qpos[joint.qposadr[0]] = q
+        dofs.append(joint.dofadr[0])
+    mujoco.mj_forward(model, data)
+    mass = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, mass)
+    own = np.diag(mass)[dofs]
+    if not np.all(np.isfinite(own)) or not own.max() > 0:
+        raise ValueError(f"no stiffness for robot {robot.name!r}: robot.json has no \"stiffness\" / \"damping\" and "
+                         f"its URDF {robot.urdf_path} has no link masses to derive them from; {advice}")
+    inertia = np.maximum(own, DERIVED_GAINS_INERTIA_FLOOR * own.max())
+    frequency, ratio = DERIVED_GAINS_FREQUENCY, DERIVED_GAINS_DAMPING_RATIO
+    return (tuple(float(v) for v in np.round(inertia * frequency**2, 3)),
+            tuple(float(v) for v in np.round(2 * ratio * frequency * inertia, 3)))
 
 
 def _urdf_efforts(urdf_path: Path) -> dict[str, float]:

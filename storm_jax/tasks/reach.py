@@ -77,7 +77,7 @@ def ik_posture(robot, goal: Goal, near, key=None, config=None) -> Goal:
     if config is None:
         # a robot without collision spheres: no path check
         path_samples = 0 if robot.spheres_file is None else IK_PATH_SAMPLES
-        config = IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN * default_min_manipulability(storm_reacher_costs()),
+        config = IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN * default_min_manipulability(storm_reacher_costs(), robot),
                           path_samples=path_samples, spheres_file=robot.spheres_file)
     key = jax.random.key(0) if key is None else key
     solution = solve_ik(chain, np.asarray(goal.position), np.asarray(goal.quaternion), near, key, config)

@@ -137,7 +137,11 @@ def record_sphere_fit(path: str | Path, chain: KinematicChain, spheres: LinkSphe
                 centre = positions[index] + rotations[index] @ shape.translation
                 common = dict(centers=[centre], quaternions=[xyzw(rotation)], colors=[150, 150, 160],
                               fill_mode=rr.components.FillMode.Solid)
-                if shape.kind == "cylinder":
+                if shape.kind == "mesh":  # its convex hull, what the spheres cover
+                    vertices, triangles, _ = shape.hull
+                    archetype = rr.Mesh3D(vertex_positions=vertices @ rotation.T + centre, triangle_indices=triangles,
+                                          vertex_colors=np.tile([150, 150, 160], (len(vertices), 1)))
+                elif shape.kind == "cylinder":
                     archetype = rr.Cylinders3D(radii=[shape.size[0]], lengths=[2 * shape.size[1]], **common)
                 elif shape.kind == "box":
                     archetype = rr.Boxes3D(half_sizes=[shape.size], **common)
