@@ -58,6 +58,7 @@ nav:
   - Results:
       - Overview: results/index.md
       - Reaching benchmark: results/benchmark.md
+      - Every arm: results/arms.md
       - CPU step: results/cpu-step.md
       - GPU: results/gpu.md
       - Tasks: results/tasks.md

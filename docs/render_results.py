@@ -194,6 +194,36 @@ def benchmark(name: str, data: dict) -> list[str]:
     return lines + [""] + table(data["runs"], BENCHMARK_COLUMNS)
 
 
+def arms(name: str, data: dict) -> list[str]:
+    """The per-arm table of experiments/arms_table.py: robots x goal sets, a column per plant and seed
+    (held to the end, % of the episodes), then the goals not held."""
+    rows = data["rows"]
+    columns = sorted({(row["plant"], row["seed"]) for row in rows}, key=lambda key: (key[0] != "kinematic", key))
+    cells = {(row["robot"], row["set"], row["plant"], row["seed"]): row for row in rows}
+    robots = list(dict.fromkeys(row["robot"] for row in rows))
+    sets = [name for name in ("local", "global", "hard") if any(row["set"] == name for row in rows)]
+    lines = []
+    if data.get("note"):
+        lines += [data["note"], ""]
+    lines += ["| robot | goal set | " + " | ".join(f"{plant}, seed {seed}" for plant, seed in columns) + " |",
+              "| --- | --- | " + " | ".join("---" for _ in columns) + " |"]
+    for robot in robots:
+        for goal_set in sets:
+            shown = []
+            for plant, seed in columns:
+                row = cells.get((robot, goal_set, plant, seed))
+                shown.append("-" if row is None else f"{percent(row['held'])} % of {row['episodes']}")
+            lines.append(f"| {robot} | {goal_set} | " + " | ".join(shown) + " |")
+    missed = [row for row in rows if row["not_held"]]
+    if missed:
+        lines += ["", "Not held: " + "; ".join(
+            f"{row['robot']} {row['set']} {row['plant']} seed {row['seed']}: "
+            + ", ".join(f"{milli(e['final_position_error_m'])} mm short" for e in row["not_held"]) for row in missed) + "."]
+    if data.get("missing"):
+        lines += ["", "Runs that did not finish (no results): " + ", ".join(f"`{m}`" for m in data["missing"]) + "."]
+    return lines
+
+
 def refine_screen(name: str, data: dict) -> list[str]:
     columns = [
         column("variant", "variant"),
@@ -507,6 +537,12 @@ PAGES = (
          "[Control quality](../control-quality.md) and [Controllers compared](../baselines.md).",
          (Section("benchmark_", benchmark, "`{name}`"),
           Section("refine_screen_", refine_screen, "Refinement screen: `{name}`"))),
+    Page("arms.md", "Every arm",
+         "Reaching on every shipped arm and on arms added from a URDF alone: experiments/arms_table.py over "
+         "experiments/benchmark.py runs (one per robot and seed, default controller, IK postures). Each cell: "
+         "held to the end (within 1 cm and 0.05 rad from the first reach to the end of the episode), % of the "
+         "episodes. Seed 9001 is the held-out seed. How an arm's settings are derived: [Robots](../robots.md).",
+         (Section("arms_", arms, "`{name}`"),)),
     Page("cpu-step.md", "The controller step on the CPU",
          "Step times of the controller on the CPU: the default against sampling only and variants, calls "
          "interleaved in one process (`default_*`), the latency grid (`latency_cpu_*`) and the live viewer's "

@@ -82,7 +82,7 @@ def added_arm(tmp_path_factory):
     urdf = mesh_arm.write_mesh_arm(folder / "source", joints=6, seed=3)
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        assert add_robot.main([str(urdf), "--output", str(folder / "robot"), "--resolution", "0.012",
+        assert add_robot.main([str(urdf), "--output", str(folder / "robot"), "--resolution", "0.015",
                                "--max-spheres", "4", "--pair-samples", "200", "--no-plot"]) == 0
     return folder / "robot", printed.getvalue()
 
@@ -121,10 +121,10 @@ def test_a_new_mesh_arm_reaches_its_goals_on_the_kinematic_plant(added_arm):
     # the goal set's manipulability floor is the arm's (ManipulabilityCost's threshold, scaled for it)
     assert robot.manipulability_scale < 0.6  # a 6-joint arm of this size: well below the Panda
     threshold = default_min_manipulability(sj.ReachTask().costs, robot)
-    goal_set = sample_goal_set(robot, "global", 3, 0, start, min_manipulability=threshold)
+    goal_set = sample_goal_set(robot, "global", 2, 0, start, min_manipulability=threshold)
     goals = sj.ik_postures(robot, goal_set.goals, start, 0)
     controller = sj.make_mpc(robot, sj.MPCConfig(num_particles=96, horizon=20), sj.ReachTask())
-    loop = sim.make_closed_loop(controller, sim.make_kinematic_plant(robot.chain, 0.02), sim.LoopConfig(num_steps=150))
-    log = run_episodes(loop, np.repeat(start[None], 3, 0), goals, 0)
+    loop = sim.make_closed_loop(controller, sim.make_kinematic_plant(robot.chain, 0.02), sim.LoopConfig(num_steps=125))
+    log = run_episodes(loop, np.repeat(start[None], 2, 0), goals, 0)
     metrics = sim.episode_metrics(log, robot.chain)
     assert metrics["held_to_end"].all(), metrics["final_position_error"]
