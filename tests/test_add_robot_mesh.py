@@ -128,3 +128,21 @@ def test_a_new_mesh_arm_reaches_its_goals_on_the_kinematic_plant(added_arm):
     log = run_episodes(loop, np.repeat(start[None], 2, 0), goals, 0)
     metrics = sim.episode_metrics(log, robot.chain)
     assert metrics["held_to_end"].all(), metrics["final_position_error"]
+
+
+def test_the_manipulability_threshold_scales_with_the_arm():
+    import storm_jax as sj
+    from storm_jax.costs.terms import ManipulabilityCost, default_min_manipulability
+    from storm_jax.robot.kinematics import manipulability_scale
+
+    panda = sj.load_robot("franka_panda")
+    assert panda.manipulability_scale == 1.0 == manipulability_scale(panda.chain)  # the reference arm
+    half = panda.replace(manipulability_scale=0.5)
+    task = sj.ReachTask().bind(half)
+    (term,) = [t for t in task.costs if isinstance(t, ManipulabilityCost)]
+    assert term.threshold == 0.025 == default_min_manipulability(sj.ReachTask().costs, half)
+    (again,) = [t for t in task.bind(half).costs if isinstance(t, ManipulabilityCost)]
+    assert again.threshold == 0.025  # a bound task bound again is not scaled twice
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="manipulability_scale must be a finite number > 0"):
+            panda.replace(manipulability_scale=bad)
