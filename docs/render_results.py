@@ -213,7 +213,8 @@ def arms(name: str, data: dict) -> list[str]:
             for plant, seed in columns:
                 row = cells.get((robot, goal_set, plant, seed))
                 shown.append("-" if row is None else f"{percent(row['held'])} % of {row['episodes']}")
-            lines.append(f"| {robot} | {goal_set} | " + " | ".join(shown) + " |")
+            if any(cell != "-" for cell in shown):
+                lines.append(f"| {robot} | {goal_set} | " + " | ".join(shown) + " |")
     missed = [row for row in rows if row["not_held"]]
     if missed:
         lines += ["", "Not held: " + "; ".join(
