@@ -7,8 +7,9 @@
 Each row is one (robot, seed, goal set, plant) of a benchmark.py results.json: the episodes, the
 held and reached rates, the median time to reach and final error, and the goals not held (their
 goal configurations, to rerun them). docs/render_results.py renders the file as the per-arm
-table (robots x goal sets, one column per plant and seed). A folder without results.json (a run
-that did not finish) is reported and left out. Standard library only.
+table (robots x goal sets, one column per plant and seed); a robot name met twice for one seed
+gets its folder's name added. A folder without results.json (a run that did not finish) is
+reported and left out. Standard library only.
 """
 
 from __future__ import annotations
@@ -27,14 +28,14 @@ def parse_args(argv=None):
     return parser.parse_args(argv)
 
 
-def run_rows(results: dict) -> list[dict]:
-    """One row per run of a benchmark.py results.json."""
+def run_rows(results: dict, robot: str) -> list[dict]:
+    """One row per run of a benchmark.py results.json, labelled `robot`."""
     rows = []
     for run in results["runs"]:
         summary = run["summary"]
         missed = [episode for episode in run.get("episodes", []) if not episode["held_to_end"]]
         rows.append({
-            "robot": results["robot"], "seed": results["args"]["seed"], "set": run["set"], "plant": run["plant"],
+            "robot": robot, "seed": results["args"]["seed"], "set": run["set"], "plant": run["plant"],
             "controller": run.get("controller", "mpc"), "episodes": summary.get("num_episodes"),
             "held": summary.get("success_rate"), "reached": summary.get("reach_rate"),
             "median_time_to_reach_s": summary.get("median_time_to_reach"),
@@ -58,8 +59,11 @@ def main(argv=None) -> int:
             continue
         results = json.loads(path.read_text())
         metadata = metadata or results.get("metadata")
-        rows += run_rows(results)
-        settings[f"{results['robot']} seed {results['args']['seed']}"] = {
+        robot = results["robot"]
+        if f"{robot} seed {results['args']['seed']}" in settings:  # two robots of one name: tell them apart
+            robot = f"{robot} ({path.parent.name})"
+        rows += run_rows(results, robot)
+        settings[f"{robot} seed {results['args']['seed']}"] = {
             key: results["args"].get(key) for key in ("episodes", "duration", "particles", "horizon", "chunk_size")}
     if not rows:
         raise SystemExit("no benchmark results found")
