@@ -135,8 +135,11 @@ def test_the_manipulability_threshold_scales_with_the_arm():
     from storm_jax.costs.terms import ManipulabilityCost, default_min_manipulability
     from storm_jax.robot.kinematics import manipulability_scale
 
+    for name in ("franka_panda", "ur5e", "franka_fr3"):  # every shipped arm carries what the rule gives
+        robot = sj.load_robot(name)
+        assert robot.manipulability_scale == manipulability_scale(robot.chain), name
     panda = sj.load_robot("franka_panda")
-    assert panda.manipulability_scale == 1.0 == manipulability_scale(panda.chain)  # the reference arm
+    assert panda.manipulability_scale == 1.0  # the reference arm
     half = panda.replace(manipulability_scale=0.5)
     task = sj.ReachTask().bind(half)
     (term,) = [t for t in task.costs if isinstance(t, ManipulabilityCost)]

@@ -174,6 +174,9 @@ def robot_document() -> dict:
         "damping": list(DAMPING),
         "static_links": ["fr3_link0"],
         "collision_spheres": "collision_spheres.json",
+        # storm_jax.robot.kinematics.manipulability_scale(chain), the rule add_robot.py applies
+        # (tests/test_add_robot_mesh.py checks it is what the rule gives)
+        "manipulability_scale": 1.1,
         # Written by experiments/train_self_collision.py --robot franka_fr3.
         "self_collision_net": "self_collision_net.npz",
     }
