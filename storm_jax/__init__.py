@@ -46,18 +46,20 @@ from storm_jax.sampling import SamplerConfig, bspline_basis, halton, make_noise_
 from storm_jax.ik import IKConfig, IKSolution, solve_ik
 from storm_jax.learned.scene_collision import (LearnedSceneCollisionCost, SceneCode, SceneCollisionConfig,
                                                SceneCollisionNet, load_scene_collision_net)
-from storm_jax.perception import DepthCamera, PointCloud, cloud_from_ranges, filter_robot_points
+from storm_jax.perception import (DepthCamera, ObstacleTracking, PointCloud, cloud_from_points, cloud_from_ranges,
+                                  empty_track_memory, filter_robot_points, make_cloud_update, world_from_cloud)
 from storm_jax.tasks import Goal, ReachTask, Task, check_goal, ik_posture, ik_postures, make_goal, reach_costs
 from storm_jax.types import JointState
 from storm_jax.world.model import WorldModel, make_world_model
+from storm_jax.world.moving import MovingSpheres
 from storm_jax.world.voxel import VoxelGrid, voxel_sdf_from_cloud
 
 # The public API: one name per idea (tests/test_package.py checks every name resolves and no two
 # name the same object). Everything else is reached through its module.
 __all__ = [
     "BaselineController", "BaselineParams", "bspline_basis", "BUILTIN_COSTS", "check_batch", "check_goal",
-    "check_state", "cloud_from_ranges", "Controller", "costs_from_dict", "CostTerm", "DepthCamera",
-    "dt_schedule", "EndEffectorVelocityCost", "filter_robot_points", "forward_kinematics", "GaussianPolicy",
+    "check_state", "cloud_from_points", "cloud_from_ranges", "Controller", "costs_from_dict", "CostTerm", "DepthCamera",
+    "dt_schedule", "empty_track_memory", "EndEffectorVelocityCost", "filter_robot_points", "forward_kinematics", "GaussianPolicy",
     "Goal", "GOAL_SETS", "GoalPoseCost", "GoalSet", "halton", "ik_posture", "ik_postures", "IKConfig",
     "IKSolution", "integrate", "jacobian", "JointBoundsCost", "JointState", "JointVelocityCost",
     "KinematicChain", "LearnedSceneCollisionCost", "link_acceleration", "link_pose", "link_velocity",
@@ -69,7 +71,7 @@ __all__ = [
     "robot_file", "robots_dir", "Rollout", "rotation_angle", "sample_goal_set", "sample_noise",
     "sample_reaching_goals", "SamplerConfig", "SceneCode", "SceneCollisionConfig", "SceneCollisionNet",
     "shift_policy", "SHIPPED_ROBOTS", "SmoothnessCost", "solve_ik", "stack_problems", "StepInfo", "StopCost",
-    "storm_reacher_costs", "Task", "ToolAxisCost", "update_policy", "voxel_sdf_from_cloud", "VoxelGrid",
+    "storm_reacher_costs", "Task", "make_cloud_update", "MovingSpheres", "ObstacleTracking", "world_from_cloud", "ToolAxisCost", "update_policy", "voxel_sdf_from_cloud", "VoxelGrid",
     "WorldModel",
 ]
 

@@ -5,10 +5,15 @@
     cloud = cloud_from_ranges(camera, ranges [P], key)          # PointCloud: points [P, 3], valid [P]
     cloud = filter_robot_points(chain, joint_positions, cloud, spheres_file=robot.spheres_file)  # own points -> invalid
     sdf = voxel_sdf_from_cloud(cloud.points, cloud.valid, grid) # storm_jax.world: the world model
+    world = world_from_cloud(robot, grid, world, cloud, joint_positions, time_s, tracking=ObstacleTracking())
+    update = make_cloud_update(robot, grid, capacity=20_000)    # a real sensor's (N, 3) cloud, base frame
+    world = update(world, points, joint_positions, time_s)      # the same world_from_cloud, jitted once
 
 Nothing here needs MuJoCo: the ranges may come from a real depth camera (its z-depth image turned
 into ranges along `camera.rays()`) or from MJX ray casting (`storm_jax.sim.perception`, the
-simulated camera). Every cloud has the fixed size P = width x height (times the cameras) and a
+simulated camera), or the cloud may come as points from a driver (`cloud_from_points`). Both end in
+the one update `world_from_cloud`: the robot's own points removed, the voxel SDF rebuilt and,
+with `tracking`, the moving obstacle followed (`track_moving`). Every cloud has the fixed size P = width x height (times the cameras) and a
 validity mask, so a new cloud is new data for a jitted loop, never a new shape.
 
 Camera frame: OpenCV's (x right, y down, z forward along the optical axis); pixel (u, v) (column,
@@ -27,6 +32,9 @@ import numpy as np
 from flax import struct
 
 from storm_jax.validation import check_finite, check_int
+from storm_jax.world.model import WorldModel
+from storm_jax.world.moving import MovingSpheres, advance_moving
+from storm_jax.world.voxel import VoxelGrid, occupancy_from_cloud, voxel_sdf_from_cloud
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,5 +255,231 @@ def is_frame_step(step, rate_hz: float, control_dt: float):
     return (step == 0) | ((step * frames) // steps != ((step - 1) * frames) // steps)
 
 
-__all__ = ["DepthCamera", "PointCloud", "cloud_from_ranges", "filter_robot_points", "frame_ratio", "is_frame_step",
-           "join_clouds", "robot_point_mask"]
+def cloud_from_points(points, capacity: int) -> PointCloud:
+    """A user's cloud (e.g. a RealSense driver's, transformed into the robot base frame) as the
+    fixed-size PointCloud [capacity] every update takes (host side, numpy; not jittable).
+
+    points: [N, 3] floating point, base frame, m. Rows holding a NaN or inf (what many drivers give
+    for a pixel without depth) are no return: left out. More than `capacity` finite rows: an evenly
+    spaced subset of `capacity` of them is kept (the cloud's size is static for the jitted update);
+    fewer: the rest is padding (invalid). Raises for a shape other than [N, 3], a non-float dtype,
+    or an empty cloud (N = 0, or no finite row): the caller decides what a frame without points
+    means, never the world model silently."""
+    check_int("cloud_from_points capacity", capacity, 1)
+    if isinstance(points, jax.core.Tracer):
+        raise TypeError("cloud_from_points runs on the host (it drops rows): call it outside jit")
+    array = np.asarray(points)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"points must be an [N, 3] array (x, y, z per row, robot base frame), got shape {array.shape}")
+    if not np.issubdtype(array.dtype, np.floating):
+        raise TypeError(f"points must be floating point (metres), got dtype {array.dtype}")
+    if array.shape[0] == 0:
+        raise ValueError("the cloud is empty (0 points): nothing to update the world model from")
+    finite = array[np.all(np.isfinite(array), axis=1)]
+    if finite.shape[0] == 0:
+        raise ValueError(f"the cloud has no finite point (all {array.shape[0]} rows hold NaN or inf)")
+    if finite.shape[0] > capacity:
+        finite = finite[np.linspace(0, finite.shape[0] - 1, capacity).round().astype(np.int64)]
+    kept = finite.shape[0]
+    padded = np.zeros((capacity, 3), np.float32)
+    padded[:kept] = finite
+    return PointCloud(points=jnp.asarray(padded), valid=jnp.asarray(np.arange(capacity) < kept))
+
+
+@dataclasses.dataclass(frozen=True)
+class ObstacleTracking:
+    """How `track_moving` tells moving points from static ones and follows one moving obstacle
+    (static config). A voxel's occupancy is averaged over frames (time constant `time_constant`
+    s); a point is a candidate when neither its voxel nor one of the 26 around it has an average
+    of `static_level` or more (what stood still for a while, or flickers beside something that
+    does, is static: the voxel SDF holds it), when it lies `min_height` m or more above the floor
+    z = 0 and farther than `arm_margin` m from the robot's spheres. The candidates within `gate` m
+    of the track's predicted sphere (all of them before a track exists) are its measurement when
+    there are `min_points` or more: their centroid corrects the alpha-beta filter (gains `alpha`,
+    `beta`), their spread (largest distance to the centroid, plus half a voxel) the radius
+    (at most `max_radius`); speeds above `max_speed` m/s are clipped. A track without a
+    measurement coasts on its velocity for `coast_time` s, then is dropped."""
+
+    time_constant: float = 1.0
+    static_level: float = 0.5
+    min_height: float = 0.03
+    arm_margin: float = 0.06
+    gate: float = 0.15
+    min_points: int = 6
+    alpha: float = 0.5
+    beta: float = 0.2
+    max_radius: float = 0.25
+    max_speed: float = 2.0
+    coast_time: float = 0.3
+
+    def __post_init__(self):
+        for name in ("time_constant", "static_level", "gate", "max_radius", "max_speed", "coast_time"):
+            if not check_finite(f"ObstacleTracking.{name}", getattr(self, name)) > 0:
+                raise ValueError(f"ObstacleTracking.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("min_height", "arm_margin"):
+            if not check_finite(f"ObstacleTracking.{name}", getattr(self, name)) >= 0:
+                raise ValueError(f"ObstacleTracking.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("alpha", "beta"):
+            if not 0 < check_finite(f"ObstacleTracking.{name}", getattr(self, name)) <= 1:
+                raise ValueError(f"ObstacleTracking.{name} must be in (0, 1], got {getattr(self, name)!r}")
+        check_int("ObstacleTracking.min_points", self.min_points, 1)
+        for field in dataclasses.fields(self):
+            if field.name != "min_points":
+                object.__setattr__(self, field.name, float(getattr(self, field.name)))
+
+
+@struct.dataclass
+class TrackMemory:
+    """The tracker's state between frames (in `WorldModel.tracking`): occupancy [nx, ny, nz] (each
+    voxel's averaged occupancy), frame_time [] (the last frame's time, s), estimate_time [] (the
+    time `WorldModel.moving` refers to, s), last_seen [] (the last measurement's time, s), started
+    [] bool (a frame has been seen)."""
+
+    occupancy: jnp.ndarray
+    frame_time: jnp.ndarray
+    estimate_time: jnp.ndarray
+    last_seen: jnp.ndarray
+    started: jnp.ndarray
+
+
+def empty_track_memory(grid: VoxelGrid) -> TrackMemory:
+    """The memory before the first frame (the first frame's occupancy counts as static)."""
+    if not isinstance(grid, VoxelGrid):
+        raise TypeError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
+    zero = jnp.zeros((), jnp.float32)
+    return TrackMemory(occupancy=jnp.zeros(grid.shape, jnp.float32), frame_time=zero, estimate_time=zero,
+                       last_seen=zero, started=jnp.zeros((), bool))
+
+
+def advance_tracks(world: WorldModel, time_s) -> WorldModel:
+    """`world` with its tracked obstacles carried on to time `time_s` [s] along their velocities
+    (between frames: the collision term's times count from now); jittable. A world without
+    tracking is returned as it is."""
+    if world.moving is None or world.tracking is None:
+        return world
+    time_s = jnp.asarray(time_s, jnp.float32)
+    memory = world.tracking
+    return world.replace(moving=advance_moving(world.moving, time_s - memory.estimate_time),
+                         tracking=memory.replace(estimate_time=time_s))
+
+
+def track_moving(tracking: ObstacleTracking, grid: VoxelGrid, moving: MovingSpheres, memory: TrackMemory,
+                 cloud: PointCloud, near_robot, time_s) -> tuple[MovingSpheres, TrackMemory]:
+    """One frame of the tracker (see ObstacleTracking): (moving, memory) after the filtered `cloud`
+    seen at `time_s` [s]; near_robot [P] bool: the points within `tracking.arm_margin` of the robot.
+    Follows one obstacle, in slot 0 of `moving`; jittable, fixed shapes."""
+    points = jnp.asarray(cloud.points, jnp.float32)
+    time_s = jnp.asarray(time_s, jnp.float32)
+    occupied = occupancy_from_cloud(points, cloud.valid, grid).astype(jnp.float32)
+    previous = jnp.where(memory.started, memory.occupancy, occupied)  # the first frame is the static scene
+    static = jax.lax.reduce_window(previous, -jnp.inf, jax.lax.max, (3, 3, 3), (1, 1, 1), "SAME") >= tracking.static_level
+    index = jnp.round((points - jnp.asarray(grid.origin, jnp.float32)) / grid.voxel_size).astype(jnp.int32)
+    inside = jnp.all((index >= 0) & (index < jnp.asarray(grid.shape, jnp.int32)), axis=-1)
+    at = jnp.clip(index, 0, jnp.asarray(grid.shape, jnp.int32) - 1)
+    candidate = (cloud.valid & inside & ~static[at[:, 0], at[:, 1], at[:, 2]] & ~near_robot
+                 & (points[:, 2] >= tracking.min_height))
+    active = moving.active[0] & memory.started
+    predicted = moving.centres[0] + moving.velocities[0] * (time_s - memory.estimate_time)
+    reach = tracking.gate + moving.radii[0]
+    gated = candidate & (~active | (((points - predicted) ** 2).sum(-1) <= reach ** 2))
+    count = gated.sum()
+    centroid = (points * gated[:, None]).sum(0) / jnp.maximum(count, 1)
+    spread = jnp.sqrt(jnp.where(gated, ((points - centroid) ** 2).sum(-1), 0.0).max()) + 0.5 * grid.voxel_size
+    measured = count >= tracking.min_points
+    frame_dt = jnp.maximum(time_s - memory.estimate_time, 1e-3)
+    residual = centroid - predicted
+    velocity = moving.velocities[0] + tracking.beta / frame_dt * residual
+    speed = jnp.linalg.norm(velocity)
+    velocity = velocity * jnp.minimum(1.0, tracking.max_speed / jnp.maximum(speed, 1e-9))
+    corrected = predicted + tracking.alpha * residual
+    radius = jnp.minimum(jnp.where(active, 0.5 * (moving.radii[0] + spread), spread), tracking.max_radius)
+    kept = active & (time_s - memory.last_seen <= tracking.coast_time)
+    centre = jnp.where(measured, jnp.where(active, corrected, centroid), predicted)
+    velocity = jnp.where(measured, jnp.where(active, velocity, 0.0), moving.velocities[0])
+    radius = jnp.where(measured, radius, moving.radii[0])
+    moving = moving.replace(centres=moving.centres.at[0].set(centre), velocities=moving.velocities.at[0].set(velocity),
+                            radii=moving.radii.at[0].set(radius), active=moving.active.at[0].set(measured | kept))
+    decay = jnp.exp(-jnp.maximum(time_s - memory.frame_time, 0.0) / tracking.time_constant)
+    memory = TrackMemory(occupancy=jnp.where(memory.started, decay * previous + (1 - decay) * occupied, occupied),
+                         frame_time=time_s, estimate_time=time_s, last_seen=jnp.where(measured, time_s, memory.last_seen),
+                         started=jnp.ones((), bool))
+    return moving, memory
+
+
+def check_tracked_world(world: WorldModel, grid: VoxelGrid) -> None:
+    """Raises unless `world` has what a tracking update replaces: moving spheres and a track
+    memory of `grid` (shapes only: also inside a trace)."""
+    memory = world.tracking
+    if (not isinstance(world.moving, MovingSpheres) or not isinstance(memory, TrackMemory)
+            or tuple(memory.occupancy.shape) != grid.shape):
+        raise ValueError("tracking needs a world model with moving spheres and a track memory of the grid: "
+                         "make_world_model(..., moving=MovingSpheres.empty(), tracking=empty_track_memory(grid))")
+
+
+def world_from_cloud(robot_or_chain, grid: VoxelGrid, world: WorldModel, cloud: PointCloud, joint_positions,
+                     time_s=0.0, *, margin: float = 0.02, spheres_file=None,
+                     tracking: ObstacleTracking | None = None) -> WorldModel:
+    """The perception update, one implementation for every source of clouds (a simulated camera's
+    ray cast, a real sensor's points through `cloud_from_points`): the cloud [P] seen at
+    `time_s` [s] with the robot at `joint_positions` [dof] -> the world model. The robot's own
+    points (within `margin` m of its spheres) are dropped, the rest becomes `world.voxel_sdf` on
+    `grid`; with `tracking` (an ObstacleTracking), the moving obstacle is followed into
+    `world.moving` (the world needs `moving` and `tracking` then: `check_tracked_world`).
+    robot_or_chain: a Robot (its spheres_file used), or a chain with `spheres_file`. Jittable."""
+    from storm_jax.robot.robot import Robot
+
+    if isinstance(robot_or_chain, Robot):
+        chain, spheres_file = robot_or_chain.chain, robot_or_chain.spheres_file if spheres_file is None else spheres_file
+    else:
+        chain = robot_or_chain
+    if not isinstance(grid, VoxelGrid):
+        raise TypeError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
+    if not isinstance(world, WorldModel):
+        raise TypeError(f"world must be a WorldModel (make_world_model(voxel_sdf=grid.empty_sdf())), got "
+                        f"{type(world).__name__}")
+    if world.voxel_sdf is None or tuple(world.voxel_sdf.values.shape) != grid.shape:
+        raise ValueError(f"the world model needs a voxel_sdf of the grid's shape {grid.shape} to replace "
+                         "(make_world_model(voxel_sdf=grid.empty_sdf()))")
+    if tracking is not None:
+        if not isinstance(tracking, ObstacleTracking):
+            raise TypeError(f"tracking must be an ObstacleTracking or None, got {type(tracking).__name__}")
+        check_tracked_world(world, grid)
+    filtered = filter_robot_points(chain, joint_positions, cloud, margin, spheres_file)
+    world = world.replace(voxel_sdf=voxel_sdf_from_cloud(filtered.points, filtered.valid, grid))
+    if tracking is None:
+        return world
+    near = robot_point_mask(chain, joint_positions, cloud.points, tracking.arm_margin, spheres_file)
+    moving, memory = track_moving(tracking, grid, world.moving, world.tracking, filtered, near, time_s)
+    return world.replace(moving=moving, tracking=memory)
+
+
+def make_cloud_update(robot, grid: VoxelGrid, *, capacity: int, margin: float = 0.02,
+                      tracking: ObstacleTracking | None = None):
+    """A real sensor's path into the world model: update(world, points [N, 3], joint_positions
+    [dof], time_s=0.0) -> world, where `points` is what the driver gives, in the robot base frame
+    (`cloud_from_points`: NaN / inf rows dropped, at most `capacity` points kept, bad shapes and
+    empty clouds refused), then `world_from_cloud` jitted once (the cloud is always [capacity]).
+    time_s: the frame's time [s] (needed to track moving obstacles: `tracking`)."""
+    from storm_jax.robot.robot import Robot
+
+    if not isinstance(robot, Robot):
+        raise TypeError(f"robot must be a Robot (load_robot(...)), got {type(robot).__name__}")
+    check_int("make_cloud_update capacity", capacity, 1)
+    update = jax.jit(lambda world, cloud, q, t: world_from_cloud(robot, grid, world, cloud, q, t, margin=margin,
+                                                                 tracking=tracking))
+
+    def cloud_update(world: WorldModel, points, joint_positions, time_s: float = 0.0) -> WorldModel:
+        if tuple(np.shape(joint_positions)) != (robot.chain.dof,):
+            raise ValueError(f"joint_positions must be [dof] = [{robot.chain.dof}], got shape "
+                             f"{tuple(np.shape(joint_positions))}")
+        time_s = check_finite("time_s", time_s)
+        return update(world, cloud_from_points(points, capacity), jnp.asarray(joint_positions, jnp.float32),
+                      jnp.asarray(time_s, jnp.float32))
+
+    return cloud_update
+
+
+__all__ = ["DepthCamera", "ObstacleTracking", "PointCloud", "TrackMemory", "advance_tracks", "check_tracked_world",
+           "cloud_from_points", "cloud_from_ranges", "empty_track_memory", "filter_robot_points", "frame_ratio",
+           "is_frame_step", "join_clouds", "make_cloud_update", "robot_point_mask", "track_moving",
+           "world_from_cloud"]

@@ -17,6 +17,7 @@ from storm_jax.costs.terms import (
 )
 from storm_jax.costs.obstacles import EndEffectorObstacleCost
 from storm_jax.costs.collision import (
+    MovingObstacleCost,
     SelfCollisionCost,
     VoxelCollisionCost,
     WorldCollisionCost,

@@ -6,6 +6,7 @@
     SelfCollisionCost(weight=5000, margin=0.02)       # weight * max(0, d + margin)
     WorldCollisionCost(weight=5000, margin=0.02, world=World(boxes=(Box(...),), table_height=0.0))   # static
     WorldCollisionCost()                              # reads MPCParams.world.primitives (a WorldModel)
+    MovingObstacleCost()                              # MPCParams.world.moving, where each step's time has it
     term.bind(robot)                                  # the robot's spheres (make_mpc binds every term)
 
 Sign convention (STORM's): a *self-distance* is positive when two spheres penetrate (by how much)
@@ -32,7 +33,7 @@ from storm_jax.robot.robot import Robot
 from storm_jax.robot.spheres import LinkSpheres, posed_sphere_groups, posed_sphere_planes, posed_spheres
 
 __all__ = [
-    "SelfCollisionCost", "StaticData", "VoxelCollisionCost", "WorldCollisionCost",
+    "MovingObstacleCost", "SelfCollisionCost", "StaticData", "VoxelCollisionCost", "WorldCollisionCost",
     "moving_spheres", "configuration_self_distance", "world_clearance",
     "self_distance", "self_distance_xyz",
 ]
@@ -322,3 +323,25 @@ class VoxelCollisionCost(LinkSphereCost):
         corners = cell_corners(sdf)
         return self.sphere_cost(rollout, chain,
                                 lambda x, y, z, radii: radii - query_sdf(sdf, jnp.stack([x, y, z], -1), corners))
+
+
+@dataclasses.dataclass(frozen=True)
+class MovingObstacleCost(LinkSphereCost):
+    """Link spheres against the world model's tracked moving obstacles (`MPCParams.world.moving`, a
+    storm_jax.world.MovingSpheres), each where its velocity has it at the rollout step's time:
+    step h is judged against centre + velocity * t_h, t_h = dt_0 + ... + dt_h (the time of the
+    state after step h). Same hinge as WorldCollisionCost. Add it beside the term of the static
+    world (voxel or primitives): those hold the obstacles where they were last seen, this one
+    where they will be. Costs nothing when the world model has no `moving`."""
+
+    name: ClassVar[str] = "moving_obstacle_collision"
+
+    def __call__(self, rollout: Rollout, params, world, chain) -> jnp.ndarray:
+        from storm_jax.world import moving_signed_distance
+
+        moving = None if world is None else world.moving
+        if moving is None:
+            return jnp.zeros(rollout.link_positions.shape[0], jnp.float32)
+        times = jnp.cumsum(jnp.asarray(rollout.dt, jnp.float32))
+        return self.sphere_cost(rollout, chain,
+                                lambda x, y, z, radii: radii - moving_signed_distance(moving, x, y, z, times))

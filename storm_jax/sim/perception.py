@@ -5,6 +5,7 @@ moving obstacle: `storm_jax.sim.plant.plant_sensors`) into the controller's worl
     scene = SceneConfig(cameras=(DepthCamera.looking_at(...),), moving_obstacle=MovingObstacle(...))
     plant = make_plant(robot, control_dt, scene)        # observes: "points", "point_valid", "obstacle_position"
     update = perception_update(robot.chain, grid, plant)   # the loop's world_update: cloud -> world.voxel_sdf
+    update = perception_update(robot.chain, grid, plant, tracking=ObstacleTracking())   # + world.moving
     update = learned_perception_update(robot.chain, net, plant)   # cloud -> world.scene_code (learned net)
     loop = make_closed_loop(controller, plant, config, world_update=update)
     log = loop.run(starts, goals, keys, world=make_world_model(voxel_sdf=grid.empty_sdf()))
@@ -18,22 +19,25 @@ from __future__ import annotations
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from storm_jax.perception import PointCloud, filter_robot_points, frame_ratio, is_frame_step
+from storm_jax.perception import (ObstacleTracking, PointCloud, advance_tracks, check_tracked_world,
+                                  filter_robot_points, frame_ratio, is_frame_step, world_from_cloud)
 from storm_jax.sim.plant import MjxPlant
 from storm_jax.sim.scene import SceneConfig
 from storm_jax.world.shapes import Box
 from storm_jax.world.model import WorldModel
-from storm_jax.world.voxel import VoxelGrid, voxel_sdf_from_cloud
+from storm_jax.world.voxel import VoxelGrid
 
 
-def _cloud_update(owner: str, chain, plant, margin, spheres_file, check_world, rebuild, rate_hz=None):
-    """A world_update that, on camera frames, calls rebuild(world, filtered cloud) -> world (the
-    observed cloud minus the robot's points at the measured joints) and keeps the world otherwise;
-    check_world(world) raises when the world model lacks what rebuild replaces. plant: the MJX
-    plant of a scene with cameras (the frame rate is theirs), or a `KinematicPlant` with `sensors`
-    that deliver a cloud at `rate_hz` (needed then: the plant cannot know it)."""
+def _cloud_update(owner: str, plant, margin, check_world, on_frame, between=None, rate_hz=None):
+    """A world_update that, on camera frames, calls on_frame(world, cloud, joint_positions, time)
+    -> world with the observed cloud (unfiltered) and keeps the world otherwise (or calls
+    between(world, time) -> world); check_world(world) raises when the world model lacks what
+    on_frame replaces. plant: the MJX plant of a scene with cameras (the frame rate is theirs),
+    or a `KinematicPlant` with `sensors` that deliver a cloud at `rate_hz` (needed then: the plant
+    cannot know it)."""
     from storm_jax.sim.kinematic import KinematicPlant
 
     if isinstance(plant, KinematicPlant) and plant.sensors is not None:
@@ -51,6 +55,7 @@ def _cloud_update(owner: str, chain, plant, margin, spheres_file, check_world, r
     if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
         raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
     control_dt = plant.control_dt
+    between = between or (lambda world, time: world)
 
     def update(step, state, world: WorldModel, observation) -> WorldModel:
         if observation is None or "points" not in observation:
@@ -58,37 +63,49 @@ def _cloud_update(owner: str, chain, plant, margin, spheres_file, check_world, r
         if not isinstance(world, WorldModel):
             raise TypeError(f"{owner} updates the controller's WorldModel, got {type(world).__name__}")
         check_world(world)
+        time = jnp.asarray(step, jnp.float32) * control_dt
 
-        def on_frame(world):
+        def frame(world):
             cloud = PointCloud(observation["points"], observation["point_valid"])
-            return rebuild(world, filter_robot_points(chain, state.joint_positions, cloud, margin, spheres_file))
+            return on_frame(world, cloud, state.joint_positions, time)
 
-        return jax.lax.cond(is_frame_step(step, rate, control_dt), on_frame, lambda world: world, world)
+        return jax.lax.cond(is_frame_step(step, rate, control_dt), frame, lambda world: between(world, time), world)
 
     return update
 
 
 def perception_update(chain, grid: VoxelGrid, plant, margin: float = 0.02, spheres_file=None, *,
-                      rate_hz: float | None = None):
+                      rate_hz: float | None = None, tracking: ObstacleTracking | None = None):
     """The closed loop's world_update for perception: on every camera frame, the observed cloud
-    minus the robot's own points (`filter_robot_points` at the measured joints, spheres inflated by
-    `margin` m) becomes the world model's `voxel_sdf` (`voxel_sdf_from_cloud` on `grid`); between
-    frames the last one stays. The world model must start with a `voxel_sdf` of that grid
-    (`make_world_model(voxel_sdf=grid.empty_sdf())`). Same shapes every step: the loop compiles once.
+    becomes the world model by `storm_jax.perception.world_from_cloud` (the one update a real
+    sensor's points take too): minus the robot's own points (spheres inflated by `margin` m at the
+    measured joints), the world model's `voxel_sdf` on `grid`; between frames the last one stays.
+    With `tracking` (an ObstacleTracking), the moving obstacle is also followed into
+    `world.moving` (a velocity from successive frames) and carried on along it every control step.
+    The world model must start with a `voxel_sdf` of that grid (`make_world_model(voxel_sdf=
+    grid.empty_sdf())`; with tracking also `moving=MovingSpheres.empty(), tracking=
+    empty_track_memory(grid)`). Same shapes every step: the loop compiles once.
 
     plant: the MJX plant of a scene with cameras (the frame rate is theirs), or a `KinematicPlant`
     with `sensors` that deliver a cloud at `rate_hz` (needed then: the plant cannot know it)."""
     if not isinstance(grid, VoxelGrid):
         raise TypeError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
+    if tracking is not None and not isinstance(tracking, ObstacleTracking):
+        raise TypeError(f"tracking must be an ObstacleTracking or None, got {type(tracking).__name__}")
 
     def check(world: WorldModel):
         if world.voxel_sdf is None or world.voxel_sdf.values.shape != grid.shape:
             raise ValueError(f"the world model needs a voxel_sdf of the grid's shape {grid.shape} to replace "
                              "(make_world_model(voxel_sdf=grid.empty_sdf()))")
+        if tracking is not None:
+            check_tracked_world(world, grid)
 
-    return _cloud_update("perception_update", chain, plant, margin, spheres_file, check,
-                         lambda world, cloud: world.replace(voxel_sdf=voxel_sdf_from_cloud(cloud.points, cloud.valid,
-                                                                                           grid)), rate_hz)
+    def on_frame(world, cloud, joint_positions, time):
+        return world_from_cloud(chain, grid, world, cloud, joint_positions, time, margin=margin,
+                                spheres_file=spheres_file, tracking=tracking)
+
+    return _cloud_update("perception_update", plant, margin, check, on_frame,
+                         advance_tracks if tracking is not None else None, rate_hz)
 
 
 def learned_perception_update(chain, net, plant, margin: float = 0.02, spheres_file=None, *,
@@ -111,8 +128,11 @@ def learned_perception_update(chain, net, plant, margin: float = 0.02, spheres_f
             raise ValueError(f"the world model needs a scene_code of this net ({expected}) to replace "
                              "(make_world_model(scene_code=net.empty_code()))")
 
-    return _cloud_update("learned_perception_update", chain, plant, margin, spheres_file, check,
-                         lambda world, cloud: world.replace(scene_code=net.encode(cloud.points, cloud.valid)), rate_hz)
+    def on_frame(world, cloud, joint_positions, time):
+        filtered = filter_robot_points(chain, joint_positions, cloud, margin, spheres_file)
+        return world.replace(scene_code=net.encode(filtered.points, filtered.valid))
+
+    return _cloud_update("learned_perception_update", plant, margin, check, on_frame, rate_hz=rate_hz)
 
 
 def tracked_obstacle_update(scene: SceneConfig):
