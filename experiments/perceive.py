@@ -51,12 +51,16 @@ import numpy as np
 
 from common import add_episode_arguments
 
-SCENE_NAMES = ("static", "crossing")
-# world-term margin per scene [m] (every world model): a moving obstacle needs the larger one
-MARGINS = {"static": 0.02, "crossing": 0.08}
-HOLD_SPREAD = np.array([0.03, 0.03, 0.03])  # crossing: held targets within +-3 cm of the start hand
-MODELS = ("primitives", "voxel", "learned")
-COST_NAMES = {"primitives": "world_collision", "voxel": "voxel_collision", "learned": "learned_scene_collision"}
+SCENE_NAMES = ("static", "crossing", "box_crossing")
+MOVING_SCENES = ("crossing", "box_crossing")
+# world-term margin per scene [m] (every world model): the moving scenes' 5 cm is the issue's
+# bound (8 cm was what the frozen voxel world needed, 2026-12-15)
+MARGINS = {"static": 0.02, "crossing": 0.05, "box_crossing": 0.05}
+HOLD_SPREAD = np.array([0.03, 0.03, 0.03])  # moving scenes: held targets within +-3 cm of the start hand
+MODELS = ("primitives", "voxel", "predicted", "learned")
+# the cost terms each world model switches on (the others are weighted 0 in its worlds)
+MODEL_TERMS = {"primitives": ("world_collision",), "voxel": ("voxel_collision",),
+               "predicted": ("voxel_collision", "moving_obstacle_collision"), "learned": ("learned_scene_collision",)}
 GRID = dict(origin=(-0.3, -0.8, 0.0), shape=(64, 72, 40), voxel_size=0.025)
 
 
@@ -74,6 +78,14 @@ def parse_args(argv=None):
     parser.add_argument("--margin", type=float, default=None,
                         help="the world terms' margin [m] in every scene (default: 0.02 static, 0.08 crossing)")
     parser.add_argument("--bench-calls", type=int, default=20, help="timed calls per bench row")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="seeds run side by side in one loop (goals and camera noise per seed; default: --seed)")
+    parser.add_argument("--cameras", type=int, default=2, choices=(1, 2), help="depth cameras in the scene")
+    parser.add_argument("--no-timings", action="store_true",
+                        help="the episodes only: no controller-step or perception timings, no cloud figure")
+    parser.add_argument("--update-bench", action="store_true",
+                        help="only time the perception update (cloud in -> world out, with tracking) and the "
+                             "controller step with the predicted world; writes DIR/update_bench.json")
     parser.add_argument("--no-progress", action="store_true")
     add_episode_arguments(parser, "perceive")
     parser.set_defaults(particles=200, horizon=20, iterations=2)
@@ -100,17 +112,18 @@ import jax.numpy as jnp  # noqa: E402
 import storm_jax as sj  # noqa: E402
 from storm_jax.bench.runner import mpc_overrides  # noqa: E402
 from storm_jax.bench.scenes import GOAL_CENTRE, GOAL_SPREAD  # noqa: E402
-from storm_jax.costs import VoxelCollisionCost, WorldCollisionCost  # noqa: E402
+from storm_jax.costs import MovingObstacleCost, VoxelCollisionCost, WorldCollisionCost  # noqa: E402
 from storm_jax.costs.collision import world_clearance  # noqa: E402
 from storm_jax.learned import LearnedSceneCollisionCost, LearnedSelfCollisionCost  # noqa: E402
 
 
 def cameras(args, noisy: bool = True):
-    """Two cameras 90 degrees apart looking at the workspace (30 Hz)."""
+    """Two cameras 90 degrees apart looking at the workspace (30 Hz; the first alone with --cameras 1)."""
     noise = dict(depth_noise_std=0.005, dropout=0.02) if noisy else {}
     target = (0.4, 0.2, 0.3)
     return (sj.DepthCamera.looking_at((1.5, -0.3, 1.0), target, width=args.width, height=args.height, **noise),
-            sj.DepthCamera.looking_at((0.3, 1.5, 1.0), target, width=args.width, height=args.height, **noise))
+            sj.DepthCamera.looking_at((0.3, 1.5, 1.0), target, width=args.width, height=args.height,
+                                      **noise))[:args.cameras]
 
 
 def scene_config(name: str, robot, args, noisy: bool = True):
@@ -121,13 +134,20 @@ def scene_config(name: str, robot, args, noisy: bool = True):
         world = World(boxes=(Box(center=(0.5, 0.05, 0.1), half_size=(0.08, 0.08, 0.1)),),
                       spheres=(Sphere(center=(0.3, -0.1, 0.45), radius=0.06),))
         return SceneConfig(obstacles=world, cameras=cameras(args, noisy))
-    # crossing: through the start pose's hand, perpendicular to the forearm, at hand height
     hand = np.asarray(sj.link_pose(robot.chain, robot.configuration("start"))[0], np.float64)
-    direction = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2.0)
-    start, end = hand - 0.35 * direction, hand + 0.35 * direction
-    start[2] = end[2] = hand[2] + 0.03
-    ball = MovingObstacle(shape=Sphere(center=tuple(start), radius=0.05), end=tuple(end), speed=0.15, start_time=0.5)
-    return SceneConfig(moving_obstacle=ball, cameras=cameras(args, noisy))
+    if name == "crossing":  # through the start pose's hand, perpendicular to the forearm, at hand height
+        direction = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2.0)
+        start, end = hand - 0.35 * direction, hand + 0.35 * direction
+        start[2] = end[2] = hand[2] + 0.03
+        ball = MovingObstacle(shape=Sphere(center=tuple(start), radius=0.05), end=tuple(end), speed=0.15, start_time=0.5)
+        return SceneConfig(moving_obstacle=ball, cameras=cameras(args, noisy))
+    # box_crossing: an 8 cm cube, faster (0.25 m/s), the other way across and a little lower
+    direction = np.array([1.0, -1.0, 0.0]) / np.sqrt(2.0)
+    start, end = hand - 0.4 * direction, hand + 0.4 * direction
+    start[2] = end[2] = hand[2] - 0.02
+    box = MovingObstacle(shape=Box(center=tuple(start), half_size=(0.04, 0.04, 0.04)), end=tuple(end), speed=0.25,
+                         start_time=0.3)
+    return SceneConfig(moving_obstacle=box, cameras=cameras(args, noisy))
 
 
 def goals_for(name: str, robot, count: int, seed: int):
@@ -136,7 +156,7 @@ def goals_for(name: str, robot, count: int, seed: int):
     quaternion = np.asarray(sj.matrix_to_quaternion(rotation), np.float64)
     quaternion /= np.linalg.norm(quaternion)
     rng = np.random.default_rng(seed)
-    if name == "crossing":  # hold a target near the start hand (the ball's path runs through the start hand)
+    if name in MOVING_SCENES:  # hold a target near the start hand (the obstacle's path runs through it)
         return [sj.make_goal(robot, np.asarray(position) + rng.uniform(-1, 1, 3) * HOLD_SPREAD, quaternion,
                              posture_near=start) for _ in range(count)]
     return [sj.make_goal(robot, GOAL_CENTRE + rng.uniform(-1, 1, 3) * GOAL_SPREAD, quaternion, posture_near=start)
@@ -145,9 +165,10 @@ def goals_for(name: str, robot, count: int, seed: int):
 
 def world_for(grid, scene, scene_code):
     """The controller's starting world model: the scene's primitives (the moving obstacle at its
-    start), an empty SDF of `grid` and `scene_code`, for the world updates to fill in."""
+    start), an empty SDF of `grid`, `scene_code` and an empty track, for the world updates to fill in."""
     return sj.make_world_model(primitives=scene.obstacle_world(moving=True).arrays(), voxel_sdf=grid.empty_sdf(),
-                               scene_code=scene_code)
+                               scene_code=scene_code, moving=sj.MovingSpheres.empty(1),
+                               tracking=sj.empty_track_memory(grid))
 
 
 def true_clearance(robot, scene, joint_positions, times):
@@ -160,8 +181,12 @@ def true_clearance(robot, scene, joint_positions, times):
         return np.asarray(jax.jit(lambda q: world_clearance(robot, base, q))(joint_positions))
     centres = jnp.asarray(moving_obstacle_path(scene, times), jnp.float32)
 
-    def one(q, centre):
-        return world_clearance(robot, base.replace(sphere_centres=base.sphere_centres.at[-1].set(centre)), q)
+    is_box = isinstance(scene.moving_obstacle.shape, sj.world.Box)
+
+    def one(q, centre):  # the moving obstacle is the last of its kind
+        moved = (base.replace(box_centres=base.box_centres.at[-1].set(centre)) if is_box
+                 else base.replace(sphere_centres=base.sphere_centres.at[-1].set(centre)))
+        return world_clearance(robot, moved, q)
 
     return np.asarray(jax.jit(jax.vmap(jax.vmap(one), in_axes=(0, None)))(joint_positions, centres))
 
@@ -331,6 +356,31 @@ def rerun_episode(robot, plant, grid, scene, log, world: int, goal, seed: int) -
     return episode
 
 
+def model_costs_for(margin: float) -> dict:
+    """{world model: its cost terms} at the world terms' margin."""
+    voxel = VoxelCollisionCost(margin=margin)
+    return {"primitives": (WorldCollisionCost(margin=margin),), "voxel": (voxel,),
+            "predicted": (voxel, MovingObstacleCost(margin=margin)), "learned": (LearnedSceneCollisionCost(margin=margin),)}
+
+
+def summary(metrics, success, clearance, rows) -> dict:
+    """The table's numbers of the worlds `rows` (an index array)."""
+    closest = clearance[rows].min(-1)
+    reached = metrics["reached"][rows]
+    contact = metrics["scene_contact_steps"][rows]
+    return {
+        "episodes": int(len(rows)),
+        "success_rate": float(success[rows].mean()),
+        "contact_episodes": int((contact > 0).sum()),
+        "min_clearance_m": float(closest.min()),
+        "median_min_clearance_m": float(np.median(closest)),
+        "scene_contact_steps_mean": float(contact.mean()),
+        "self_contact_steps_mean": float(metrics["self_contact_steps"][rows].mean()),
+        "median_time_to_reach_s": (float(np.median(metrics["time_to_reach"][rows][reached])) if reached.any() else None),
+        "median_final_position_error_m": float(np.median(metrics["final_position_error"][rows])),
+    }
+
+
 def run_scene(name, robot, args, grid, recorded) -> dict:
     from storm_jax.bench.runner import run_reporting
     from storm_jax.sim import LoopConfig, compose_updates, episode_metrics, learned_perception_update, make_closed_loop, \
@@ -341,41 +391,70 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
     config = sj.MPCConfig(**mpc_overrides(args))
     margin = MARGINS[name] if args.margin is None else args.margin
     models, net = args.models, sj.load_scene_collision_net()
-    model_costs = {"primitives": WorldCollisionCost(margin=margin), "voxel": VoxelCollisionCost(margin=margin),
-                   "learned": LearnedSceneCollisionCost(margin=margin)}
-    costs = (LearnedSelfCollisionCost(),) + tuple(model_costs[m] for m in models)
+    seeds = args.seeds or [args.seed]
+    model_costs = model_costs_for(margin)
+    terms = {term.name: term for model in models for term in model_costs[model]}
+    costs = (LearnedSelfCollisionCost(),) + tuple(terms.values())
     controller = sj.make_mpc(robot, config, sj.ReachTask(costs=sj.reach_costs() + costs))
     plant = make_plant(robot, config.control_dt, scene)
-    updates = ([perception_update(chain, grid, plant, spheres_file=robot.spheres_file)] if "voxel" in models else []) + \
+    tracking = sj.ObstacleTracking() if "predicted" in models else None
+    updates = ([perception_update(chain, grid, plant, spheres_file=robot.spheres_file, tracking=tracking)]
+               if {"voxel", "predicted"} & set(models) else []) + \
         ([learned_perception_update(chain, net, plant, spheres_file=robot.spheres_file)] if "learned" in models else [])
     if scene.moving_obstacle is not None:
         updates.insert(0, tracked_obstacle_update(scene))
     steps = int(round(args.duration / config.control_dt))
     loop = make_closed_loop(controller, plant, LoopConfig(num_steps=steps, log_top_paths=args.rerun),
                             world_update=compose_updates(*updates))
-    goals = goals_for(name, robot, args.episodes, args.seed)
     world = world_for(grid, scene, net.empty_code())
     episodes, count = args.episodes, len(models)
-    # worlds: the episodes with each world model in turn (the other models' terms weighted 0)
-    weights = [{COST_NAMES[other]: {"weight": 0.0} for other in models if other != model}
-               for model in models for _ in range(episodes)]
-    starts = np.repeat(robot.configuration("start")[None], count * episodes, 0)
-    keys = list(jax.random.split(jax.random.key(args.seed), episodes)) * count  # paired: the same key per episode
+    # worlds: model-major, then seed, then episode; the other models' terms weighted 0
+    goals = [goal for seed in seeds for goal in goals_for(name, robot, episodes, seed)]
+    keys = [key for seed in seeds for key in jax.random.split(jax.random.key(seed), episodes)]
+    weights = [{term: {"weight": 0.0} for term in terms if term not in MODEL_TERMS[model]}
+               for model in models for _ in goals]
+    starts = np.repeat(robot.configuration("start")[None], count * len(goals), 0)
     began = time.perf_counter()
-    log = run_reporting(loop, f"{name}: {count * episodes} worlds x {steps} steps", starts, goals * count, keys,
-                        weights=weights, world=world)
+    log = run_reporting(loop, f"{name}: {count * len(goals)} worlds x {steps} steps", starts, goals * count,
+                        keys * count, weights=weights, world=world)  # paired: the same goal and key per model
     loop_s = time.perf_counter() - began
     metrics = episode_metrics(log, chain)
     clearance = true_clearance(robot, scene, log.joint_positions, log.time)
-    timing_goal = goals[0]
-    timings = {model: step_times(robot, config, (LearnedSelfCollisionCost(), model_costs[model]), timing_goal, world,
-                                 args.bench_calls) for model in models}
+    if name in MOVING_SCENES:  # dodged: no scene contact (obstacle or floor), and back at the target at the end
+        from storm_jax.tasks.metrics import POSITION_TOLERANCE
+
+        success = (metrics["scene_contact_steps"] == 0) & (metrics["final_position_error"] <= POSITION_TOLERANCE)
+    else:
+        success = metrics["success"]
+    record = {"loop_wall_s": round(loop_s, 1), "steps": steps, "margin_m": margin, "seeds": seeds,
+              "worlds": count * len(goals), "models": {}, "by_seed": {str(seed): {} for seed in seeds}}
+    per_model = len(goals)
+    for index, model in enumerate(models):
+        rows = np.arange(index * per_model, (index + 1) * per_model)
+        record["models"][model] = summary(metrics, success, clearance, rows)
+        for position, seed in enumerate(seeds):
+            record["by_seed"][str(seed)][model] = summary(metrics, success, clearance,
+                                                          rows[position * episodes:(position + 1) * episodes])
+        record["models"][model]["episodes_detail"] = [
+            {"success": bool(success[r]), "min_clearance_m": float(clearance[r].min()),
+             "scene_contact_steps": int(metrics["scene_contact_steps"][r]),
+             "final_position_error_m": float(metrics["final_position_error"][r])} for r in rows]
+        if args.rerun:
+            recorded.append(rerun_episode(robot, plant, grid, scene, log, index * per_model, goals[0], args.seed))
+    if args.no_timings:
+        return record
     from storm_jax.bench.timing import time_calls
 
+    timings = {model: step_times(robot, config, (LearnedSelfCollisionCost(),) + model_costs[model], goals[0], world,
+                                 args.bench_calls) for model in models}
+    for model in models:
+        record["models"][model]["controller_step_ms"] = timings[model]["median_ms"]
+        record["models"][model]["controller_step_p90_ms"] = timings[model]["p90_ms"]
     perceive = perceive_function(robot, plant, grid)
     data = mjx_data_at(plant, robot.configuration("start"), 1.0)
     perception_timing = time_calls(lambda d, q, k: perceive(d, q, k)[2], [(data, jnp.asarray(robot.configuration("start")),
                                                                             jax.random.key(0))], args.bench_calls, 2)
+
     def encode(d, q, k):  # cast + self-filter + encode (the SDF left unused: XLA drops it)
         cloud = perceive(d, q, k)[1]
         return net.encode(cloud.points, cloud.valid)
@@ -383,38 +462,61 @@ def run_scene(name, robot, args, grid, recorded) -> dict:
     encode = jax.jit(encode)
     learned_timing = time_calls(encode, [(data, jnp.asarray(robot.configuration("start")), jax.random.key(0))],
                                 args.bench_calls, 2) if "learned" in models else {"median_ms": None}
-    if name == "crossing":  # dodged: no scene contact (ball or floor), and back at the target at the end
-        from storm_jax.tasks.metrics import POSITION_TOLERANCE
-
-        success = (metrics["scene_contact_steps"] == 0) & (metrics["final_position_error"] <= POSITION_TOLERANCE)
-    else:
-        success = metrics["success"]
-    record = {"loop_wall_s": round(loop_s, 1), "steps": steps, "margin_m": margin,
-              "perception_update_ms": perception_timing["median_ms"],
-              "learned_perception_update_ms": learned_timing["median_ms"], "models": {}}
-    for index, model in enumerate(models):
-        rows = slice(index * episodes, (index + 1) * episodes)
-        closest = clearance[rows].min(-1)
-        reached = metrics["reached"][rows]
-        record["models"][model] = {
-            "success_rate": float(success[rows].mean()),
-            "contact_episodes": int((metrics["scene_contact_steps"][rows] > 0).sum()),
-            "min_clearance_m": float(closest.min()),
-            "median_min_clearance_m": float(np.median(closest)),
-            "scene_contact_steps_mean": float(metrics["scene_contact_steps"][rows].mean()),
-            "self_contact_steps_mean": float(metrics["self_contact_steps"][rows].mean()),
-            "median_time_to_reach_s": (float(np.median(metrics["time_to_reach"][rows][reached])) if reached.any() else None),
-            "median_final_position_error_m": float(np.median(metrics["final_position_error"][rows])),
-            "controller_step_ms": timings[model]["median_ms"],
-            "controller_step_p90_ms": timings[model]["p90_ms"],
-            "episodes": [{"success": bool(s), "min_clearance_m": float(c), "scene_contact_steps": int(k),
-                          "final_position_error_m": float(e)}
-                         for s, c, k, e in zip(success[rows], closest, metrics["scene_contact_steps"][rows],
-                                               metrics["final_position_error"][rows])],
-        }
-        if args.rerun:
-            recorded.append(rerun_episode(robot, plant, grid, scene, log, index * episodes, goals[0], args.seed))
+    record.update(perception_update_ms=perception_timing["median_ms"],
+                  learned_perception_update_ms=learned_timing["median_ms"])
     return record
+
+
+def update_bench(args, robot) -> dict:
+    """The perception update on its own, jitted, one world: (a) a cloud in -> the world out
+    (`world_from_cloud` with tracking: self-filter, SDF on the experiment's grid, tracker), for
+    one and two 48 x 36 cameras' clouds (the user's point-cloud path runs this); (b) the MJX ray
+    cast of the crossing scene's cameras + (a); (c) the controller step with the predicted world
+    (voxel + moving terms) and (b) + (c): the per-step compute of the closed loop on this device,
+    against the 20 ms of a 50 Hz loop."""
+    from storm_jax.bench.runner import run_metadata, write_json
+    from storm_jax.bench.timing import time_calls
+    from storm_jax.sim import camera_cloud, make_plant
+    from storm_jax.world import VoxelGrid
+
+    grid = VoxelGrid(**GRID)
+    tracking = sj.ObstacleTracking()
+    q = jnp.asarray(robot.configuration("start"), jnp.float32)
+    world = world_for(grid, scene_config("crossing", robot, args, noisy=False), sj.load_scene_collision_net().empty_code())
+    update = jax.jit(lambda w, c, t: sj.world_from_cloud(robot, grid, w, c, q, t, tracking=tracking))
+    rows = []
+    config = sj.MPCConfig(**mpc_overrides(args))
+    for count in (1, 2):
+        args.cameras = count
+        scene = scene_config("crossing", robot, args)
+        plant = make_plant(robot, config.control_dt, scene)
+        data = mjx_data_at(plant, robot.configuration("start"), 1.5)
+        cloud = jax.jit(lambda d, k, plant=plant: camera_cloud(plant, d, k))(data, jax.random.key(0))
+        timing = time_calls(update, [(world, cloud, jnp.float32(1.5))], args.bench_calls, warmup=2)
+        rows.append(dict(what="cloud -> world (filter + SDF + tracker)", cameras=count, points=int(cloud.valid.size),
+                         median_ms=timing["median_ms"], p90_ms=timing["p90_ms"], compile_s=timing["compile_s"]))
+        cast_update = jax.jit(lambda d, k, w, plant=plant: update(w, camera_cloud(plant, d, k), jnp.float32(1.5)))
+        timing = time_calls(cast_update, [(data, jax.random.key(0), world)], args.bench_calls, warmup=2)
+        rows.append(dict(what="ray cast + cloud -> world", cameras=count, points=int(cloud.valid.size),
+                         median_ms=timing["median_ms"], p90_ms=timing["p90_ms"], compile_s=timing["compile_s"]))
+        if count == 1:
+            one_camera = timing["median_ms"]
+    goal = goals_for("crossing", robot, 1, args.seed)[0]
+    step = step_times(robot, config, (LearnedSelfCollisionCost(),) + model_costs_for(0.05)["predicted"], goal, world,
+                      args.bench_calls)
+    rows.append(dict(what="controller step (voxel + moving terms)", particles=args.particles, horizon=args.horizon,
+                     iterations=args.iterations, median_ms=step["median_ms"], p90_ms=step["p90_ms"],
+                     compile_s=step["compile_s"]))
+    rows.append(dict(what="one 48x36 camera: cast + update + controller step (per 50 Hz step, 20 ms budget)",
+                     cameras=1, median_ms=one_camera + step["median_ms"]))
+    for row in rows:
+        print(f"{row['what']}{' x' + str(row['cameras']) if 'cameras' in row else ''}: {row['median_ms']:.3f} ms median",
+              flush=True)
+    result = {"metadata": run_metadata(), "device": str(jax.devices()[0].device_kind), "grid": GRID, "rows": rows}
+    args.output.mkdir(parents=True, exist_ok=True)
+    write_json(args.output / "update_bench.json", result)
+    print(f"wrote {args.output / 'update_bench.json'} (device: {result['device']})")
+    return result
 
 
 def main(argv=None) -> int:
@@ -427,36 +529,47 @@ def main(argv=None) -> int:
     if args.sdf:
         sdf_bench(args, robot)
         return 0
+    if args.update_bench:
+        update_bench(args, robot)
+        return 0
     grid = VoxelGrid(**GRID)
     began = time.perf_counter()
     results = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, "grid": GRID,
                "metadata": run_metadata(), "scenes": {}}
     print(f"{len(args.scenes)} scene(s) x {len(args.models)} world models x {args.episodes} episode(s) of {args.duration:g} s, "
-          f"{args.particles} particles x {args.horizon} steps x {args.iterations} iterations, 2 cameras "
+          f"{args.particles} particles x {args.horizon} steps x {args.iterations} iterations, {args.cameras} camera(s) "
           f"{args.width}x{args.height} at 30 Hz, SDF grid {GRID['shape']} x {GRID['voxel_size']} m", flush=True)
     recorded, rows = [], []
     for name in args.scenes:
         record = run_scene(name, robot, args, grid, recorded)
         results["scenes"][name] = record
-        for model, values in record["models"].items():
-            perception = {"voxel": record["perception_update_ms"], "learned": record["learned_perception_update_ms"]}
-            rows.append({"scene": name, "model": model, **values, "perception_ms": perception.get(model)})
+        perception = {"voxel": record.get("perception_update_ms"), "predicted": record.get("perception_update_ms"),
+                      "learned": record.get("learned_perception_update_ms")}
+        for seed, models in record["by_seed"].items():
+            for model, values in models.items():
+                rows.append({"scene": name, "seed": seed, "model": model, **values,
+                             "controller_step_ms": record["models"][model].get("controller_step_ms"),
+                             "perception_ms": perception.get(model)})
     args.output.mkdir(parents=True, exist_ok=True)
-    results["cloud_sdf"] = cloud_figure(args.output / "cloud_sdf.png", robot, args, grid)
+    written = [args.output / "results.json"]
+    if not args.no_timings:
+        results["cloud_sdf"] = cloud_figure(args.output / "cloud_sdf.png", robot, args, grid)
+        written.append(args.output / "cloud_sdf.png")
     results["wall_time_s"] = round(time.perf_counter() - began, 1)
     write_json(args.output / "results.json", results)
     for row in rows:
         row["min_clearance_cm"] = 100 * row["min_clearance_m"]
-        row["success_percent"] = 100 * row["success_rate"]
-    print(format_table(rows, [("scene", "scene", ""), ("model", "world model", ""), ("success_percent", "success %", ".0f"),
+        row["success_count"] = f"{round(row['success_rate'] * row['episodes'])}/{row['episodes']}"
+        row["time_to_reach"] = row["median_time_to_reach_s"]
+    print(format_table(rows, [("scene", "scene", ""), ("seed", "seed", ""), ("model", "world model", ""),
+                              ("success_count", "success", ""), ("contact_episodes", "episodes with contact", "d"),
                               ("min_clearance_cm", "min clearance cm", "+.1f"),
-                              ("contact_episodes", "episodes with contact", "d"),
-                              ("scene_contact_steps_mean", "contact steps", ".1f"),
+                              ("time_to_reach", "time to goal s", ".2f"),
                               ("controller_step_ms", "step ms", ".1f"), ("perception_ms", "perception ms", ".1f")]))
-    cloud = results["cloud_sdf"]
-    print(f"static scene SDF vs true distances (free space within 0.2 m of an obstacle): median "
-          f"{100 * cloud['sdf_error_median_m']:.1f} cm, p95 {100 * cloud['sdf_error_p95_m']:.1f} cm")
-    written = [args.output / "results.json", args.output / "cloud_sdf.png"]
+    if "cloud_sdf" in results:
+        cloud = results["cloud_sdf"]
+        print(f"static scene SDF vs true distances (free space within 0.2 m of an obstacle): median "
+              f"{100 * cloud['sdf_error_median_m']:.1f} cm, p95 {100 * cloud['sdf_error_p95_m']:.1f} cm")
     if args.rerun:
         written.append(record_rerun(args.output / "episodes.rrd", robot, recorded, 0.02))
     print(f"wrote {', '.join(str(p) for p in written)} ({results['wall_time_s']:.0f} s)")

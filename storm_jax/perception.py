@@ -290,27 +290,28 @@ def cloud_from_points(points, capacity: int) -> PointCloud:
 class ObstacleTracking:
     """How `track_moving` tells moving points from static ones and follows one moving obstacle
     (static config). A voxel's occupancy is averaged over frames (time constant `time_constant`
-    s); a point is a candidate when neither its voxel nor one of the 26 around it has an average
-    of `static_level` or more (what stood still for a while, or flickers beside something that
-    does, is static: the voxel SDF holds it), when it lies `min_height` m or more above the floor
-    z = 0 and farther than `arm_margin` m from the robot's spheres. The candidates within `gate` m
-    of the track's predicted sphere (all of them before a track exists) are its measurement when
-    there are `min_points` or more: their centroid corrects the alpha-beta filter (gains `alpha`,
-    `beta`), their spread (largest distance to the centroid, plus half a voxel) the radius
-    (at most `max_radius`); speeds above `max_speed` m/s are clipped. A track without a
-    measurement coasts on its velocity for `coast_time` s, then is dropped."""
+    s); a point is a candidate when its voxel's average is below `static_level` (what stood still
+    for a while is static: the voxel SDF holds it; what was there on the first frame too), when it
+    lies `min_height` m or more above the floor z = 0 and farther than `arm_margin` m from the
+    robot's spheres. The candidates within `gate` m of the track's predicted sphere (before a
+    track exists: of the candidates' coordinate-wise median, so that a few stray points do not
+    pull it) are its measurement when there are `min_points` or more and their spread (largest
+    distance to their centroid, plus half a voxel) is at most `max_radius`: the centroid corrects
+    the alpha-beta filter (gains `alpha`, `beta`), the spread the radius; speeds above
+    `max_speed` m/s are clipped. A track without a measurement coasts on its velocity for
+    `coast_time` s (the obstacle near the arm is hidden by `arm_margin`), then is dropped."""
 
-    time_constant: float = 1.0
+    time_constant: float = 0.5
     static_level: float = 0.5
     min_height: float = 0.03
-    arm_margin: float = 0.06
+    arm_margin: float = 0.04
     gate: float = 0.15
     min_points: int = 6
     alpha: float = 0.5
-    beta: float = 0.2
+    beta: float = 0.1
     max_radius: float = 0.25
     max_speed: float = 2.0
-    coast_time: float = 0.3
+    coast_time: float = 1.0
 
     def __post_init__(self):
         for name in ("time_constant", "static_level", "gate", "max_radius", "max_speed", "coast_time"):
@@ -372,7 +373,7 @@ def track_moving(tracking: ObstacleTracking, grid: VoxelGrid, moving: MovingSphe
     time_s = jnp.asarray(time_s, jnp.float32)
     occupied = occupancy_from_cloud(points, cloud.valid, grid).astype(jnp.float32)
     previous = jnp.where(memory.started, memory.occupancy, occupied)  # the first frame is the static scene
-    static = jax.lax.reduce_window(previous, -jnp.inf, jax.lax.max, (3, 3, 3), (1, 1, 1), "SAME") >= tracking.static_level
+    static = previous >= tracking.static_level
     index = jnp.round((points - jnp.asarray(grid.origin, jnp.float32)) / grid.voxel_size).astype(jnp.int32)
     inside = jnp.all((index >= 0) & (index < jnp.asarray(grid.shape, jnp.int32)), axis=-1)
     at = jnp.clip(index, 0, jnp.asarray(grid.shape, jnp.int32) - 1)
@@ -380,19 +381,21 @@ def track_moving(tracking: ObstacleTracking, grid: VoxelGrid, moving: MovingSphe
                  & (points[:, 2] >= tracking.min_height))
     active = moving.active[0] & memory.started
     predicted = moving.centres[0] + moving.velocities[0] * (time_s - memory.estimate_time)
-    reach = tracking.gate + moving.radii[0]
-    gated = candidate & (~active | (((points - predicted) ** 2).sum(-1) <= reach ** 2))
+    median = jnp.nanmedian(jnp.where(candidate[:, None], points, jnp.nan), axis=0)
+    reference = jnp.where(active, predicted, jnp.nan_to_num(median))
+    reach = tracking.gate + jnp.where(active, moving.radii[0], 0.0)
+    gated = candidate & (((points - reference) ** 2).sum(-1) <= reach ** 2)
     count = gated.sum()
     centroid = (points * gated[:, None]).sum(0) / jnp.maximum(count, 1)
     spread = jnp.sqrt(jnp.where(gated, ((points - centroid) ** 2).sum(-1), 0.0).max()) + 0.5 * grid.voxel_size
-    measured = count >= tracking.min_points
+    measured = (count >= tracking.min_points) & (spread <= tracking.max_radius)
     frame_dt = jnp.maximum(time_s - memory.estimate_time, 1e-3)
     residual = centroid - predicted
     velocity = moving.velocities[0] + tracking.beta / frame_dt * residual
     speed = jnp.linalg.norm(velocity)
     velocity = velocity * jnp.minimum(1.0, tracking.max_speed / jnp.maximum(speed, 1e-9))
     corrected = predicted + tracking.alpha * residual
-    radius = jnp.minimum(jnp.where(active, 0.5 * (moving.radii[0] + spread), spread), tracking.max_radius)
+    radius = jnp.where(active, 0.5 * (moving.radii[0] + spread), spread)
     kept = active & (time_s - memory.last_seen <= tracking.coast_time)
     centre = jnp.where(measured, jnp.where(active, corrected, centroid), predicted)
     velocity = jnp.where(measured, jnp.where(active, velocity, 0.0), moving.velocities[0])
