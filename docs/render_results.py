@@ -366,6 +366,11 @@ def obstacles(name: str, data: dict) -> list[str]:
 
 
 def perceive(name: str, data: dict) -> list[str]:
+    if "rows" in data and "device" in data:  # the perception update bench (--update-bench)
+        columns = [column("what", "what"), column("cameras", "cameras"), column("points", "points"),
+                   column("particles", "particles"), column("horizon", "horizon"), column("iterations", "iterations"),
+                   column("median [ms]", "median_ms"), column("p90 [ms]", "p90_ms"), column("compile [s]", "compile_s")]
+        return [f"Device: {data['device']}.", ""] + table(data["rows"], columns)
     if "rows" in data:   # the SDF / ray-cast bench
         columns = [column("what", "what"), column("grid", "grid"), column("points", "points"),
                    column("resolution", "resolution"), column("geoms", "geoms"),
@@ -381,6 +386,8 @@ def perceive(name: str, data: dict) -> list[str]:
                             "refine_steps", "margin", "seed"))
     if line:
         lines += [line, ""]
+    if any("by_seed" in record for record in data["scenes"].values()):
+        return lines + perceive_by_seed(data)
     rows = []
     for scene, record in data["scenes"].items():
         for model, result in record["models"].items():
@@ -409,6 +416,25 @@ def perceive(name: str, data: dict) -> list[str]:
                       f"{number(sdf['cloud_size'])} cloud points kept, {number(sdf['robot_points_removed'])} "
                       "on the robot removed)."]
     return lines
+
+
+def perceive_by_seed(data: dict) -> list[str]:
+    """The moving-obstacle table (perceive.py --seeds): a row per scene, seed and world model."""
+    rows = []
+    for scene, record in data["scenes"].items():
+        for seed, models in record["by_seed"].items():
+            for model, result in models.items():
+                rows.append(dict(scene=scene, seed=seed, model=model, margin=record.get("margin_m"), **result))
+    columns = [column("scene", "scene"), column("seed", "seed"), column("world model", "model"),
+               column("margin [cm]", "margin", centi),
+               column("success", lambda r: f"{round(r['success_rate'] * r['episodes'])}/{r['episodes']}", str),
+               column("episodes with contact", "contact_episodes"),
+               column("contact steps, mean", "scene_contact_steps_mean"),
+               column("min clearance [cm]", "min_clearance_m", centi),
+               column("median min clearance [cm]", "median_min_clearance_m", centi),
+               column("median time to goal [s]", "median_time_to_reach_s"),
+               column("median final error [cm]", "median_final_position_error_m", centi)]
+    return table(rows, columns)
 
 
 def scene_collision_training(name: str, data: dict) -> list[str]:

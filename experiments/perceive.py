@@ -1,37 +1,44 @@
 """Perception in the loop: the controller's world from the true primitives vs from a voxel SDF
-rebuilt from two simulated depth cameras, in the same closed-loop MJX scenes.
+rebuilt from simulated depth cameras (frozen, or with the moving obstacle tracked and predicted
+over the horizon) vs the learned scene-collision checker, in the same closed-loop MJX scenes.
 
 Scenes (robot base frame; the floor z = 0 is in every world model):
-  static:   a 20 cm block under the hand's way from the start pose to goals at y < -0.3 and a
-            ball beside it: a way over and past them exists within the horizon (the block is
-            below the hand's height, the ball off the straight line);
-  crossing: a 5 cm ball on a scripted path (0.15 m/s, from 0.5 s) straight through the held
-            hand while the arm holds a target a few cm from its start pose (one per episode);
-            the controller sees it only through the cameras. The way out: the arm can step
-            aside (the ball is slow next to the arm's speed and acceleration limits); the world
-            terms' margin is 8 cm in this scene (2 cm in static; `--margin`) so that the arm
-            starts moving while the ball is still ~0.5 s away (the rollouts assume the world
-            stands still): with 6 cm the voxel world let the ball touch the arm in 2 and 4 of
-            20 episodes (seeds 0, 9001), with 8 cm in none (2026-12-15).
+  static:       a 20 cm block under the hand's way from the start pose to goals at y < -0.3 and
+                a ball beside it: a way over and past them exists within the horizon;
+  crossing:     a 5 cm ball on a scripted path (0.15 m/s, from 0.5 s) straight through the held
+                hand while the arm holds a target a few cm from its start pose (one per episode);
+  box_crossing: an 8 cm cube at 0.25 m/s (from 0.3 s) the other way across the held hand, 2 cm
+                lower.
+The controller sees the obstacles only through the cameras (except the primitives model). The
+world terms' margin is 5 cm in the moving scenes (2 cm in static; `--margin`); 8 cm was what the
+frozen voxel world needed (2026-12-15: with 6 cm the ball touched the arm in 2 and 4 of 20
+episodes, seeds 0 and 9001).
 
-World models, both in one compiled loop per scene (switched per world by runtime weights):
-  primitives: `WorldCollisionCost` on the exact shapes, the moving ball moved every control step
-              to where it is (no delay, no noise: the reference);
-  voxel:      `VoxelCollisionCost` on the SDF that `voxel_sdf_from_cloud` rebuilds at the cameras'
-              30 Hz from their cloud (5 mm depth noise, 2 % dropout) minus the robot's own points;
+World models, all in one compiled loop per scene (switched per world by runtime weights):
+  primitives: `WorldCollisionCost` on the exact shapes, the moving obstacle moved every control
+              step to where it is (no delay, no noise: the reference; frozen over the horizon);
+  voxel:      `VoxelCollisionCost` on the SDF that `world_from_cloud` rebuilds at the cameras'
+              30 Hz from their cloud (5 mm depth noise, 2 % dropout) minus the robot's own points
+              (perceived, frozen);
+  predicted:  the same SDF plus `MovingObstacleCost` on the tracked obstacle (`ObstacleTracking`:
+              a velocity from successive frames), judged where it will be at each rollout step
+              (perceived, predicted);
   learned:    `LearnedSceneCollisionCost` on the scene code that the learned scene-collision net
               (storm_jax.learned, experiments/train_scene_collision.py) encodes from the same cloud.
-All add the learned self-collision term to the reacher's. Per scene and model: success (static:
-reached and held to the end; crossing: no MJX scene contact (the ball or the floor) in the whole
-episode and back within 1 cm of the target at the end, after the ball has passed), min clearance
-of the link spheres to the obstacles (true geometry, floor excluded; < 0: penetration), steps with MJX contact (floor included), and the controller's step
-time and the perception update's time measured on their own (jitted, one world).
+All add the learned self-collision term to the reacher's. Per scene, seed and model: success
+(static: reached and held to the end; moving scenes: no MJX scene contact (the obstacle or the
+floor) in the whole episode and back within 1 cm of the target at the end), episodes with
+contact, min clearance of the link spheres to the obstacles (true geometry, floor excluded; < 0:
+penetration), median time to goal; without --no-timings also the controller's step time and the
+perception update's time measured on their own (jitted, one world).
 
 Writes DIR/results.json, DIR/cloud_sdf.png (the static scene's cloud and an SDF slice next to the
 true distances) and, with --rerun, DIR/episodes.rrd (episode 0 of each scene and model: the cloud
 re-rendered from the logged joints with the same cameras, the robot spheres, the top rollouts).
 
-    python experiments/perceive.py                                     # 2 scenes x 3 models x 3 episodes
+    python experiments/perceive.py                                     # 3 scenes x 4 models x 3 episodes
+    python experiments/perceive.py --scenes crossing box_crossing --episodes 20 --seeds 0 9001 --refine-steps 0 --no-timings
+    python experiments/perceive.py --update-bench                      # the perception update alone, timed
     python experiments/perceive.py --scenes crossing --episodes 1 --duration 1 --particles 32 --horizon 8
     python experiments/perceive.py --sdf                               # SDF rebuild / ray-cast bench only
 
@@ -80,6 +87,8 @@ def parse_args(argv=None):
     parser.add_argument("--bench-calls", type=int, default=20, help="timed calls per bench row")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="seeds run side by side in one loop (goals and camera noise per seed; default: --seed)")
+    parser.add_argument("--voxel-size", type=float, default=GRID["voxel_size"],
+                        help="the SDF grid's voxel [m] (the grid covers the same box)")
     parser.add_argument("--cameras", type=int, default=2, choices=(1, 2), help="depth cameras in the scene")
     parser.add_argument("--no-timings", action="store_true",
                         help="the episodes only: no controller-step or perception timings, no cloud figure")
@@ -115,6 +124,16 @@ from storm_jax.bench.scenes import GOAL_CENTRE, GOAL_SPREAD  # noqa: E402
 from storm_jax.costs import MovingObstacleCost, VoxelCollisionCost, WorldCollisionCost  # noqa: E402
 from storm_jax.costs.collision import world_clearance  # noqa: E402
 from storm_jax.learned import LearnedSceneCollisionCost, LearnedSelfCollisionCost  # noqa: E402
+
+
+def grid_of(args):
+    """The experiment's SDF grid (the box of GRID) at --voxel-size, and its dict for the record."""
+    from storm_jax.world import VoxelGrid
+
+    extent = np.asarray(GRID["shape"]) * GRID["voxel_size"]
+    shape = tuple(int(n) for n in np.round(extent / args.voxel_size).astype(int))
+    fields = dict(origin=GRID["origin"], shape=shape, voxel_size=args.voxel_size)
+    return VoxelGrid(**fields), fields
 
 
 def cameras(args, noisy: bool = True):
@@ -473,13 +492,12 @@ def update_bench(args, robot) -> dict:
     one and two 48 x 36 cameras' clouds (the user's point-cloud path runs this); (b) the MJX ray
     cast of the crossing scene's cameras + (a); (c) the controller step with the predicted world
     (voxel + moving terms) and (b) + (c): the per-step compute of the closed loop on this device,
-    against the 20 ms of a 50 Hz loop."""
+    against the 20 ms of a 50 Hz loop (on the CPU only)."""
     from storm_jax.bench.runner import run_metadata, write_json
     from storm_jax.bench.timing import time_calls
     from storm_jax.sim import camera_cloud, make_plant
-    from storm_jax.world import VoxelGrid
 
-    grid = VoxelGrid(**GRID)
+    grid, grid_fields = grid_of(args)
     tracking = sj.ObstacleTracking()
     q = jnp.asarray(robot.configuration("start"), jnp.float32)
     world = world_for(grid, scene_config("crossing", robot, args, noisy=False), sj.load_scene_collision_net().empty_code())
@@ -501,18 +519,20 @@ def update_bench(args, robot) -> dict:
                          median_ms=timing["median_ms"], p90_ms=timing["p90_ms"], compile_s=timing["compile_s"]))
         if count == 1:
             one_camera = timing["median_ms"]
-    goal = goals_for("crossing", robot, 1, args.seed)[0]
-    step = step_times(robot, config, (LearnedSelfCollisionCost(),) + model_costs_for(0.05)["predicted"], goal, world,
-                      args.bench_calls)
-    rows.append(dict(what="controller step (voxel + moving terms)", particles=args.particles, horizon=args.horizon,
-                     iterations=args.iterations, median_ms=step["median_ms"], p90_ms=step["p90_ms"],
-                     compile_s=step["compile_s"]))
-    rows.append(dict(what="one 48x36 camera: cast + update + controller step (per 50 Hz step, 20 ms budget)",
-                     cameras=1, median_ms=one_camera + step["median_ms"]))
+    if jax.default_backend() == "cpu":  # the CPU loop's budget; on a GPU the update alone is asked for
+        goal = goals_for("crossing", robot, 1, args.seed)[0]
+        step = step_times(robot, config, (LearnedSelfCollisionCost(),) + model_costs_for(0.05)["predicted"], goal,
+                          world, args.bench_calls)
+        rows.append(dict(what="controller step (voxel + moving terms)", particles=args.particles, horizon=args.horizon,
+                         iterations=args.iterations, median_ms=step["median_ms"], p90_ms=step["p90_ms"],
+                         compile_s=step["compile_s"]))
+        rows.append(dict(what="one camera: cast + update + controller step (per 50 Hz step, 20 ms budget)",
+                         cameras=1, median_ms=one_camera + step["median_ms"]))
     for row in rows:
         print(f"{row['what']}{' x' + str(row['cameras']) if 'cameras' in row else ''}: {row['median_ms']:.3f} ms median",
               flush=True)
-    result = {"metadata": run_metadata(), "device": str(jax.devices()[0].device_kind), "grid": GRID, "rows": rows}
+    result = {"metadata": run_metadata(), "device": str(jax.devices()[0].device_kind), "grid": grid_fields,
+              "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, "rows": rows}
     args.output.mkdir(parents=True, exist_ok=True)
     write_json(args.output / "update_bench.json", result)
     print(f"wrote {args.output / 'update_bench.json'} (device: {result['device']})")
@@ -523,7 +543,6 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from common import record_rerun
     from storm_jax.bench.runner import format_table, run_metadata, write_json
-    from storm_jax.world import VoxelGrid
 
     robot = sj.load_robot("franka_panda")
     if args.sdf:
@@ -532,13 +551,13 @@ def main(argv=None) -> int:
     if args.update_bench:
         update_bench(args, robot)
         return 0
-    grid = VoxelGrid(**GRID)
+    grid, grid_fields = grid_of(args)
     began = time.perf_counter()
-    results = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, "grid": GRID,
+    results = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}, "grid": grid_fields,
                "metadata": run_metadata(), "scenes": {}}
     print(f"{len(args.scenes)} scene(s) x {len(args.models)} world models x {args.episodes} episode(s) of {args.duration:g} s, "
           f"{args.particles} particles x {args.horizon} steps x {args.iterations} iterations, {args.cameras} camera(s) "
-          f"{args.width}x{args.height} at 30 Hz, SDF grid {GRID['shape']} x {GRID['voxel_size']} m", flush=True)
+          f"{args.width}x{args.height} at 30 Hz, SDF grid {grid.shape} x {grid.voxel_size} m", flush=True)
     recorded, rows = [], []
     for name in args.scenes:
         record = run_scene(name, robot, args, grid, recorded)
