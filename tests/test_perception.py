@@ -369,13 +369,14 @@ def test_closed_loop_rebuilds_the_world_model_at_the_camera_rate(robot):
     controller = sj.make_mpc(robot, sj.MPCConfig(num_particles=16, horizon=5, iterations=1), task)
     update = sim.compose_updates(sim.tracked_obstacle_update(scene),
                                  sim.perception_update(chain, GRID, plant, spheres_file=robot.spheres_file,
-                                                       rate_hz=camera.rate_hz))
+                                                       rate_hz=camera.rate_hz, tracking=sj.ObstacleTracking()))
     # the log keeps the world model the controller used at each step
     loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=steps, log_world=True), world_update=update)
     start = np.asarray(robot.configuration("start"), np.float32)
     position, rotation = sj.link_pose(chain, start)
     goal = sj.make_goal(chain, np.asarray(position) + [0.0, -0.1, 0.0], np.asarray(sj.matrix_to_quaternion(rotation)))
-    world = sj.make_world_model(primitives=scene.obstacle_world(moving=True).arrays(), voxel_sdf=GRID.empty_sdf())
+    world = sj.make_world_model(primitives=scene.obstacle_world(moving=True).arrays(), voxel_sdf=GRID.empty_sdf(),
+                                moving=sj.MovingSpheres.empty(1), tracking=sj.empty_track_memory(GRID))
     loop.run(start[None], [goal], 0, world=world)
     log = loop.run(start[None] + 0.01, [goal], 1, world=world)  # other data: the same compiled loop
     assert loop.simulate._cache_size() == 1
@@ -383,6 +384,13 @@ def test_closed_loop_rebuilds_the_world_model_at_the_camera_rate(robot):
     frames = np.asarray(jax.vmap(lambda k: is_frame_step(k, camera.rate_hz, dt))(jnp.arange(steps)))
     changed = np.r_[True, [not np.array_equal(sdf[k], sdf[k - 1]) for k in range(1, steps)]]
     np.testing.assert_array_equal(changed, frames)
+    # the tracked obstacle: refers to each step's time, carried on along its velocity between frames
+    moving, memory = log.world.moving, log.world.tracking
+    np.testing.assert_allclose(np.asarray(memory.estimate_time[0]), np.arange(steps) * dt, atol=1e-6)
+    for step in np.flatnonzero(~frames):
+        np.testing.assert_allclose(moving.centres[0, step], moving.centres[0, step - 1]
+                                   + dt * moving.velocities[0, step - 1], atol=1e-6)
+        np.testing.assert_array_equal(moving.velocities[0, step], moving.velocities[0, step - 1])
     # the joints each step measured: the previous step's result (the start at step 0)
     measured = np.concatenate([start[None] + 0.01, log.joint_positions[0][:-1]], 0)
     ball = sim.moving_obstacle_path(scene, np.arange(steps) * dt)
