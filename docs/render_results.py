@@ -383,7 +383,7 @@ def perceive(name: str, data: dict) -> list[str]:
         lines += [data["note"], ""]
     args = data.get("args") or {}
     line = args_line(args, ("scenes", "models", "episodes", "duration", "particles", "horizon", "iterations",
-                            "refine_steps", "margin", "seed"))
+                            "refine_steps", "margin", "seed", "seeds", "cameras", "voxel_size"))
     if line:
         lines += [line, ""]
     if any("by_seed" in record for record in data["scenes"].values()):
