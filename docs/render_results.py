@@ -370,7 +370,8 @@ def perceive(name: str, data: dict) -> list[str]:
         columns = [column("what", "what"), column("cameras", "cameras"), column("points", "points"),
                    column("particles", "particles"), column("horizon", "horizon"), column("iterations", "iterations"),
                    column("median [ms]", "median_ms"), column("p90 [ms]", "p90_ms"), column("compile [s]", "compile_s")]
-        return [f"Device: {data['device']}.", ""] + table(data["rows"], columns)
+        note = [data["note"], ""] if data.get("note") else []
+        return note + [f"Device: {data['device']}.", ""] + table(data["rows"], columns)
     if "rows" in data:   # the SDF / ray-cast bench
         columns = [column("what", "what"), column("grid", "grid"), column("points", "points"),
                    column("resolution", "resolution"), column("geoms", "geoms"),
