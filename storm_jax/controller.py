@@ -62,6 +62,7 @@ from storm_jax.sampling import make_noise_bank, sample_noise
 from storm_jax.tasks.base import TERMINAL_PREFIX, Task, concrete
 from storm_jax.tasks.reach import ReachTask
 from storm_jax.types import JointState
+from storm_jax.validation import finite_in_float32
 from storm_jax.world.model import WorldModel, check_world_model
 
 @struct.dataclass
@@ -69,7 +70,9 @@ class MPCParams:
     """What one step carries to the next (all data: none of it recompiles when it changes).
 
     policy: the Gaussian policy (mean [horizon, dof], covariance [dof]); task_params: the task's
-    parameter pytree (for ReachTask a Goal); world: the WorldModel the collision terms read
+    parameter pytree (for ReachTask a Goal); task_state: what the task carries beside them
+    (`Task.init_state`; ReachTask: its tracked posture [dof]); a caller who replaces
+    task_params keeps it; world: the WorldModel the collision terms read
     (obstacle primitives, a voxel SDF, a learned scene code; empty: WorldModel()); key: the PRNG
     key; command: the JointState the
     previous step issued (after `init`: the initial state); the step plans from it blended with the
@@ -81,6 +84,7 @@ class MPCParams:
 
     policy: GaussianPolicy
     task_params: Any
+    task_state: Any
     world: WorldModel
     key: jax.Array
     command: JointState
@@ -117,15 +121,22 @@ def make_state(joint_positions, joint_velocities=None, joint_accelerations=None,
     """A JointState from positions [dof] (velocities and accelerations default to zero), float32.
 
     The three vectors must have one shape; with `robot` (a Robot or a KinematicChain) the state
-    is also checked against it as `controller.step` would (dof, finite values, limits).
+    is also checked against it as `controller.step` would (dof, finite values, limits). Real
+    numbers only: a complex, boolean or non-numeric array is a TypeError.
     """
-    q = jnp.asarray(joint_positions, jnp.float32)
+    def real(name, value):
+        dtype = np.asarray(value).dtype if concrete(value) else jnp.asarray(value).dtype
+        if not (np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)) or dtype == np.bool_:
+            raise TypeError(f"{name} must hold real numbers (float or int), got dtype {dtype}")
+        return jnp.asarray(value, jnp.float32)
+
+    q = real("joint_positions", joint_positions)
     if q.ndim != 1:
         raise ValueError(f"joint_positions must be one joint vector [dof], got shape {q.shape} (stack states with "
                          "stack_problems)")
     zeros = jnp.zeros_like(q)
-    qd = zeros if joint_velocities is None else jnp.asarray(joint_velocities, jnp.float32)
-    qdd = zeros if joint_accelerations is None else jnp.asarray(joint_accelerations, jnp.float32)
+    qd = zeros if joint_velocities is None else real("joint_velocities", joint_velocities)
+    qdd = zeros if joint_accelerations is None else real("joint_accelerations", joint_accelerations)
     for name, value in (("joint_velocities", qd), ("joint_accelerations", qdd)):
         if value.shape != q.shape:
             raise ValueError(f"{name} must have the shape of joint_positions {q.shape}, got {value.shape}")
@@ -224,6 +235,9 @@ def check_state(chain: KinematicChain, state, tolerance: float = 0.02) -> JointS
     q = check_joint_vector(chain, state.joint_positions, "state.joint_positions")
     qd = check_joint_vector(chain, state.joint_velocities, "state.joint_velocities")
     qdd = check_joint_vector(chain, state.joint_accelerations, "state.joint_accelerations")
+    for name, value in (("joint_positions", q), ("joint_velocities", qd), ("joint_accelerations", qdd)):
+        if concrete(value) and not np.all(np.isfinite(np.asarray(value))):  # finite in float64, inf in float32
+            raise ValueError(f"state.{name} overflows float32 (|value| > 3.4e38): {np.asarray(value)}")
     if concrete(q):
         lower, upper = np.asarray(chain.lower_limits), np.asarray(chain.upper_limits)
         values = np.asarray(q)
@@ -266,7 +280,7 @@ def check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, A
             if concrete(value):
                 array = np.asarray(value)
                 if array.shape != () or not np.issubdtype(array.dtype, np.number) or not (
-                        np.isfinite(array) and array >= 0):
+                        finite_in_float32(array) and array >= 0):
                     raise ValueError(f"weights[{name!r}][{field!r}] must be a finite number >= 0, got {value!r}")
             elif jnp.shape(value) != ():
                 raise ValueError(f"weights[{name!r}][{field!r}] must be a scalar, got shape {jnp.shape(value)}")
@@ -274,7 +288,7 @@ def check_weight_values(task: Task, weights: dict, temperature) -> tuple[dict, A
         checked[name] = values
     if temperature is not None and concrete(temperature):
         array = np.asarray(temperature)
-        if array.shape != () or not (np.isfinite(array) and array > 0):
+        if array.shape != () or not (finite_in_float32(array) and array > 0):
             raise ValueError(f"temperature must be a finite number > 0, got {temperature!r}")
     return checked, (None if temperature is None else jnp.asarray(temperature, jnp.float32))
 
@@ -380,8 +394,13 @@ def make_setup(robot: Robot, config: MPCConfig, task: Task) -> MPCSetup:
 
 def start_state(setup: MPCSetup, measured: JointState, last: JointState) -> JointState:
     """The state the step plans from: the last command [dof] each corrected toward the measurement
-    [dof] by MPCConfig.feedback_position / feedback_velocity (the measured accelerations as they are)."""
+    [dof] by MPCConfig.feedback_position / feedback_velocity (the measured accelerations as they are).
+
+    A non-finite measured entry (a driver's NaN or inf) is replaced by the last command's: the step
+    plans as if that joint were where it was commanded to be, so no NaN reaches a command (the
+    checked `step` rejects such a state before tracing instead)."""
     config = setup.config
+    measured = JointState(*(jnp.where(jnp.isfinite(m), m, c) for m, c in zip(measured, last)))
     q = last.joint_positions + config.feedback_position * (measured.joint_positions - last.joint_positions)
     qd = last.joint_velocities + config.feedback_velocity * (measured.joint_velocities - last.joint_velocities)
     return JointState(q, qd, measured.joint_accelerations)
@@ -614,10 +633,16 @@ def mpc_step(setup: MPCSetup, state: JointState, params: MPCParams):
     """One control step, unchecked (traceable): (state [dof] each, params) -> (JointState,
     MPCParams, StepInfo). `make_mpc` jits it with the setup bound."""
     state = start_state(setup, traced_inputs(state, params, MPCParams), params.command)
+    carried_task_params = params.task_params
+    # the task's view of its parameters for this step (e.g. ReachTask's tracked posture)
+    task_params, task_state = setup.task.step_params(params.task_params, params.task_state, state.joint_positions,
+                                                        setup.chain)
+    params = params.replace(task_params=task_params, task_state=task_state)
     policy, key, controls, totals = optimise(setup, state, params)
     if setup.config.refine.enabled:
         policy = refine(setup, state, policy, params)
-    return step_outputs(setup, state, policy, key, controls, totals, params)
+    command, carried, info = step_outputs(setup, state, policy, key, controls, totals, params)
+    return command, carried.replace(task_params=carried_task_params), info
 
 
 # ---------------------------------------------------------------------------------------------
@@ -659,7 +684,8 @@ def init_params(setup: MPCSetup, state, task_params, key, weights: dict | None =
                             covariance=jnp.full((setup.dof,), config.initial_covariance, jnp.float32))
     # the command is a copy: params sharing a buffer with the state could not be donated with it
     command = JointState(*(jnp.array(x, copy=True) for x in state))
-    params = MPCParams(policy=policy, task_params=task_params, world=world, key=key, command=command,
+    task_state = task.init_state(task_params, state.joint_positions, chain)
+    params = MPCParams(policy=policy, task_params=task_params, task_state=task_state, world=world, key=key, command=command,
                        weights=default_weights(task), temperature=jnp.asarray(config.beta, jnp.float32))
     return with_weights(task, params, weights, temperature)
 
@@ -675,6 +701,7 @@ def check_inputs(setup: MPCSetup, state, params: MPCParams):
                             world=check_world_model(params.world))
     if params.policy.mean.shape != shape:
         raise ValueError(f"params.policy.mean must have shape {shape}, got {params.policy.mean.shape}")
+    check_task_state(setup, params)
     if not isinstance(params.command, JointState):
         raise TypeError("params.command must be the JointState of the last step (use the params init returns)")
     expected = {name: set(term.weight_fields()) for name, term in task.weighted_terms().items()}
@@ -682,6 +709,19 @@ def check_inputs(setup: MPCSetup, state, params: MPCParams):
         raise ValueError("params.weights must hold every active term's weights (use init / with_weights)")
     check_weight_values(task, params.weights, params.temperature)
     return state, params
+
+
+def check_task_state(setup: MPCSetup, params: MPCParams, batch: tuple = ()) -> None:
+    """params.task_state has the structure and shapes the task's init_state gives (with a leading
+    `batch` shape)."""
+    expected = jax.eval_shape(lambda p: setup.task.init_state(p, jnp.zeros(setup.dof, jnp.float32), setup.chain),
+                              jax.tree.map(lambda x: x[(0,) * len(batch)], params.task_params) if batch
+                              else params.task_params)
+    shapes = lambda tree: jax.tree.map(lambda x: tuple(np.shape(x)), tree)  # noqa: E731
+    want = jax.tree.map(lambda x: batch + tuple(x.shape), expected)
+    if jax.tree.structure(params.task_state) != jax.tree.structure(expected) or shapes(params.task_state) != want:
+        raise ValueError(f"params.task_state must be what init gives ({want}), got {shapes(params.task_state)}: "
+                         "replace task_params, keep the task_state")
 
 
 def check_batch_inputs(setup: MPCSetup, states, params: MPCParams):
@@ -696,6 +736,7 @@ def check_batch_inputs(setup: MPCSetup, states, params: MPCParams):
     if params.policy.mean.shape[1:] != (setup.horizon, setup.dof):
         raise ValueError(f"params.policy.mean must have shape [B, {setup.horizon}, {setup.dof}], "
                          f"got {params.policy.mean.shape}")
+    check_task_state(setup, params, (batch,))
     return JointState(*states), params
 
 
