@@ -275,6 +275,86 @@ def test_a_goal_set_from_another_thread_takes_effect(server, arm, fr3, controlle
         assert held > 0.07 and error() < 0.02
 
 
+# franky-sim simulates no error state: its robot state's error flags are constants (always clear),
+# its automatic error recovery always succeeds, and its move replies are never "aborted by reflex".
+# What it does do is run franky's own (client-side, as on hardware) trajectory generator, which
+# aborts the motion when a target is beyond the arm's limits: lowering the arm's dynamics factor
+# under a running bridge (its checks still at the old limits) makes the arm refuse the next
+# waypoint, the closest real error the simulated arm raises. The bridge recovers from it as from a
+# reflex (recover_from_errors, the controller restarted from the measured joints).
+
+
+def lower_the_arm_limits_at(step: int, restore_after_reflexes: int | None):
+    """on_period: at `step` the arm's dynamics factor drops to 0.02 (its trajectory generator then
+    refuses the bridge's waypoints); restored to 1 once the bridge has counted
+    `restore_after_reflexes` reflexes (None: never)."""
+
+    def on_period(bridge):
+        stats = bridge.statistics()
+        if stats["steps"] == step:
+            bridge.connect().relative_dynamics_factor = 0.02
+        elif restore_after_reflexes is not None and stats["reflexes"] >= restore_after_reflexes:
+            bridge.connect().relative_dynamics_factor = 1.0
+
+    return on_period
+
+
+def recording_init(controller):
+    """The controller with its init recording the states it starts from."""
+    states = []
+
+    def init(state, *args, **kwargs):
+        states.append(state)
+        return controller.init(state, *args, **kwargs)
+
+    return controller._replace(init=init), states
+
+
+def test_an_aborted_motion_is_recovered_and_the_goal_reached(server, arm, fr3, controller):
+    spied, starts = recording_init(controller)
+    bridge = FrankaBridge(spied, fr3, None, BridgeConfig(host=server, **PATIENT),
+                          on_period=lower_the_arm_limits_at(25, restore_after_reflexes=1), arm=arm)
+    target, goal = near_goal(fr3, bridge, (0.0, -0.08, -0.05))
+    bridge.set_goal(goal)
+    try:
+        with bridge:
+            bridge.start()
+            error = lambda: distance(fr3, bridge, target)  # noqa: E731
+            run_until(bridge, lambda: bridge.statistics()["reflexes"] > 0 and error() < 0.015, max_steps=1000)
+            stats = bridge.statistics()
+            assert stats["reflexes"] == 1 and stats["recoveries"] == 1, stats
+            assert error() < 0.015 and stats["status"] == "running", stats
+    finally:
+        arm.relative_dynamics_factor = 1.0
+    stats = bridge.statistics()
+    assert stats["status"] == "stopped" and stats["stopped_cleanly"] and stats["limit_rejections"] == 0
+    reflex = stats["last_reflex"]
+    assert reflex["step"] > 25 and "Motion planner failed" in reflex["error"]
+    # restarted where the arm was then: the measured joints, not the start nor the plan
+    assert len(starts) == 2
+    restarted = np.asarray(starts[1].joint_positions)
+    np.testing.assert_allclose(restarted, reflex["joint_positions"], atol=1e-6)
+    assert np.linalg.norm(restarted - np.asarray(starts[0].joint_positions)) > 1e-3
+
+
+def test_recovery_gives_up_after_max_recoveries(server, arm, fr3, controller):
+    bridge = FrankaBridge(controller, fr3, None, BridgeConfig(host=server, max_recoveries=2, **PATIENT),
+                          on_period=lower_the_arm_limits_at(10, restore_after_reflexes=None), arm=arm)
+    _, goal = near_goal(fr3, bridge, (0.0, 0.08, -0.05))
+    bridge.set_goal(goal)
+    try:
+        bridge.start()
+        bridge.wait(30.0)
+        stats = bridge.statistics()
+        assert stats["status"] == "recovery_failed" and stats["reflexes"] == 3 and stats["recoveries"] == 2, stats
+        with pytest.raises(BridgeError, match="Motion planner failed"):
+            bridge.close()
+    finally:
+        arm.relative_dynamics_factor = 1.0
+        bridge.close(raise_error=False)
+    assert bridge.statistics()["stopped_cleanly"] and at_rest(bridge)
+
+
 @pytest.mark.slow
 def test_the_arm_as_a_plant_in_the_jitted_closed_loop(server, arm, fr3, controller):
     """FrankaPlant in make_closed_loop: the arm moves to the start, then the loop runs 100 periods

@@ -15,8 +15,9 @@ period's end, or a joint velocity). A step that ends after its period's deadline
 (its command was planned for a time already past): the miss is counted, the plan is shifted by the
 periods that went by, and the loop continues at the next tick. A watchdog thread brings the arm to
 a smooth stop (franky's stop motion, under the arm's own limits) when no command has gone out for
-`watchdog_s`; the loop then ends. A reflex (the arm's own collision or limit errors) is counted,
-cleared with `recover_from_errors` and the controller restarted from the measured state.
+`watchdog_s`; the loop then ends. A reflex (the arm's own collision or limit errors) or a motion
+the arm aborted (`aborted_motion`) is counted, cleared with `recover_from_errors` and the
+controller restarted from the measured state.
 
 franky is imported when a bridge connects, never by `import storm_jax`.
 """
@@ -219,6 +220,17 @@ def commanded_rest(arm, timeout_s: float, tolerance: float = 1e-3) -> bool:
     return False
 
 
+def aborted_motion(error: BaseException) -> bool:
+    """Whether an exception from franky's `move` is the arm ending our motion, which the bridge
+    recovers from: libfranka's ControlException (a reflex aborts the motion with it) or franky's
+    trajectory generator refusing a target ("Motion planner failed": a plain RuntimeError in
+    franky 2.0), e.g. when the arm's limits were lowered under the bridge. Anything else (a lost
+    connection, a wrong argument) ends the loop."""
+    franky = import_franky()
+    return isinstance(error, franky.ControlException) or (
+        type(error) is RuntimeError and str(error).startswith("Motion planner failed"))
+
+
 def connect_arm(config: BridgeConfig):
     """A franky.Robot at config.host with the config's dynamics factor, its errors cleared (a clear
     BridgeError within connect_timeout_s when nothing answers)."""
@@ -314,6 +326,7 @@ class FrankaBridge:
                             watchdog_stops=0, limit_rejections=0, goal_updates=0)
         self._latency = {name: LatencyLog() for name in ("read", "step", "send", "cycle", "period")}
         self._measured: JointState | None = None
+        self._last_reflex: dict | None = None
         self._started_at = None
         self._stopped_cleanly = None
 
@@ -422,6 +435,8 @@ class FrankaBridge:
             "latency": {name: log.summary() for name, log in self._latency.items()},
             "joint_positions": None if measured is None else np.asarray(measured.joint_positions).tolist(),
             "error": None if self._error is None else repr(self._error),
+            # the last reflex: {step, error, joint_positions (measured, the controller restarted there)}
+            "last_reflex": self._last_reflex,
             "stopped_cleanly": self._stopped_cleanly,
             # the arm's clock over the monotonic one from start() to close(): 1 on a real arm; a
             # simulator that cannot keep up runs slower (known after close())
@@ -490,8 +505,11 @@ class FrankaBridge:
                 return
 
     def _recover(self, franky_error: Exception | None) -> bool:
-        """A reflex: counted, cleared, the controller restarted from the measured state."""
+        """A reflex (or an aborted motion): counted, cleared, the controller restarted from the
+        measured state; False (status recovery_failed) after max_recoveries."""
         self._counts["reflexes"] += 1
+        self._last_reflex = {"step": self._counts["steps"], "error": None if franky_error is None else repr(franky_error),
+                             "joint_positions": None}
         if self._counts["recoveries"] >= self.config.max_recoveries:
             self._status = "recovery_failed"
             self._error = franky_error or BridgeError("the arm reported errors more often than max_recoveries")
@@ -504,6 +522,7 @@ class FrankaBridge:
             goal = self._goal
         self._params = self.controller.init(make_state(measured.joint_positions, measured.joint_velocities), goal,
                                             self._params.key)
+        self._last_reflex["joint_positions"] = np.asarray(measured.joint_positions).tolist()
         self._previous_acceleration = np.zeros(7)
         return True
 
@@ -561,8 +580,8 @@ class FrankaBridge:
                         break
                     try:
                         arm.move(command_motion(self.config, command, deadline - time.monotonic()), asynchronous=True)
-                    except Exception as error:  # franky's ControlException / CommandException
-                        if not arm.has_errors:
+                    except Exception as error:  # the last motion's error comes out of the next move
+                        if not (aborted_motion(error) or arm.has_errors):
                             raise
                         send_error = error
                     else:
