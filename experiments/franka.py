@@ -13,7 +13,9 @@ control_hz, steps, deadline_misses, step_ms {p50, p90, p99, max}, the per-stage 
 {reached, t_reach_s, final_position_error_m}, tracking_error_m {median, p90}, reflexes,
 stopped_cleanly, and the configuration. --measurement FILE also writes the numbers there (the
 docs' loop statistics: experiments/measurements/). A goal counts as reached when the tool-centre
-point comes within --reach-tolerance of it.
+point comes within --reach-tolerance of it. --rerun FILE.rrd also writes a rerun recording
+(`record_run`, after the arm has stopped): the measured arm and tool-centre path, the commands
+sent, the plan of each period, the goals, the distance to the goal and the loop's latencies.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ def parse_args(argv=None):
     parser.add_argument("--server-timeout", type=float, default=60.0, help="seconds for franky-sim to start")
     parser.add_argument("--output", type=Path, default=Path("runs/franka"))
     parser.add_argument("--measurement", type=Path, help="also write the numbers to this JSON file")
+    parser.add_argument("--rerun", type=Path, metavar="FILE.rrd", help="also write a rerun recording of the run")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--verbose", action="store_true", help="print the tracking samples")
     args = parser.parse_args(argv)
@@ -87,6 +90,93 @@ def percentiles(values, names=(("median", 50), ("p90", 90))) -> dict:
 
     values = np.asarray(values, float)
     return {name: (float(np.percentile(values, q)) if values.size else None) for name, q in names}
+
+
+class PeriodRecorder:
+    """The bridge's on_period callback behind --rerun: each period the time, the joints just
+    measured, the command sent last and the controller's mean controls (references only: nothing is
+    computed on the loop's clock). `goals` [(time, position [3])] is filled by whoever sets goals."""
+
+    def __init__(self):
+        self.times, self.measured, self.commands, self.plans, self.goals = [], [], [], [], []
+
+    def __call__(self, bridge) -> None:
+        self.times.append(time.monotonic())
+        self.measured.append(bridge.last_measurement)
+        self.commands.append(bridge.last_command)
+        self.plans.append(bridge.planned_controls)
+
+    def goal(self, position) -> None:
+        self.goals.append((time.monotonic(), [float(x) for x in position]))
+
+
+def record_run(path: Path, robot, setup, recorder: PeriodRecorder, latencies: dict) -> Path:
+    """Writes the rerun recording of a bridge run (rerun is imported here only). On the timeline
+    "time" [s]: `arm/links` (the measured link origins), `arm/tcp`, `arm/commanded_tcp` (where the
+    command sent last puts the tool-centre point), `plan/tcp` (the period's mean controls rolled out
+    from the measured joints), `goal`, `error/tcp_to_goal_m`; static `tcp_path` and
+    `commanded_path`; `latency/<stage>_ms` on the timelines "step" (read, step), "command" (send,
+    cycle) and "period" (period). setup: the controller's MPCSetup (controller.setup)."""
+    try:
+        import rerun as rr
+    except ImportError as missing:
+        raise ImportError("--rerun needs rerun-sdk: pip install 'storm_jax[experiments]'") from missing
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from storm_jax.controller import rollout
+    from storm_jax.robot.kinematics import forward_kinematics
+    from storm_jax.types import JointState
+
+    if not recorder.times:
+        raise ValueError("the recorder saw no period: nothing to record")
+    chain, ee = robot.chain, robot.chain.end_effector
+    q = np.stack([np.asarray(m.joint_positions, np.float32) for m in recorder.measured])  # [n, dof]
+    qd = np.stack([np.asarray(m.joint_velocities, np.float32) for m in recorder.measured])
+    sent = np.array([c is not None for c in recorder.commands])
+    commanded = np.stack([np.asarray(c.joint_positions if c is not None else m.joint_positions, np.float32)
+                          for c, m in zip(recorder.commands, recorder.measured)])
+    links_of = jax.jit(jax.vmap(lambda x: forward_kinematics(chain, x).positions))
+    links, commanded_links = np.asarray(links_of(q)), np.asarray(links_of(commanded))  # [n, links, 3]
+    planned = jax.jit(jax.vmap(lambda x, v, u: rollout(setup, JointState(x, v, jnp.zeros_like(x)), u).ee_positions))
+    plan_tcp = np.asarray(planned(q, qd, jnp.stack(recorder.plans)))  # [n, horizon, 3]
+    times = np.asarray(recorder.times) - recorder.times[0]
+    goal_times = np.asarray([t for t, _ in recorder.goals]) - recorder.times[0]
+    goal_positions = np.asarray([g for _, g in recorder.goals], float).reshape(-1, 3)
+    # the goal in force at each period (NaN before the first one was recorded)
+    current = np.searchsorted(goal_times, times, side="right") - 1
+    error = np.where(current >= 0, np.linalg.norm(links[:, ee] - goal_positions[np.maximum(current, 0)], axis=-1)
+                     if len(goal_positions) else np.nan, np.nan)
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    recording = rr.RecordingStream("storm_jax_franka")
+    recording.save(str(path))
+    recording.log("tcp_path", rr.LineStrips3D([links[:, ee]], colors=[20, 20, 20]), static=True)
+    if sent.any():
+        recording.log("commanded_path", rr.LineStrips3D([commanded_links[sent, ee]], colors=[40, 120, 255]),
+                      static=True)
+    for index, t in enumerate(times):
+        recording.set_time("time", duration=float(t))
+        recording.log("arm/links", rr.LineStrips3D([links[index]], colors=[150, 150, 160]))
+        recording.log("arm/tcp", rr.Points3D(links[index, ee][None], radii=0.01, colors=[20, 20, 20]))
+        if sent[index]:
+            recording.log("arm/commanded_tcp", rr.Points3D(commanded_links[index, ee][None], radii=0.008,
+                                                           colors=[40, 120, 255]))
+        recording.log("plan/tcp", rr.LineStrips3D([plan_tcp[index]], colors=[60, 200, 60]))
+        if np.isfinite(error[index]):
+            recording.log("error/tcp_to_goal_m", rr.Scalars([float(error[index])]))
+    for t, position in zip(goal_times, goal_positions):
+        recording.set_time("time", duration=float(max(t, 0.0)))
+        recording.log("goal", rr.Points3D(position[None], radii=0.015, colors=[230, 60, 60]))
+    timelines = {"read": "step", "step": "step", "send": "command", "cycle": "command", "period": "period"}
+    for stage, values in latencies.items():
+        for index, value in enumerate(values):
+            recording.set_time(timelines.get(stage, stage), sequence=index)
+            recording.log(f"latency/{stage}_ms", rr.Scalars([float(value)]))
+    recording.flush()
+    return path
 
 
 def main(argv=None) -> int:
@@ -128,14 +218,21 @@ def run(args, host: str) -> int:
 
     goal_for = lambda position, near: sj.make_goal(robot, position, DOWN, posture_near=near)  # noqa: E731
 
-    bridge = FrankaBridge(controller, robot, None, config, key=jax.random.key(args.seed), arm=arm)
+    recorder = PeriodRecorder() if args.rerun else None
+    bridge = FrankaBridge(controller, robot, None, config, key=jax.random.key(args.seed), on_period=recorder, arm=arm)
+
+    def set_goal(goal, position):
+        bridge.set_goal(goal)
+        if recorder is not None:
+            recorder.goal(position)
+
     bridge.connect()
 
     franky = import_franky()
     arm.move(franky.JointMotion(franky.JointState(np.asarray(robot.configuration("ready"), float))))
     ready = np.asarray(bridge.measured_state().joint_positions, np.float32)
     goals = [goal_for(position, ready) for position in GOAL_POSITIONS]
-    bridge.set_goal(goals[0])
+    set_goal(goals[0], GOAL_POSITIONS[0])
     print(f"connected to {host}; compiling the step ({args.particles} particles x {args.horizon})", flush=True)
     started = time.monotonic()
     results_goals = []
@@ -145,7 +242,7 @@ def run(args, host: str) -> int:
         print(f"started in {time.monotonic() - started:.1f} s", flush=True)
         for index, (position, goal) in enumerate(zip(GOAL_POSITIONS, goals)):
             if index:
-                bridge.set_goal(goal)
+                set_goal(goal, position)
             begin, t_reach, error = time.monotonic(), None, math.inf
             while time.monotonic() - begin < args.goal_time and bridge.running:
                 bridge.wait(SAMPLE_S)
@@ -162,7 +259,7 @@ def run(args, host: str) -> int:
         circle = lambda t: np.asarray(TRACK_CENTRE) + TRACK_RADIUS * np.array(  # noqa: E731
             [0.0, math.sin(2 * math.pi * TRACK_HZ * t), 1 - math.cos(2 * math.pi * TRACK_HZ * t)])
         first = goal_for(circle(0.0), np.asarray(bridge.last_measurement.joint_positions))
-        bridge.set_goal(first)
+        set_goal(first, circle(0.0))
         begin = time.monotonic()
         while time.monotonic() - begin < args.goal_time and bridge.running:
             bridge.wait(SAMPLE_S)
@@ -171,7 +268,7 @@ def run(args, host: str) -> int:
         begin = time.monotonic()
         while time.monotonic() - begin < args.track_time and bridge.running:
             target = circle(time.monotonic() - begin)
-            bridge.set_goal(sj.make_goal(robot, target, DOWN))
+            set_goal(sj.make_goal(robot, target, DOWN), target)
             bridge.wait(SAMPLE_S)
             tracking_errors.append(float(np.linalg.norm(tcp() - circle(time.monotonic() - begin))))
             if args.verbose:
@@ -210,6 +307,8 @@ def run(args, host: str) -> int:
     if args.measurement is not None:
         args.measurement.parent.mkdir(parents=True, exist_ok=True)
         args.measurement.write_text(text)
+    if recorder is not None:
+        print(f"wrote {record_run(args.rerun, robot, controller.setup, recorder, bridge.latencies())}")
     print(f"steps {results['steps']}, deadline misses {results['deadline_misses']}, step p50/p99/max "
           f"{step['p50_ms']:.1f}/{step['p99_ms']:.1f}/{step['max_ms']:.1f} ms, tracking median "
           f"{results['tracking_error_m']['median']}, reflexes {results['reflexes']}, stopped cleanly "

@@ -14,6 +14,8 @@ import sys
 import threading
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parent.parent
+
 import jax
 import numpy as np
 import pytest
@@ -146,7 +148,7 @@ def test_the_docs_example_runs(server):
     import gc
     import re
 
-    text = (Path(__file__).resolve().parent.parent / "docs" / "franka.md").read_text()
+    text = (ROOT / "docs" / "franka.md").read_text()
     block = re.search(r"^```python\n(.*?)^```", text, re.S | re.M)
     assert block is not None, "docs/franka.md lost its example"
     namespace = {}
@@ -204,10 +206,24 @@ def at_rest(bridge: FrankaBridge, polls: int = 100) -> bool:
     return False
 
 
-def test_a_goal_is_reached(server, arm, fr3, controller):
-    bridge = FrankaBridge(controller, fr3, None, BridgeConfig(host=server, **PATIENT), arm=arm)
+def franka_experiment():
+    """experiments/franka.py as a module (its imports are light: jax and storm_jax load in run())."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("franka_experiment", ROOT / "experiments" / "franka.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_goal_is_reached(server, arm, fr3, controller, tmp_path):
+    """... and the run's rerun recording (experiments/franka.py --rerun) is written from it."""
+    experiment = franka_experiment()
+    recorder = experiment.PeriodRecorder()
+    bridge = FrankaBridge(controller, fr3, None, BridgeConfig(host=server, **PATIENT), on_period=recorder, arm=arm)
     target, goal = near_goal(fr3, bridge, (0.0, 0.08, -0.05))
     bridge.set_goal(goal)
+    recorder.goal(target)
     with bridge:
         bridge.start()
         error = lambda: distance(fr3, bridge, target)  # noqa: E731
@@ -216,6 +232,10 @@ def test_a_goal_is_reached(server, arm, fr3, controller):
     stats = bridge.statistics()
     assert stats["status"] == "stopped" and stats["stopped_cleanly"] and stats["reflexes"] == 0
     assert stats["sent"] > 0 and stats["limit_rejections"] == 0
+    assert len(recorder.times) == stats["steps"]  # one sample a step
+    pytest.importorskip("rerun", reason="rerun-sdk is not installed (the [experiments] extra)")
+    path = experiment.record_run(tmp_path / "run.rrd", fr3, controller.setup, recorder, bridge.latencies())
+    assert path.stat().st_size > 10_000
 
 
 def test_a_stalled_step_triggers_the_watchdog(server, arm, fr3, controller):

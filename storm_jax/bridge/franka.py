@@ -154,9 +154,13 @@ class LatencyLog:
     def add(self, seconds: float) -> None:
         self._values.append(seconds)  # list.append is atomic under the GIL: readers may summarise
 
+    def milliseconds(self) -> np.ndarray:
+        """Every duration so far [ms], in the order they came [count]."""
+        return np.asarray(self._values[:], float) * 1e3
+
     def summary(self) -> dict:
         """{count, p50_ms, p90_ms, p99_ms, max_ms, histogram: {edges_ms, counts}}."""
-        values = np.asarray(self._values[:], float) * 1e3
+        values = self.milliseconds()
         counts = np.histogram(values, bins=np.append(HISTOGRAM_EDGES_MS, np.inf))[0] if values.size else \
             np.zeros(len(HISTOGRAM_EDGES_MS), int)
         out = {"count": int(values.size)}
@@ -326,6 +330,7 @@ class FrankaBridge:
                             watchdog_stops=0, limit_rejections=0, goal_updates=0)
         self._latency = {name: LatencyLog() for name in ("read", "step", "send", "cycle", "period")}
         self._measured: JointState | None = None
+        self._command: JointState | None = None
         self._last_reflex: dict | None = None
         self._started_at = None
         self._stopped_cleanly = None
@@ -411,6 +416,21 @@ class FrankaBridge:
         """The joints the loop read last (float32 [dof] each; None before its first period): cheap,
         unlike statistics(), which summarises every latency."""
         return self._measured
+
+    @property
+    def last_command(self) -> JointState | None:
+        """The joint state sent last (numpy [dof] each; None before the first command)."""
+        return self._command
+
+    @property
+    def planned_controls(self) -> jax.Array:
+        """The controller's mean controls [horizon, dof] (joint accelerations) the next step starts
+        from; read it from `on_period` (the loop thread), where it matches the joints just measured."""
+        return self._params.policy.mean
+
+    def latencies(self) -> dict[str, np.ndarray]:
+        """Every duration [ms] of each stage (read / step / send / cycle / period), in order."""
+        return {name: log.milliseconds() for name, log in self._latency.items()}
 
     def wait(self, seconds: float | None = None) -> bool:
         """Blocks until the loop ends or `seconds` pass (True: it ended). Ctrl-C here closes the
@@ -595,6 +615,7 @@ class FrankaBridge:
                 self._latency["send"].add(self._last_send - stepped)
                 self._latency["cycle"].add(self._last_send - started)
                 self._counts["sent"] += 1
+                self._command = command
                 self._previous_acceleration = command.joint_accelerations
                 tick += period
         except BaseException as error:  # anything (the step, the callback, franky): stop the arm
