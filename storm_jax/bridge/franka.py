@@ -426,7 +426,10 @@ class FrankaBridge:
     def planned_controls(self) -> jax.Array:
         """The controller's mean controls [horizon, dof] (joint accelerations) the next step starts
         from; read it from `on_period` (the loop thread), where it matches the joints just measured."""
-        return self._params.policy.mean
+        params = getattr(self, "_params", None)
+        if params is None:
+            raise BridgeError("the bridge has no plan before start()")
+        return params.policy.mean
 
     def latencies(self) -> dict[str, np.ndarray]:
         """Every duration [ms] of each stage (read / step / send / cycle / period), in order."""
