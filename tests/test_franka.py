@@ -14,6 +14,8 @@ import sys
 import threading
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parent.parent
+
 import jax
 import numpy as np
 import pytest
@@ -146,7 +148,7 @@ def test_the_docs_example_runs(server):
     import gc
     import re
 
-    text = (Path(__file__).resolve().parent.parent / "docs" / "franka.md").read_text()
+    text = (ROOT / "docs" / "franka.md").read_text()
     block = re.search(r"^```python\n(.*?)^```", text, re.S | re.M)
     assert block is not None, "docs/franka.md lost its example"
     namespace = {}
@@ -204,10 +206,24 @@ def at_rest(bridge: FrankaBridge, polls: int = 100) -> bool:
     return False
 
 
-def test_a_goal_is_reached(server, arm, fr3, controller):
-    bridge = FrankaBridge(controller, fr3, None, BridgeConfig(host=server, **PATIENT), arm=arm)
+def franka_experiment():
+    """experiments/franka.py as a module (its imports are light: jax and storm_jax load in run())."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("franka_experiment", ROOT / "experiments" / "franka.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_goal_is_reached(server, arm, fr3, controller, tmp_path):
+    """... and the run's rerun recording (experiments/franka.py --rerun) is written from it."""
+    experiment = franka_experiment()
+    recorder = experiment.PeriodRecorder()
+    bridge = FrankaBridge(controller, fr3, None, BridgeConfig(host=server, **PATIENT), on_period=recorder, arm=arm)
     target, goal = near_goal(fr3, bridge, (0.0, 0.08, -0.05))
     bridge.set_goal(goal)
+    recorder.goal(target)
     with bridge:
         bridge.start()
         error = lambda: distance(fr3, bridge, target)  # noqa: E731
@@ -216,6 +232,10 @@ def test_a_goal_is_reached(server, arm, fr3, controller):
     stats = bridge.statistics()
     assert stats["status"] == "stopped" and stats["stopped_cleanly"] and stats["reflexes"] == 0
     assert stats["sent"] > 0 and stats["limit_rejections"] == 0
+    assert len(recorder.times) == stats["steps"]  # one sample a step
+    pytest.importorskip("rerun", reason="rerun-sdk is not installed (the [experiments] extra)")
+    path = experiment.record_run(tmp_path / "run.rrd", fr3, controller.setup, recorder, bridge.latencies())
+    assert path.stat().st_size > 10_000
 
 
 def test_a_stalled_step_triggers_the_watchdog(server, arm, fr3, controller):
@@ -273,6 +293,86 @@ def test_a_goal_set_from_another_thread_takes_effect(server, arm, fr3, controlle
         run_until(bridge, lambda: error() < 0.02, max_steps=1000)
         assert bridge.statistics()["goal_updates"] == 1
         assert held > 0.07 and error() < 0.02
+
+
+# franky-sim simulates no error state: its robot state's error flags are constants (always clear),
+# its automatic error recovery always succeeds, and its move replies are never "aborted by reflex".
+# What it does do is run franky's own (client-side, as on hardware) trajectory generator, which
+# aborts the motion when a target is beyond the arm's limits: lowering the arm's dynamics factor
+# under a running bridge (its checks still at the old limits) makes the arm refuse the next
+# waypoint, the closest real error the simulated arm raises. The bridge recovers from it as from a
+# reflex (recover_from_errors, the controller restarted from the measured joints).
+
+
+def lower_the_arm_limits_at(step: int, restore_after_reflexes: int | None):
+    """on_period: at `step` the arm's dynamics factor drops to 0.02 (its trajectory generator then
+    refuses the bridge's waypoints); restored to 1 once the bridge has counted
+    `restore_after_reflexes` reflexes (None: never)."""
+
+    def on_period(bridge):
+        stats = bridge.statistics()
+        if stats["steps"] == step:
+            bridge.connect().relative_dynamics_factor = 0.02
+        elif restore_after_reflexes is not None and stats["reflexes"] >= restore_after_reflexes:
+            bridge.connect().relative_dynamics_factor = 1.0
+
+    return on_period
+
+
+def recording_init(controller):
+    """The controller with its init recording the states it starts from."""
+    states = []
+
+    def init(state, *args, **kwargs):
+        states.append(state)
+        return controller.init(state, *args, **kwargs)
+
+    return controller._replace(init=init), states
+
+
+def test_an_aborted_motion_is_recovered_and_the_goal_reached(server, arm, fr3, controller):
+    spied, starts = recording_init(controller)
+    bridge = FrankaBridge(spied, fr3, None, BridgeConfig(host=server, **PATIENT),
+                          on_period=lower_the_arm_limits_at(25, restore_after_reflexes=1), arm=arm)
+    target, goal = near_goal(fr3, bridge, (0.0, -0.08, -0.05))
+    bridge.set_goal(goal)
+    try:
+        with bridge:
+            bridge.start()
+            error = lambda: distance(fr3, bridge, target)  # noqa: E731
+            run_until(bridge, lambda: bridge.statistics()["reflexes"] > 0 and error() < 0.015, max_steps=1000)
+            stats = bridge.statistics()
+            assert stats["reflexes"] == 1 and stats["recoveries"] == 1, stats
+            assert error() < 0.015 and stats["status"] == "running", stats
+    finally:
+        arm.relative_dynamics_factor = 1.0
+    stats = bridge.statistics()
+    assert stats["status"] == "stopped" and stats["stopped_cleanly"] and stats["limit_rejections"] == 0
+    reflex = stats["last_reflex"]
+    assert reflex["step"] > 25 and "Motion planner failed" in reflex["error"]
+    # restarted where the arm was then: the measured joints, not the start nor the plan
+    assert len(starts) == 2
+    restarted = np.asarray(starts[1].joint_positions)
+    np.testing.assert_allclose(restarted, reflex["joint_positions"], atol=1e-6)
+    assert np.linalg.norm(restarted - np.asarray(starts[0].joint_positions)) > 1e-3
+
+
+def test_recovery_gives_up_after_max_recoveries(server, arm, fr3, controller):
+    bridge = FrankaBridge(controller, fr3, None, BridgeConfig(host=server, max_recoveries=2, **PATIENT),
+                          on_period=lower_the_arm_limits_at(10, restore_after_reflexes=None), arm=arm)
+    _, goal = near_goal(fr3, bridge, (0.0, 0.08, -0.05))
+    bridge.set_goal(goal)
+    try:
+        bridge.start()
+        bridge.wait(30.0)
+        stats = bridge.statistics()
+        assert stats["status"] == "recovery_failed" and stats["reflexes"] == 3 and stats["recoveries"] == 2, stats
+        with pytest.raises(BridgeError, match="Motion planner failed"):
+            bridge.close()
+    finally:
+        arm.relative_dynamics_factor = 1.0
+        bridge.close(raise_error=False)
+    assert bridge.statistics()["stopped_cleanly"] and at_rest(bridge)
 
 
 @pytest.mark.slow

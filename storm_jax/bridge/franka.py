@@ -15,8 +15,9 @@ period's end, or a joint velocity). A step that ends after its period's deadline
 (its command was planned for a time already past): the miss is counted, the plan is shifted by the
 periods that went by, and the loop continues at the next tick. A watchdog thread brings the arm to
 a smooth stop (franky's stop motion, under the arm's own limits) when no command has gone out for
-`watchdog_s`; the loop then ends. A reflex (the arm's own collision or limit errors) is counted,
-cleared with `recover_from_errors` and the controller restarted from the measured state.
+`watchdog_s`; the loop then ends. A reflex (the arm's own collision or limit errors) or a motion
+the arm aborted (`aborted_motion`) is counted, cleared with `recover_from_errors` and the
+controller restarted from the measured state.
 
 franky is imported when a bridge connects, never by `import storm_jax`.
 """
@@ -153,9 +154,13 @@ class LatencyLog:
     def add(self, seconds: float) -> None:
         self._values.append(seconds)  # list.append is atomic under the GIL: readers may summarise
 
+    def milliseconds(self) -> np.ndarray:
+        """Every duration so far [ms], in the order they came [count]."""
+        return np.asarray(self._values[:], float) * 1e3
+
     def summary(self) -> dict:
         """{count, p50_ms, p90_ms, p99_ms, max_ms, histogram: {edges_ms, counts}}."""
-        values = np.asarray(self._values[:], float) * 1e3
+        values = self.milliseconds()
         counts = np.histogram(values, bins=np.append(HISTOGRAM_EDGES_MS, np.inf))[0] if values.size else \
             np.zeros(len(HISTOGRAM_EDGES_MS), int)
         out = {"count": int(values.size)}
@@ -217,6 +222,17 @@ def commanded_rest(arm, timeout_s: float, tolerance: float = 1e-3) -> bool:
             return True
         time.sleep(0.01)
     return False
+
+
+def aborted_motion(error: BaseException) -> bool:
+    """Whether an exception from franky's `move` is the arm ending our motion, which the bridge
+    recovers from: libfranka's ControlException (a reflex aborts the motion with it) or franky's
+    trajectory generator refusing a target ("Motion planner failed": a plain RuntimeError in
+    franky 2.0), e.g. when the arm's limits were lowered under the bridge. Anything else (a lost
+    connection, a wrong argument) ends the loop."""
+    franky = import_franky()
+    return isinstance(error, franky.ControlException) or (
+        type(error) is RuntimeError and str(error).startswith("Motion planner failed"))
 
 
 def connect_arm(config: BridgeConfig):
@@ -314,6 +330,8 @@ class FrankaBridge:
                             watchdog_stops=0, limit_rejections=0, goal_updates=0)
         self._latency = {name: LatencyLog() for name in ("read", "step", "send", "cycle", "period")}
         self._measured: JointState | None = None
+        self._command: JointState | None = None
+        self._last_reflex: dict | None = None
         self._started_at = None
         self._stopped_cleanly = None
 
@@ -399,6 +417,24 @@ class FrankaBridge:
         unlike statistics(), which summarises every latency."""
         return self._measured
 
+    @property
+    def last_command(self) -> JointState | None:
+        """The joint state sent last (numpy [dof] each; None before the first command)."""
+        return self._command
+
+    @property
+    def planned_controls(self) -> jax.Array:
+        """The controller's mean controls [horizon, dof] (joint accelerations) the next step starts
+        from; read it from `on_period` (the loop thread), where it matches the joints just measured."""
+        params = getattr(self, "_params", None)
+        if params is None:
+            raise BridgeError("the bridge has no plan before start()")
+        return params.policy.mean
+
+    def latencies(self) -> dict[str, np.ndarray]:
+        """Every duration [ms] of each stage (read / step / send / cycle / period), in order."""
+        return {name: log.milliseconds() for name, log in self._latency.items()}
+
     def wait(self, seconds: float | None = None) -> bool:
         """Blocks until the loop ends or `seconds` pass (True: it ended). Ctrl-C here closes the
         bridge (the arm stops) and re-raises."""
@@ -422,6 +458,8 @@ class FrankaBridge:
             "latency": {name: log.summary() for name, log in self._latency.items()},
             "joint_positions": None if measured is None else np.asarray(measured.joint_positions).tolist(),
             "error": None if self._error is None else repr(self._error),
+            # the last reflex: {step, error, joint_positions (measured, the controller restarted there)}
+            "last_reflex": self._last_reflex,
             "stopped_cleanly": self._stopped_cleanly,
             # the arm's clock over the monotonic one from start() to close(): 1 on a real arm; a
             # simulator that cannot keep up runs slower (known after close())
@@ -490,8 +528,11 @@ class FrankaBridge:
                 return
 
     def _recover(self, franky_error: Exception | None) -> bool:
-        """A reflex: counted, cleared, the controller restarted from the measured state."""
+        """A reflex (or an aborted motion): counted, cleared, the controller restarted from the
+        measured state; False (status recovery_failed) after max_recoveries."""
         self._counts["reflexes"] += 1
+        self._last_reflex = {"step": self._counts["steps"], "error": None if franky_error is None else repr(franky_error),
+                             "joint_positions": None}
         if self._counts["recoveries"] >= self.config.max_recoveries:
             self._status = "recovery_failed"
             self._error = franky_error or BridgeError("the arm reported errors more often than max_recoveries")
@@ -504,6 +545,7 @@ class FrankaBridge:
             goal = self._goal
         self._params = self.controller.init(make_state(measured.joint_positions, measured.joint_velocities), goal,
                                             self._params.key)
+        self._last_reflex["joint_positions"] = np.asarray(measured.joint_positions).tolist()
         self._previous_acceleration = np.zeros(7)
         return True
 
@@ -561,8 +603,8 @@ class FrankaBridge:
                         break
                     try:
                         arm.move(command_motion(self.config, command, deadline - time.monotonic()), asynchronous=True)
-                    except Exception as error:  # franky's ControlException / CommandException
-                        if not arm.has_errors:
+                    except Exception as error:  # the last motion's error comes out of the next move
+                        if not (aborted_motion(error) or arm.has_errors):
                             raise
                         send_error = error
                     else:
@@ -576,6 +618,7 @@ class FrankaBridge:
                 self._latency["send"].add(self._last_send - stepped)
                 self._latency["cycle"].add(self._last_send - started)
                 self._counts["sent"] += 1
+                self._command = command
                 self._previous_acceleration = command.joint_accelerations
                 tick += period
         except BaseException as error:  # anything (the step, the callback, franky): stop the arm
