@@ -184,11 +184,11 @@ def test_joints_of_more_than_a_turn_take_the_turn_nearest_the_reference():
     """The UR5e's joints span +-2 pi: solutions a turn away from the reference come back as the
     same angles modulo 2 pi, each within half a turn of the reference where the shrunk limits
     allow; the Panda's joints (less than a turn) are never shifted."""
-    from storm_jax.ik import _nearest_turn, _shrunk_limits
+    from storm_jax.ik import _nearest_turn, shrunk_limits
 
     for name, shifted in (("ur5e", True), ("franka_panda", False)):
         chain = sj.load_robot(name).chain
-        lower, upper = (np.asarray(v) for v in _shrunk_limits(chain, CONFIG.margin_fraction))
+        lower, upper = (np.asarray(v) for v in shrunk_limits(chain, CONFIG.margin_fraction))
         rng = np.random.default_rng(0)
         reference = rng.uniform(lower / 2, upper / 2).astype(np.float32)
         solutions = rng.uniform(lower, upper, (256, chain.dof)).astype(np.float32)

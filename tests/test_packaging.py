@@ -96,7 +96,9 @@ def pip_install(python: Path, *args) -> None:
 
 
 # The packages of the extras (pyproject.toml): the core controller must run without any of them.
-EXTRA_MODULES = ("mujoco", "rerun", "matplotlib", "tqdm", "scipy", "optuna", "ray", "franky", "franky_sim", "viser")
+# Not scipy: jax itself requires it (jax's CPU linear-algebra kernels, e.g. the tracked posture's
+# least-squares solve in every step, load scipy's LAPACK), so no installation lacks it.
+EXTRA_MODULES = ("mujoco", "rerun", "matplotlib", "tqdm", "optuna", "ray", "franky", "franky_sim", "viser")
 
 # The controller use is kept minimal on purpose: this checks the installation, not the controller.
 # The extras' modules are blocked, so the step also shows the core dependencies suffice.

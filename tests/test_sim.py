@@ -54,7 +54,11 @@ def start(chain):
 
 @pytest.fixture(scope="module")
 def controller(chain):
-    return storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=60, horizon=15, refine=SAMPLING_ONLY))
+    # sampling only and no tracked posture: this module compares plants, and both the refinement and
+    # the tracked posture turn 1e-6 rad of plant difference into different (equally good) plans
+    # (measured with the tracked posture: 4e-3 rad apart after 1 s, MJX against C MuJoCo)
+    return storm_jax.make_mpc(chain, storm_jax.MPCConfig(num_particles=60, horizon=15, refine=SAMPLING_ONLY),
+                              storm_jax.ReachTask(tracked_posture_steps=0))
 
 
 @pytest.fixture(scope="module")
