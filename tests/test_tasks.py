@@ -216,8 +216,16 @@ def test_task_validation():
 # --- ReachTask's tracked posture ---------------------------------------------------------------
 
 
-def _tracked(task, chain, goal, joints, calls: int):
-    """The task's view of `goal` after `calls` steps with the arm held at `joints`, and its state."""
+_TRACKERS = {}
+
+
+def _tracker(task, chain, calls: int):
+    """jit((goal, joints) -> the task's view of `goal` after `calls` steps with the arm held at
+    `joints`, and its state); one compile per (task, chain, calls)."""
+    key = (task, id(chain), calls)
+    if key in _TRACKERS:
+        return _TRACKERS[key]
+
     @jax.jit
     def run(goal, joints):
         state = task.init_state(goal, joints, chain)
@@ -227,7 +235,12 @@ def _tracked(task, chain, goal, joints, calls: int):
             return state, seen.posture_weight
         state, _ = jax.lax.scan(call, state, None, length=calls)
         return task.step_params(goal, state, joints, chain)
-    return run(goal, joints)
+    _TRACKERS[key] = run
+    return run
+
+
+def _tracked(task, chain, goal, joints, calls: int):
+    return _tracker(task, chain, calls)(goal, joints)
 
 
 def _pose_error(chain, goal, q):
