@@ -2,7 +2,7 @@
 
     python experiments/franka.py                          # starts franky-sim (MuJoCo FR3) on loopback itself
     python experiments/franka.py --host 172.16.0.2        # a robot (or a server) that already runs
-    python experiments/franka.py --hz 100 --command velocity --particles 200
+    python experiments/franka.py --hz 100 --command position --particles 200
 
 The arm first moves to the FR3's "ready" configuration (franky's own joint motion), then the bridge
 (storm_jax.bridge.FrankaBridge) runs the MPC at --hz: each of four goals for --goal-time seconds
@@ -41,7 +41,8 @@ def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--host", help="the robot's address (default: start franky-sim on loopback)")
     parser.add_argument("--hz", type=float, default=50.0, help="control rate")
-    parser.add_argument("--command", choices=("position", "velocity"), default="position")
+    parser.add_argument("--command", choices=("position", "velocity"), default="velocity",
+                        help="velocity targets (default: they track best, docs/franka.md) or position waypoints")
     # sized for 50 Hz on 2 shared CPU cores next to the simulator (the step's p99 must stay under 20 ms)
     parser.add_argument("--particles", type=int, default=100)
     parser.add_argument("--horizon", type=int, default=20)

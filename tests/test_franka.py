@@ -332,7 +332,9 @@ def recording_init(controller):
 
 def test_an_aborted_motion_is_recovered_and_the_goal_reached(server, arm, fr3, controller):
     spied, starts = recording_init(controller)
-    bridge = FrankaBridge(spied, fr3, None, BridgeConfig(host=server, **PATIENT),
+    # position waypoints: the motion franky's generator refuses when the dynamics factor drops
+    # (the one real error franky-sim gives); velocity targets are never refused
+    bridge = FrankaBridge(spied, fr3, None, BridgeConfig(host=server, command="position", **PATIENT),
                           on_period=lower_the_arm_limits_at(25, restore_after_reflexes=1), arm=arm)
     target, goal = near_goal(fr3, bridge, (0.0, -0.08, -0.05))
     bridge.set_goal(goal)
@@ -358,7 +360,8 @@ def test_an_aborted_motion_is_recovered_and_the_goal_reached(server, arm, fr3, c
 
 
 def test_recovery_gives_up_after_max_recoveries(server, arm, fr3, controller):
-    bridge = FrankaBridge(controller, fr3, None, BridgeConfig(host=server, max_recoveries=2, **PATIENT),
+    bridge = FrankaBridge(controller, fr3, None, BridgeConfig(host=server, command="position", max_recoveries=2,
+                                                              **PATIENT),
                           on_period=lower_the_arm_limits_at(10, restore_after_reflexes=None), arm=arm)
     _, goal = near_goal(fr3, bridge, (0.0, 0.08, -0.05))
     bridge.set_goal(goal)

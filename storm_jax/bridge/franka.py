@@ -58,9 +58,10 @@ class BridgeConfig:
     """How the bridge drives the arm (static).
 
     host: the robot's (or franky-sim's) address. control_hz: the loop rate; the controller's
-        MPCConfig.control_dt must be its period. command: "position" sends the planned joint state
-        as a waypoint reached at the period's end (JointWaypointMotion with a minimum time),
-        "velocity" the planned joint velocity (JointVelocityMotion held for `watchdog_s`).
+        MPCConfig.control_dt must be its period. command: "velocity" (default: it tracks best,
+        docs/franka.md) sends the planned joint velocity (JointVelocityMotion held for
+        `watchdog_s`), "position" the planned joint state as a waypoint reached at the period's
+        end (JointWaypointMotion with a minimum time).
     watchdog_s: no command sent for this long -> smooth stop and the loop ends.
     connect_timeout_s: how long the address may take to answer before a clear error.
     dynamics_factor: franky's relative dynamics factor (0, 1]: the share of the arm's velocity,
@@ -75,7 +76,7 @@ class BridgeConfig:
 
     host: str = "127.0.0.1"
     control_hz: float = 50.0
-    command: str = "position"
+    command: str = "velocity"
     watchdog_s: float = 0.1
     connect_timeout_s: float = 3.0
     dynamics_factor: float = 1.0
