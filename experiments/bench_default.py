@@ -8,7 +8,8 @@ Every variant is `MPCConfig(info="none", refine=...)` with the default `ReachTas
 reacher costs), 500 x 30 unless --particles / --horizon say otherwise. The built-in variants:
 "default" (`RefineConfig()`), "sampling" (`RefineConfig(steps=0)`); `--variant NAME=SPEC` adds
 one, SPEC a comma list of RefineConfig fields (`steps=3,line_search=zoom,step_sizes=1/0.5/0.25`,
-`exclude_from_gradient=` for none).
+`exclude_from_gradient=` for none) and ReachTask's `tracked_posture_steps=N` (0: no posture kept
+in the step; the benchmark's goals have no posture, so the default task tracks one).
 
 What it measures, for every variant:
 - compile: the first call of the step split into trace / lower / XLA compile / first run, and the
@@ -38,13 +39,13 @@ BUILT_IN = {"default": {}, "sampling": {"steps": 0}}
 
 
 def parse_spec(text: str) -> dict:
-    """RefineConfig fields from 'steps=3,line_search=zoom,step_sizes=1/0.5'."""
+    """RefineConfig fields (and ReachTask's tracked_posture_steps) from 'steps=3,line_search=zoom,step_sizes=1/0.5'."""
     fields = {}
     for item in filter(None, text.split(",")):
         name, _, value = item.partition("=")
         if name == "step_sizes":
             fields[name] = tuple(float(v) for v in value.split("/"))
-        elif name in ("steps", "memory"):
+        elif name in ("steps", "memory", "tracked_posture_steps"):
             fields[name] = int(value)
         elif name in ("first_step", "learning_rate", "damping"):
             fields[name] = float(value)
@@ -55,7 +56,7 @@ def parse_spec(text: str) -> dict:
         elif name == "exclude_from_gradient":
             fields[name] = tuple(filter(None, value.split("/")))
         else:
-            raise argparse.ArgumentTypeError(f"unknown RefineConfig field {name!r} in {text!r}")
+            raise argparse.ArgumentTypeError(f"unknown RefineConfig / ReachTask field {name!r} in {text!r}")
     return fields
 
 
@@ -112,13 +113,20 @@ from storm_jax.bench.runner import format_table, peak_memory_bytes, run_metadata
 from storm_jax.bench.timing import compiled_facts, summarize_ms, timed_compile  # noqa: E402
 
 PERCENTILES = (50, 90, 99)  # the rows' p50_ms (= median_ms), p90_ms, p99_ms
+TASK_FIELDS = ("tracked_posture_steps",)  # a variant's ReachTask fields; the rest are RefineConfig's
 
 
-def closed_loop_compile(robot, config, loop_steps: int) -> dict:
+def split_spec(spec: dict) -> tuple[sj.RefineConfig, dict]:
+    """A variant's RefineConfig and ReachTask keyword arguments."""
+    task = {name: value for name, value in spec.items() if name in TASK_FIELDS}
+    return sj.RefineConfig(**{name: value for name, value in spec.items() if name not in TASK_FIELDS}), task
+
+
+def closed_loop_compile(robot, config, loop_steps: int, task_options: dict) -> dict:
     """trace / lower / XLA compile seconds of the closed loop over the kinematic plant (2 worlds)."""
     from storm_jax import sim
 
-    controller = sj.make_mpc(robot, config, sj.ReachTask())
+    controller = sj.make_mpc(robot, config, sj.ReachTask(**task_options))
     plant = sim.make_kinematic_plant(robot.chain, config.control_dt)
     loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=loop_steps))
     start = robot.configuration("start")
@@ -139,16 +147,17 @@ def main(argv=None) -> int:
     rows = []
     loops = {}
     for name, spec in args.variants.items():
-        refine = sj.RefineConfig(**spec)
+        refine, task_options = split_spec(spec)
         loop = FeedbackLoop(robot, start, args.particles, args.horizon, 1, "reacher", 1, "none",
-                            1 + args.warmup + args.calls, args.seed, args.seed + 1, refine)
+                            1 + args.warmup + args.calls, args.seed, args.seed + 1, refine, task_options=task_options)
         split, compiled = loop.compile_split()
         facts = compiled_facts(compiled)
         del compiled
-        row = dict(variant=name, refine=dataclasses.asdict(refine), particles=args.particles, horizon=args.horizon,
+        row = dict(variant=name, refine=dataclasses.asdict(refine), task=task_options, particles=args.particles,
+                   horizon=args.horizon,
                    **split, **facts)
         if args.loop_steps:
-            row.update(closed_loop_compile(robot, loop.config, args.loop_steps))
+            row.update(closed_loop_compile(robot, loop.config, args.loop_steps, task_options))
         print(f"{name}: step compile {split['compile_s']:.1f} s (XLA {split['xla_compile_s']:.1f} s)"
               + (f", closed loop {row['loop_compile_s']:.1f} s" if args.loop_steps else ""), flush=True)
         rows.append(row)
@@ -164,7 +173,7 @@ def main(argv=None) -> int:
         loop = loops[row["variant"]]
         row.update(summarize_ms(times[row["variant"]], PERCENTILES), calls=args.calls, cache_size=loop.step._cache_size(),
                    finite=bool(np.all(np.isfinite(np.asarray(loop.command.joint_positions)))))
-    sampling = next((row for row in rows if row["refine"]["steps"] == 0), None)
+    sampling = next((row for row in rows if row["refine"]["steps"] == 0 and not row["task"]), None)
     for row in rows:
         row["ratio_to_sampling"] = None if sampling is None else row["p50_ms"] / sampling["p50_ms"]
     del loops
@@ -172,8 +181,9 @@ def main(argv=None) -> int:
         for row in rows:
             if args.batch_variants is not None and row["variant"] not in args.batch_variants:
                 continue
+            refine, task_options = split_spec(args.variants[row["variant"]])
             loop = FeedbackLoop(robot, start, args.particles, args.horizon, 1, "reacher", args.batch, "none",
-                                2 + args.batch_calls, args.seed, args.seed + 1, sj.RefineConfig(**args.variants[row["variant"]]))
+                                2 + args.batch_calls, args.seed, args.seed + 1, refine, task_options=task_options)
             split, _ = loop.compile_split()
             loop.call(1)
             seconds = [loop.call(k) for k in range(2, 2 + args.batch_calls)]

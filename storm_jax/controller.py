@@ -324,6 +324,9 @@ class MPCSetup:
     refined_terminal_costs: tuple
     reach_centre: np.ndarray  # [3] the sphere the end-effector can reach (kinematics.reach_sphere)
     reach_radius: float
+    # check_task_state's expected task-state shapes per task-parameter signature: an eval_shape of
+    # init_state costs ~1 ms, too much for every checked control step
+    task_state_shapes: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
     def horizon(self) -> int:
@@ -714,13 +717,18 @@ def check_inputs(setup: MPCSetup, state, params: MPCParams):
 def check_task_state(setup: MPCSetup, params: MPCParams, batch: tuple = ()) -> None:
     """params.task_state has the structure and shapes the task's init_state gives (with a leading
     `batch` shape)."""
-    expected = jax.eval_shape(lambda p: setup.task.init_state(p, jnp.zeros(setup.dof, jnp.float32), setup.chain),
-                              jax.tree.map(lambda x: x[(0,) * len(batch)], params.task_params) if batch
-                              else params.task_params)
-    shapes = lambda tree: jax.tree.map(lambda x: tuple(np.shape(x)), tree)  # noqa: E731
-    want = jax.tree.map(lambda x: batch + tuple(x.shape), expected)
-    if jax.tree.structure(params.task_state) != jax.tree.structure(expected) or shapes(params.task_state) != want:
-        raise ValueError(f"params.task_state must be what init gives ({want}), got {shapes(params.task_state)}: "
+    task_params = jax.tree.map(lambda x: x[(0,) * len(batch)], params.task_params) if batch else params.task_params
+    leaves, structure = jax.tree.flatten(task_params)
+    signature = (structure, tuple((np.shape(x), np.result_type(x)) for x in leaves), batch)
+    want = setup.task_state_shapes.get(signature)
+    if want is None:
+        expected = jax.eval_shape(lambda p: setup.task.init_state(p, jnp.zeros(setup.dof, jnp.float32), setup.chain),
+                                  task_params)
+        want = (jax.tree.structure(expected), jax.tree.map(lambda x: batch + tuple(x.shape), expected))
+        setup.task_state_shapes[signature] = want
+    shapes = jax.tree.map(lambda x: tuple(np.shape(x)), params.task_state)
+    if jax.tree.structure(params.task_state) != want[0] or shapes != want[1]:
+        raise ValueError(f"params.task_state must be what init gives ({want[1]}), got {shapes}: "
                          "replace task_params, keep the task_state")
 
 

@@ -219,4 +219,4 @@ def test_bench_default_rejects_an_unknown_refine_field():
     # the variant specs are parsed before JAX starts: a typo is an argparse error, not a traceback
     result = subprocess.run([sys.executable, str(ROOT / "experiments" / "bench_default.py"), "--variant",
                              "fast=steps=2,dampng=1"], cwd=ROOT, capture_output=True, text=True, env=dict(os.environ))
-    assert result.returncode == 2 and "unknown RefineConfig field 'dampng'" in result.stderr
+    assert result.returncode == 2 and "unknown RefineConfig / ReachTask field 'dampng'" in result.stderr

@@ -297,3 +297,7 @@ def test_pose_only_goal_is_reached_and_task_state_is_checked(panda):
     assert controller.mpc_step._cache_size() == 1
     with pytest.raises(ValueError, match="task_state"):
         controller.step(state, params.replace(task_state=None))
+    # the expected shapes are cached per task-parameter signature: a wrong shape is still caught
+    fewer = params.task_state.replace(postures=params.task_state.postures[:-1])
+    with pytest.raises(ValueError, match="task_state"):
+        controller.step(state, params.replace(task_state=fewer))

@@ -128,14 +128,15 @@ def initial_problem(controller, start, goal, batch, seed):
 class FeedbackLoop:
     """One controller in a feedback loop: `call` runs a step on a goal, waits for every output, lets
     the kinematic plant execute the command and returns the step's wall time. base: the base goals
-    of `goal_sequence` (None: drawn from goal_seed). robot: a storm_jax Robot (load_robot)."""
+    of `goal_sequence` (None: drawn from goal_seed). robot: a storm_jax Robot (load_robot).
+    task_options: more ReachTask keyword arguments (e.g. tracked_posture_steps)."""
 
     def __init__(self, robot, start, particles, horizon, iterations, stack, batch, info, num_goals, seed, goal_seed,
-                 refine, base=None):
+                 refine, base=None, task_options=None):
         self.config = sj.MPCConfig(num_particles=particles, horizon=horizon, iterations=iterations, info=info,
                                    refine=refine)
         chain = robot.chain
-        self.controller = sj.make_mpc(robot, self.config, sj.ReachTask(costs=cost_stack(stack)))
+        self.controller = sj.make_mpc(robot, self.config, sj.ReachTask(costs=cost_stack(stack), **(task_options or {})))
         self.step = self.controller.mpc_step if batch == 1 else jax.jit(jax.vmap(self.controller.mpc_step))
         self.goals = goal_sequence(chain, start, batch, num_goals, goal_seed, base)
         self.state, self.params = initial_problem(self.controller, start, self.goals[0], batch, seed)
