@@ -37,6 +37,7 @@ reach and jerk are (same goals, PRNG keys, program), ms_per_step is a timing. It
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -69,6 +70,9 @@ def parse_args(argv=None):
     parser.add_argument("--tiny", action="store_true",
                         help="small problems: 32-128 particles, horizons 10-20, 3 goals, 5 timed steps")
     parser.add_argument("--seed", type=int, default=0, help="seed of the goals, the controllers' keys and the sampler")
+    parser.add_argument("--holdout-seed", dest="holdout_seed", default="9001", metavar="SEED|none",
+                        help="re-run the best / Pareto trials on goals of this seed, which the study never saw "
+                             "(default 9001; 'none': skip); results.json and best.json keep both")
     parser.add_argument("--startup", type=int, default=None,
                         help="random trials before TPE models the objectives (default max(10, 2 x batch))")
     parser.add_argument("--ray", default=None, metavar="local|ADDRESS",
@@ -88,6 +92,15 @@ def parse_args(argv=None):
         parser.error("--budget-ms must be > 0")
     if args.startup is None:
         args.startup = max(10, 2 * args.batch)
+    if args.holdout_seed.lower() == "none":
+        args.holdout_seed = None
+    else:
+        try:
+            args.holdout_seed = int(args.holdout_seed)
+        except ValueError:
+            parser.error(f"--holdout-seed takes an integer seed or 'none', got {args.holdout_seed!r}")
+        if args.holdout_seed == args.seed:
+            parser.error("--holdout-seed must differ from --seed: held-out goals are ones the study did not tune on")
     args.episodes = args.episodes or (3 if args.tiny else 8)
     args.duration = args.duration or 3.0
     return args
@@ -102,7 +115,7 @@ set_xla_flags()
 
 from storm_jax.bench.runner import config_record, run_metadata, write_json  # noqa: E402
 from storm_jax.bench.study import (STATIC_NAMES, SearchSpace, best_record, directions,  # noqa: E402
-                                   objective_function, run_study, trial_record)
+                                   evaluate_held_out, objective_function, run_study, trial_record)
 from storm_jax.bench.tune import TuneProblem, make_executor  # noqa: E402
 
 
@@ -200,21 +213,31 @@ def main(argv=None) -> int:
               flush=True)
         counts = run_study(study, executor, problem, space, trials=args.trials, batch=args.batch, group=args.group,
                            values=objective_function(args.objectives, args.duration, args.budget_ms))
+        elapsed = time.perf_counter() - began  # the study's time (trials per hour), not the held-out runs'
+        held_out, holdout_problem = {}, None
+        if args.holdout_seed is not None:
+            # the goals the study was tuned on flatter its choice: judge the chosen settings on others
+            holdout_problem = dataclasses.replace(problem, seed=args.holdout_seed, timing_calls=0)
+            held_out = evaluate_held_out(executor, holdout_problem, study.best_trials)
     trials = study.get_trials(deepcopy=False)
     complete = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
-    best = [best_record(t, args.objectives) for t in study.best_trials]
-    elapsed = time.perf_counter() - began
+    best = [dict(best_record(t, args.objectives), held_out=held_out.get(t.number)) for t in study.best_trials]
+    holdout_s = time.perf_counter() - began - elapsed
     write_json(args.output / "results.json", dict(
         metadata=run_metadata(), study=args.study, storage=storage, backend=executor.name,
         objectives=args.objectives, directions=directions(args.objectives), budget_ms=args.budget_ms,
-        problem=config_record(problem), search_space=dict(static=space.static, runtime=space.runtime),
-        batch=args.batch, group=args.group, seed=args.seed, counts=counts, elapsed_s=elapsed,
+        problem=config_record(problem), holdout_seed=args.holdout_seed,
+        holdout_problem=None if holdout_problem is None else config_record(holdout_problem), search_space=dict(static=space.static, runtime=space.runtime),
+        batch=args.batch, group=args.group, seed=args.seed, counts=counts, elapsed_s=elapsed, holdout_s=holdout_s,
         load_average_1_5_15min=dict(start=load_before, end=os.getloadavg()),
         trials=[trial_record(t, args.objectives) for t in trials], best=best))
     write_json(args.output / "best.json", best)
     figures = plot(study, args.objectives, args.output)
     print(f"{len(complete)} complete trial(s) of {len(trials)} in {elapsed:.0f} s; {len(best)} best: "
           + "; ".join(f"#{b['number']} {b['values']}" for b in best))
+    if held_out:
+        print(f"on the held-out goals (seed {args.holdout_seed}): "
+              + "; ".join(f"#{b['number']} held {b['held_out'].get('held_rate', b['held_out'])}" for b in best))
     print(f"wrote {args.output / 'results.json'}, {args.output / 'best.json'}, {', '.join(str(f) for f in figures)}")
     return 0
 

@@ -16,7 +16,7 @@ import optuna
 import pytest
 
 import storm_jax as sj
-from storm_jax.bench.study import SearchSpace, directions, run_study, static_config
+from storm_jax.bench.study import SearchSpace, directions, evaluate_held_out, run_study, static_config, trial_weights
 from storm_jax.bench.tune import InProcessExecutor, RayExecutor, TrialBatch, TrialSpec, TuneProblem, evaluate_batch
 
 PROBLEM = TuneProblem(episodes=1, duration=0.1, timing_calls=1)
@@ -121,6 +121,26 @@ def test_tiny_study_in_process(in_process):
         assert 0.0 <= trial.values[0] <= 1.0 and trial.values[1] == trial.user_attrs["ms_per_step"] > 0
 
 
+def test_held_out_goals_rerun_the_best_trials(in_process):
+    """evaluate_held_out: the best trials again on another seed's goals, equal to evaluating each
+    trial directly on that problem (the oracle), and not the study's own numbers."""
+    import dataclasses
+
+    study = new_study()
+    run_study(study, in_process, PROBLEM, SPACE, trials=3, batch=3, log=None)
+    best = study.best_trials
+    held_out_problem = dataclasses.replace(PROBLEM, seed=9001, timing_calls=0)
+    measured = evaluate_held_out(in_process, held_out_problem, best)
+    assert set(measured) == {t.number for t in best}
+    for trial in best:
+        spec = TrialSpec(trial.number, trial_weights(trial.params), trial.params["beta"])
+        direct = evaluate_batch(TrialBatch(held_out_problem, static_config(trial.params), sj.ReachTask(), (spec,)))[0]
+        for key in ("held_rate", "median_time_to_reach_s", "median_jerk_rms"):
+            assert measured[trial.number][key] == direct[key], key
+    # other goals, another motion: the study's jerk is not what the held-out goals give
+    assert any(measured[t.number]["median_jerk_rms"] != t.user_attrs["median_jerk_rms"] for t in best)
+
+
 def test_resume_from_the_sqlite_file(in_process, tmp_path):
     storage = f"sqlite:///{tmp_path / 'study.db'}"
     study = new_study(storage)
@@ -212,6 +232,9 @@ def test_the_script_on_ray_writes_its_outputs_and_resumes(tmp_path):
     kwargs = best[0]["mpc_config"]
     config = sj.MPCConfig(**{**kwargs, "refine": sj.RefineConfig(**kwargs["refine"])})
     assert config.num_particles in (32, 64, 128) and config.beta == best[0]["temperature"]
+    # the chosen trials ran again on goals the study never saw (seed 9001, on the Ray workers too)
+    assert first["holdout_seed"] == 9001 and first["holdout_problem"]["seed"] == 9001
+    assert all(0.0 <= b["held_out"]["held_rate"] <= 1.0 for b in best)
     again = run(6)  # the same folder: the study in study.db goes on
     assert [t for t in again["trials"] if t["number"] < 4] == first["trials"]
     assert len([t for t in again["trials"] if t["state"] == "COMPLETE"]) == 6

@@ -196,6 +196,28 @@ def run_study(study, executor, problem: TuneProblem, space: SearchSpace, *, tria
     return counts
 
 
+HELD_OUT_METRICS = ("held_rate", "median_time_to_reach_s", "median_jerk_rms")
+
+
+def evaluate_held_out(executor, problem: TuneProblem, trials: Sequence, task=None) -> dict:
+    """Study trials (optuna FrozenTrials, e.g. study.best_trials) run again on `problem`: another
+    goal seed than the study's, so the chosen settings are judged on goals they were not tuned on.
+    Trials sharing static settings run as one batch (one compile each). Returns {trial number:
+    {held_rate, median_time_to_reach_s, median_jerk_rms}} ({"error": ...} for a batch that failed)."""
+    import storm_jax as sj
+
+    task = sj.ReachTask() if task is None else task
+    specs = [(static_config(t.params), task, TrialSpec(t.number, trial_weights(t.params), t.params.get("beta")))
+             for t in trials]
+    measured = {}
+    for done, results in executor.map_unordered(group_trials(problem, specs)):
+        if isinstance(results, BaseException):
+            measured.update({spec.number: dict(error=f"{type(results).__name__}: {results}") for spec in done.trials})
+            continue
+        measured.update({result["number"]: {key: result[key] for key in HELD_OUT_METRICS} for result in results})
+    return measured
+
+
 def trial_record(trial, objectives: Sequence[str]) -> dict:
     """A trial as results.json lists it: number, state, params, values {objective: value},
     backend and the evaluation's attributes."""
