@@ -83,6 +83,18 @@ def test_a_batch_is_its_trials_run_alone_and_compiles_once(in_process):
     assert all(r["ms_per_step"] > 0 for r in first)
 
 
+def test_groups_that_drew_the_same_static_settings_stay_within_their_slots():
+    # two groups of a round may sample the same static settings: their trials share one program
+    # (one compile) but run as batches of at most `slots` trials, never one batch too large for it
+    from storm_jax.bench.tune import group_trials
+
+    other = static_config(dict(particles=32, horizon=4, iterations=1, refine_steps=0))
+    specs = [(config, sj.ReachTask(), TrialSpec(n)) for n, config in enumerate([CONFIG] * 5 + [other] * 2)]
+    batches = group_trials(PROBLEM, specs, slots=2)
+    assert [[t.number for t in b.trials] for b in batches] == [[0, 1], [2, 3], [4], [5, 6]]
+    assert all(b.num_slots == 2 for b in batches) and batches[0].config == batches[2].config
+
+
 def test_bad_batches_are_refused_before_anything_runs():
     with pytest.raises(ValueError, match="slots"):
         TrialBatch(PROBLEM, CONFIG, sj.ReachTask(), (TrialSpec(0), TrialSpec(1)), slots=1)

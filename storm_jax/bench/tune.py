@@ -368,9 +368,16 @@ def make_executor(ray_address: str | None = None, **options):
 def group_trials(problem: TuneProblem, trials: Sequence[tuple[MPCConfig, Task, TrialSpec]],
                  slots: int | None = None) -> list[TrialBatch]:
     """Batches of (config, task, trial) triples: one per distinct (config, task), in first-seen
-    order, each with `slots` trial slots (default: its own size)."""
+    order, each with `slots` trial slots (default: its own size). More trials of one (config, task)
+    than `slots` (two groups of a round that drew the same static settings) make several batches
+    of that program."""
     groups: dict = {}
     for config, task, trial in trials:
         groups.setdefault((config, task), []).append(trial)
-    return [TrialBatch(problem, config, task, tuple(members), slots) for (config, task), members in groups.items()]
+    batches = []
+    for (config, task), members in groups.items():
+        size = slots or len(members)
+        batches += [TrialBatch(problem, config, task, tuple(members[i:i + size]), slots)
+                    for i in range(0, len(members), size)]
+    return batches
 
