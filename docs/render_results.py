@@ -248,9 +248,12 @@ def default_step(name: str, data: dict) -> list[str]:
         column("variant", "variant"),
         column("refinement steps", lambda row: row["refine"].get("steps")),
         column("line search", lambda row: row["refine"].get("line_search") if row["refine"].get("steps") else None),
+        # files before 2026-12-21 have no "task" (ReachTask's defaults of then: no tracked posture)
+        column("tracked posture steps", lambda row: row["task"].get("tracked_posture_steps", 2) if "task" in row else None),
         column("p50 [ms]", "p50_ms"), column("p90 [ms]", "p90_ms"), column("p99 [ms]", "p99_ms"),
         column("max [ms]", "max_ms"),
         column("x sampling only", "ratio_to_sampling"),
+        column("batch", "batch"), column("batch p50 [ms]", "batch_p50_ms"), column("batch p99 [ms]", "batch_p99_ms"),
         column("step compile [s]", "compile_s"),
         column("trace / lower / XLA [s]", lambda row: " / ".join(number(row[k], 2) for k in
                                                                ("trace_s", "lower_s", "xla_compile_s")), str),
@@ -624,7 +627,9 @@ PAGES = (
          "Step latency, stage split, kernel profile, the MJX plant alone and the closed loop on one GPU. "
          "Each table names its card; rows of different cards or sessions are not comparable to a few "
          "percent. See [Performance](../performance.md).",
-         (Section("latency_h100_", latency, "Step latency: `{name}`"),
+         (Section("default_h100_", default_step, "The default against sampling only: `{name}`"),
+          Section("default_h200_", default_step, "The default against sampling only: `{name}`"),
+          Section("latency_h100_", latency, "Step latency: `{name}`"),
           Section("latency_h200_", latency, "Step latency: `{name}`"),
           Section("stages_h100_", stages, "Where the step's time goes: `{name}`"),
           Section("kernels_h100_", kernels, "Kernel profile: `{name}`"),
