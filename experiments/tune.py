@@ -67,6 +67,9 @@ def parse_args(argv=None):
     parser.add_argument("--episodes", type=int, default=None, help="goals per trial (default 8; --tiny 3)")
     parser.add_argument("--duration", type=float, default=None, help="seconds per episode (default 3)")
     parser.add_argument("--plant", choices=("kinematic", "mjx"), default="kinematic")
+    parser.add_argument("--goal-set", dest="goal_set", choices=("spread", "local", "global", "hard"), default="spread",
+                        help="the trials' goals: 'spread' (default: random joint configurations within 1 rad of the "
+                             "start) or one of benchmark.py's collision-free goal sets")
     parser.add_argument("--tiny", action="store_true",
                         help="small problems: 32-128 particles, horizons 10-20, 3 goals, 5 timed steps")
     parser.add_argument("--seed", type=int, default=0, help="seed of the goals, the controllers' keys and the sampler")
@@ -194,6 +197,7 @@ def main(argv=None) -> int:
     args.output.mkdir(parents=True, exist_ok=True)
     storage = args.storage or f"sqlite:///{(args.output / 'study.db').resolve()}"
     problem = TuneProblem(episodes=args.episodes, duration=args.duration, seed=args.seed, plant=args.plant,
+                          goal_set=args.goal_set,
                           timing_calls=5 if args.tiny else 20)
     space = SearchSpace(static=STATIC_CHOICES["tiny" if args.tiny else "full"])
     sampler = optuna.samplers.TPESampler(seed=args.seed, n_startup_trials=args.startup, constant_liar=True)
