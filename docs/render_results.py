@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -505,14 +506,19 @@ def tune_study(name: str, data: dict) -> list[str]:
     compiles = len({(t["pid"], *(t["params"][k] for k in static)) for t in complete if t.get("compiled")})
     rate = 3600.0 * len(complete) / data["elapsed_s"]
     problem = data["problem"]
+    held_out = data.get("holdout_seed")
     lines = [f"{len(complete)} complete trials of {len(trials)} in {number(data['elapsed_s'])} s on "
              f"{data['backend']}: **{number(rate)} trials per hour**; batch {data['batch']}, "
              f"{data['group']} trial(s) per compiled loop ({compiles} loops compiled); "
-             f"{problem['episodes']} {problem['plant']} episodes of {problem['duration']} s per trial; "
-             f"objectives {', '.join(data['objectives'])}. Best / Pareto-optimal trials:", ""]
+             f"{problem['episodes']} {problem['plant']} episodes of {problem['duration']} s per trial, goals "
+             f"'{problem.get('goal_set', 'spread')}' of seed {problem['seed']}; objectives "
+             f"{', '.join(data['objectives'])}."
+             + (f" The best trials ran again on the held-out goals of seed {held_out} (held-out columns)."
+                if held_out is not None else "") + " Best / Pareto-optimal trials:", ""]
     best = sorted(data["best"], key=lambda row: row["mpc_config"]["num_particles"])
     for row in best:
         row.update(row["values"], **{f"mpc_{k}": v for k, v in row["mpc_config"].items()})
+        row.update({f"held_out_{k}": v for k, v in (row.get("held_out") or {}).items()})
     columns = [
         column("trial", "number"),
         column("particles", "mpc_num_particles"),
@@ -521,8 +527,29 @@ def tune_study(name: str, data: dict) -> list[str]:
         column("refine steps", lambda row: row["mpc_refine"]["steps"]),
         column("temperature", "temperature"),
     ] + [column("held [%]", name, percent) if name == "held_rate" else column(name.replace("_", " "), name)
-         for name in data["objectives"]]
-    return lines + table(best, columns)
+         for name in data["objectives"]] + [
+        column("held-out held [%]", "held_out_held_rate", percent),
+        column("held-out time to reach [s]", "held_out_median_time_to_reach_s"),
+    ]
+    lines += table(best, columns)
+    # the front over the static settings (what compiles): each one's trials, its best held rate and
+    # time to reach over the runtime settings tried, and its step time
+    settings: dict = {}
+    for trial in complete:
+        settings.setdefault(tuple(trial["params"][k] for k in static), []).append(trial)
+    rows = []
+    for key, members in sorted(settings.items()):
+        held = [t["held_rate"] for t in members]
+        reach = [t["median_time_to_reach_s"] for t in members if t.get("median_time_to_reach_s") is not None]
+        rows.append(dict(zip(static, key), trials=len(members), best_held=max(held), median_held=statistics.median(held),
+                         best_reach=min(reach) if reach else None, ms=members[0].get("ms_per_step")))
+    lines += ["", "Every static setting the study tried (best and median over its runtime settings):", ""]
+    lines += table(sorted(rows, key=lambda row: row["ms"] or 0.0), [
+        column("particles", "particles"), column("horizon", "horizon"), column("iterations", "iterations"),
+        column("refine steps", "refine_steps"), column("trials", "trials"), column("best held [%]", "best_held", percent),
+        column("median held [%]", "median_held", percent), column("best time to reach [s]", "best_reach"),
+        column("ms per step", "ms")])
+    return lines
 
 
 def franka_loop(name: str, data: dict) -> list[str]:
