@@ -717,13 +717,16 @@ def check_inputs(setup: MPCSetup, state, params: MPCParams):
 def check_task_state(setup: MPCSetup, params: MPCParams, batch: tuple = ()) -> None:
     """params.task_state has the structure and shapes the task's init_state gives (with a leading
     `batch` shape)."""
-    task_params = jax.tree.map(lambda x: x[(0,) * len(batch)], params.task_params) if batch else params.task_params
-    leaves, structure = jax.tree.flatten(task_params)
-    signature = (structure, tuple((np.shape(x), np.result_type(x)) for x in leaves), batch)
+    # one problem's shapes and dtypes read off the leaves (a batch's leading axes dropped): no
+    # slicing of device arrays on the control path
+    leaves, structure = jax.tree.flatten(params.task_params)
+    specs = tuple((tuple(np.shape(x))[len(batch):], np.result_type(x)) for x in leaves)
+    signature = (structure, specs, batch)
     want = setup.task_state_shapes.get(signature)
     if want is None:
+        example = jax.tree.unflatten(structure, [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in specs])
         expected = jax.eval_shape(lambda p: setup.task.init_state(p, jnp.zeros(setup.dof, jnp.float32), setup.chain),
-                                  task_params)
+                                  example)
         want = (jax.tree.structure(expected), jax.tree.map(lambda x: batch + tuple(x.shape), expected))
         setup.task_state_shapes[signature] = want
     shapes = jax.tree.map(lambda x: tuple(np.shape(x)), params.task_state)

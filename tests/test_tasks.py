@@ -301,3 +301,10 @@ def test_pose_only_goal_is_reached_and_task_state_is_checked(panda):
     fewer = params.task_state.replace(postures=params.task_state.postures[:-1])
     with pytest.raises(ValueError, match="task_state"):
         controller.step(state, params.replace(task_state=fewer))
+    # step_batch checks each problem's task state the same way (batch axis included)
+    states, batched = sj.stack_problems([state, state]), sj.stack_problems([params, params])
+    command, _, _ = controller.step_batch(states, batched)
+    assert command.joint_positions.shape == (2, panda.dof)
+    with pytest.raises(ValueError, match="task_state"):
+        controller.step_batch(states, batched.replace(
+            task_state=batched.task_state.replace(postures=batched.task_state.postures[:, :-1])))
