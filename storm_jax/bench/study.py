@@ -89,6 +89,11 @@ def trial_weights(params: dict) -> dict:
     return weights
 
 
+def trial_spec(number: int, params: dict, task) -> tuple:
+    """(MPCConfig, task, TrialSpec) of a trial's settings: what group_trials batches."""
+    return static_config(params), task, TrialSpec(number, trial_weights(params), params.get("beta"))
+
+
 def directions(objectives: Sequence[str]) -> list[str]:
     """Optuna directions of objective names (OBJECTIVES, or "score": maximized)."""
     unknown = [name for name in objectives if name != "score" and name not in OBJECTIVES]
@@ -169,7 +174,7 @@ def run_study(study, executor, problem: TuneProblem, space: SearchSpace, *, tria
         before = complete()
         asked = ask_round(study, min(batch, trials - complete()), group, space)
         by_number = {trial.number: trial for trial, _ in asked}
-        specs = [(static_config(p), task, TrialSpec(t.number, trial_weights(p), p.get("beta"))) for t, p in asked]
+        specs = [trial_spec(t.number, p, task) for t, p in asked]
         for done, results in executor.map_unordered(group_trials(problem, specs, slots=group)):
             counts["batches"] += 1
             if isinstance(results, BaseException):
@@ -207,8 +212,7 @@ def evaluate_held_out(executor, problem: TuneProblem, trials: Sequence, task=Non
     import storm_jax as sj
 
     task = sj.ReachTask() if task is None else task
-    specs = [(static_config(t.params), task, TrialSpec(t.number, trial_weights(t.params), t.params.get("beta")))
-             for t in trials]
+    specs = [trial_spec(t.number, t.params, task) for t in trials]
     measured = {}
     for done, results in executor.map_unordered(group_trials(problem, specs)):
         if isinstance(results, BaseException):
