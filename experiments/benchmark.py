@@ -83,7 +83,8 @@ def parse_args(argv=None):
         parser.error("--duration must be > 0")
     if args.controller != "mpc":
         mpc_only = [flag for flag, value in (("--particles", args.particles), ("--horizon", args.horizon),
-                                             ("--iterations", args.iterations), ("--refine-steps", args.refine_steps))
+                                             ("--iterations", args.iterations), ("--refine-steps", args.refine_steps),
+                                             ("--offset-gain", args.offset_gain))
                     if value is not None] + (["--preset previous"] if args.preset == "previous" else [])
         if mpc_only:
             parser.error(f"{', '.join(mpc_only)}: MPC settings, not for --controller {args.controller}")

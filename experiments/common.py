@@ -47,6 +47,13 @@ def positive_int(text: str) -> int:
     return value
 
 
+def unit_interval(text: str) -> float:
+    value = float(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
 def add_size_arguments(parser, defaults, *, type=int, nargs=None) -> None:
     """--particles / --horizon / --iterations (default None), each with `defaults(name)` (a text,
     name one of MPC_DEFAULTS' keys) closing its help; `nargs` as argparse's."""
@@ -62,6 +69,8 @@ def add_mpc_arguments(parser) -> None:
     parser.add_argument("--refine-steps", dest="refine_steps", type=nonnegative_int, default=None,
                         help="L-BFGS steps on the sampled plan, MPCConfig.refine = RefineConfig(steps=N) "
                              f"(default: MPCConfig's, {MPC_DEFAULTS['refine_steps']}; 0: sampling only)")
+    parser.add_argument("--offset-gain", dest="offset_gain", type=unit_interval, default=None,
+                        help="integral action, MPCConfig.offset_gain in [0, 1] (default: MPCConfig's, 0: off)")
 
 
 def add_episode_arguments(parser, output: str) -> None:

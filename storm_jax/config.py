@@ -92,6 +92,18 @@ class MPCConfig:
     # position and velocity: 1 plans from the measurement, 0 from the last command (open loop).
     feedback_position: float = 0.2
     feedback_velocity: float = 0.0
+    # Integral action (off at 0): each step moves an estimate of the plant's steady position
+    # offset (last command - measurement: a joint controller sagging under an unmodelled payload or
+    # a wrong actuator gain) toward the newest residual by this fraction, and sends the planned
+    # positions plus that estimate, so the plant settles where the plan is. The estimate moves at
+    # most offset_rate rad/s per joint and stays within +-offset_limit rad (anti-windup). It learns
+    # only near rest: a joint commanded at offset_speed rad/s or faster leaves its estimate alone
+    # (the gain falls linearly from offset_gain at rest to 0 there), so the lag of a moving arm, a
+    # late or a repeated report does not wind it up.
+    offset_gain: float = 0.0
+    offset_rate: float = 0.1
+    offset_limit: float = 0.1
+    offset_speed: float = 0.1
 
     def __post_init__(self):
         for name, minimum in (("horizon", 1), ("iterations", 1), ("num_null_particles", 0), ("shift_steps", 0),
@@ -124,7 +136,11 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.state_limit_tolerance must be finite and >= 0, got {self.state_limit_tolerance!r}")
         if self.max_dt < self.dt:
             raise ValueError(f"max_dt ({self.max_dt}) must be >= dt ({self.dt})")
-        for name in ("gamma", "step_size_mean", "step_size_covariance", "feedback_position", "feedback_velocity"):
+        for name in ("offset_rate", "offset_limit", "offset_speed"):
+            if not (getattr(self, name) > 0 and finite_in_float32(getattr(self, name))):
+                raise ValueError(f"MPCConfig.{name} must be finite and > 0, got {getattr(self, name)!r}")
+        for name in ("gamma", "step_size_mean", "step_size_covariance", "feedback_position", "feedback_velocity",
+                     "offset_gain"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"MPCConfig.{name} must be in [0, 1], got {getattr(self, name)!r}")
         if self.covariance_type not in COVARIANCE_TYPES:

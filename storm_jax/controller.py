@@ -77,7 +77,9 @@ class MPCParams:
     key; command: the JointState the
     previous step issued (after `init`: the initial state); the step plans from it blended with the
     measurement (MPCConfig.feedback_position / feedback_velocity), so a plant that executes commands
-    imperfectly does not feed its error back into the next command. weights: {term name: {weight
+    imperfectly does not feed its error back into the next command. command_offset: [dof] the
+    estimated steady offset of the plant (MPCConfig.offset_gain; zeros while it is off): `command`
+    is the plan plus it. weights: {term name: {weight
     field: [] float32}} the cost weights (terminal terms as "terminal_<name>"); temperature: []
     the MPPI temperature beta. All fields gain a leading axis under vmap.
     """
@@ -88,6 +90,7 @@ class MPCParams:
     world: WorldModel
     key: jax.Array
     command: JointState
+    command_offset: jnp.ndarray
     weights: dict
     temperature: jnp.ndarray
 
@@ -409,6 +412,34 @@ def start_state(setup: MPCSetup, measured: JointState, last: JointState) -> Join
     return JointState(q, qd, measured.joint_accelerations)
 
 
+def updated_offset(setup: MPCSetup, measured: JointState, params: MPCParams) -> jnp.ndarray:
+    """[dof] the plant's steady position offset, estimated (MPCConfig.offset_gain): the old estimate
+    moved toward last command - measurement by the gain (falling to 0 as the last command's joint
+    speed reaches offset_speed), by at most offset_rate * control_dt, within +-offset_limit. A
+    non-finite measured entry leaves its joint's estimate as it was."""
+    config, offset = setup.config, params.command_offset
+    residual = params.command.joint_positions - measured.joint_positions
+    residual = jnp.where(jnp.isfinite(residual), residual, offset)
+    near_rest = jnp.clip(1.0 - jnp.abs(params.command.joint_velocities) / config.offset_speed, 0.0, 1.0)
+    largest = config.offset_rate * config.control_dt
+    change = jnp.clip(config.offset_gain * near_rest * (residual - offset), -largest, largest)
+    return jnp.clip(offset + change, -config.offset_limit, config.offset_limit)
+
+
+def planned_command(params: MPCParams) -> JointState:
+    """The last command as planned: the one sent, less the offset it carried."""
+    command = params.command
+    return command._replace(joint_positions=command.joint_positions - params.command_offset)
+
+
+def offset_command(setup: MPCSetup, planned: JointState, offset: jnp.ndarray) -> JointState:
+    """The command sent: the planned positions plus the offset, within the joint limits."""
+    chain = setup.chain
+    positions = jnp.clip(planned.joint_positions + offset, jnp.asarray(chain.lower_limits, jnp.float32),
+                         jnp.asarray(chain.upper_limits, jnp.float32))
+    return planned._replace(joint_positions=positions)
+
+
 def particle_noise(setup: MPCSetup, key: jax.Array) -> jnp.ndarray:
     """[sampled, H, dof] the sampled particles' noise: the fixed bank, or fresh samples from `key`."""
     if setup.noise_bank is not None:
@@ -635,7 +666,13 @@ def step_outputs(setup: MPCSetup, state: JointState, policy: GaussianPolicy, key
 def mpc_step(setup: MPCSetup, state: JointState, params: MPCParams):
     """One control step, unchecked (traceable): (state [dof] each, params) -> (JointState,
     MPCParams, StepInfo). `make_mpc` jits it with the setup bound."""
-    state = start_state(setup, traced_inputs(state, params, MPCParams), params.command)
+    measured = traced_inputs(state, params, MPCParams)
+    integral = setup.config.offset_gain > 0  # static: without it the step never reads the offset
+    if integral:
+        offset = updated_offset(setup, measured, params)
+        state = start_state(setup, measured, planned_command(params))
+    else:
+        state = start_state(setup, measured, params.command)
     carried_task_params = params.task_params
     # the task's view of its parameters for this step (e.g. ReachTask's tracked posture)
     task_params, task_state = setup.task.step_params(params.task_params, params.task_state, state.joint_positions,
@@ -645,6 +682,9 @@ def mpc_step(setup: MPCSetup, state: JointState, params: MPCParams):
     if setup.config.refine.enabled:
         policy = refine(setup, state, policy, params)
     command, carried, info = step_outputs(setup, state, policy, key, controls, totals, params)
+    if integral:
+        command = offset_command(setup, command, offset)
+        carried = carried.replace(command=command, command_offset=offset)
     return command, carried.replace(task_params=carried_task_params), info
 
 
@@ -689,7 +729,8 @@ def init_params(setup: MPCSetup, state, task_params, key, weights: dict | None =
     command = JointState(*(jnp.array(x, copy=True) for x in state))
     task_state = task.init_state(task_params, state.joint_positions, chain)
     params = MPCParams(policy=policy, task_params=task_params, task_state=task_state, world=world, key=key, command=command,
-                       weights=default_weights(task), temperature=jnp.asarray(config.beta, jnp.float32))
+                       command_offset=jnp.zeros((setup.dof,), jnp.float32), weights=default_weights(task),
+                       temperature=jnp.asarray(config.beta, jnp.float32))
     return with_weights(task, params, weights, temperature)
 
 
@@ -707,6 +748,10 @@ def check_inputs(setup: MPCSetup, state, params: MPCParams):
     check_task_state(setup, params)
     if not isinstance(params.command, JointState):
         raise TypeError("params.command must be the JointState of the last step (use the params init returns)")
+    offset = params.command_offset
+    if getattr(offset, "shape", None) != (setup.dof,) or (concrete(offset) and not np.all(np.isfinite(np.asarray(offset)))):
+        raise ValueError(f"params.command_offset must be finite with shape ({setup.dof},) (use the params init "
+                         f"returns), got {getattr(offset, 'shape', type(offset).__name__)}")
     expected = {name: set(term.weight_fields()) for name, term in task.weighted_terms().items()}
     if not isinstance(params.weights, dict) or {n: set(f) for n, f in params.weights.items()} != expected:
         raise ValueError("params.weights must hold every active term's weights (use init / with_weights)")

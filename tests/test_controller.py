@@ -400,3 +400,66 @@ def test_closed_loop_refuses_to_log_paths_the_controller_does_not_compute(panda)
     plant = sim.make_kinematic_plant(panda, controller.config.control_dt)
     with pytest.raises(ValueError, match="info='full'"):  # before anything is traced
         sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=2, log_top_paths=True))
+
+
+def test_offset_estimate_and_sent_command_follow_their_formula(panda):
+    """MPCConfig.offset_gain: one step's offset estimate is the old one moved toward last command -
+    measurement by the gain (less while the joint moves), rate-limited and clipped; the step plans
+    from the planned (not the sent) last command; a NaN measured entry leaves its joint's estimate
+    (oracle: numpy)."""
+    config = sj.MPCConfig(num_particles=32, horizon=8, feedback_position=0.25, refine=SAMPLING_ONLY,
+                          offset_gain=0.5, offset_rate=0.5, offset_limit=0.004)
+    controller = sj.make_mpc(panda, config)
+    state = sj.make_state(START)
+    params = controller.init(state, reachable_goals(panda, 1, seed=2)[0], jax.random.key(1))
+    np.testing.assert_array_equal(params.command_offset, np.zeros(7, np.float32))
+    sag = np.array([0.0, 0.002, -0.02, 0.0, 0.05, -0.001, 0.0], np.float32)
+    measured_q = np.asarray(params.command.joint_positions) - sag
+    measured_q[0] = np.nan
+    command, params1, _ = controller.mpc_step(sj.make_state(measured_q), params)
+    largest = 0.5 * config.control_dt  # offset_rate * control_dt = 0.01 rad per step
+    expected = np.clip(np.clip(0.5 * sag, -largest, largest), -0.004, 0.004)
+    expected[0] = 0.0  # the NaN joint
+    np.testing.assert_allclose(params1.command_offset, expected, atol=1e-7)
+    np.testing.assert_allclose(params1.command.joint_positions, command.joint_positions)
+    # the second step: start = planned + 0.25 (measured - planned), planned = sent - offset
+    planned = np.asarray(command.joint_positions) - np.asarray(params1.command_offset)
+    measured2 = np.asarray(command.joint_positions) - sag
+    command2, params2, _ = controller.mpc_step(sj.make_state(measured2, np.asarray(command.joint_velocities)), params1)
+    offset2 = np.asarray(params2.command_offset)
+    start_q = planned + 0.25 * (measured2 - planned)
+    start_qd = np.asarray(command.joint_velocities)
+    first, dt = np.asarray(command2.joint_accelerations), config.control_dt
+    np.testing.assert_allclose(command2.joint_positions, start_q + dt * (start_qd + dt * first) + offset2, atol=1e-6)
+    # the gain falls with the last command's joint speed (offset_speed 0.1 rad/s: 0 from there on)
+    near_rest = np.clip(1 - np.abs(np.asarray(command.joint_velocities)) / 0.1, 0, 1)
+    offset1 = np.asarray(params1.command_offset)
+    expected2 = np.clip(offset1 + np.clip(0.5 * near_rest * (sag - offset1), -largest, largest), -0.004, 0.004)
+    np.testing.assert_allclose(offset2, expected2, atol=1e-7)
+    for bad in (jnp.full(7, jnp.nan), jnp.zeros(6)):
+        with pytest.raises(ValueError, match="params.command_offset"):
+            controller.step(state, params2.replace(command_offset=bad))
+
+
+def test_offset_compensation_brings_a_sagging_plant_to_the_goal(panda):
+    """A plant whose joints settle short of every command by a fixed offset (a joint controller under
+    an unmodelled load; plain numpy loop): with offset_gain the end-effector ends nearer the goal
+    than without, within 1 cm, and the estimate has converged to the offset."""
+    goal = reachable_goals(panda, 1, seed=5)[0]
+    sag = np.array([0.0, 0.03, 0.0, -0.03, 0.0, 0.02, 0.0], np.float32)
+    errors, offsets = {}, {}
+    for gain in (0.0, 0.2):
+        controller = sj.make_mpc(panda, sj.MPCConfig(num_particles=64, horizon=12, refine=SAMPLING_ONLY,
+                                                     info="none", offset_gain=gain))
+        state = sj.make_state(START)
+        params = controller.init(state, goal, jax.random.key(3))
+        step = jax.jit(controller.mpc_step)
+        for _ in range(250):
+            command, params, _ = step(state, params)
+            state = sj.make_state(np.asarray(command.joint_positions) - sag, np.asarray(command.joint_velocities))
+        position, _ = sj.link_pose(panda, state.joint_positions)
+        errors[gain] = float(np.linalg.norm(np.asarray(position) - np.asarray(goal.position)))
+        offsets[gain] = np.asarray(params.command_offset)
+    assert errors[0.2] < 0.01 < errors[0.0], errors
+    np.testing.assert_allclose(offsets[0.2], sag, atol=2e-3)
+    np.testing.assert_array_equal(offsets[0.0], np.zeros(7, np.float32))

@@ -183,7 +183,8 @@ def test_an_empty_world_is_far_everywhere():
 
 @FAST
 @given(field=st.sampled_from(["control_dt", "beta", "initial_covariance", "dt", "covariance_floor",
-                              "state_limit_tolerance", "max_acceleration", "gamma", "feedback_position"]),
+                              "state_limit_tolerance", "max_acceleration", "gamma", "feedback_position",
+                              "offset_gain", "offset_rate", "offset_limit", "offset_speed"]),
        value=st.one_of(EDGE_FLOAT, st.floats(-2, 2)))
 def test_controller_configs_are_finite_or_refused(field, value):
     try:

@@ -87,9 +87,10 @@ def config_record(value):
 
 
 def mpc_overrides(args) -> dict:
-    """MPCConfig fields from a script's --particles / --horizon / --iterations / --refine-steps
-    (None: MPCConfig's default)."""
-    pairs = (("num_particles", args.particles), ("horizon", args.horizon), ("iterations", args.iterations))
+    """MPCConfig fields from a script's --particles / --horizon / --iterations / --refine-steps /
+    --offset-gain (None: MPCConfig's default)."""
+    pairs = (("num_particles", args.particles), ("horizon", args.horizon), ("iterations", args.iterations),
+             ("offset_gain", getattr(args, "offset_gain", None)))
     overrides = {name: value for name, value in pairs if value is not None}
     if getattr(args, "refine_steps", None) is not None:
         import storm_jax as sj
