@@ -46,6 +46,10 @@ class IKConfig:
     solution at this many points against self-collision (the robot's collision spheres:
     `spheres_file`, needed then, e.g. robot.spheres_file); solutions whose path penetrates the arm itself
     come after those whose path is free (a posture term pulls the arm along that line). 0: off.
+    floor_height: with path_samples, the same path is also checked against the half-space z <
+    floor_height [m] of the base frame (the floor the arm stands on: a plant's floor stops a link
+    that a kinematic model lets through), the spheres of `static_links` (the base) left out; a
+    path that dips a link below it comes after the free ones too. None: off.
     """
 
     num_seeds: int = 64
@@ -59,6 +63,8 @@ class IKConfig:
     min_manipulability: float = 0.0
     path_samples: int = 0
     spheres_file: str | None = None
+    floor_height: float | None = None
+    static_links: tuple[str, ...] = ()
 
     def __post_init__(self):
         if isinstance(self.path_samples, bool) or not isinstance(self.path_samples, (int, np.integer)) \
@@ -79,6 +85,11 @@ class IKConfig:
                 raise ValueError(f"IKConfig.{name} must be a finite number > 0, got {value!r}")
         if not np.isfinite(self.min_manipulability) or self.min_manipulability < 0:
             raise ValueError(f"IKConfig.min_manipulability must be a finite number >= 0, got {self.min_manipulability!r}")
+        if self.floor_height is not None and not np.isfinite(self.floor_height):
+            raise ValueError(f"IKConfig.floor_height must be a finite number or None, got {self.floor_height!r}")
+        if isinstance(self.static_links, str):
+            raise TypeError("IKConfig.static_links must be a tuple of link names, not one string")
+        object.__setattr__(self, "static_links", tuple(str(name) for name in self.static_links))
         if not 0 <= self.margin_fraction < 0.5:
             raise ValueError(f"IKConfig.margin_fraction must be in [0, 0.5), got {self.margin_fraction!r}")
 
@@ -89,7 +100,8 @@ class IKSolution:
     manipulability: sqrt(det(J J^T)) there; converged: whether it is within the tolerances;
     num_converged: how many seeds converged; path_self_distance [m]: with IKConfig.path_samples,
     the largest self-distance (> 0: penetration) on the straight path from the reference to the
-    solution, else -inf."""
+    solution, else -inf; path_floor_distance [m]: with path_samples and floor_height, the deepest
+    a moving link sphere goes below the floor on that path (> 0: penetration), else -inf."""
 
     joint_positions: jnp.ndarray
     position_error: jnp.ndarray
@@ -98,6 +110,31 @@ class IKSolution:
     converged: jnp.ndarray
     num_converged: jnp.ndarray
     path_self_distance: jnp.ndarray
+    path_floor_distance: jnp.ndarray
+
+
+def _path_points(config: IKConfig, reference, solutions) -> jnp.ndarray:
+    """[seeds, samples, dof] config.path_samples points on each straight joint path reference ->
+    solution, the reference itself excluded (where the arm is now is no property of the solution)."""
+    fractions = jnp.linspace(0.0, 1.0, config.path_samples + 1, dtype=jnp.float32)[1:]
+    return reference + fractions[None, :, None] * (solutions - reference)[:, None, :]
+
+
+def _path_floor_distance(chain: KinematicChain, config: IKConfig, paths) -> jnp.ndarray:
+    """[seeds] the deepest any moving link sphere goes below z = config.floor_height on each path."""
+    from storm_jax.costs.collision import moving_spheres  # it imports this module's neighbours
+    from storm_jax.robot.collision_model import robot_collision_model
+    from storm_jax.robot.kinematics import frames
+    from storm_jax.robot.spheres import posed_sphere_planes
+
+    spheres = moving_spheres(chain, robot_collision_model(chain, config.spheres_file), config.static_links)
+
+    def depth(q):
+        rotations, positions = frames(chain, q)
+        _, _, z = posed_sphere_planes(spheres, jnp.stack(positions), jnp.stack(rotations))
+        return (config.floor_height + spheres.radii - z).max()
+
+    return jax.vmap(jax.vmap(depth))(paths).max(-1)
 
 
 def _path_self_distance(chain: KinematicChain, config: IKConfig, reference, solutions) -> jnp.ndarray:
@@ -107,8 +144,7 @@ def _path_self_distance(chain: KinematicChain, config: IKConfig, reference, solu
     from storm_jax.costs.collision import chain_self_distance  # it imports this module's neighbours
     from storm_jax.robot.collision_model import robot_collision_model
 
-    fractions = jnp.linspace(0.0, 1.0, config.path_samples + 1, dtype=jnp.float32)[1:]
-    paths = reference + fractions[None, :, None] * (solutions - reference)[:, None, :]  # [seeds, samples, dof]
+    paths = _path_points(config, reference, solutions)
     return chain_self_distance(chain, robot_collision_model(chain, config.spheres_file), paths).max(-1)
 
 
@@ -170,6 +206,16 @@ def _refine(chain: KinematicChain, config: IKConfig, goal_position, goal_rotatio
     return q, jnp.linalg.norm(goal_position - position), angle, manipulability
 
 
+def _manipulability_penalty(config: IKConfig, manipulability) -> jnp.ndarray:
+    """0 at or above config.min_manipulability, else 100 plus up to 10 for the shortfall: of solutions
+    that all fall short, the least short comes first unless it needs much more joint motion (on the
+    UR5e one goal's nearest had 0.0225 against a floor of 0.027 and the cost's own threshold of
+    0.0245, which pushed the arm 1.6 cm off the goal; another at 0.0263 needed no more motion)."""
+    floor = jnp.float32(max(config.min_manipulability, 1e-12))
+    shortfall = jnp.clip(1.0 - manipulability / floor, 0.0, 1.0)
+    return jnp.where(manipulability >= config.min_manipulability, 0.0, 100.0 + 10.0 * shortfall)
+
+
 @functools.partial(jax.jit, static_argnums=1)  # the chain is a pytree (its structure is static)
 def _solve(chain: KinematicChain, config: IKConfig, goal_position, goal_quaternion, reference, key):
     lower, upper = shrunk_limits(chain, config.margin_fraction)
@@ -181,21 +227,22 @@ def _solve(chain: KinematicChain, config: IKConfig, goal_position, goal_quaterni
     solutions = _nearest_turn(chain, solutions, reference, lower, upper)
     converged = (position_errors < config.position_tolerance) & (angles < config.orientation_tolerance)
     distance = jnp.abs(solutions - reference).max(-1)  # the largest joint motion to get there
-    if config.path_samples:
-        path_distance = _path_self_distance(chain, config, reference, solutions)
-        path_penalty = jnp.where(path_distance > 0.0, 10.0, 0.0)
-    else:
-        path_distance = jnp.full(config.num_seeds, -jnp.inf, jnp.float32)
-        path_penalty = 0.0
-    # converged seeds above the manipulability floor with a free path first, then those with a
-    # penetrating path, then the converged ones below the floor, each nearest to the reference
-    # first (distances < 10 rad); if none converged, the smallest pose error
-    score = jnp.where(converged, distance + path_penalty
-                      + jnp.where(manipulability >= config.min_manipulability, 0.0, 100.0),
+    unchecked = jnp.full(config.num_seeds, -jnp.inf, jnp.float32)
+    path_distance = _path_self_distance(chain, config, reference, solutions) if config.path_samples else unchecked
+    floor_distance = (_path_floor_distance(chain, config, _path_points(config, reference, solutions))
+                      if config.path_samples and config.floor_height is not None else unchecked)
+    # each check its own step (a link that is below the floor in every configuration keeps the self check)
+    path_penalty = jnp.where(path_distance > 0.0, 10.0, 0.0) + jnp.where(floor_distance > 0.0, 10.0, 0.0)
+    # converged seeds above the manipulability floor with a free path first, then those whose path
+    # penetrates the arm itself or the floor, then both, then the converged ones below the
+    # manipulability floor, each nearest to the reference first (distances < 10 rad; below the
+    # floor, 10 % more manipulability counts as 1 rad less motion); if none converged, the
+    # smallest pose error
+    score = jnp.where(converged, distance + path_penalty + _manipulability_penalty(config, manipulability),
                       1e3 + position_errors / config.position_tolerance + angles / config.orientation_tolerance)
     best = jnp.argmin(score)
     return IKSolution(solutions[best], position_errors[best], angles[best], manipulability[best], converged[best],
-                      converged.sum(), path_distance[best])
+                      converged.sum(), path_distance[best], floor_distance[best])
 
 
 def solve_ik(chain: KinematicChain, position, quaternion, reference, key, config: IKConfig = IKConfig()) -> IKSolution:

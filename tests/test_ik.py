@@ -180,6 +180,79 @@ def test_path_check_prefers_a_solution_whose_path_clears_the_arm(panda):
 
 
 
+def test_floor_check_prefers_a_solution_whose_path_stays_above_the_floor():
+    """The UR5e reaches below its base: for this goal (benchmark hard set, seed 0, goal 6) the IK
+    solution nearest the start puts a link ~20 cm into the floor, where the MJX plant's floor
+    stopped the arm. With floor_height the kept solution's path stays above z = 0 (oracle: MuJoCo's
+    link poses and the spheres file, at 40 points on the path)."""
+    from storm_jax.robot.spheres import load_spheres
+
+    robot = sj.load_robot("ur5e")
+    chain, start = robot.chain, robot.configuration("start")
+    oracle = MujocoOracle(robot.urdf_path, chain)
+    spheres = load_spheres(chain, robot.spheres_file)
+    moving = ~np.isin(spheres.link_indices, [chain.link_index(name) for name in robot.static_links])
+    centres, radii = np.asarray(spheres.centres)[moving], np.asarray(spheres.radii)[moving]
+    links = np.asarray(spheres.link_indices)[moving]
+    fractions = np.linspace(0.0, 1.0, 41)[1:, None]
+
+    def deepest_below_floor(q):
+        depths = []
+        for point in start + fractions * (np.asarray(q) - start):
+            positions, rotations = oracle.poses(point)
+            z = positions[links, 2] + np.einsum("nj,nj->n", rotations[links, 2], centres)
+            depths.append(np.max(radii - z))
+        return max(depths)
+
+    position = np.array([0.276, -0.1108, 0.4075])
+    quaternion = np.array([0.7461, -0.1415, -0.2574, 0.5976])
+    quaternion /= np.linalg.norm(quaternion)
+    path_only = IKConfig(path_samples=16, spheres_file=robot.spheres_file)
+    floor = IKConfig(path_samples=16, spheres_file=robot.spheres_file, floor_height=0.0,
+                     static_links=tuple(robot.static_links))
+    plain = solve_ik(chain, position, quaternion, start, jax.random.key(0), path_only)
+    checked = solve_ik(chain, position, quaternion, start, jax.random.key(0), floor)
+    assert bool(plain.converged) and bool(checked.converged)
+    assert float(plain.path_floor_distance) == -np.inf  # not checked
+    assert deepest_below_floor(plain.joint_positions) > 0.05  # the nearest solution goes into the floor
+    assert deepest_below_floor(checked.joint_positions) < 0.0  # the kept one's path stays above it
+    assert float(checked.path_floor_distance) < 0.0
+    np.testing.assert_allclose(float(checked.path_floor_distance), deepest_below_floor(checked.joint_positions),
+                               atol=0.02)  # 16 points against 40: close, not equal
+    # ik_posture checks the floor by default (the plants' floor at z = 0)
+    goal = sj.ik_posture(robot, sj.make_goal(chain, position, quaternion), start, jax.random.key(0))
+    assert deepest_below_floor(goal.posture) < 0.0
+    with pytest.raises(ValueError, match="floor_height"):
+        IKConfig(floor_height=float("nan"))
+    with pytest.raises(TypeError, match="static_links"):
+        IKConfig(static_links="base_link")
+
+
+def test_of_solutions_short_of_the_manipulability_floor_the_least_short_comes_first():
+    """UR5e, benchmark global set seed 0, goal 1: no converged solution reaches ik_posture's floor
+    (1.1 x the cost's 0.0245); the nearest one had 0.0225, below the cost's own threshold, and the
+    manipulability cost pushed the arm 1.6 cm off the goal. The kept one must clear the cost's
+    threshold (oracle: MuJoCo's Jacobian)."""
+    from storm_jax.ik import _manipulability_penalty
+
+    robot = sj.load_robot("ur5e")
+    chain, start = robot.chain, robot.configuration("start")
+    oracle = MujocoOracle(robot.urdf_path, chain)
+    threshold = 0.0245
+    config = IKConfig(min_manipulability=1.1 * threshold, path_samples=16, spheres_file=robot.spheres_file,
+                      floor_height=0.0, static_links=tuple(robot.static_links))
+    position = np.array([-0.2751018, 0.1439939, 0.7419715])
+    quaternion = np.array([0.4758574, -0.8129752, -0.2195403, -0.2538369])
+    quaternion /= np.linalg.norm(quaternion)
+    solution = solve_ik(chain, position, quaternion, start, jax.random.fold_in(jax.random.key(0), 1), config)
+    assert bool(solution.converged)
+    jacobian = oracle.jacobian(np.asarray(solution.joint_positions), robot.end_effector_link)
+    manipulability = np.sqrt(np.linalg.det(jacobian @ jacobian.T))
+    assert threshold <= manipulability < config.min_manipulability
+    penalty = np.asarray(_manipulability_penalty(config, np.array([0.03, 0.027, 0.026, 0.02, 0.0], np.float32)))
+    assert penalty[0] == penalty[1] == 0.0 and 100.0 < penalty[2] < penalty[3] < penalty[4] <= 110.0
+
+
 def test_joints_of_more_than_a_turn_take_the_turn_nearest_the_reference():
     """The UR5e's joints span +-2 pi: solutions a turn away from the reference come back as the
     same angles modulo 2 pi, each within half a turn of the reference where the shrunk limits

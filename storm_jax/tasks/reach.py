@@ -85,9 +85,10 @@ def ik_posture(robot, goal: Goal, near, key=None, config=None) -> Goal:
 
     config: an IKConfig; default IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN x the default
     ManipulabilityCost threshold, path_samples=IK_PATH_SAMPLES where the robot has collision
-    spheres, robot.spheres_file): of the solutions, those the manipulability cost would push away from come last, and
-    before them those whose straight joint path from `near` runs through the arm itself. A pose out
-    of reach gets the closest configuration found.
+    spheres, robot.spheres_file, the floor at z = 0 below the base, robot.static_links): of the
+    solutions, those the manipulability cost would push away from come last, and before them those
+    whose straight joint path from `near` runs through the arm itself or dips a link below the
+    floor. A pose out of reach gets the closest configuration found.
     """
     import jax
 
@@ -97,7 +98,8 @@ def ik_posture(robot, goal: Goal, near, key=None, config=None) -> Goal:
         # a robot without collision spheres: no path check
         path_samples = 0 if robot.spheres_file is None else IK_PATH_SAMPLES
         config = IKConfig(min_manipulability=IK_MANIPULABILITY_MARGIN * default_min_manipulability(storm_reacher_costs(), robot),
-                          path_samples=path_samples, spheres_file=robot.spheres_file)
+                          path_samples=path_samples, spheres_file=robot.spheres_file,
+                          floor_height=IK_FLOOR_HEIGHT, static_links=tuple(robot.static_links))
     key = jax.random.key(0) if key is None else key
     solution = solve_ik(chain, np.asarray(goal.position), np.asarray(goal.quaternion), near, key, config)
     return goal.replace(posture=solution.joint_positions, posture_weight=jnp.float32(1.0))
@@ -137,6 +139,10 @@ IK_MANIPULABILITY_MARGIN = 1.1
 # global goal set (seed 0) one goal's nearest solution lay across the arm's own links (2.5 cm deep
 # at the worst of 21 points); on MJX the links touched and the arm stopped 3.9 cm short
 IK_PATH_SAMPLES = 16
+# the plane the arm stands on (the base frame's z = 0, the plants' floor): the UR5e reaches below
+# its base, and on seed 0's hard goals 5 of 16 nearest solutions lay 2.5-21 cm inside the floor;
+# the kinematic plant let the arm through, the MJX floor stopped it 11-18 cm short
+IK_FLOOR_HEIGHT = 0.0
 
 
 def check_goal(chain: KinematicChain, goal) -> Goal:
