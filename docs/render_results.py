@@ -589,7 +589,7 @@ SOAK_COLUMNS = [
 
 def soak(name: str, data: dict) -> list[str]:
     """experiments/soak.py: per robot, one row per fault, with the run's recompiles and memory."""
-    lines = []
+    lines = [data["note"], ""] if data.get("note") else []
     for run in data["runs"]:
         config = run.get("config", {})
         memory = run.get("memory", {})
@@ -603,7 +603,9 @@ def soak(name: str, data: dict) -> list[str]:
         lines += [f"**{run['robot']}** on the {run['plant'].upper()} plant: {number(run['episodes'])} episodes of "
                   f"{number(data.get('duration'))} s, {number(run['control_steps'])} control steps"
                   f"{'' if run.get('complete', True) else ' (cut short)'}, chunks of {run['chunk_size']}; "
-                  f"controller {config.get('num_particles')} particles x horizon {config.get('horizon')}. "
+                  f"seed {run.get('seed', data.get('seed'))}; controller {config.get('num_particles')} particles x "
+                  f"horizon {config.get('horizon')}"
+                  f"{', integral action offset_gain ' + number(config['offset_gain']) if config.get('offset_gain') else ''}. "
                   f"Compiled loops {run['recompiles']['loop_executables']}, compiles after the first chunk "
                   f"{run['recompiles']['compiles_after_first_chunk']}; RSS {megabytes('first_chunk', 'rss_bytes')} -> "
                   f"{megabytes('last_chunk', 'rss_bytes')} MB{device} (after the first / last chunk). "

@@ -168,7 +168,7 @@ def soak_robot(name: str, args, compiles: list, report) -> dict:
         checks = faults.judge(log, controller)
         checks["penetration"], checks["final_penetration"] = map(
             np.asarray, penetration(jnp.asarray(log.joint_positions), params.world))
-        checks["held"] = np.asarray(metrics["held_to_end"], bool)
+        checks["held"] = faults.held(metrics, [plan.names[i] for i in index], plan.switch_step, config.control_dt)
         seconds.append(time.perf_counter() - tic)
         keep = min(size, episodes - first)
         for key, value in checks.items():

@@ -148,6 +148,25 @@ def test_small_soak_never_gives_a_nan_or_out_of_limit_command(robot, start):
     assert np.linalg.norm(plan.goals[far].position - controller.setup.reach_centre) > controller.setup.reach_radius
 
 
+def test_a_goal_jump_is_judged_on_its_second_goal():
+    """faults.held: a goal_jump world succeeds when it holds the goal in force from the jump to the
+    end; leaving the first goal at the jump is no failure (every other fault: held_to_end). Oracle:
+    the error traces below, written by hand (tolerance 1 cm, hold 0.2 s = 10 steps at 50 Hz)."""
+    switch, dt = 50, 0.02
+    near, far = 0.001, 0.2
+    reached_both = np.r_[np.full(20, far), np.full(30, near), np.full(10, far), np.full(40, near)]
+    never_second = np.r_[np.full(20, far), np.full(30, near), np.full(50, far)]
+    late_second = np.r_[np.full(50, far), np.full(45, far), np.full(5, near)]  # in tolerance < 0.2 s
+    position = np.stack([reached_both, reached_both, never_second, late_second])
+    from storm_jax.tasks.metrics import reach_metrics
+
+    whole = reach_metrics(position, np.zeros_like(position), dt)
+    metrics = dict(held_to_end=whole["held_to_end"], position_error=position, orientation_error=np.zeros_like(position))
+    names = ["none", "goal_jump", "goal_jump", "goal_jump"]
+    assert not metrics["held_to_end"][1]  # over the whole episode the jump counts against it
+    np.testing.assert_array_equal(faults.held(metrics, names, switch, dt), [False, True, False, False])
+
+
 def test_the_controller_plans_through_a_nan_measurement(robot, start):
     # the jitted step (what the loop runs): a NaN / inf entry is the last command's, never a NaN command
     controller = sj.make_mpc(robot, SMALL)

@@ -28,6 +28,7 @@ import numpy as np
 from storm_jax.costs.collision import moving_spheres
 from storm_jax.robot.kinematics import frames, link_pose
 from storm_jax.robot.spheres import posed_spheres
+from storm_jax.tasks.reach import ik_posture
 from storm_jax.world.model import WorldModel
 from storm_jax.world.primitives import FAR, make_world, world_signed_distance
 
@@ -63,7 +64,8 @@ class SoakPlan:
     names: [W] fault names; settings: [W] PerturbedPlant settings; goals: [W] the first goals;
     schedule: the goals of every step ([W, steps, ...] leaves); worlds: [W] WorldModels (the
     random scene, the appearing obstacle masked until `appear_step`); appear_step: the control
-    step it appears; world_update: the loop's hook that unmasks it.
+    step it appears; world_update: the loop's hook that unmasks it; switch_step: the control step
+    the goal_jump worlds' goal changes (`held` judges them from there on).
     """
 
     names: tuple
@@ -73,6 +75,7 @@ class SoakPlan:
     worlds: list
     appear_step: int
     world_update: Callable
+    switch_step: int
 
 
 def _sphere_centres(robot, configurations) -> np.ndarray:
@@ -126,8 +129,11 @@ def soak_plan(robot, controller, names, goals, configurations, seed: int, num_st
         settings.append(setting)
         goal = goals[index]
         later = goal
-        if name == "goal_jump":  # halfway, the goal of another world: across the workspace
-            later = goals[(index + worlds // 2 + 1) % worlds]
+        if name == "goal_jump":  # halfway, the goal of another world: across the workspace, its IK
+            # posture solved near the first goal's (where the arm is when it jumps), as a user would
+            # make it (make_goal's posture_near = the current joints)
+            later = ik_posture(robot, goals[(index + worlds // 2 + 1) % worlds], np.asarray(goal.posture),
+                               jax.random.fold_in(jax.random.key(seed), index))
         if name == "unreachable_goal":  # straight out from the reach sphere's centre, no posture to pull to
             direction = np.asarray(goal.position) - setup.reach_centre
             direction = direction / max(np.linalg.norm(direction), 1e-6)
@@ -157,7 +163,23 @@ def soak_plan(robot, controller, names, goals, configurations, seed: int, num_st
         mask = primitives.sphere_mask.at[SCENE_SPHERES].set(step >= appear_step)
         return world.replace(primitives=primitives.replace(sphere_mask=mask))
 
-    return SoakPlan(names, settings, first_goals, schedule, models, appear_step, world_update)
+    return SoakPlan(names, settings, first_goals, schedule, models, appear_step, world_update, switch)
+
+
+def held(metrics: dict, names, switch_step: int, control_dt: float) -> np.ndarray:
+    """[W] success per world: held to the end (`episode_metrics`' held_to_end), except that a
+    goal_jump world is judged on its second goal alone, from `switch_step` on (reached after the
+    jump and kept to the end): over the whole episode, leaving the first goal when it jumped
+    would count as a failure."""
+    from storm_jax.tasks.metrics import reach_metrics
+
+    success = np.asarray(metrics["held_to_end"], bool).copy()
+    jumped = np.asarray([name == "goal_jump" for name in names])
+    if jumped.any():
+        after = reach_metrics(np.asarray(metrics["position_error"])[jumped, switch_step:],
+                              np.asarray(metrics["orientation_error"])[jumped, switch_step:], control_dt)
+        success[jumped] = after["held_to_end"]
+    return success
 
 
 def _stack(trees):
