@@ -137,14 +137,11 @@ def _path_floor_distance(chain: KinematicChain, config: IKConfig, paths) -> jnp.
     return jax.vmap(jax.vmap(depth))(paths).max(-1)
 
 
-def _path_self_distance(chain: KinematicChain, config: IKConfig, reference, solutions) -> jnp.ndarray:
-    """[seeds] the largest self-distance on the straight joint path reference -> each solution
-    (config.path_samples points, the reference itself excluded: where the arm is now is no
-    property of the solution)."""
+def _path_self_distance(chain: KinematicChain, config: IKConfig, paths) -> jnp.ndarray:
+    """[seeds] the largest self-distance on each path [seeds, samples, dof] (`_path_points`)."""
     from storm_jax.costs.collision import chain_self_distance  # it imports this module's neighbours
     from storm_jax.robot.collision_model import robot_collision_model
 
-    paths = _path_points(config, reference, solutions)
     return chain_self_distance(chain, robot_collision_model(chain, config.spheres_file), paths).max(-1)
 
 
@@ -228,8 +225,9 @@ def _solve(chain: KinematicChain, config: IKConfig, goal_position, goal_quaterni
     converged = (position_errors < config.position_tolerance) & (angles < config.orientation_tolerance)
     distance = jnp.abs(solutions - reference).max(-1)  # the largest joint motion to get there
     unchecked = jnp.full(config.num_seeds, -jnp.inf, jnp.float32)
-    path_distance = _path_self_distance(chain, config, reference, solutions) if config.path_samples else unchecked
-    floor_distance = (_path_floor_distance(chain, config, _path_points(config, reference, solutions))
+    paths = _path_points(config, reference, solutions) if config.path_samples else None
+    path_distance = _path_self_distance(chain, config, paths) if config.path_samples else unchecked
+    floor_distance = (_path_floor_distance(chain, config, paths)
                       if config.path_samples and config.floor_height is not None else unchecked)
     # each check its own step (a link that is below the floor in every configuration keeps the self check)
     path_penalty = jnp.where(path_distance > 0.0, 10.0, 0.0) + jnp.where(floor_distance > 0.0, 10.0, 0.0)
