@@ -2,7 +2,7 @@
 franky-sim server on loopback (started and stopped by a fixture, with a start timeout).
 
 Skipped, with the reason, where franky-sim / franky are not installed (pip install -e ".[dev]"
-brings both). The bridge tests use a small controller (100 particles x horizon 20) at 50 Hz; each
+brings both). The bridge tests use a small controller (64 particles x horizon 16) at 20 Hz; each
 runs the arm for at most a few seconds of its loop (a bound on the loop's step count, not on the
 test's wall clock).
 """
@@ -26,9 +26,14 @@ from storm_jax.robot.kinematics import forward_kinematics, link_pose
 from storm_jax.types import JointState
 
 SERVER_START_TIMEOUT_S = 60.0
-# a shared CI machine can pause the loop for a few hundred milliseconds: the watchdog of the tests
-# that do not test it waits longer than that (the default, 0.1 s, suits a dedicated machine)
-PATIENT = dict(watchdog_s=1.0)
+# A loaded 2-core CI machine (another pytest worker compiling, franky-sim's physics) slows the
+# step 2-4x and the simulated arm's clock to ~0.2x of real time: at 50 Hz the step (7 ms idle for
+# 100 x 20 on this CPU) then misses most deadlines and nothing is sent for seconds. The tests run
+# the loop at 20 Hz with a 64 x 16 controller (4.5 ms idle: ~10x headroom) and a watchdog that
+# waits 2 s (the default, 0.1 s, suits a dedicated machine); what they check does not depend on
+# the rate.
+CONTROL_HZ = 20.0
+PATIENT = dict(control_hz=CONTROL_HZ, watchdog_s=2.0)
 DOWN = (0.0, 1.0, 0.0, 0.0)
 
 
@@ -151,12 +156,18 @@ def test_the_docs_example_runs(server):
     text = (ROOT / "docs" / "franka.md").read_text()
     block = re.search(r"^```python\n(.*?)^```", text, re.S | re.M)
     assert block is not None, "docs/franka.md lost its example"
+    code = block.group(1).replace('"127.0.0.1"', repr(server))
+    # the tests' rate and watchdog (PATIENT: a loaded CI machine), not the page's 50 Hz and 0.1 s
+    assert "control_hz=50)" in code, "docs/franka.md's BridgeConfig line changed: update this test"
+    code = code.replace("control_hz=50)", f"control_hz={CONTROL_HZ}, watchdog_s={PATIENT['watchdog_s']})")
     namespace = {}
-    exec(compile(block.group(1).replace('"127.0.0.1"', repr(server)), "docs/franka.md", "exec"), namespace)
-    stats = namespace["bridge"].statistics()
-    assert stats["status"] == "stopped" and stats["stopped_cleanly"] and stats["goal_updates"] == 1
-    namespace.clear()
-    gc.collect()  # drops the block's connection
+    try:
+        exec(compile(code, "docs/franka.md", "exec"), namespace)
+        stats = namespace["bridge"].statistics()
+        assert stats["status"] == "stopped" and stats["stopped_cleanly"] and stats["goal_updates"] == 1, stats
+    finally:
+        namespace.clear()
+        gc.collect()  # drops the block's connection (also on a failure: the later tests connect)
 
 
 @pytest.fixture(scope="module")
@@ -169,7 +180,7 @@ def arm(server):
 
 @pytest.fixture(scope="module")
 def controller(fr3):
-    return sj.make_mpc(fr3, sj.MPCConfig(num_particles=100, horizon=20, control_dt=0.02, info="none"))
+    return sj.make_mpc(fr3, sj.MPCConfig(num_particles=64, horizon=16, control_dt=1.0 / CONTROL_HZ, info="none"))
 
 
 def tcp_of(robot, q) -> np.ndarray:
@@ -227,7 +238,7 @@ def test_a_goal_is_reached(server, arm, fr3, controller, tmp_path):
     with bridge:
         bridge.start()
         error = lambda: distance(fr3, bridge, target)  # noqa: E731
-        run_until(bridge, lambda: error() < 0.015, max_steps=1000)
+        run_until(bridge, lambda: error() < 0.015, max_steps=400)
         assert error() < 0.015, bridge.statistics()
     stats = bridge.statistics()
     assert stats["status"] == "stopped" and stats["stopped_cleanly"] and stats["reflexes"] == 0
@@ -242,9 +253,10 @@ def test_a_stalled_step_triggers_the_watchdog(server, arm, fr3, controller):
     stall, sent_before = threading.Event(), []
 
     def on_period(bridge):
-        if bridge.statistics()["steps"] == 25:
-            sent_before.append(bridge.statistics()["sent"])
-            stall.wait(3.0)  # the loop hangs for 3 s (three watchdog periods)
+        sent = bridge.statistics()["sent"]
+        if not sent_before and sent >= 10:  # counted in commands sent: a loaded machine misses some periods
+            sent_before.append(sent)
+            stall.wait(2.5 * bridge.config.watchdog_s)  # the loop hangs past the watchdog
 
     bridge = FrankaBridge(controller, fr3, None, BridgeConfig(host=server, **PATIENT), on_period=on_period, arm=arm)
     _, goal = near_goal(fr3, bridge, (0.0, -0.1, 0.0))
@@ -262,7 +274,7 @@ def test_a_stalled_step_triggers_the_watchdog(server, arm, fr3, controller):
 
 def test_an_exception_in_the_loop_stops_the_arm(server, arm, fr3, controller):
     def on_period(bridge):
-        if bridge.statistics()["steps"] == 25:
+        if bridge.statistics()["steps"] == 10:
             raise RuntimeError("a perception thread died")
 
     bridge = FrankaBridge(controller, fr3, None, BridgeConfig(host=server, **PATIENT), on_period=on_period, arm=arm)
@@ -284,13 +296,13 @@ def test_a_goal_set_from_another_thread_takes_effect(server, arm, fr3, controlle
     target, goal = near_goal(fr3, bridge, (0.0, 0.0, -0.08))
     with bridge:
         bridge.start()
-        run_until(bridge, lambda: False, max_steps=20)
+        run_until(bridge, lambda: False, max_steps=8)
         held = distance(fr3, bridge, target)
         setter = threading.Thread(target=bridge.set_goal, args=(goal,))
         setter.start()
         setter.join()
         error = lambda: distance(fr3, bridge, target)  # noqa: E731
-        run_until(bridge, lambda: error() < 0.02, max_steps=1000)
+        run_until(bridge, lambda: error() < 0.02, max_steps=400)
         assert bridge.statistics()["goal_updates"] == 1
         assert held > 0.07 and error() < 0.02
 
@@ -335,14 +347,14 @@ def test_an_aborted_motion_is_recovered_and_the_goal_reached(server, arm, fr3, c
     # position waypoints: the motion franky's generator refuses when the dynamics factor drops
     # (the one real error franky-sim gives); velocity targets are never refused
     bridge = FrankaBridge(spied, fr3, None, BridgeConfig(host=server, command="position", **PATIENT),
-                          on_period=lower_the_arm_limits_at(25, restore_after_reflexes=1), arm=arm)
+                          on_period=lower_the_arm_limits_at(10, restore_after_reflexes=1), arm=arm)
     target, goal = near_goal(fr3, bridge, (0.0, -0.08, -0.05))
     bridge.set_goal(goal)
     try:
         with bridge:
             bridge.start()
             error = lambda: distance(fr3, bridge, target)  # noqa: E731
-            run_until(bridge, lambda: bridge.statistics()["reflexes"] > 0 and error() < 0.015, max_steps=1000)
+            run_until(bridge, lambda: bridge.statistics()["reflexes"] > 0 and error() < 0.015, max_steps=400)
             stats = bridge.statistics()
             assert stats["reflexes"] == 1 and stats["recoveries"] == 1, stats
             assert error() < 0.015 and stats["status"] == "running", stats
@@ -351,7 +363,7 @@ def test_an_aborted_motion_is_recovered_and_the_goal_reached(server, arm, fr3, c
     stats = bridge.statistics()
     assert stats["status"] == "stopped" and stats["stopped_cleanly"] and stats["limit_rejections"] == 0
     reflex = stats["last_reflex"]
-    assert reflex["step"] > 25 and "Motion planner failed" in reflex["error"]
+    assert reflex["step"] > 10 and "Motion planner failed" in reflex["error"]
     # restarted where the arm was then: the measured joints, not the start nor the plan
     assert len(starts) == 2
     restarted = np.asarray(starts[1].joint_positions)
@@ -380,17 +392,17 @@ def test_recovery_gives_up_after_max_recoveries(server, arm, fr3, controller):
 
 @pytest.mark.slow
 def test_the_arm_as_a_plant_in_the_jitted_closed_loop(server, arm, fr3, controller):
-    """FrankaPlant in make_closed_loop: the arm moves to the start, then the loop runs 100 periods
+    """FrankaPlant in make_closed_loop: the arm moves to the start, then the loop runs 40 periods
     against the server and the tool-centre point closes on the goal."""
     from storm_jax import sim
     from storm_jax.bridge.plant import FrankaPlant
 
-    plant = FrankaPlant(fr3, BridgeConfig(host=server), arm=arm)
+    plant = FrankaPlant(fr3, BridgeConfig(host=server, control_hz=CONTROL_HZ), arm=arm)
     try:
         start = np.asarray(fr3.configuration("ready"), np.float32)
         target = tcp_of(fr3, start) + np.array([0.0, 0.06, -0.04])
         goal = sj.make_goal(fr3, target, DOWN, posture_near=start)
-        loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=100))
+        loop = sim.make_closed_loop(controller, plant, sim.LoopConfig(num_steps=40))
         log = loop.run(start[None], [goal], 0)
         final = float(np.linalg.norm(tcp_of(fr3, np.asarray(log.joint_positions)[0, -1]) - target))
         assert final < 0.5 * float(np.linalg.norm(tcp_of(fr3, start) - target))
